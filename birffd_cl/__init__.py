@@ -1,0 +1,1 @@
+"""birffd_cl: birational free-form deformations of 3D volumes."""
