@@ -5,7 +5,8 @@ is a numpy maximum intensity projection written with OpenImageIO.
 
 Headless Linux: the PyPI ``vtk`` wheel (>= 9.4) picks its OpenGL window at runtime (X11, then
 EGL, then OSMesa).  Without an X server it renders through EGL + Mesa llvmpipe, which on Debian
-needs ``apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri``.
+needs ``apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri``.  If no GL
+backend can be loaded, VTK 9.7 segfaults rather than raising.
 """
 
 from __future__ import annotations
@@ -254,14 +255,24 @@ def _render_plotter(
         plotter.set_background(background)
         if style == "volume":
             plotter.add_volume(
-                grid, scalars="values", cmap=cmap, clim=clim, opacity="linear",
-                show_scalar_bar=False, reset_camera=False,
+                grid,
+                scalars="values",
+                cmap=cmap,
+                clim=clim,
+                opacity="linear",
+                show_scalar_bar=False,
+                reset_camera=False,
             )
         else:
             slices = grid.slice_orthogonal()
             plotter.add_mesh(
-                slices, scalars="values", cmap=cmap, clim=clim, show_scalar_bar=False,
-                lighting=False, reset_camera=False,
+                slices,
+                scalars="values",
+                cmap=cmap,
+                clim=clim,
+                show_scalar_bar=False,
+                lighting=False,
+                reset_camera=False,
             )
         bounds = [grid.bounds]
         if ffd is not None:
@@ -270,16 +281,24 @@ def _render_plotter(
             diag = float(np.linalg.norm(np.ptp(np.vstack([net.points, cps.points]), axis=0)))
             radius = max(diag, 1e-9) * 0.012
             plotter.add_mesh(
-                net.extract_cells(net.cell_data["kind"] == 0), color=net_color, line_width=3,
-                lighting=False, reset_camera=False,
+                net.extract_cells(net.cell_data["kind"] == 0),
+                color=net_color,
+                line_width=3,
+                lighting=False,
+                reset_camera=False,
             )
             plotter.add_mesh(
-                net.extract_cells(net.cell_data["kind"] == 1), color=net_color, line_width=1,
-                opacity=0.8, lighting=False, reset_camera=False,
+                net.extract_cells(net.cell_data["kind"] == 1),
+                color=net_color,
+                line_width=1,
+                opacity=0.8,
+                lighting=False,
+                reset_camera=False,
             )
             plotter.add_mesh(
                 cps.glyph(geom=pv.Sphere(radius=radius), scale=False, orient=False),
-                color="red", reset_camera=False,
+                color="red",
+                reset_camera=False,
             )
             bounds += [net.bounds, cps.bounds]
         _frame_isometric(plotter, _union_bounds(*bounds))
@@ -332,8 +351,9 @@ def render_volume(
         proj = mip(volume, axis=axis, channel=channel)
         return _atomic_write(path, lambda tmp: _write_mip(tmp, proj, data, clim))
     if suffix not in _SCREENSHOT_SUFFIXES:
-        raise ValueError(f"screenshot output must be one of {_SCREENSHOT_SUFFIXES}, "
-                         f"got {path.name!r}")
+        raise ValueError(
+            f"screenshot output must be one of {_SCREENSHOT_SUFFIXES}, got {path.name!r}"
+        )
     w, h = (int(v) for v in window_size)
     if w < 1 or h < 1:
         raise ValueError(f"window_size must be positive, got {window_size}")

@@ -158,7 +158,7 @@ def _classify(residuals: np.ndarray, tol: float) -> int | None:
     )
 
 
-def _check_side(value: float, tol: float, what: str, point: str, face: str, config: str):
+def _check_side(value: float, tol: float, point: str, face: str, config: str):
     if not value > tol:
         raise NotBirationalError(
             f"{config} fails: control point {point} must lie strictly inside face {face}, "
@@ -172,7 +172,7 @@ def _check_planar_inequalities(cpn, planes, axes, tol, config):
         p = homogeneous(cpn[ijk])
         for axis in axes:
             other = 1 - ijk[axis]
-            _check_side(p @ planes[axis, other], tol, "", _idx(*ijk),
+            _check_side(p @ planes[axis, other], tol, _idx(*ijk),
                         _face_label(axis, other), config)
 
 
@@ -272,7 +272,7 @@ def _quadric(cpn, planes, w_free, tol):
         if P[i, 0, 1 - k] @ plane < 0:
             plane = -plane
         for j in range(2):
-            _check_side(P[i, j, 1 - k] @ plane, tol, "", _idx(i, j, 1 - k),
+            _check_side(P[i, j, 1 - k] @ plane, tol, _idx(i, j, 1 - k),
                         f"υ{i}{k} (the plane through {_idx(i, 0, k)}, {_idx(i, 1, k)} "
                         "and the line T0 ∩ T1)", config)
         ups[i, k] = plane
@@ -504,6 +504,7 @@ def solve(control_points, free_weights=None, *, tol: float | None = None) -> Bir
     if apex is not None:
         apex = apex / (apex[0] if abs(apex[0]) > 1e-12 * np.linalg.norm(apex) else
                        np.linalg.norm(apex[1:]))
+        apex[np.abs(apex) < 1e-13 * np.abs(apex).max()] = 0.0
     details = {k: val for k, val in extra.items() if k != "upsilon"}
     details["permutation"] = perm
     return BirationalFFD(

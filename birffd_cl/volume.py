@@ -33,7 +33,9 @@ class Volume:
     def __post_init__(self) -> None:
         data = np.asarray(self.data)
         if data.ndim not in (3, 4):
-            raise ValueError(f"volume data must be (z, y, x) or (z, y, x, c), got shape {data.shape}")
+            raise ValueError(
+                f"volume data must be (z, y, x) or (z, y, x, c), got shape {data.shape}"
+            )
         object.__setattr__(self, "data", data)
         spacing = _vec3(self.spacing, "spacing")
         if min(spacing) <= 0:

@@ -10,6 +10,7 @@ import OpenImageIO as oiio
 import pytest
 
 from birffd_cl.render import mip, net_polydata, render_volume, volume_to_imagedata
+from birffd_cl.solver import BirationalFFD, solve
 from birffd_cl.volume import Volume
 
 W, H = 320, 240
@@ -26,34 +27,25 @@ assert img.shape[:2] == (24, 32) and img.std() > 1, img.shape
 """
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _offscreen_gl():
+@pytest.fixture(scope="module")
+def offscreen_gl():
     """Fail with a clear message (instead of a VTK segfault) when no headless GL is available."""
     r = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120)
     if r.returncode != 0:
         pytest.fail(
-            "pyvista cannot render off-screen (rc=%d). On Debian/Ubuntu install EGL + Mesa:\n"
-            "  apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri\n%s"
-            % (r.returncode, r.stderr[-2000:]),
+            f"pyvista cannot render off-screen (rc={r.returncode}). On Debian/Ubuntu install "
+            "EGL + Mesa:\n  apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri\n"
+            + r.stderr[-2000:],
             pytrace=False,
         )
 
 
 class TrilinearNet:
-    """Plain trilinear map of 2x2x2 control points (unit weights): a valid net for rendering.
-
-    Stand-in until `birffd_cl.solver.BirationalFFD` is available.
-    """
+    """Plain trilinear map (unit weights): reference for comparisons and broken-ffd doubles."""
 
     def __init__(self, control_points):
         self.control_points = np.asarray(control_points, dtype=float)
         assert self.control_points.shape == (2, 2, 2, 3)
-
-    @classmethod
-    def identity(cls, lo, hi):
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        idx = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), axis=-1)
-        return cls(lo + idx * (hi - lo))
 
     def forward(self, stu):
         stu = np.asarray(stu, dtype=float)
@@ -61,20 +53,35 @@ class TrilinearNet:
         c = self.control_points
         return sum(
             (s if i else 1 - s) * (t if j else 1 - t) * (u if k else 1 - u) * c[i, j, k]
-            for i in (0, 1) for j in (0, 1) for k in (0, 1)
+            for i in (0, 1)
+            for j in (0, 1)
+            for k in (0, 1)
         )
 
 
-def _identity():
-    return TrilinearNet.identity(LO, HI)
+def _identity() -> BirationalFFD:
+    return BirationalFFD.identity((LO, HI))
 
 
-def _deformed():
-    cp = _identity().control_points.copy()
-    cp[1, 1, 1] += (10.0, 10.0, 10.0)
-    cp[0, 0, 1] += (-8.0, 0.0, 6.0)
-    cp[1, 0, 0] += (0.0, -6.0, -4.0)
-    return TrilinearNet(cp)
+def _frustum() -> BirationalFFD:
+    """Hexahedral net (type 1,1,1): the u=1 face shrunk to half size within its plane."""
+    cp = np.array(_identity().control_points)
+    cp[:, :, 1, :2] = 15.5 + 0.5 * (cp[:, :, 1, :2] - 15.5)
+    return solve(cp)
+
+
+def _quadric() -> BirationalFFD:
+    """Type (1,1,2) net: the four side edges lie on lines through an apex, the u-faces are
+    quadrics (control points moved along those lines, off-plane)."""
+    apex = np.array([15.5, 15.5, 100.0])
+    bottom = {(0, 0): 0.0, (1, 0): 4.0, (0, 1): -3.0, (1, 1): 1.0}
+    top = {(0, 0): 31.0, (1, 0): 24.0, (0, 1): 36.0, (1, 1): 28.0}
+    cp = np.zeros((2, 2, 2, 3))
+    for (i, j), h0 in bottom.items():
+        base = np.array([31.0 * i, 31.0 * j, 0.0])
+        for k, h in ((0, h0), (1, top[i, j])):
+            cp[i, j, k] = base + (apex - base) * h / apex[2]
+    return solve(cp)
 
 
 @pytest.fixture(scope="module")
@@ -111,46 +118,65 @@ def _no_temp_files(directory):
 
 
 # ---------------------------------------------------------------------------------------------
-# plotter renders
+# plotter renders (all need headless GL)
+
+needs_gl = pytest.mark.usefixtures("offscreen_gl")
 
 
+@needs_gl
 @pytest.mark.parametrize("style", ["volume", "slices"])
 def test_render_with_net(tmp_path, blob, style):
-    out = render_volume(blob, tmp_path / f"{style}.png", ffd=_identity(), style=style,
-                        window_size=(W, H))
+    out = render_volume(
+        blob, tmp_path / f"{style}.png", ffd=_identity(), style=style, window_size=(W, H)
+    )
     assert out == tmp_path / f"{style}.png"
     _assert_rendered(out)
     assert _no_temp_files(tmp_path)
 
 
+@needs_gl
 def test_volume_without_net(tmp_path, blob):
     rgb = _assert_rendered(render_volume(blob, tmp_path / "v.png", window_size=(W, H)))
     # grey blob on black, no orange net: channels are (nearly) equal
     assert np.abs(rgb[..., 0] - rgb[..., 2]).max() < 30
 
 
+@needs_gl
+@pytest.mark.parametrize("make", [_frustum, _quadric])
 @pytest.mark.parametrize("style", ["volume", "slices"])
-def test_image_changes_with_lattice(tmp_path, blob, style):
-    a = _assert_rendered(render_volume(blob, tmp_path / "a.png", ffd=_identity(), style=style,
-                                       window_size=(W, H)))
-    b = _assert_rendered(render_volume(blob, tmp_path / "b.png", ffd=_deformed(), style=style,
-                                       window_size=(W, H)))
+def test_image_changes_with_lattice(tmp_path, blob, style, make):
+    a = _assert_rendered(
+        render_volume(blob, tmp_path / "a.png", ffd=_identity(), style=style, window_size=(W, H))
+    )
+    b = _assert_rendered(
+        render_volume(blob, tmp_path / "b.png", ffd=make(), style=style, window_size=(W, H))
+    )
     changed = np.abs(a - b).max(axis=-1) > 40
     assert changed.mean() > 0.03
     assert np.abs(a - b).mean() > 3.0
 
 
+@needs_gl
 def test_render_is_reproducible(tmp_path, blob):
-    a = _read(render_volume(blob, tmp_path / "a.png", ffd=_deformed(), window_size=(W, H)))
-    b = _read(render_volume(blob, tmp_path / "b.png", ffd=_deformed(), window_size=(W, H)))
+    a = _read(render_volume(blob, tmp_path / "a.png", ffd=_quadric(), window_size=(W, H)))
+    b = _read(render_volume(blob, tmp_path / "b.png", ffd=_quadric(), window_size=(W, H)))
     assert np.abs(a.astype(int) - b.astype(int)).max() <= 2
 
 
+@needs_gl
 def test_camera_frames_large_net(tmp_path, blob):
     """A net far larger than the volume is framed: it spans most of the image, inside it."""
-    big = TrilinearNet.identity((-40.0, -40.0, -40.0), (100.0, 80.0, 60.0))
-    rgb = _read(render_volume(blob, tmp_path / "big.png", ffd=big, style="slices",
-                              window_size=(W, H), net_color="orange")).astype(int)
+    big = BirationalFFD.identity(((-40.0, -40.0, -40.0), (100.0, 80.0, 60.0)))
+    rgb = _read(
+        render_volume(
+            blob,
+            tmp_path / "big.png",
+            ffd=big,
+            style="slices",
+            window_size=(W, H),
+            net_color="orange",
+        )
+    ).astype(int)
     orange = (rgb[..., 0] > 150) & (rgb[..., 1] > 60) & (rgb[..., 2] < 80)
     rows, cols = np.nonzero(orange)
     assert rows.size > 500
@@ -158,6 +184,7 @@ def test_camera_frames_large_net(tmp_path, blob):
     assert (rows.max() - rows.min()) > 0.6 * H or (cols.max() - cols.min()) > 0.6 * W
 
 
+@needs_gl
 def test_multichannel_uses_requested_channel(tmp_path, blob):
     data = np.stack([np.zeros_like(blob.data), blob.data], axis=-1)
     vol = Volume(data)
@@ -166,6 +193,7 @@ def test_multichannel_uses_requested_channel(tmp_path, blob):
         render_volume(vol, tmp_path / "c5.png", channel=5)
 
 
+@needs_gl
 def test_failure_leaves_no_output(tmp_path, blob):
     class Broken(TrilinearNet):
         def forward(self, stu):
@@ -223,21 +251,32 @@ def test_net_polydata_identity():
     np.testing.assert_allclose(net.bounds, (0, N - 1, 0, N - 1, 0, N - 1))
 
 
-def test_net_polydata_follows_forward():
-    ffd = _deformed()
+@pytest.mark.parametrize("make", [_frustum, _quadric])
+def test_net_polydata_follows_forward(make):
+    ffd = make()
     net = net_polydata(ffd, n=5, samples=16)
-    edges = net.extract_cells(net.cell_data["kind"] == 0)
+    pts = np.asarray(net.points)
+    # every sample is the image of a point on the boundary of the parameter cube
+    stu = ffd.inverse(pts)
+    np.testing.assert_allclose(ffd.forward(stu), pts, atol=1e-6)
+    on_boundary = np.isclose(stu, 0.0, atol=1e-6) | np.isclose(stu, 1.0, atol=1e-6)
+    assert on_boundary.any(axis=1).all()
+    # the 12 edges pass through the 8 control points (corners are interpolated)
+    edges = np.asarray(net.extract_cells(net.cell_data["kind"] == 0).points)
     corners = ffd.control_points.reshape(-1, 3)
-    d = np.linalg.norm(np.asarray(edges.points)[:, None] - corners[None], axis=-1)
-    assert (d.min(axis=0) < 1e-9).all()  # every control point (a corner) lies on the edges
-    # interior face samples are the forward map of points on the parameter cube faces
-    stu = np.random.default_rng(0).random((50, 3))
-    stu[:, 0] = 1.0
-    face = ffd.forward(stu)
-    nearest = np.linalg.norm(np.asarray(net.points)[:, None] - face[None], axis=-1).min(axis=0)
-    assert nearest.max() < 10.0  # coarse grid, but on the deformed face, not elsewhere
+    d = np.linalg.norm(edges[:, None] - corners[None], axis=-1)
+    assert (d.min(axis=0) < 1e-9).all()
     with pytest.raises(ValueError):
         net_polydata(ffd, n=1)
+
+
+def test_net_polydata_uses_rational_map():
+    """The quadric net is not the plain trilinear one with the same control points."""
+    q = _quadric()
+    assert q.kind == "112"
+    a = np.asarray(net_polydata(q).points)
+    b = np.asarray(net_polydata(TrilinearNet(q.control_points)).points)
+    assert np.abs(a - b).max() > 0.5
 
 
 def test_net_polydata_rejects_bad_forward():
@@ -261,8 +300,8 @@ def one_voxel() -> Volume:
 
 
 @pytest.mark.parametrize(
-    ("axis", "shape", "pos"), [("z", (10, 12), (3, 7)), ("y", (8, 12), (5, 7)),
-                               ("x", (8, 10), (5, 3))],
+    ("axis", "shape", "pos"),
+    [("z", (10, 12), (3, 7)), ("y", (8, 12), (5, 7)), ("x", (8, 10), (5, 3))],
 )
 def test_mip_exr_keeps_float_values(tmp_path, one_voxel, axis, shape, pos):
     proj = mip(one_voxel, axis=axis)
