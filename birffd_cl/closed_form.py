@@ -84,3 +84,27 @@ def inverse_jacobian(block: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     grad_m = gp * a1 + p * ga1 + gq * b1 + q * gb1
     with np.errstate(divide="ignore", invalid="ignore"):
         return (m * grad_n - n * grad_m) / (n + m) ** 2
+
+
+def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
+                 rtol: float = 1e-9) -> tuple[np.ndarray, int]:
+    """The block as the kernels take it, and its `AFFINE_MASK`.
+
+    A planar axis whose `N + M` is constant over the output grid (within `rtol` across
+    `out_extent` voxels) is affine: its two planes are rescaled so that `N + M = n`,
+    the input size along that axis, making `param * n = N` exact without a division.
+    The rescaled block represents the same map (`N / (N + M)` is scale-invariant).
+    """
+    planes = as_planes(block).copy()
+    mask = 0
+    for axis in range(3):
+        if axis == quadric_axis:
+            continue
+        total = planes[axis, 2] + planes[axis, 4]
+        if total[0] != 0 and np.abs(total[1:]).sum() * out_extent <= rtol * abs(total[0]):
+            a0 = planes[axis, 2] * (n_in[axis] / total[0])
+            planes[axis, 2] = a0
+            planes[axis, 4] = -a0
+            planes[axis, 4, 0] += n_in[axis]
+            mask |= 1 << axis
+    return planes.reshape(BLOCK_SIZE), mask

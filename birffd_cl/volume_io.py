@@ -34,7 +34,9 @@ sequences) next to the target, is fsynced, and is moved into place with
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
+import logging
 import os
 import re
 import secrets
@@ -158,7 +160,8 @@ def _oiio():
     return oiio
 
 
-def _oiio_extensions() -> set[str]:
+@functools.cache
+def _oiio_extensions() -> frozenset[str]:
     oiio = _oiio()
     exts: set[str] = set()
     for entry in oiio.get_string_attribute("extension_list").split(";"):
@@ -167,7 +170,7 @@ def _oiio_extensions() -> set[str]:
     exts.discard(".null")
     exts.discard(".nul")
     exts.discard(".term")
-    return exts
+    return frozenset(exts)
 
 
 def _supported_text() -> str:
@@ -263,7 +266,9 @@ def write_volume(path: PathArg, volume: Volume, *, overwrite: bool = True) -> Pa
     """Write `volume` to `path` atomically and return the path written.
 
     With ``overwrite=False`` an existing target raises :class:`VolumeFileError`.
-    For a slice pattern the returned path is the directory holding the slices.
+    For a slice pattern the returned path is the directory holding the slices (indices
+    from 0); an existing directory may only hold slices of the same pattern, and it is
+    moved aside and deleted once the new directory is in place.
     """
     if not isinstance(volume, Volume):
         raise TypeError(f"write_volume needs a Volume, got {type(volume).__name__}")
@@ -273,15 +278,14 @@ def write_volume(path: PathArg, volume: Volume, *, overwrite: bool = True) -> Pa
         if kind == "pattern":
             return _write_pattern(p, volume, overwrite=overwrite)
         target = Path(p)
+        if kind == "npy":
+            return _write_npy(target, volume, overwrite=overwrite)
         writers = {
             "tiff": _write_oiio_stack,
             "exr": _write_oiio_stack,
             "nifti": _write_nifti,
             "vti": _write_vti,
-            "npy": _write_npy,
         }
-        if kind == "npy":
-            return _write_npy(target, volume, overwrite=overwrite)
         with _atomic_file(target, overwrite=overwrite) as tmp:
             writers[kind](tmp, volume, target)
         return target
@@ -314,6 +318,8 @@ def _inside(child: str, parent: str) -> bool:
 
 def refuse_overwrite(output: PathArg, *inputs: PathArg) -> None:
     """Raise :class:`VolumeFileError` if writing `output` would replace any of `inputs`.
+
+    Call it before :func:`write_volume` whenever the output may alias an input.
 
     Slice patterns count as their directory, so writing ``out/%04d.png`` refuses any
     input inside ``out/``; an input's ``.npy.json`` sidecar counts as the input too.
@@ -521,7 +527,9 @@ def _oiio_ok(obj, ok: bool, target: PathArg, what: str) -> None:
 
 def _open_input(path: PathArg):
     oiio = _oiio()
-    inp = oiio.ImageInput.open(os.fspath(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # raw channel values, no premultiplication
+    inp = oiio.ImageInput.open(os.fspath(path), config)
     if inp is None:
         msg = oiio.geterror()
         raise VolumeFileError(path, f"cannot open as an image (corrupt or wrong format?): {msg}")
@@ -532,11 +540,11 @@ def _read_subimage(inp, index: int, path: PathArg) -> tuple[np.ndarray, Any]:
     spec = inp.spec()
     fmt = str(spec.format)
     if fmt not in _OIIO_TO_NUMPY:
-        raise VolumeFileError(path, f"unsupported pixel type {fmt} in image {index}")
+        raise VolumeFileError(path, f"unsupported pixel type {fmt} in slice {index}")
     arr = inp.read_image(index, 0, 0, spec.nchannels, "unknown")
     if arr is None:
         raise VolumeFileError(
-            path, f"image {index} is unreadable (truncated or corrupt?): {inp.geterror()}"
+            path, f"slice {index} is unreadable (truncated or corrupt?): {inp.geterror()}"
         )
     arr = np.asarray(arr).reshape(max(spec.depth, 1), spec.height, spec.width, spec.nchannels)
     return arr, spec
@@ -577,6 +585,7 @@ def _read_oiio_stack(path: str) -> Volume:
 def _oiio_spec(nx: int, ny: int, nc: int, dtype: str, fmt_name: str, volume: Volume, z: int):
     oiio = _oiio()
     spec = oiio.ImageSpec(nx, ny, nc, _OIIO_TYPES[dtype])
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # store a 4th channel as-is, not un-premultiplied
     geom = _geometry_json(volume)
     if fmt_name == "tiff":
         spec.attribute("ImageDescription", json.dumps({k: json.loads(v) for k, v in geom.items()}))
@@ -593,6 +602,8 @@ def _oiio_spec(nx: int, ny: int, nc: int, dtype: str, fmt_name: str, volume: Vol
         spec.attribute("XResolution", float(10.0 / volume.spacing[0]))
         spec.attribute("YResolution", float(10.0 / volume.spacing[1]))
         spec.attribute("ResolutionUnit", "cm")
+        # OIIO derives the stored YResolution as XResolution * PixelAspectRatio
+        spec.attribute("PixelAspectRatio", float(volume.spacing[0] / volume.spacing[1]))
     return spec
 
 
@@ -913,14 +924,22 @@ def _quiet_vtk() -> Iterator[Any]:
     old = vtkLogger.GetCurrentVerbosityCutoff() if vtkLogger else None
     if vtkLogger:
         vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+    root = logging.getLogger()
+    root.addFilter(_drop_pyvista_observer_logs)  # errors are raised as VolumeFileError instead
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with pv.VtkErrorCatcher(raise_errors=True, send_to_logging=False) as catcher:
                 yield catcher
     finally:
+        root.removeFilter(_drop_pyvista_observer_logs)
         if vtkLogger:
             vtkLogger.SetStderrVerbosity(old)
+
+
+def _drop_pyvista_observer_logs(record: logging.LogRecord) -> bool:
+    path = record.pathname.replace("\\", "/")
+    return not ("pyvista" in path and path.endswith("observers.py"))
 
 
 def _check_vti_envelope(path: str) -> None:

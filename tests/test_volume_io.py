@@ -53,13 +53,13 @@ def make_volume(shape=(4, 6, 5), dtype=np.float32, direction=ROT) -> Volume:
     return Volume(random_data(shape, dtype), SPACING, ORIGIN, direction)
 
 
-def assert_same_volume(a: Volume, b: Volume, *, dtype=None) -> None:
+def assert_same_volume(a: Volume, b: Volume, *, dtype=None, tol: float = 1e-12) -> None:
     assert b.data.dtype == (dtype or a.data.dtype)
     assert b.data.shape == a.data.shape
     np.testing.assert_array_equal(b.data, a.data.astype(b.data.dtype))
-    np.testing.assert_allclose(b.spacing, a.spacing, rtol=1e-12)
-    np.testing.assert_allclose(b.origin, a.origin, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(b.direction, a.direction, atol=1e-12)
+    np.testing.assert_allclose(b.spacing, a.spacing, rtol=tol)
+    np.testing.assert_allclose(b.origin, a.origin, rtol=tol, atol=tol)
+    np.testing.assert_allclose(b.direction, a.direction, atol=tol)
 
 
 def only_files(directory: Path) -> list[str]:
@@ -104,6 +104,10 @@ def test_tiff_round_trip(tmp_path, dtype):
         pages += 1
     inp.close()
     assert pages == 5
+    inp = oiio.ImageInput.open(str(out))
+    res = [inp.spec().getattribute(k) for k in ("XResolution", "YResolution", "ResolutionUnit")]
+    inp.close()
+    assert res == [pytest.approx(10 / SPACING[0]), pytest.approx(10 / SPACING[1]), "cm"]
 
 
 @pytest.mark.parametrize("channels", [2, 3, 4])
@@ -122,6 +126,7 @@ def test_tiff_resolution_fallback_for_foreign_files(tmp_path):
     spec.attribute("XResolution", 20.0)
     spec.attribute("YResolution", 40.0)
     spec.attribute("ResolutionUnit", "cm")
+    spec.attribute("PixelAspectRatio", 2.0)  # OIIO writes YResolution = XResolution * this
     assert out.open(str(path), [spec, spec])
     img = np.arange(12, dtype=np.uint8).reshape(3, 4, 1)
     assert out.write_image(img)
@@ -285,8 +290,8 @@ def test_nifti_round_trip_rotated(tmp_path, dtype, ext):
     assert img.shape == (7, 6, 5)  # nibabel order (x, y, z)
     np.testing.assert_array_equal(np.asarray(img.dataobj)[6, 2, 1], vol.data[1, 2, 6])
     back = read_volume(path)
-    assert_same_volume(vol, back)
-    np.testing.assert_allclose(back.affine, vol.affine, atol=1e-9)
+    assert_same_volume(vol, back, tol=1e-6)  # NIfTI stores the affine as float32
+    np.testing.assert_allclose(back.affine, vol.affine, atol=1e-6)
 
 
 def test_nifti_axis_order_and_affine_meaning(tmp_path):
@@ -505,6 +510,37 @@ def test_tiff_cut_at_many_points_never_escapes(tmp_path):
         path.write_bytes(data[: int(len(data) * frac)])
         with expect_error("cut.tif"):
             read_volume(path)
+
+
+def test_tiff_with_pages_missing_from_the_end(tmp_path):
+    """Copy only the first pages (with their birffd metadata): the recorded shape catches it."""
+    full = write_volume(tmp_path / "full.tif", make_volume((5, 4, 3), np.uint8))
+    inp = oiio.ImageInput.open(str(full))
+    pages = []
+    for i in range(2):
+        assert inp.seek_subimage(i, 0)
+        pages.append((inp.spec(), inp.read_image(i, 0, 0, 1, "unknown")))
+    inp.close()
+    short = tmp_path / "short.tif"
+    out = oiio.ImageOutput.create(str(short))
+    assert out.open(str(short), [spec for spec, _ in pages])
+    for i, (spec, pixels) in enumerate(pages):
+        if i:
+            assert out.open(str(short), spec, "AppendSubimage")
+        assert out.write_image(pixels)
+    out.close()
+    with expect_error("short.tif", "records shape"):
+        read_volume(short)
+
+
+def test_vti_corrupt_compressed_data(tmp_path):
+    path = write_volume(tmp_path / "c.vti", make_volume((8, 48, 40), np.float32))
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 3
+    data[mid : mid + 200] = b"A" * 200
+    path.write_bytes(bytes(data))
+    with expect_error("c.vti"):
+        read_volume(path)
 
 
 def test_real_nifti_truncated_gzip(tmp_path):

@@ -1,0 +1,139 @@
+"""One small launcher per kernel: buffers in, arguments set, event out."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .opencl import Runtime
+
+CL_TYPES = {
+    np.dtype(np.uint8): "uchar", np.dtype(np.int8): "char",
+    np.dtype(np.uint16): "ushort", np.dtype(np.int16): "short",
+    np.dtype(np.uint32): "uint", np.dtype(np.int32): "int",
+    np.dtype(np.float16): "half", np.dtype(np.float32): "float",
+    np.dtype(np.float64): "double",
+}
+CUBIC_PAD = 12
+VARIANTS = ("row", "voxel")
+
+
+def device_dtype(rt: Runtime, dtype) -> np.dtype:
+    """The dtype a buffer of `dtype` uses on the device (float64 -> float32 without fp64)."""
+    dtype = np.dtype(dtype)
+    if dtype == np.bool_:
+        return np.dtype(np.uint8)
+    if dtype not in CL_TYPES:
+        raise TypeError(f"unsupported dtype {dtype}; use one of "
+                        + ", ".join(str(d) for d in CL_TYPES))
+    if dtype == np.float64 and not rt.device.double_fp_config:
+        return np.dtype(np.float32)
+    return dtype
+
+
+def type_defines(src: np.dtype, dst: np.dtype) -> dict:
+    return {
+        "SRC_T": CL_TYPES[src], "DST_T": CL_TYPES[dst],
+        "SRC_HALF": int(src == np.float16), "DST_HALF": int(dst == np.float16),
+        "DST_FLOAT": int(dst.kind == "f" and dst != np.float16),
+        "USE_FP64": int(np.dtype(np.float64) in (src, dst)),
+    }
+
+
+def _int4(*v):
+    import pyopencl.cltypes as clt
+
+    return clt.make_int4(*(list(v) + [0] * (4 - len(v))))
+
+
+def _float4(*v):
+    import pyopencl.cltypes as clt
+
+    return clt.make_float4(*(list(v) + [0.0] * (4 - len(v))))
+
+
+def host_buffer(rt: Runtime, array: np.ndarray, write: bool):
+    """A buffer over a C-contiguous host array, used in place by CPU devices."""
+    import pyopencl as cl
+
+    flags = (cl.mem_flags.WRITE_ONLY if write else cl.mem_flags.READ_ONLY)
+    return cl.Buffer(rt.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=array)
+
+
+def constant_buffer(rt: Runtime, values: np.ndarray):
+    import pyopencl as cl
+
+    arr = np.ascontiguousarray(values, dtype=np.float32)
+    return cl.Buffer(rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=arr)
+
+
+def sync_to_host(rt: Runtime, buf, array: np.ndarray) -> None:
+    """Make a USE_HOST_PTR buffer's contents visible in `array` (a no-copy map on CPUs)."""
+    import pyopencl as cl
+
+    mapped, _ = cl.enqueue_map_buffer(rt.queue, buf, cl.map_flags.READ, 0, array.shape,
+                                      array.dtype, is_blocking=True)
+    if mapped.ctypes.data != array.ctypes.data:
+        array[...] = mapped
+    del mapped
+
+
+def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preserving: bool,
+                channels: int, quadric_axis: int, affine_mask: int, wide_index: bool,
+                src_dtype, dst_dtype):
+    defines = {
+        "AFFINE_MASK": affine_mask, "WIDE_INDEX": int(wide_index),
+        "ORDER": order, "MODE_NEAREST": int(mode == "nearest"),
+        "MASS_PRESERVING": int(mass_preserving), "CHANNELS": channels,
+        "QUADRIC_AXIS": quadric_axis, "CUBIC_PAD": CUBIC_PAD if order == 3 else 0,
+        **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
+    }
+    return rt.kernel("warp", f"warp_{variant}", defines)
+
+
+def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, *,
+                src_shape, src_offset, src_full, dst_shape, n_in, cval: float,
+                det_scale: float, local_size=None):
+    """Enqueue one warp over an output slab. Shapes are `(x, y, z)`."""
+    nx, ny, nz = dst_shape
+    if variant == "voxel":
+        lx = local_size or 16
+        gsize = (-(-nx // lx) * lx, ny, nz)
+        lsize = (lx, 1, 1)
+    else:
+        gsize, lsize = (ny, nz), (local_size or 1, 1)
+    return kernel(
+        rt.queue, gsize, lsize, src_buf, dst_buf, block_buf,
+        _int4(*src_shape), _int4(*src_offset), _int4(*src_full), _int4(*dst_shape),
+        _float4(*n_in), np.float32(cval), np.float32(det_scale),
+    )
+
+
+def launch_jacobian(rt: Runtime, quadric_axis: int, dst_buf, block_buf, *, dst_shape,
+                    cval: float, det_scale: float):
+    kernel = rt.kernel("warp", "jacobian_voxel", {"QUADRIC_AXIS": quadric_axis, "ORDER": 1,
+                                                  "DST_FLOAT": 1})
+    nx, ny, nz = dst_shape
+    return kernel(rt.queue, (nx, ny, nz), None, dst_buf, block_buf, _int4(*dst_shape),
+                  np.float32(cval), np.float32(det_scale))
+
+
+def launch_points(rt: Runtime, name: str, quadric_axis: int, src: np.ndarray,
+                  coeffs: np.ndarray) -> np.ndarray:
+    """Run `inverse_points` or `forward_points` on float32 `(n, 3)` points."""
+    src = np.ascontiguousarray(src, dtype=np.float32)
+    dst = np.empty_like(src)
+    n = len(src)
+    if n == 0:
+        return dst
+    kernel = rt.kernel("points", name, {"QUADRIC_AXIS": quadric_axis})
+    src_buf = host_buffer(rt, src, write=False)
+    dst_buf = host_buffer(rt, dst, write=True)
+    coeff_buf = constant_buffer(rt, coeffs)
+    kernel(rt.queue, (n,), None, src_buf, dst_buf, coeff_buf, np.int32(n))
+    sync_to_host(rt, dst_buf, dst)
+    return dst
+
+
+def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
+    kernel = rt.kernel("copy", "copy_elements")
+    return kernel(rt.queue, (n,), None, src_buf, dst_buf)

@@ -1,0 +1,181 @@
+"""OpenCL runtime: device choice, PoCL's compile cache, programs built once, kernels kept."""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+
+INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
+PROGRAM_FILES = {
+    "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "warp.cl"),
+    "points": ("closed_form.cl", "points.cl"),
+    "copy": ("copy.cl",),
+}
+DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
+
+
+class OpenCLUnavailableError(RuntimeError):
+    """No usable OpenCL platform/device; the message says how to get one."""
+
+
+def default_cache_dir() -> Path:
+    """Per-user, per-process-family PoCL kernel cache chosen by the project."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "birffd_cl" / f"pocl-{os.getuid() if hasattr(os, 'getuid') else 0}"
+
+
+def ensure_pocl_cache_dir() -> str:
+    """Set `POCL_CACHE_DIR` to a writable directory unless the user already chose one."""
+    chosen = os.environ.get("POCL_CACHE_DIR")
+    if chosen:
+        return chosen
+    path = default_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".writable"
+        probe.touch()
+    except OSError:
+        import tempfile
+
+        path = Path(tempfile.mkdtemp(prefix="birffd-pocl-"))
+    os.environ["POCL_CACHE_DIR"] = str(path)
+    return str(path)
+
+
+def kernel_source(name: str) -> str:
+    """Text of one `.cl` file shipped in `birffd_cl.kernels`."""
+    return (files("birffd_cl.kernels") / name).read_text(encoding="utf-8")
+
+
+@dataclass
+class Runtime:
+    """One context and queue on one device, with its built programs and kernels."""
+
+    context: object
+    device: object
+    queue: object
+    _programs: dict = field(default_factory=dict)
+    _kernels: dict = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def kernel(self, program: str, name: str, defines: dict | None = None):
+        """The `Kernel` object `name` of `program` built with `defines` (built once, kept)."""
+        import pyopencl as cl
+
+        options = tuple(DEFAULT_BUILD_OPTIONS) + tuple(
+            f"-D{k}={v}" for k, v in sorted((defines or {}).items())
+        )
+        key = (program, options)
+        with self._lock:
+            prg = self._programs.get(key)
+            if prg is None:
+                source = "\n".join(kernel_source(f) for f in PROGRAM_FILES[program])
+                try:
+                    prg = cl.Program(self.context, source).build(options=list(options))
+                except cl.RuntimeError as exc:
+                    raise OpenCLUnavailableError(
+                        f"OpenCL build of {program} failed on {self.device.name} with "
+                        f"{' '.join(options)}: {exc}; use backend='numpy' as a fallback"
+                    ) from exc
+                self._programs[key] = prg
+            kkey = (key, name)
+            kern = self._kernels.get(kkey)
+            if kern is None:
+                kern = getattr(prg, name)
+                self._kernels[kkey] = kern
+            return kern
+
+    @property
+    def description(self) -> dict:
+        d = self.device
+        return {
+            "platform": d.platform.name,
+            "platform_version": d.platform.version,
+            "device": d.name,
+            "device_version": d.version,
+            "driver": d.driver_version,
+            "compute_units": d.max_compute_units,
+            "max_work_group_size": d.max_work_group_size,
+            "pocl_cache_dir": os.environ.get("POCL_CACHE_DIR"),
+        }
+
+
+_RUNTIMES: dict = {}
+_RUNTIMES_LOCK = threading.Lock()
+
+
+def list_devices() -> list[tuple[int, int, object]]:
+    """All OpenCL devices as `(platform index, device index, device)`."""
+    ensure_pocl_cache_dir()
+    try:
+        import pyopencl as cl
+    except ImportError as exc:
+        raise OpenCLUnavailableError(f"pyopencl is not installed: {INSTALL_HINT}") from exc
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:
+        raise OpenCLUnavailableError(
+            f"no OpenCL platform found ({exc}); install one: {INSTALL_HINT}; "
+            "or use backend='numpy'"
+        ) from exc
+    out = []
+    for pi, platform in enumerate(platforms):
+        try:
+            devices = platform.get_devices()
+        except cl.Error:
+            continue
+        out.extend((pi, di, dev) for di, dev in enumerate(devices))
+    if not out:
+        raise OpenCLUnavailableError(
+            f"no OpenCL device found; install one: {INSTALL_HINT}; or use backend='numpy'"
+        )
+    return out
+
+
+def _pick_device(device):
+    devices = list_devices()
+    if device is None:
+        device = os.environ.get("BIRFFD_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
+    if device is None:
+        cpus = [d for d in devices if d[2].type & 2]  # CL_DEVICE_TYPE_CPU
+        return (cpus or devices)[0][2]
+    if not isinstance(device, str):
+        return device
+    spec = device.strip()
+    if ":" in spec or spec.isdigit():
+        parts = spec.split(":")
+        pi = int(parts[0] or 0)
+        di = int(parts[1]) if len(parts) > 1 and parts[1] else 0
+        for p, d, dev in devices:
+            if p == pi and d == di:
+                return dev
+        raise OpenCLUnavailableError(f"no OpenCL device {spec!r}; see `birffd devices`")
+    for _, _, dev in devices:
+        if spec.lower() in dev.name.lower() or spec.lower() in dev.platform.name.lower():
+            return dev
+    raise OpenCLUnavailableError(f"no OpenCL device matching {spec!r}; see `birffd devices`")
+
+
+def get_runtime(device=None) -> Runtime:
+    """The process-wide runtime for `device`.
+
+    `device` is a `pyopencl.Device`, a `"platform:device"` index string (as in
+    `PYOPENCL_CTX`), or a substring of the device or platform name; by default
+    `BIRFFD_DEVICE`, then `PYOPENCL_CTX`, then the first CPU device.
+    """
+    import pyopencl as cl
+
+    dev = _pick_device(device)
+    key = dev.int_ptr
+    with _RUNTIMES_LOCK:
+        rt = _RUNTIMES.get(key)
+        if rt is None:
+            ctx = cl.Context([dev])
+            queue = cl.CommandQueue(
+                ctx, dev, properties=cl.command_queue_properties.PROFILING_ENABLE)
+            rt = Runtime(context=ctx, device=dev, queue=queue)
+            _RUNTIMES[key] = rt
+        return rt

@@ -1,0 +1,57 @@
+"""φ and φ⁻¹ on large `(n, 3)` point arrays through the OpenCL point kernels.
+
+Points travel in the net's normalised frame (centred, unit diameter) so that float32
+keeps its relative precision whatever the world coordinates are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import closed_form
+from .geometry import normalising_transform
+
+
+def _frame(ffd):
+    s, s_inv, _ = normalising_transform(ffd.control_points)
+    return s, s_inv
+
+
+def _check_points(points, name):
+    arr = np.asarray(points, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {arr.shape}")
+    return arr
+
+
+def inverse_points(ffd, xyz, *, backend: str = "opencl", device=None) -> np.ndarray:
+    """φ⁻¹ of world points `(n, 3)` (float32 on the device, returned as float64)."""
+    from . import launch
+    from .opencl import get_runtime
+
+    if backend != "opencl":
+        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
+    xyz = _check_points(xyz, "xyz")
+    s, s_inv = _frame(ffd)
+    local = (xyz - s_inv[1:, 0]) * s[1, 1]
+    block = closed_form.compose_affine(ffd.inverse_coefficients(), s_inv)
+    rt = get_runtime(device)
+    return launch.launch_points(rt, "inverse_points", ffd.quadric_axis, local, block).astype(
+        np.float64)
+
+
+def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndarray:
+    """φ of parameters `(n, 3)` (float32 on the device, returned as float64)."""
+    from . import launch
+    from .opencl import get_runtime
+
+    if backend != "opencl":
+        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
+    stu = _check_points(stu, "stu")
+    s, s_inv = _frame(ffd)
+    cp_local = (ffd.control_points - s_inv[1:, 0]) * s[1, 1]
+    w = ffd.weights[..., None]
+    coeffs = np.concatenate([w * cp_local, w], axis=-1).reshape(32)
+    rt = get_runtime(device)
+    local = launch.launch_points(rt, "forward_points", -1, stu, coeffs).astype(np.float64)
+    return local * s_inv[1, 1] + s_inv[1:, 0]

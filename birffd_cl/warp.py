@@ -1,0 +1,467 @@
+"""Warp volumes through a `BirationalFFD`: grids, slabs, input regions, backends.
+
+Per output voxel centre x: `(s, t, u) = φ⁻¹(x)` in closed form; inside the cube the
+input is sampled at continuous index `param * n - 1/2`, outside it is `cval`
+(`mode="constant"`) or the cube is clamped (`mode="nearest"`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import closed_form, launch, reference
+from .grid import Grid, output_grid
+from .launch import CUBIC_PAD
+from .volume import Volume
+
+ORDERS = (0, 1, 3)
+MODES = ("constant", "nearest")
+BACKENDS = ("opencl", "numpy")
+NUMPY_CHUNK_POINTS = 1 << 19
+REGION_SAMPLES = 33
+
+
+def default_memory_limit() -> int:
+    """Half of the memory available now (MemAvailable), or 4 GiB if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024 // 2
+    except OSError:
+        pass
+    return 4 << 30
+
+
+@dataclass
+class Slab:
+    """Output planes `z0:z1` and the input index box `lo:hi` (x, y, z) they read."""
+
+    z0: int
+    z1: int
+    lo: tuple[int, int, int]
+    hi: tuple[int, int, int]
+
+    @property
+    def empty(self) -> bool:
+        return any(h <= lo for lo, h in zip(self.lo, self.hi, strict=True))
+
+
+@dataclass
+class WarpStats:
+    """What a warp did: slab count, kernel seconds, bytes of input copied."""
+
+    slabs: int = 0
+    kernel_seconds: float = 0.0
+    total_seconds: float = 0.0
+    copied_input_bytes: int = 0
+    peak_working_bytes: int = 0
+    details: dict = field(default_factory=dict)
+
+
+class RegionFinder:
+    """Input index box read by a set of output planes, from samples of φ.
+
+    φ is sampled on a `REGION_SAMPLES³` parameter lattice; a sample belongs to a slab
+    when its image lies within the slab widened by the largest image of a lattice cell
+    (plus one voxel), and the box is the samples' parameter range widened by one
+    lattice step and the interpolation stencil.
+    """
+
+    def __init__(self, ffd, in_grid: Grid, out_grid: Grid, stencil: int):
+        m = REGION_SAMPLES
+        g = np.linspace(0.0, 1.0, m)
+        params = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1)
+        world = ffd.forward(params.reshape(-1, 3)).reshape(m, m, m, 3)
+        zi = (world[..., 2] - out_grid.origin[2]) / out_grid.spacing[2]
+        reach = sum(float(np.abs(np.diff(zi, axis=a)).max()) for a in range(3))
+        self.params = params.reshape(-1, 3)
+        self.zi = zi.reshape(-1)
+        self.reach = reach + 1.0
+        self.step = 1.0 / (m - 1)
+        self.n = in_grid.size_xyz.astype(int)
+        self.stencil = stencil
+
+    def slab(self, z0: int, z1: int) -> Slab:
+        sel = (self.zi >= z0 - self.reach) & (self.zi <= z1 - 1 + self.reach)
+        if not sel.any():
+            return Slab(z0, z1, (0, 0, 0), (0, 0, 0))
+        p = self.params[sel]
+        plo = np.clip(p.min(axis=0) - self.step, 0.0, 1.0)
+        phi = np.clip(p.max(axis=0) + self.step, 0.0, 1.0)
+        lo = np.clip(np.floor(plo * self.n - 0.5).astype(int) - self.stencil, 0, self.n - 1)
+        hi = np.clip(np.ceil(phi * self.n - 0.5).astype(int) + self.stencil + 1, 1, self.n)
+        return Slab(z0, z1, tuple(int(v) for v in lo), tuple(int(v) for v in hi))
+
+
+def _full_slab(z0, z1, n) -> Slab:
+    return Slab(z0, z1, (0, 0, 0), tuple(int(v) for v in n))
+
+
+def _as_data_and_grid(volume, spacing, origin):
+    if isinstance(volume, Volume):
+        if not volume.is_axis_aligned:
+            raise ValueError("volume has a rotated direction matrix; use warp_volume()")
+        data = volume.data
+        spacing = volume.spacing if spacing is None else spacing
+        origin = volume.origin if origin is None else origin
+    else:
+        data = volume
+    if not isinstance(data, np.ndarray):
+        data = np.asarray(data)
+    if data.ndim not in (3, 4):
+        raise ValueError(f"volume must be (z, y, x) or (z, y, x, c), got shape {data.shape}")
+    if data.size == 0:
+        raise ValueError(f"volume is empty (shape {data.shape})")
+    grid = Grid(data.shape[:3], 1.0 if spacing is None else spacing,
+                0.0 if origin is None else origin)
+    return data, grid
+
+
+def _check_options(order, mode, backend, cval):
+    if order not in ORDERS:
+        raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if not isinstance(cval, int | float | np.number):
+        raise ValueError(f"cval must be a number, got {cval!r}")
+
+
+def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
+    """Float results to `dtype`: integers rounded half-even, saturated, NaN -> 0."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "iub":
+        info = np.iinfo(np.uint8 if dtype == np.bool_ else dtype)
+        v = np.nan_to_num(np.rint(values), nan=0.0, posinf=info.max, neginf=info.min)
+        return np.clip(v, info.min, info.max).astype(dtype)
+    return values.astype(dtype)
+
+
+def _slab_block(block_world, out_grid: Grid, z0: int, z1: int) -> np.ndarray:
+    return closed_form.compose_affine(block_world, out_grid.slab(z0, z1).index_to_world())
+
+
+def cubic_coefficients(data: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """Cubic B-spline coefficients of `(z, y, x, c)` data, padded by `CUBIC_PAD` per side.
+
+    Padding replicates the edge voxels and the filter uses mirror boundaries: the same
+    construction as `scipy.ndimage.map_coordinates(order=3, mode="nearest")`.
+    """
+    from scipy import ndimage
+
+    pad = [(CUBIC_PAD, CUBIC_PAD)] * 3 + [(0, 0)]
+    padded = np.pad(data.astype(np.float64, copy=False), pad, mode="edge")
+    for axis in range(3):
+        padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror",
+                                         output=np.float64)
+    return padded.astype(dtype, copy=False)
+
+
+def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
+    if progress is None or progress is False:
+        return None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, unit="slab", leave=False)
+
+        def update(done):
+            bar.update(done - bar.n)
+            if done == total:
+                bar.close()
+
+        return update
+    return lambda done: progress(done, total)
+
+
+def plan_slabs(ffd, data: np.ndarray, in_grid: Grid, out_grid: Grid, *, order: int, mode: str,
+               out_itemsize: int, channels: int, memory_limit: int | None,
+               slab_depth: int | None, needs_copy: bool, backend: str) -> list[Slab]:
+    """Split the output into z slabs so the per-slab working set fits `memory_limit`.
+
+    The working set counts what a slab allocates besides the caller's arrays: input
+    copies (memory-mapped, strided or converted inputs, cubic coefficients), staging,
+    and the numpy backend's temporaries. One pass reads the whole input; slabs read
+    only the input region they need (`RegionFinder`, for `mode="constant"`).
+    """
+    nz = out_grid.shape[0]
+    plane_out = out_grid.shape[1] * out_grid.shape[2] * channels * out_itemsize
+    in_voxel = channels * (4 if order == 3 else data.dtype.itemsize)
+    finder = None
+
+    def slabs_for(depth):
+        nonlocal finder
+        if depth >= nz:
+            return [_full_slab(0, nz, in_grid.size_xyz)]
+        if finder is None and mode == "constant":
+            finder = RegionFinder(ffd, in_grid, out_grid, stencil=2 if order == 3 else 1)
+        out = []
+        for z0 in range(0, nz, depth):
+            z1 = min(nz, z0 + depth)
+            out.append(finder.slab(z0, z1) if finder else _full_slab(z0, z1, in_grid.size_xyz))
+        return out
+
+    def working_set(slabs):
+        worst = 0
+        for s in slabs:
+            region = int(np.prod([h - lo for lo, h in zip(s.lo, s.hi, strict=True)]))
+            temp = region * in_voxel if (needs_copy or order == 3) else 0
+            planes = s.z1 - s.z0
+            if backend == "numpy":
+                temp += min(NUMPY_CHUNK_POINTS, planes * plane_out) * 400
+            worst = max(worst, temp + planes * plane_out)
+        return worst
+
+    if slab_depth is not None:
+        if int(slab_depth) < 1:
+            raise ValueError(f"slab_depth must be >= 1, got {slab_depth}")
+        return slabs_for(int(slab_depth))
+    limit = default_memory_limit() if memory_limit is None else int(memory_limit)
+    depth = nz
+    slabs = slabs_for(depth)
+    while depth > 1 and working_set(slabs) > limit:
+        depth = -(-depth // 2)
+        slabs = slabs_for(depth)
+    if working_set(slabs) > limit:
+        raise MemoryError(
+            f"even one output plane needs {working_set(slabs) / 2**20:.0f} MiB, over the "
+            f"memory limit of {limit / 2**20:.0f} MiB; raise memory_limit or reduce the grid"
+        )
+    return slabs
+
+
+def _input_block(data, slab: Slab, needs_copy: bool, dtype) -> tuple[np.ndarray, tuple]:
+    """C-contiguous input block for a slab and its offset `(x, y, z)`."""
+    (x0, y0, z0), (x1, y1, z1) = slab.lo, slab.hi
+    full_xy = (x0, y0) == (0, 0) and (x1, y1) == data.shape[2:0:-1]
+    if not needs_copy and full_xy:
+        return data[z0:z1], (0, 0, z0)
+    if not needs_copy and (x1 - x0) * (y1 - y0) > 0.75 * data.shape[1] * data.shape[2]:
+        return data[z0:z1], (0, 0, z0)
+    block = np.ascontiguousarray(data[z0:z1, y0:y1, x0:x1], dtype=dtype)
+    return block, (x0, y0, z0)
+
+
+def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0.0,
+         output_shape=None, spacing=None, origin=None, output_spacing=None, output_origin=None,
+         like=None, backend: str = "opencl", out: np.ndarray | None = None, output_dtype=None,
+         mass_preserving: bool = False, memory_limit: int | None = None,
+         slab_depth: int | None = None, progress=None, device=None, variant: str = "row",
+         stats: WarpStats | None = None) -> np.ndarray:
+    """Warp `volume` `(z, y, x[, c])` through `ffd`; returns the output array.
+
+    `spacing`/`origin` `(x, y, z)` place the input in world units (default 1 and 0, or
+    those of a `Volume`); the parameter cube is its box. The output grid defaults to
+    `ffd.bounds()` at the input spacing; or give `output_shape`/`output_spacing`/
+    `output_origin`, or `like=` a `Grid`/`Volume`. `order` 0, 1 or 3 (cubic B-spline,
+    prefiltered like scipy's `mode="nearest"`). Integer outputs are rounded and
+    saturated. `mass_preserving` multiplies by the inverse Jacobian determinant
+    (density volumes keep their integral). Output is computed in z slabs whose
+    working set fits `memory_limit` bytes (default half the available RAM).
+    """
+    t_start = time.perf_counter()
+    _check_options(order, mode, backend, cval)
+    data, in_grid = _as_data_and_grid(volume, spacing, origin)
+    if isinstance(like, Volume):
+        like = Grid(like.shape, like.spacing, like.origin)
+    out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
+                           output_spacing=output_spacing, output_origin=output_origin, like=like)
+    channels = 1 if data.ndim == 3 else data.shape[3]
+    out_dtype = np.dtype(output_dtype if output_dtype is not None else data.dtype)
+    out_shape = out_grid.shape + (() if data.ndim == 3 else (channels,))
+    if out is None:
+        out = np.empty(out_shape, dtype=out_dtype)
+    elif out.shape != out_shape or out.dtype != out_dtype:
+        raise ValueError(f"out must have shape {out_shape} and dtype {out_dtype}, "
+                         f"got {out.shape} {out.dtype}")
+    stats = stats if stats is not None else WarpStats()
+    runner = _OpenCLRunner(device, variant) if backend == "opencl" else _NumpyRunner()
+    src_dtype = runner.src_dtype(data.dtype, order)
+    needs_copy = (isinstance(data, np.memmap) or not data.flags.c_contiguous
+                  or data.dtype != src_dtype)
+    slabs = plan_slabs(ffd, data, in_grid, out_grid, order=order, mode=mode,
+                       out_itemsize=out_dtype.itemsize, channels=channels,
+                       memory_limit=memory_limit, slab_depth=slab_depth,
+                       needs_copy=needs_copy, backend=backend)
+    source = data if data.ndim == 4 else data[..., None]
+    if order == 3:
+        source = cubic_coefficients(source, np.float64 if backend == "numpy" else np.float32)
+        needs_copy = False
+    block_world = ffd.inverse_coefficients()
+    box_lo, box_hi = in_grid.box()
+    det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
+    common = dict(
+        n_in=tuple(in_grid.size_xyz), order=order, mode=mode, cval=float(cval),
+        mass_preserving=mass_preserving, det_scale=det_scale,
+        quadric_axis=ffd.quadric_axis, channels=channels,
+        full=tuple(int(v) for v in (np.array(source.shape[2::-1]))),
+    )
+    report = _progress_callback(progress, len(slabs))
+    out4 = out if out.ndim == 4 else out[..., None]
+    for n_done, slab in enumerate(slabs, start=1):
+        dst = out4[slab.z0:slab.z1]
+        block = _slab_block(block_world, out_grid, slab.z0, slab.z1)
+        if slab.empty and mode == "constant":
+            dst[...] = to_dtype(np.asarray(float(cval)), out_dtype)
+        else:
+            if order == 3:
+                pad_slab = Slab(slab.z0, slab.z1, tuple(v for v in slab.lo),
+                                tuple(v + 2 * CUBIC_PAD for v in slab.hi))
+                src, offset = _input_block(source, pad_slab, needs_copy, src_dtype)
+            else:
+                src, offset = _input_block(source, slab, needs_copy, src_dtype)
+            if src.base is None or src is not source:
+                stats.copied_input_bytes += src.nbytes if needs_copy else 0
+            runner.run(src, offset, block, dst, stats=stats, **common)
+        if isinstance(out, np.memmap):
+            out.flush()
+        if report:
+            report(n_done)
+    stats.slabs = len(slabs)
+    stats.total_seconds = time.perf_counter() - t_start
+    stats.details.update(output_grid=out_grid, input_grid=in_grid)
+    return out
+
+
+class _NumpyRunner:
+    """The float64 numpy reference over one slab, in chunks of planes."""
+
+    def src_dtype(self, dtype, order):
+        return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
+
+    def run(self, src, offset, block, dst, *, stats, n_in, order, mode, cval,
+            mass_preserving, det_scale, quadric_axis, channels, full):
+        nz, ny, nx = dst.shape[:3]
+        per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
+        pad = CUBIC_PAD if order == 3 else 0
+        for z0 in range(0, nz, per_chunk):
+            z1 = min(nz, z0 + per_chunk)
+            values = reference.warp_planes(
+                src, offset, full, block, (nz, ny, nx), (z0, z1), n_in=n_in, order=order,
+                mode=mode, cval=cval, mass_preserving=mass_preserving, det_scale=det_scale,
+                cubic_pad=pad)
+            dst[z0:z1] = to_dtype(values, dst.dtype)
+
+
+class _OpenCLRunner:
+    """The warp kernels over one slab on an OpenCL device."""
+
+    def __init__(self, device, variant):
+        from .opencl import get_runtime
+
+        if variant not in launch.VARIANTS:
+            raise ValueError(f"variant must be one of {launch.VARIANTS}, got {variant!r}")
+        self.rt = get_runtime(device)
+        self.variant = variant
+
+    def src_dtype(self, dtype, order):
+        return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
+
+    def run(self, src, offset, block, dst, *, stats, n_in, order, mode, cval,
+            mass_preserving, det_scale, quadric_axis, channels, full):
+        rt = self.rt
+        dst_dtype = launch.device_dtype(rt, dst.dtype)
+        direct = dst.flags.c_contiguous and dst.dtype == dst_dtype and not isinstance(
+            dst, np.memmap) and not isinstance(getattr(dst, "base", None), np.memmap)
+        staging = dst if direct else np.empty(dst.shape, dtype=dst_dtype)
+        kblock, affine_mask = closed_form.kernel_block(block, n_in, max(dst.shape[:3]),
+                                                       quadric_axis)
+        src = np.ascontiguousarray(src)
+        wide = max(src.size, staging.size) >= 2**31 - 1
+        kernel = launch.warp_kernel(
+            rt, variant=self.variant, order=order, mode=mode, mass_preserving=mass_preserving,
+            channels=channels, quadric_axis=quadric_axis, affine_mask=affine_mask,
+            wide_index=wide, src_dtype=src.dtype, dst_dtype=dst_dtype)
+        src_buf = launch.host_buffer(rt, src, write=False)
+        dst_buf = launch.host_buffer(rt, staging, write=True)
+        block_buf = launch.constant_buffer(rt, kblock)
+        event = launch.launch_warp(
+            rt, kernel, self.variant, src_buf, dst_buf, block_buf,
+            src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
+            dst_shape=staging.shape[2::-1], n_in=tuple(n_in), cval=cval, det_scale=det_scale)
+        event.wait()
+        stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
+        launch.sync_to_host(rt, dst_buf, staging)
+        if not direct:
+            dst[...] = staging if dst.dtype == staging.dtype else staging.astype(dst.dtype)
+        stats.peak_working_bytes = max(stats.peak_working_bytes,
+                                       (0 if direct else staging.nbytes))
+
+
+def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
+                 output_spacing=None, output_origin=None, like=None, cval: float = 0.0,
+                 backend: str = "opencl", device=None) -> np.ndarray:
+    """Jacobian determinant of the deformation on the output grid (float32).
+
+    The deformation maps the input box (the parameter cube) to the deformed region;
+    each value is its local volume change at the preimage of the output voxel centre
+    (1 for the identity, > 1 where it expands), `cval` where no input maps. `volume`
+    is the input array, a `Volume`, or just its shape `(z, y, x)`.
+    """
+    if isinstance(volume, tuple | list) and len(volume) == 3 and all(
+            isinstance(v, int | np.integer) for v in volume):
+        volume = np.broadcast_to(np.zeros((), np.uint8), tuple(volume))
+    _check_options(1, "constant", backend, cval)
+    data, in_grid = _as_data_and_grid(volume, spacing, origin)
+    if isinstance(like, Volume):
+        like = Grid(like.shape, like.spacing, like.origin)
+    out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
+                           output_spacing=output_spacing, output_origin=output_origin, like=like)
+    box_lo, box_hi = in_grid.box()
+    det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
+    block = _slab_block(ffd.inverse_coefficients(), out_grid, 0, out_grid.shape[0])
+    if backend == "numpy":
+        out = np.empty(out_grid.shape, np.float32)
+        nz, ny, nx = out_grid.shape
+        per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
+        for z0 in range(0, nz, per_chunk):
+            z1 = min(nz, z0 + per_chunk)
+            out[z0:z1] = reference.jacobian_planes(block, out_grid.shape, (z0, z1), cval=cval,
+                                                   det_scale=det_scale)
+        return out
+    from .opencl import get_runtime
+
+    rt = get_runtime(device)
+    out = np.empty(out_grid.shape, np.float32)
+    buf = launch.host_buffer(rt, out, write=True)
+    launch.launch_jacobian(rt, ffd.quadric_axis, buf, launch.constant_buffer(rt, block),
+                           dst_shape=out.shape[::-1], cval=cval, det_scale=det_scale).wait()
+    launch.sync_to_host(rt, buf, out)
+    return out
+
+
+def warp_volume(volume: Volume, ffd, **kwargs) -> Volume:
+    """Warp a `Volume` (any direction matrix); the result shares its direction.
+
+    The control points are in world units. For a rotated grid the map is expressed in
+    the grid's own axis-aligned frame (a rigid change of coordinates keeps the net
+    birational with the same weights), warped there, and returned in world space.
+    """
+    if kwargs.pop("spacing", None) is not None or kwargs.pop("origin", None) is not None:
+        raise ValueError("warp_volume takes spacing and origin from the Volume")
+    direction = np.asarray(volume.direction, float)
+    origin = np.asarray(volume.origin, float)
+    if volume.is_axis_aligned:
+        local_ffd = ffd
+    else:
+        to_local = np.eye(4)
+        to_local[:3, :3] = direction.T
+        to_local[:3, 3] = origin - direction.T @ origin
+        local_ffd = ffd.transformed(to_local)
+    stats = kwargs.setdefault("stats", WarpStats())
+    data = warp(volume.data, local_ffd, spacing=volume.spacing, origin=volume.origin, **kwargs)
+    grid = stats.details["output_grid"]
+    out_origin = origin + direction @ (np.asarray(grid.origin) - origin)
+    return Volume(data, grid.spacing, tuple(out_origin), direction, dict(volume.metadata))
+
+
+def env_summary() -> dict:
+    """PoCL-related environment variables, for benchmark records."""
+    return {k: v for k, v in os.environ.items() if k.startswith(("POCL_", "PYOPENCL_"))}

@@ -1,0 +1,111 @@
+// Closed-form inverse of a birational FFD: the OpenCL mirror of birffd_cl/closed_form.py.
+//
+// The coefficient block (BLOCK_SIZE = 72 floats) holds, for each parameter axis a in (s,t,u),
+// six planes P, Q, A0, B0, A1, B1 of 4 floats (c, x, y, z) at offset 24*a:
+//     N_a = P(x) A0(x) + Q(x) B0(x),   M_a = P(x) A1(x) + Q(x) B1(x),   param_a = N_a / (N_a + M_a)
+// A planar axis has P = 1, Q = 0, so N_a = A0(x), M_a = A1(x). QUADRIC_AXIS (-1, 0, 1 or 2) names
+// the one axis that needs the full quadric form; every other axis compiles to the planar form.
+
+#ifndef QUADRIC_AXIS
+#define QUADRIC_AXIS -1
+#endif
+// Bit a set: axis a is affine and the host normalised it so that N_a + M_a = n_a, the input
+// size along that axis; then param_a * n_a = N_a exactly, without a division (this keeps
+// voxel-aligned maps such as the identity exact in float32).
+#ifndef AFFINE_MASK
+#define AFFINE_MASK 0
+#endif
+#define IS_AFFINE(axis) ((AFFINE_MASK >> (axis)) & 1)
+
+#define PLANES_PER_AXIS 6
+#define BLOCK_SIZE 72
+#define PLANE_P 0
+#define PLANE_Q 1
+#define PLANE_A0 2
+#define PLANE_B0 3
+#define PLANE_A1 4
+#define PLANE_B1 5
+
+inline float plane_value(constant const float *blk, int axis, int plane, float3 x)
+{
+    constant const float *pl = blk + 4 * (PLANES_PER_AXIS * axis + plane);
+    return pl[0] + pl[1] * x.x + pl[2] * x.y + pl[3] * x.z;
+}
+
+// (N_a, M_a) of one axis at point x.
+inline float2 numerators(constant const float *blk, int axis, float3 x)
+{
+    float a0 = plane_value(blk, axis, PLANE_A0, x);
+    float a1 = plane_value(blk, axis, PLANE_A1, x);
+    if (axis != QUADRIC_AXIS)
+        return (float2)(a0, a1);
+    float p = plane_value(blk, axis, PLANE_P, x);
+    float q = plane_value(blk, axis, PLANE_Q, x);
+    float b0 = plane_value(blk, axis, PLANE_B0, x);
+    float b1 = plane_value(blk, axis, PLANE_B1, x);
+    return (float2)(p * a0 + q * b0, p * a1 + q * b1);
+}
+
+inline float axis_param(float2 nm)
+{
+    return nm.x / (nm.x + nm.y);
+}
+
+// param_a * n: the parameter in input voxels (0 and n are the two faces of the input box).
+inline float scaled_param(float2 nm, int axis, float n)
+{
+    return IS_AFFINE(axis) ? nm.x : n * (nm.x / (nm.x + nm.y));
+}
+
+// phi^-1 at x: (s, t, u).
+inline float3 inverse_map(constant const float *blk, float3 x)
+{
+    return (float3)(axis_param(numerators(blk, 0, x)),
+                    axis_param(numerators(blk, 1, x)),
+                    axis_param(numerators(blk, 2, x)));
+}
+
+// Gradient of param_a = N/(N+M): (M grad N - N grad M) / (N+M)^2.
+inline float3 param_gradient(constant const float *blk, int axis, float3 x)
+{
+    constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
+    float3 ga0 = vload3(0, pl + 4 * PLANE_A0 + 1);
+    float3 ga1 = vload3(0, pl + 4 * PLANE_A1 + 1);
+    float a0 = plane_value(blk, axis, PLANE_A0, x);
+    float a1 = plane_value(blk, axis, PLANE_A1, x);
+    float n, m;
+    float3 gn, gm;
+    if (axis != QUADRIC_AXIS) {
+        n = a0; m = a1; gn = ga0; gm = ga1;
+    } else {
+        float3 gp = vload3(0, pl + 4 * PLANE_P + 1);
+        float3 gq = vload3(0, pl + 4 * PLANE_Q + 1);
+        float3 gb0 = vload3(0, pl + 4 * PLANE_B0 + 1);
+        float3 gb1 = vload3(0, pl + 4 * PLANE_B1 + 1);
+        float p = plane_value(blk, axis, PLANE_P, x);
+        float q = plane_value(blk, axis, PLANE_Q, x);
+        float b0 = plane_value(blk, axis, PLANE_B0, x);
+        float b1 = plane_value(blk, axis, PLANE_B1, x);
+        n = p * a0 + q * b0;
+        m = p * a1 + q * b1;
+        gn = gp * a0 + p * ga0 + gq * b0 + q * gb0;
+        gm = gp * a1 + p * ga1 + gq * b1 + q * gb1;
+    }
+    float d = n + m;
+    return (m * gn - n * gm) / (d * d);
+}
+
+// det d(s,t,u)/d(x,y,z) at x.
+inline float inverse_jacobian_det(constant const float *blk, float3 x)
+{
+    float3 gs = param_gradient(blk, 0, x);
+    float3 gt = param_gradient(blk, 1, x);
+    float3 gu = param_gradient(blk, 2, x);
+    return dot(gs, cross(gt, gu));
+}
+
+inline int inside_cube(float3 stu)
+{
+    return stu.x >= 0.0f && stu.x <= 1.0f && stu.y >= 0.0f && stu.y <= 1.0f
+        && stu.z >= 0.0f && stu.z <= 1.0f;
+}

@@ -1,0 +1,6 @@
+// The memory-traffic floor for benchmarks: copy one element per work-item.
+kernel void copy_elements(global const float *src, global float *dst)
+{
+    size_t i = get_global_id(0);
+    dst[i] = src[i];
+}

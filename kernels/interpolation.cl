@@ -1,0 +1,110 @@
+// Interpolation from plain buffers (no image samplers), mirrored by birffd_cl/reference.py.
+//
+// The input is a C-order block (z, y, x, c) of shape src_shape = (nx, ny, nz) that starts at
+// index src_offset of the full input volume. Continuous indices f are in full-volume voxel
+// units (voxel centres at integers; the parameter cube spans [-0.5, n - 0.5]). Stencils are
+// clamped to the volume ("nearest" extension inside the box), then to the block for safety.
+//
+// Defines: SRC_T (storage type of src), LOAD(p, i) (read element i as float), CHANNELS.
+
+#ifndef CHANNELS
+#define CHANNELS 1
+#endif
+
+typedef struct {
+    int4 shape;   // block (nx, ny, nz, 0)
+    int4 offset;  // block start in the full volume
+    int4 full;    // full volume (nx, ny, nz, 0)
+} src_geometry;
+
+inline size_t src_index(const src_geometry *g, int ix, int iy, int iz)
+{
+    ix = clamp(ix - g->offset.x, 0, g->shape.x - 1);
+    iy = clamp(iy - g->offset.y, 0, g->shape.y - 1);
+    iz = clamp(iz - g->offset.z, 0, g->shape.z - 1);
+    return (((size_t)iz * g->shape.y + iy) * g->shape.x + ix) * CHANNELS;
+}
+
+inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float3 f,
+                           float *out)
+{
+    int ix = clamp((int)floor(f.x + 0.5f), 0, g->full.x - 1);
+    int iy = clamp((int)floor(f.y + 0.5f), 0, g->full.y - 1);
+    int iz = clamp((int)floor(f.z + 0.5f), 0, g->full.z - 1);
+    size_t i = src_index(g, ix, iy, iz);
+    for (int c = 0; c < CHANNELS; ++c)
+        out[c] = LOAD(src, i + c);
+}
+
+// Lower stencil index and weight of a 2-tap linear stencil on [0, n-1].
+inline int linear_tap(float f, int n, float *w)
+{
+    f = clamp(f, 0.0f, (float)(n - 1));
+    int i0 = min((int)floor(f), max(n - 2, 0));
+    *w = f - (float)i0;
+    return i0;
+}
+
+inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3 f, float *out)
+{
+    float wx, wy, wz;
+    int x0 = linear_tap(f.x, g->full.x, &wx);
+    int y0 = linear_tap(f.y, g->full.y, &wy);
+    int z0 = linear_tap(f.z, g->full.z, &wz);
+    int x1 = min(x0 + 1, g->full.x - 1), y1 = min(y0 + 1, g->full.y - 1);
+    int z1 = min(z0 + 1, g->full.z - 1);
+    size_t i000 = src_index(g, x0, y0, z0), i100 = src_index(g, x1, y0, z0);
+    size_t i010 = src_index(g, x0, y1, z0), i110 = src_index(g, x1, y1, z0);
+    size_t i001 = src_index(g, x0, y0, z1), i101 = src_index(g, x1, y0, z1);
+    size_t i011 = src_index(g, x0, y1, z1), i111 = src_index(g, x1, y1, z1);
+    for (int c = 0; c < CHANNELS; ++c) {
+        float c00 = mix(LOAD(src, i000 + c), LOAD(src, i100 + c), wx);
+        float c10 = mix(LOAD(src, i010 + c), LOAD(src, i110 + c), wx);
+        float c01 = mix(LOAD(src, i001 + c), LOAD(src, i101 + c), wx);
+        float c11 = mix(LOAD(src, i011 + c), LOAD(src, i111 + c), wx);
+        out[c] = mix(mix(c00, c10, wy), mix(c01, c11, wy), wz);
+    }
+}
+
+// Cubic B-spline weights of the 4 taps floor(f)-1 .. floor(f)+2.
+inline float4 bspline_weights(float t)
+{
+    float t2 = t * t, t3 = t2 * t;
+    float s = 1.0f - t;
+    return (float4)(s * s * s, 4.0f - 6.0f * t2 + 3.0f * t3,
+                    1.0f + 3.0f * t + 3.0f * t2 - 3.0f * t3, t3) * (1.0f / 6.0f);
+}
+
+// Cubic B-spline from prefiltered coefficients. The coefficient block is the full volume
+// padded by CUBIC_PAD voxels on each side (offset already accounts for the pad), so the
+// 4-tap stencil never needs clamping inside the parameter cube.
+inline void sample_cubic(global const SRC_T *src, const src_geometry *g, float3 f, float *out)
+{
+    float fx = floor(f.x), fy = floor(f.y), fz = floor(f.z);
+    float4 wx = bspline_weights(f.x - fx), wy = bspline_weights(f.y - fy);
+    float4 wz = bspline_weights(f.z - fz);
+    int x0 = (int)fx - 1, y0 = (int)fy - 1, z0 = (int)fz - 1;
+    float wxs[4] = {wx.x, wx.y, wx.z, wx.w}, wys[4] = {wy.x, wy.y, wy.z, wy.w};
+    float wzs[4] = {wz.x, wz.y, wz.z, wz.w};
+    for (int c = 0; c < CHANNELS; ++c)
+        out[c] = 0.0f;
+    for (int k = 0; k < 4; ++k) {
+        for (int j = 0; j < 4; ++j) {
+            float wjk = wys[j] * wzs[k];
+            for (int i = 0; i < 4; ++i) {
+                size_t idx = src_index(g, x0 + i, y0 + j, z0 + k);
+                float w = wxs[i] * wjk;
+                for (int c = 0; c < CHANNELS; ++c)
+                    out[c] += w * LOAD(src, idx + c);
+            }
+        }
+    }
+}
+
+#if ORDER == 0
+#define SAMPLE sample_nearest
+#elif ORDER == 1
+#define SAMPLE sample_linear
+#else
+#define SAMPLE sample_cubic
+#endif

@@ -1,0 +1,319 @@
+// Warp a volume through the closed-form inverse, one output voxel or one output row per
+// work-item, and the Jacobian-determinant map. Concatenated after closed_form.cl and
+// interpolation.cl. Mirrored by birffd_cl/reference.py.
+//
+// The block is given in output-index coordinates of the slab (x = (ix, iy, iz)); pn =
+// param * n_in is the parameter in input voxels and the input continuous index is
+// f = pn - 0.5 (the parameter cube spans the input box edge to edge).
+//
+// Defines: ORDER (0, 1, 3), MODE_NEAREST (0: cval outside the cube, 1: clamp to the cube),
+// MASS_PRESERVING (0/1), CUBIC_PAD, DST_T, STORE(p, i, v), plus those of interpolation.cl.
+
+#ifndef MODE_NEAREST
+#define MODE_NEAREST 0
+#endif
+#ifndef MASS_PRESERVING
+#define MASS_PRESERVING 0
+#endif
+#ifndef CUBIC_PAD
+#define CUBIC_PAD 0
+#endif
+
+typedef struct {
+    float3 n_in;   // input shape (x, y, z) in voxels: param -> index scale
+    float cval;
+    float det_scale;
+} warp_params;
+
+inline int inside_box(float3 pn, float3 n)
+{
+    return pn.x >= 0.0f && pn.x <= n.x && pn.y >= 0.0f && pn.y <= n.y
+        && pn.z >= 0.0f && pn.z <= n.z;
+}
+
+// pn at output-index point x.
+inline float3 scaled_inverse(constant const float *blk, float3 x, float3 n)
+{
+    return (float3)(scaled_param(numerators(blk, 0, x), 0, n.x),
+                    scaled_param(numerators(blk, 1, x), 1, n.y),
+                    scaled_param(numerators(blk, 2, x), 2, n.z));
+}
+
+inline void store_cval(global DST_T *dst, size_t o, float cval)
+{
+    for (int c = 0; c < CHANNELS; ++c)
+        STORE(dst, o + c, cval);
+}
+
+// Sample the input at scaled parameters pn and store the result at dst[o ...].
+inline void warp_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
+                       constant const float *blk, float3 x, float3 pn, global DST_T *dst,
+                       size_t o)
+{
+#if MODE_NEAREST
+    if (isnan(pn.x) || isnan(pn.y) || isnan(pn.z)) {
+        store_cval(dst, o, w->cval);
+        return;
+    }
+    pn = clamp(pn, (float3)(0.0f), w->n_in);
+#else
+    if (!inside_box(pn, w->n_in)) {
+        store_cval(dst, o, w->cval);
+        return;
+    }
+#endif
+    float3 f = pn - 0.5f + (float)CUBIC_PAD;
+    float v[CHANNELS];
+    SAMPLE(src, g, f, v);
+#if MASS_PRESERVING
+    float scale = fabs(inverse_jacobian_det(blk, x) * w->det_scale);
+    for (int c = 0; c < CHANNELS; ++c)
+        v[c] *= scale;
+#endif
+    for (int c = 0; c < CHANNELS; ++c)
+        STORE(dst, o + c, v[c]);
+}
+
+kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant const float *blk,
+                       int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
+                       float4 n_in, float cval, float det_scale)
+{
+    int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
+    if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
+        return;
+    src_geometry g = {src_shape, src_offset, src_full};
+    warp_params w = {n_in.xyz, cval, det_scale};
+    float3 x = (float3)((float)ix, (float)iy, (float)iz);
+    size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
+    warp_store(src, &g, &w, blk, x, scaled_inverse(blk, x, w.n_in), dst, o);
+}
+
+// Row variant: one work-item per output row, VW = 8 voxels at a time in float8 lanes. Plane
+// values are linear along the row, c + d * ix; rows are clipped analytically to where every
+// planar numerator is non-negative (with one voxel of margin; the per-voxel test inside the
+// interval keeps the rule identical to warp_voxel's).
+#define VW 8
+typedef float8 floatV;
+#if WIDE_INDEX
+typedef long8 indexV;
+#define CONVERT_INDEX convert_long8
+#else
+typedef int8 indexV;
+#define CONVERT_INDEX convert_int8
+#endif
+#define LANES ((float8)(0.0f, 1.0f, 2.0f, 3.0f, 4.0f, 5.0f, 6.0f, 7.0f))
+
+typedef struct {
+    float2 p, q, a0, b0, a1, b1;  // (value at ix = 0, increment per voxel)
+} axis_row;
+
+inline float2 row_form(constant const float *blk, int axis, int plane, float y, float z)
+{
+    constant const float *pl = blk + 4 * (PLANES_PER_AXIS * axis + plane);
+    return (float2)(pl[0] + pl[2] * y + pl[3] * z, pl[1]);
+}
+
+inline axis_row make_axis_row(constant const float *blk, int axis, float y, float z)
+{
+    axis_row r;
+    r.a0 = row_form(blk, axis, PLANE_A0, y, z);
+    r.a1 = row_form(blk, axis, PLANE_A1, y, z);
+    r.p = r.q = r.b0 = r.b1 = (float2)(0.0f);
+    if (axis == QUADRIC_AXIS) {
+        r.p = row_form(blk, axis, PLANE_P, y, z);
+        r.q = row_form(blk, axis, PLANE_Q, y, z);
+        r.b0 = row_form(blk, axis, PLANE_B0, y, z);
+        r.b1 = row_form(blk, axis, PLANE_B1, y, z);
+    }
+    return r;
+}
+
+// pn along the row (param * n, as scaled_param).
+inline floatV row_param(const axis_row *r, int axis, floatV x, float n_in)
+{
+    floatV a0 = r->a0.x + r->a0.y * x;
+    if (IS_AFFINE(axis))
+        return a0;
+    floatV a1 = r->a1.x + r->a1.y * x;
+    if (axis != QUADRIC_AXIS)
+        return n_in * (a0 / (a0 + a1));
+    floatV p = r->p.x + r->p.y * x, q = r->q.x + r->q.y * x;
+    floatV n = p * a0 + q * (r->b0.x + r->b0.y * x);
+    floatV m = p * a1 + q * (r->b1.x + r->b1.y * x);
+    return n_in * (n / (n + m));
+}
+
+// Shrink [lo, hi] to where c + d * x >= 0.
+inline void clip_form(float2 cd, float *lo, float *hi)
+{
+    if (cd.y > 0.0f)
+        *lo = fmax(*lo, -cd.x / cd.y);
+    else if (cd.y < 0.0f)
+        *hi = fmin(*hi, -cd.x / cd.y);
+    else if (cd.x < 0.0f)
+        *lo = INFINITY;
+}
+
+inline floatV gather_v(global const SRC_T *src, indexV i)
+{
+    return (floatV)(LOAD(src, i.s0), LOAD(src, i.s1), LOAD(src, i.s2), LOAD(src, i.s3),
+                    LOAD(src, i.s4), LOAD(src, i.s5), LOAD(src, i.s6), LOAD(src, i.s7));
+}
+
+// Block-local element offsets of full-volume indices i along one axis (clamped to the block).
+inline indexV local_v(int8 i, int offset, int size, int stride)
+{
+    return CONVERT_INDEX(clamp(i - offset, 0, size - 1)) * stride;
+}
+
+#if CHANNELS == 1 && ORDER <= 1 && !MASS_PRESERVING
+#define VECTOR_SAMPLING 1
+// Nearest or trilinear sample of 8 lanes at full-volume indices (fx, fy, fz).
+inline floatV sample_v(global const SRC_T *src, const src_geometry *g, floatV fx, floatV fy,
+                       floatV fz)
+{
+    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+#if ORDER == 0
+    int8 ix = clamp(convert_int8(floor(fx + 0.5f)), 0, g->full.x - 1);
+    int8 iy = clamp(convert_int8(floor(fy + 0.5f)), 0, g->full.y - 1);
+    int8 iz = clamp(convert_int8(floor(fz + 0.5f)), 0, g->full.z - 1);
+    return gather_v(src, local_v(ix, g->offset.x, g->shape.x, 1)
+                         + local_v(iy, g->offset.y, g->shape.y, sy)
+                         + local_v(iz, g->offset.z, g->shape.z, sz));
+#else
+    fx = clamp(fx, 0.0f, (float)(g->full.x - 1));
+    fy = clamp(fy, 0.0f, (float)(g->full.y - 1));
+    fz = clamp(fz, 0.0f, (float)(g->full.z - 1));
+    int8 x0 = min(convert_int8(fx), max(g->full.x - 2, 0));
+    int8 y0 = min(convert_int8(fy), max(g->full.y - 2, 0));
+    int8 z0 = min(convert_int8(fz), max(g->full.z - 2, 0));
+    floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
+    floatV wz = fz - convert_float8(z0);
+    indexV lx0 = local_v(x0, g->offset.x, g->shape.x, 1);
+    indexV lx1 = local_v(min(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
+    indexV ly0 = local_v(y0, g->offset.y, g->shape.y, sy);
+    indexV ly1 = local_v(min(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
+    indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
+    indexV lz1 = local_v(min(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
+    floatV c00 = mix(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
+    floatV c10 = mix(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
+    floatV c01 = mix(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
+    floatV c11 = mix(gather_v(src, lz1 + ly1 + lx0), gather_v(src, lz1 + ly1 + lx1), wx);
+    return mix(mix(c00, c10, wy), mix(c01, c11, wy), wz);
+#endif
+}
+#endif
+
+inline void store_cval_run(global DST_T *dst, size_t o, int count, float cval)
+{
+    for (int i = 0; i < count * CHANNELS; ++i)
+        STORE(dst, o + i, cval);
+}
+
+kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const float *blk,
+                     int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
+                     float4 n_in, float cval, float det_scale)
+{
+    int iy = get_global_id(0), iz = get_global_id(1);
+    if (iy >= dst_shape.y || iz >= dst_shape.z)
+        return;
+    src_geometry g = {src_shape, src_offset, src_full};
+    warp_params w = {n_in.xyz, cval, det_scale};
+    float y = (float)iy, z = (float)iz;
+    axis_row rs = make_axis_row(blk, 0, y, z);
+    axis_row rt = make_axis_row(blk, 1, y, z);
+    axis_row ru = make_axis_row(blk, 2, y, z);
+    int nx = dst_shape.x;
+    int lo = 0, hi = nx - 1;
+#if !MODE_NEAREST
+    float flo = -1.0f, fhi = (float)nx;
+    if (QUADRIC_AXIS != 0) { clip_form(rs.a0, &flo, &fhi); clip_form(rs.a1, &flo, &fhi); }
+    if (QUADRIC_AXIS != 1) { clip_form(rt.a0, &flo, &fhi); clip_form(rt.a1, &flo, &fhi); }
+    if (QUADRIC_AXIS != 2) { clip_form(ru.a0, &flo, &fhi); clip_form(ru.a1, &flo, &fhi); }
+    if (!(flo <= fhi)) {
+        lo = nx;
+        hi = nx - 1;
+    } else {
+        lo = max(0, (int)ceil(fmax(flo, -1.0f)) - 1);
+        hi = min(nx - 1, (int)floor(fmin(fhi, (float)nx)) + 1);
+    }
+#endif
+    size_t row = ((size_t)iz * dst_shape.y + iy) * nx;
+    int start = min(lo, nx), stop = max(hi + 1, start);
+    store_cval_run(dst, row * CHANNELS, start, cval);
+    store_cval_run(dst, (row + stop) * CHANNELS, nx - stop, cval);
+    for (int x0 = start; x0 < stop; x0 += VW) {
+        int count = min(VW, stop - x0);
+        floatV x = (float)x0 + LANES;
+        floatV s = row_param(&rs, 0, x, w.n_in.x), t = row_param(&rt, 1, x, w.n_in.y);
+        floatV u = row_param(&ru, 2, x, w.n_in.z);
+        int8 lane_ok = convert_int8(LANES) < count;
+#if MODE_NEAREST
+        int8 ok = lane_ok & !(isnan(s) | isnan(t) | isnan(u));
+        s = clamp(s, 0.0f, w.n_in.x);
+        t = clamp(t, 0.0f, w.n_in.y);
+        u = clamp(u, 0.0f, w.n_in.z);
+#else
+        int8 ok = lane_ok & (s >= 0.0f) & (s <= w.n_in.x) & (t >= 0.0f) & (t <= w.n_in.y)
+                  & (u >= 0.0f) & (u <= w.n_in.z);
+#endif
+        size_t o = (row + x0) * CHANNELS;
+        if (!any(ok)) {
+            store_cval_run(dst, o, count, cval);
+            continue;
+        }
+        floatV fx = s - (0.5f - (float)CUBIC_PAD), fy = t - (0.5f - (float)CUBIC_PAD);
+        floatV fz = u - (0.5f - (float)CUBIC_PAD);
+#ifdef VECTOR_SAMPLING
+        floatV v = select((floatV)(cval), sample_v(src, &g, fx, fy, fz), ok);
+#if DST_FLOAT && !USE_FP64
+        if (count == VW) {
+            vstore8(v, 0, dst + o);
+            continue;
+        }
+#endif
+        float vs[VW];
+        vstore8(v, 0, vs);
+        for (int l = 0; l < count; ++l)
+            STORE(dst, o + l, vs[l]);
+#else
+        float fxs[VW], fys[VW], fzs[VW];
+        int oks[VW];
+        vstore8(fx, 0, fxs);
+        vstore8(fy, 0, fys);
+        vstore8(fz, 0, fzs);
+        vstore8(ok, 0, oks);
+        for (int l = 0; l < count; ++l) {
+            size_t ol = o + (size_t)l * CHANNELS;
+            if (!oks[l]) {
+                store_cval(dst, ol, cval);
+                continue;
+            }
+            float v[CHANNELS];
+            SAMPLE(src, &g, (float3)(fxs[l], fys[l], fzs[l]), v);
+#if MASS_PRESERVING
+            float scale = fabs(inverse_jacobian_det(blk, (float3)((float)(x0 + l), y, z))
+                               * w.det_scale);
+            for (int c = 0; c < CHANNELS; ++c)
+                v[c] *= scale;
+#endif
+            for (int c = 0; c < CHANNELS; ++c)
+                STORE(dst, ol + c, v[c]);
+        }
+#endif
+    }
+}
+
+// Jacobian determinant of the forward deformation at each output voxel (volume change,
+// world units): 1 / (det_scale * det d(param)/d(index)); cval where no input maps.
+kernel void jacobian_voxel(global float *dst, constant const float *blk, int4 dst_shape,
+                           float cval, float det_scale)
+{
+    int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
+    if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
+        return;
+    float3 x = (float3)((float)ix, (float)iy, (float)iz);
+    float3 stu = inverse_map(blk, x);
+    size_t o = ((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix;
+    dst[o] = inside_cube(stu) ? 1.0f / (det_scale * inverse_jacobian_det(blk, x)) : cval;
+}
