@@ -5,6 +5,7 @@ The host side solves the weights that make a rational trilinear map birational
 on PoCL apply it per voxel.
 """
 
+from .grid import Grid
 from .lattice import LatticeFileError, load_lattice, save_lattice
 from .solver import (
     DEFAULT_TOL,
@@ -16,13 +17,24 @@ from .solver import (
     solve,
 )
 from .volume import Volume
+from .volume_io import VolumeFileError, read_volume, write_volume
+from .warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp, warp_volume
 
 __all__ = [
     "DEFAULT_TOL",
+    "PARAM_ERROR_BOUND",
     "BirationalFFD",
+    "Grid",
     "LatticeFileError",
     "NotBirationalError",
     "Volume",
+    "VolumeFileError",
+    "WarpStats",
+    "jacobian_map",
+    "read_volume",
+    "warp",
+    "warp_volume",
+    "write_volume",
     "from_apex",
     "from_planes",
     "load_lattice",

@@ -93,8 +93,9 @@ def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preser
 def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, *,
                 src_shape, src_offset, src_full, dst_shape, n_in, cval: float,
                 det_scale: float, local_size=None):
-    """Enqueue one warp over an output slab. Shapes are `(x, y, z)`."""
-    nx, ny, nz = dst_shape
+    """Enqueue one warp over an output slab. Shapes are `(x, y, z)`; `dst_shape` has the
+    slab's first output plane as a fourth entry."""
+    nx, ny, nz = dst_shape[:3]
     if variant == "voxel":
         lx = local_size or 16
         gsize = (-(-nx // lx) * lx, ny, nz)

@@ -16,7 +16,8 @@ from . import closed_form
 def _index_grid(dst_shape, z_range) -> np.ndarray:
     """Output-index points `(ix, iy, iz)` of planes `z_range` as `(n, 3)`."""
     _, ny, nx = dst_shape
-    iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(ny), np.arange(nx), indexing="ij")
+    iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(ny), np.arange(nx),
+                             indexing="ij")
     return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=-1).astype(float)
 
 
@@ -80,11 +81,11 @@ SAMPLERS = {0: sample_nearest, 1: sample_linear, 3: sample_cubic}
 
 def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mode, cval,
                 mass_preserving=False, det_scale=1.0, cubic_pad=0) -> np.ndarray:
-    """Warp output planes `z_range` of a slab: float64 `(nz', ny, nx, c)`.
+    """Warp output planes `z_range` (output indices): float64 `(nz', ny, nx, c)`.
 
     `src` is the input block `(z, y, x, c)` (or cubic coefficients), `offset` its
     start `(x, y, z)` in the full volume of shape `full` `(x, y, z)`; `block` is in
-    output-index coordinates of the slab.
+    output-index coordinates.
     """
     x = _index_grid(dst_shape, z_range)
     stu = closed_form.inverse_map(block, x)

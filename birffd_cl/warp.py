@@ -22,6 +22,10 @@ from .volume import Volume
 ORDERS = (0, 1, 3)
 MODES = ("constant", "nearest")
 BACKENDS = ("opencl", "numpy")
+PARAM_ERROR_BOUND = 2e-6
+"""Guaranteed error of the float32 kernels' parameters inside the deformed region (about
+17 float32 ulps of 1; measured worst case about 7e-7): the continuous input index is
+within `PARAM_ERROR_BOUND * n` voxels of the exact one along an axis of n voxels."""
 NUMPY_CHUNK_POINTS = 1 << 19
 REGION_SAMPLES = 33
 
@@ -144,8 +148,6 @@ def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
     return values.astype(dtype)
 
 
-def _slab_block(block_world, out_grid: Grid, z0: int, z1: int) -> np.ndarray:
-    return closed_form.compose_affine(block_world, out_grid.slab(z0, z1).index_to_world())
 
 
 def cubic_coefficients(data: np.ndarray, dtype=np.float32) -> np.ndarray:
@@ -294,12 +296,12 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     if order == 3:
         source = cubic_coefficients(source, np.float64 if backend == "numpy" else np.float32)
         needs_copy = False
-    block_world = ffd.inverse_coefficients()
+    block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
     common = dict(
-        n_in=tuple(in_grid.size_xyz), order=order, mode=mode, cval=float(cval),
-        mass_preserving=mass_preserving, det_scale=det_scale,
+        n_in=tuple(in_grid.size_xyz), out_extent=max(out_grid.shape), order=order, mode=mode,
+        cval=float(cval), mass_preserving=mass_preserving, det_scale=det_scale,
         quadric_axis=ffd.quadric_axis, channels=channels,
         full=tuple(int(v) for v in (np.array(source.shape[2::-1]))),
     )
@@ -307,7 +309,6 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     out4 = out if out.ndim == 4 else out[..., None]
     for n_done, slab in enumerate(slabs, start=1):
         dst = out4[slab.z0:slab.z1]
-        block = _slab_block(block_world, out_grid, slab.z0, slab.z1)
         if slab.empty and mode == "constant":
             dst[...] = to_dtype(np.asarray(float(cval)), out_dtype)
         else:
@@ -319,7 +320,7 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
                 src, offset = _input_block(source, slab, needs_copy, src_dtype)
             if src.base is None or src is not source:
                 stats.copied_input_bytes += src.nbytes if needs_copy else 0
-            runner.run(src, offset, block, dst, stats=stats, **common)
+            runner.run(src, offset, block, dst, slab.z0, stats=stats, **common)
         if isinstance(out, np.memmap):
             out.flush()
         if report:
@@ -336,17 +337,17 @@ class _NumpyRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
 
-    def run(self, src, offset, block, dst, *, stats, n_in, order, mode, cval,
-            mass_preserving, det_scale, quadric_axis, channels, full):
+    def run(self, src, offset, block, dst, z_first, *, stats, n_in, out_extent, order, mode,
+            cval, mass_preserving, det_scale, quadric_axis, channels, full):
         nz, ny, nx = dst.shape[:3]
         per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
         pad = CUBIC_PAD if order == 3 else 0
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
             values = reference.warp_planes(
-                src, offset, full, block, (nz, ny, nx), (z0, z1), n_in=n_in, order=order,
-                mode=mode, cval=cval, mass_preserving=mass_preserving, det_scale=det_scale,
-                cubic_pad=pad)
+                src, offset, full, block, (nz, ny, nx), (z_first + z0, z_first + z1),
+                n_in=n_in, order=order, mode=mode, cval=cval, mass_preserving=mass_preserving,
+                det_scale=det_scale, cubic_pad=pad)
             dst[z0:z1] = to_dtype(values, dst.dtype)
 
 
@@ -364,15 +365,14 @@ class _OpenCLRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
 
-    def run(self, src, offset, block, dst, *, stats, n_in, order, mode, cval,
-            mass_preserving, det_scale, quadric_axis, channels, full):
+    def run(self, src, offset, block, dst, z_first, *, stats, n_in, out_extent, order, mode,
+            cval, mass_preserving, det_scale, quadric_axis, channels, full):
         rt = self.rt
         dst_dtype = launch.device_dtype(rt, dst.dtype)
         direct = dst.flags.c_contiguous and dst.dtype == dst_dtype and not isinstance(
             dst, np.memmap) and not isinstance(getattr(dst, "base", None), np.memmap)
         staging = dst if direct else np.empty(dst.shape, dtype=dst_dtype)
-        kblock, affine_mask = closed_form.kernel_block(block, n_in, max(dst.shape[:3]),
-                                                       quadric_axis)
+        kblock, affine_mask = closed_form.kernel_block(block, n_in, out_extent, quadric_axis)
         src = np.ascontiguousarray(src)
         wide = max(src.size, staging.size) >= 2**31 - 1
         kernel = launch.warp_kernel(
@@ -385,7 +385,8 @@ class _OpenCLRunner:
         event = launch.launch_warp(
             rt, kernel, self.variant, src_buf, dst_buf, block_buf,
             src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
-            dst_shape=staging.shape[2::-1], n_in=tuple(n_in), cval=cval, det_scale=det_scale)
+            dst_shape=staging.shape[2::-1] + (z_first,), n_in=tuple(n_in), cval=cval,
+            det_scale=det_scale)
         event.wait()
         stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
         launch.sync_to_host(rt, dst_buf, staging)
@@ -416,7 +417,7 @@ def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
                            output_spacing=output_spacing, output_origin=output_origin, like=like)
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
-    block = _slab_block(ffd.inverse_coefficients(), out_grid, 0, out_grid.shape[0])
+    block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
     if backend == "numpy":
         out = np.empty(out_grid.shape, np.float32)
         nz, ny, nx = out_grid.shape

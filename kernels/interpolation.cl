@@ -17,6 +17,10 @@ typedef struct {
     int4 full;    // full volume (nx, ny, nz, 0)
 } src_geometry;
 
+// (1-w) a + w b: exact at both ends (mix() is not at w = 1), so voxel-aligned maps reproduce
+// their input exactly, last voxel included.
+#define LERP(a, b, w) ((1.0f - (w)) * (a) + (w) * (b))
+
 inline size_t src_index(const src_geometry *g, int ix, int iy, int iz)
 {
     ix = clamp(ix - g->offset.x, 0, g->shape.x - 1);
@@ -58,11 +62,11 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
     size_t i001 = src_index(g, x0, y0, z1), i101 = src_index(g, x1, y0, z1);
     size_t i011 = src_index(g, x0, y1, z1), i111 = src_index(g, x1, y1, z1);
     for (int c = 0; c < CHANNELS; ++c) {
-        float c00 = mix(LOAD(src, i000 + c), LOAD(src, i100 + c), wx);
-        float c10 = mix(LOAD(src, i010 + c), LOAD(src, i110 + c), wx);
-        float c01 = mix(LOAD(src, i001 + c), LOAD(src, i101 + c), wx);
-        float c11 = mix(LOAD(src, i011 + c), LOAD(src, i111 + c), wx);
-        out[c] = mix(mix(c00, c10, wy), mix(c01, c11, wy), wz);
+        float c00 = LERP(LOAD(src, i000 + c), LOAD(src, i100 + c), wx);
+        float c10 = LERP(LOAD(src, i010 + c), LOAD(src, i110 + c), wx);
+        float c01 = LERP(LOAD(src, i001 + c), LOAD(src, i101 + c), wx);
+        float c11 = LERP(LOAD(src, i011 + c), LOAD(src, i111 + c), wx);
+        out[c] = LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
     }
 }
 

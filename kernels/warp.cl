@@ -2,7 +2,9 @@
 // work-item, and the Jacobian-determinant map. Concatenated after closed_form.cl and
 // interpolation.cl. Mirrored by birffd_cl/reference.py.
 //
-// The block is given in output-index coordinates of the slab (x = (ix, iy, iz)); pn =
+// The block is given in output-index coordinates of the whole output (x = (ix, iy, iz));
+// a launch covers the slab of planes dst_shape.w .. dst_shape.w + dst_shape.z, so slabbed
+// and one-pass results are bitwise identical. pn =
 // param * n_in is the parameter in input voxels and the input continuous index is
 // f = pn - 0.5 (the parameter cube spans the input box edge to edge).
 //
@@ -83,7 +85,7 @@ kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant cons
         return;
     src_geometry g = {src_shape, src_offset, src_full};
     warp_params w = {n_in.xyz, cval, det_scale};
-    float3 x = (float3)((float)ix, (float)iy, (float)iz);
+    float3 x = (float3)((float)ix, (float)iy, (float)(iz + dst_shape.w));
     size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
     warp_store(src, &g, &w, blk, x, scaled_inverse(blk, x, w.n_in), dst, o);
 }
@@ -195,11 +197,11 @@ inline floatV sample_v(global const SRC_T *src, const src_geometry *g, floatV fx
     indexV ly1 = local_v(min(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
     indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
     indexV lz1 = local_v(min(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
-    floatV c00 = mix(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
-    floatV c10 = mix(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
-    floatV c01 = mix(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
-    floatV c11 = mix(gather_v(src, lz1 + ly1 + lx0), gather_v(src, lz1 + ly1 + lx1), wx);
-    return mix(mix(c00, c10, wy), mix(c01, c11, wy), wz);
+    floatV c00 = LERP(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
+    floatV c10 = LERP(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
+    floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
+    floatV c11 = LERP(gather_v(src, lz1 + ly1 + lx0), gather_v(src, lz1 + ly1 + lx1), wx);
+    return LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
 #endif
 }
 #endif
@@ -219,7 +221,7 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
         return;
     src_geometry g = {src_shape, src_offset, src_full};
     warp_params w = {n_in.xyz, cval, det_scale};
-    float y = (float)iy, z = (float)iz;
+    float y = (float)iy, z = (float)(iz + dst_shape.w);
     axis_row rs = make_axis_row(blk, 0, y, z);
     axis_row rt = make_axis_row(blk, 1, y, z);
     axis_row ru = make_axis_row(blk, 2, y, z);
