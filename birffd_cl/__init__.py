@@ -18,7 +18,14 @@ from .solver import (
 )
 from .volume import Volume
 from .volume_io import VolumeFileError, read_volume, write_volume
-from .warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp, warp_volume
+from .warp import (
+    PARAM_ERROR_BOUND,
+    WarpStats,
+    jacobian_map,
+    jacobian_volume,
+    warp,
+    warp_volume,
+)
 
 __all__ = [
     "DEFAULT_TOL",
@@ -31,6 +38,7 @@ __all__ = [
     "VolumeFileError",
     "WarpStats",
     "jacobian_map",
+    "jacobian_volume",
     "read_volume",
     "warp",
     "warp_volume",

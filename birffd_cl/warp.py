@@ -438,6 +438,47 @@ def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
     return out
 
 
+def _local_ffd(volume: Volume, ffd):
+    """`ffd` in the volume's own axis-aligned frame (rotation about its origin)."""
+    if volume.is_axis_aligned:
+        return ffd
+    direction = np.asarray(volume.direction, float)
+    origin = np.asarray(volume.origin, float)
+    to_local = np.eye(4)
+    to_local[:3, :3] = direction.T
+    to_local[:3, 3] = origin - direction.T @ origin
+    return ffd.transformed(to_local)
+
+
+def _world_volume(data, grid: Grid, volume: Volume) -> Volume:
+    direction = np.asarray(volume.direction, float)
+    origin = np.asarray(volume.origin, float)
+    out_origin = origin + direction @ (np.asarray(grid.origin) - origin)
+    return Volume(data, grid.spacing, tuple(out_origin), direction, dict(volume.metadata))
+
+
+def jacobian_volume(volume: Volume, ffd, **kwargs) -> Volume:
+    """`jacobian_map` of a `Volume` (any direction), on the grid `warp_volume` would use."""
+    local = _local_ffd(volume, ffd)
+    in_grid = Grid(volume.shape, volume.spacing, volume.origin)
+    like = kwargs.pop("like", None)
+    if isinstance(like, Volume):
+        like = Grid(like.shape, like.spacing, _local_origin(like, volume))
+    grid_kw = {k: kwargs.pop(k) for k in ("output_shape", "output_spacing", "output_origin")
+               if k in kwargs}
+    grid = output_grid(local, in_grid, like=like, **grid_kw)
+    data = jacobian_map(volume.shape, local, spacing=volume.spacing, origin=volume.origin,
+                        like=grid, **kwargs)
+    return _world_volume(data, grid, volume)
+
+
+def _local_origin(like: Volume, volume: Volume) -> tuple:
+    """Origin of `like` expressed in `volume`'s axis-aligned frame."""
+    direction = np.asarray(volume.direction, float)
+    origin = np.asarray(volume.origin, float)
+    return tuple(origin + direction.T @ (np.asarray(like.origin) - origin))
+
+
 def warp_volume(volume: Volume, ffd, **kwargs) -> Volume:
     """Warp a `Volume` (any direction matrix); the result shares its direction.
 
@@ -447,20 +488,14 @@ def warp_volume(volume: Volume, ffd, **kwargs) -> Volume:
     """
     if kwargs.pop("spacing", None) is not None or kwargs.pop("origin", None) is not None:
         raise ValueError("warp_volume takes spacing and origin from the Volume")
-    direction = np.asarray(volume.direction, float)
-    origin = np.asarray(volume.origin, float)
-    if volume.is_axis_aligned:
-        local_ffd = ffd
-    else:
-        to_local = np.eye(4)
-        to_local[:3, :3] = direction.T
-        to_local[:3, 3] = origin - direction.T @ origin
-        local_ffd = ffd.transformed(to_local)
-    stats = kwargs.setdefault("stats", WarpStats())
-    data = warp(volume.data, local_ffd, spacing=volume.spacing, origin=volume.origin, **kwargs)
-    grid = stats.details["output_grid"]
-    out_origin = origin + direction @ (np.asarray(grid.origin) - origin)
-    return Volume(data, grid.spacing, tuple(out_origin), direction, dict(volume.metadata))
+    like = kwargs.pop("like", None)
+    if isinstance(like, Volume):
+        like = Grid(like.shape, like.spacing, _local_origin(like, volume))
+    if kwargs.get("stats") is None:
+        kwargs["stats"] = WarpStats()
+    data = warp(volume.data, _local_ffd(volume, ffd), spacing=volume.spacing,
+                origin=volume.origin, like=like, **kwargs)
+    return _world_volume(data, kwargs["stats"].details["output_grid"], volume)
 
 
 def env_summary() -> dict:
