@@ -108,3 +108,32 @@ def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
             planes[axis, 4, 0] += n_in[axis]
             mask |= 1 << axis
     return planes.reshape(BLOCK_SIZE), mask
+
+
+def inverse_map_grid(block: np.ndarray, z_range: tuple[int, int], ny: int, nx: int,
+                     dtype=np.float64) -> np.ndarray:
+    """`inverse_map` on the index grid `iz in z_range, iy < ny, ix < nx`: `(nz', ny, nx, 3)`.
+
+    Plane values are sums of broadcast 1D terms, and the constant planes of a planar
+    axis (P = 1, Q = B0 = B1 = 0) are not evaluated at all.
+    """
+    planes = as_planes(block).astype(dtype)
+    ix = np.arange(nx, dtype=dtype)[None, None, :]
+    iy = np.arange(ny, dtype=dtype)[None, :, None]
+    iz = np.arange(*z_range, dtype=dtype)[:, None, None]
+
+    def value(pl):
+        return pl[0] + pl[1] * ix + pl[2] * iy + pl[3] * iz
+
+    out = np.empty((z_range[1] - z_range[0], ny, nx, 3), dtype)
+    for axis in range(3):
+        p, q, a0, b0, a1, b1 = planes[axis]
+        n = value(a0)
+        m = value(a1)
+        if np.any(p[1:]) or p[0] != 1.0 or np.any(q) or np.any(b0) or np.any(b1):
+            pv, qv = value(p), value(q)
+            n = pv * n + qv * value(b0)
+            m = pv * m + qv * value(b1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[..., axis] = n / (n + m)
+    return out

@@ -34,6 +34,7 @@ def type_defines(src: np.dtype, dst: np.dtype) -> dict:
     return {
         "SRC_T": CL_TYPES[src], "DST_T": CL_TYPES[dst],
         "SRC_HALF": int(src == np.float16), "DST_HALF": int(dst == np.float16),
+        "SRC_FLOAT32": int(src == np.float32),
         "DST_FLOAT": int(dst.kind == "f" and dst != np.float16),
         "USE_FP64": int(np.dtype(np.float64) in (src, dst)),
     }

@@ -87,20 +87,20 @@ def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mo
     start `(x, y, z)` in the full volume of shape `full` `(x, y, z)`; `block` is in
     output-index coordinates.
     """
-    x = _index_grid(dst_shape, z_range)
-    stu = closed_form.inverse_map(block, x)
+    stu = closed_form.inverse_map_grid(block, z_range, dst_shape[1], dst_shape[2]).reshape(-1, 3)
     if mode == "nearest":
         valid = ~np.isnan(stu).any(axis=1)
         stu = np.clip(np.nan_to_num(stu), 0.0, 1.0)
     else:
         with np.errstate(invalid="ignore"):
             valid = np.all((stu >= 0.0) & (stu <= 1.0), axis=1)
-    out = np.full((len(x), src.shape[3]), float(cval))
+    out = np.full((len(stu), src.shape[3]), float(cval))
     f = stu[valid] * np.asarray(n_in, float) - 0.5 + cubic_pad
     if len(f):
         v = SAMPLERS[order](src, offset, full, f)
         if mass_preserving:
-            det = np.linalg.det(closed_form.inverse_jacobian(block, x[valid]))
+            x = _index_grid(dst_shape, z_range)[valid]
+            det = np.linalg.det(closed_form.inverse_jacobian(block, x))
             v = v * np.abs(det * det_scale)[:, None]
         out[valid] = v
     return out.reshape((z_range[1] - z_range[0],) + tuple(dst_shape[1:]) + (src.shape[3],))

@@ -156,11 +156,20 @@ inline void clip_form(float2 cd, float *lo, float *hi)
         *lo = INFINITY;
 }
 
+// AVX2's 8-lane gather where the compiler targets it (x86 CPUs under PoCL) and the input
+// is float32 with 32-bit offsets; otherwise 8 scalar loads.
+#if defined(__AVX2__) && SRC_FLOAT32 && !WIDE_INDEX
+inline floatV gather_v(global const SRC_T *src, indexV i)
+{
+    return __builtin_ia32_gatherd_ps256((floatV)(0.0f), src, i, (floatV)(-1.0f), 4);
+}
+#else
 inline floatV gather_v(global const SRC_T *src, indexV i)
 {
     return (floatV)(LOAD(src, i.s0), LOAD(src, i.s1), LOAD(src, i.s2), LOAD(src, i.s3),
                     LOAD(src, i.s4), LOAD(src, i.s5), LOAD(src, i.s6), LOAD(src, i.s7));
 }
+#endif
 
 // Block-local element offsets of full-volume indices i along one axis (clamped to the block).
 inline indexV local_v(int8 i, int offset, int size, int stride)

@@ -1,0 +1,243 @@
+"""`birffd demo`: warp a 3D Shepp–Logan phantom through the paper's two nets.
+
+For each bundled net (`figure2`, `figure3`) the phantom is placed so that its box is the
+net's bounding box (the parameter cube is the input box, so the net deforms exactly that
+box), then warped (trilinear intensities, nearest-neighbour labels), its Jacobian
+determinant mapped, and before/after pictures rendered. Everything lands in one output
+directory with an `index.md` listing it; re-running overwrites the demo's own files
+atomically and leaves anything else there alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from .volume import Volume
+
+__all__ = ["DEMO_NETS", "run_demo", "vtk_warnings_off"]
+
+DEMO_NETS = ("figure2", "figure3")
+WINDOW_SIZE = (640, 480)
+_STEPS_PER_NET = 15  # 3 computations, 5 volume files, 7 renders (see _demo_net)
+
+
+@contextlib.contextmanager
+def vtk_warnings_off() -> Iterator[None]:
+    """Hide VTK's stderr warnings (e.g. "bad X server connection" on headless machines);
+    VTK errors still show."""
+    try:
+        from vtkmodules.vtkCommonCore import vtkLogger
+    except ImportError:  # pragma: no cover - vtk ships with pyvista
+        yield
+        return
+    old = vtkLogger.GetCurrentVerbosityCutoff()
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        yield
+    finally:
+        vtkLogger.SetStderrVerbosity(old)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class _Steps:
+    """Times named steps and drives an optional tqdm bar."""
+
+    def __init__(self, total: int, show: bool):
+        self.timings: dict[str, float] = {}
+        self.bar = None
+        if show:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, unit="step", leave=False, file=sys.stderr)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        if self.bar is not None:
+            self.bar.set_description_str(name)
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = time.perf_counter() - t0
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
+              backend: str, device, steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
+    from .lattice import example_path, load_lattice
+    from .render import render_volume
+    from .solver import BirationalFFD
+    from .volume_io import write_volume
+    from .warp import jacobian_volume, warp_volume
+
+    ffd = load_lattice(example_path(name))
+    lo, hi = ffd.bounds()
+    spacing = (hi - lo) / np.array(phantom.shape[::-1], dtype=float)
+    origin = lo + spacing / 2
+    geom = dict(spacing=tuple(spacing), origin=tuple(origin))
+    before = Volume(phantom, **geom, metadata={"description": "3D Shepp-Logan phantom"})
+    before_labels = Volume(labels, **geom)
+    box = BirationalFFD.identity((lo, hi))
+    files: list[tuple[str, str]] = []
+
+    with steps(f"{name}: warp (order 1)"):
+        after = warp_volume(before, ffd, order=1, backend=backend, device=device)
+    with steps(f"{name}: warp labels (order 0)"):
+        after_labels = warp_volume(before_labels, ffd, order=0, backend=backend, device=device)
+    with steps(f"{name}: jacobian"):
+        jac = jacobian_volume(before, ffd, backend=backend, device=device)
+
+    volumes = [
+        (f"{name}_input.nii.gz", before, "input: the phantom filling the net's bounding box"),
+        (f"{name}_warped.nii.gz", after, "phantom warped through the net (trilinear)"),
+        (f"{name}_warped.vti", after, "the same, as VTK image data (ParaView)"),
+        (f"{name}_labels_warped.nii.gz", after_labels,
+         "ellipsoid labels 0-10 warped with order 0 (nearest)"),
+        (f"{name}_jacobian.nii.gz", jac,
+         "Jacobian determinant of the deformation on the output grid (0 outside)"),
+    ]
+    for fname, vol, what in volumes:
+        with steps(f"{name}: write {fname}"):
+            write_volume(out / fname, vol)
+        files.append((fname, what))
+
+    renders = [
+        ("before_volume", before, box, "volume", "volume rendering of the input in its box"),
+        ("after_volume", after, ffd, "volume", "volume rendering of the warped phantom and net"),
+        ("before_slices", before, box, "slices", "three orthogonal slices of the input"),
+        ("after_slices", after, ffd, "slices", "three orthogonal slices of the warped phantom"),
+        ("before_mip", before, None, "mip", "maximum intensity projection along z, input"),
+        ("after_mip", after, None, "mip", "maximum intensity projection along z, warped"),
+        ("jacobian_slices", jac, ffd, "slices",
+         "slices of the Jacobian determinant (blue < 0 < red)"),
+    ]
+    lim = float(np.abs(jac.data).max()) or 1.0
+    with vtk_warnings_off():
+        for tag, vol, net, style, what in renders:
+            fname = f"{name}_{tag}.png"
+            extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")
+                     else {})
+            with steps(f"{name}: render {fname}"):
+                render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE,
+                              **extra)
+            files.append((fname, what))
+    info = {
+        "kind": ffd.kind,
+        "input_shape": list(before.shape),
+        "output_shape": list(after.shape),
+        "jacobian_range": [float(jac.data.min()), float(jac.data.max())],
+    }
+    return files, info
+
+
+def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float,
+                backend: str) -> str:
+    lines = [
+        "# birffd demo",
+        "",
+        f"A {size}³ 3D Shepp–Logan phantom warped through the two nets of González-Mazón & "
+        f"Busé (2023), bundled as `figure2` and `figure3` (backend: {backend}; "
+        f"{seconds:.1f} s in all).",
+        "Each input volume fills its net's bounding box, which is the parameter cube the net "
+        "deforms; the output grid covers the deformed region at the input spacing.",
+        "",
+    ]
+    for name, entries in files.items():
+        meta = info.get(name, {})
+        jr = meta.get("jacobian_range", [0, 0])
+        lines += [
+            f"## {name} (kind {meta.get('kind', '?')})",
+            "",
+            f"Output shape (z, y, x) {tuple(meta.get('output_shape', ()))}; Jacobian "
+            f"determinant from {jr[0]:.3g} to {jr[1]:.3g} (its sign is the orientation).",
+            "",
+            "| file | contents |",
+            "| --- | --- |",
+        ]
+        lines += [f"| [{f}]({f}) | {what} |" for f, what in entries]
+        lines += ["", f"![before]({name}_before_volume.png) ![after]({name}_after_volume.png)",
+                  "", "Re-run the warp yourself:", "",
+                  f"    birffd warp {name}_input.nii.gz my_{name}.nii.gz --lattice {name} "
+                  f"--jacobian my_{name}_jacobian.nii.gz", ""]
+    lines += [f"Written to `{outdir}`.", ""]
+    return "\n".join(lines)
+
+
+def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quiet: bool = False,
+             backend: str = "opencl", device=None, progress: bool | None = None) -> dict:
+    """Build the phantom, warp it through `figure2` and `figure3`, write volumes, Jacobian
+    maps, renders and `index.md` to `outdir`; return `{"outdir", "files", "seconds",
+    "timings", "nets"}`. Prints where things are unless `quiet`; `progress` (default: not
+    quiet and stderr is a terminal) shows a tqdm bar over the steps.
+    """
+    from .phantom import shepp_logan_3d, shepp_logan_labels
+
+    size = int(size)
+    if size < 4:
+        raise ValueError(f"demo size must be at least 4, got {size}")
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    if progress is None:
+        progress = not quiet and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    steps = _Steps(1 + _STEPS_PER_NET * len(DEMO_NETS) + 1, bool(progress))
+    files: dict[str, list[tuple[str, str]]] = {}
+    info: dict[str, dict] = {}
+    try:
+        with steps("phantom"):
+            shape = (size, size, size)
+            phantom = shepp_logan_3d(shape)
+            labels = shepp_logan_labels(shape)
+        for name in DEMO_NETS:
+            files[name], info[name] = _demo_net(name, out, phantom, labels, backend=backend,
+                                                device=device, steps=steps)
+        seconds = time.perf_counter() - t0
+        with steps("index.md"):
+            _atomic_text(out / "index.md", _index_text(out, size, files, info, seconds, backend))
+    finally:
+        steps.close()
+    seconds = time.perf_counter() - t0
+    listed = ["index.md"] + [f for entries in files.values() for f, _ in entries]
+    result = {
+        "outdir": str(out),
+        "files": [str(out / f) for f in listed],
+        "seconds": seconds,
+        "timings": dict(steps.timings),
+        "nets": info,
+    }
+    if not quiet:
+        warp_s = sum(v for k, v in steps.timings.items()
+                     if k.endswith(("(order 1)", "(order 0)", ": jacobian")))
+        render_s = sum(v for k, v in steps.timings.items() if ": render " in k)
+        print(f"birffd demo: {len(listed)} files in {out}/ (see {out / 'index.md'})")
+        for name in DEMO_NETS:
+            meta = info[name]
+            print(f"  {name} (kind {meta['kind']}): {name}_warped.nii.gz/.vti "
+                  f"{'x'.join(map(str, meta['output_shape']))}, {name}_jacobian.nii.gz, "
+                  f"{name}_*.png")
+        print(f"  time {seconds:.1f} s: warps + Jacobians {warp_s:.1f} s, renders "
+              f"{render_s:.1f} s, size {size}^3, backend {backend}")
+    return result

@@ -1,0 +1,246 @@
+"""Interpolate between birational nets so that every in-between frame is birational.
+
+Linear interpolation of control points does not keep faces planar (nor the four lines
+of a type (1,1,2) net through one point), so it leaves the birational classes. Instead
+each class is interpolated through what it is made of (`shared/MATH.md`):
+
+* hexahedral nets (type 1,1,1): the six boundary planes. Each plane, as oriented by
+  `BirationalFFD.planes` (opposite face on its positive side), is taken with a unit normal
+  in a frame centred on both nets (unit diameter), the 4-vectors are interpolated linearly
+  and renormalised, and the vertices are rebuilt as plane intersections (`from_planes`);
+* type (1,1,2) nets (and 1,2,1 / 2,1,1, handled in the permuted frame whose quadric axis
+  is u): the apex `V` and the four lines through it with two points on each. `V` moves on
+  the unit sphere of homogeneous 4-vectors (great-circle interpolation), so a finite apex
+  and one at infinity (parallel lines) interpolate continuously; its sign is fixed so that
+  every line runs from `p_ij0` to `p_ij1` in the direction of `V - V_0 m_ij` (`m_ij` the
+  pair's midpoint). Each line is rebuilt through `V(t)` and the interpolated midpoint, and
+  its two points sit at the interpolated half-length on either side (`from_apex`).
+
+Free weights interpolate geometrically (log-linear). Every frame is solved again: a frame
+that fails the configuration inequalities raises `KeyframeError` naming its time.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from .geometry import homogeneous, normalising_transform
+from .solver import BirationalFFD, NotBirationalError, from_apex, from_planes, solve
+
+__all__ = ["KeyframeError", "frame_at", "interpolate", "keyframe_sequence"]
+
+PLANE_ORDER = ("Σ0", "Σ1", "T0", "T1", "Υ0", "Υ1")
+INFINITE_APEX = 1e-6
+"""An interpolated apex farther than 1/INFINITE_APEX net diameters is rebuilt at infinity."""
+
+
+class KeyframeError(NotBirationalError):
+    """Two keyframes cannot be interpolated, or an interpolated frame is not birational."""
+
+
+def _check_ffd(ffd, name: str) -> BirationalFFD:
+    if not isinstance(ffd, BirationalFFD):
+        raise TypeError(f"{name} must be a BirationalFFD, got {type(ffd).__name__}")
+    return ffd
+
+
+def _frame(*ffds: BirationalFFD) -> tuple[np.ndarray, np.ndarray]:
+    """`S` (world -> centred unit-diameter frame of all nets) and its inverse, 4x4."""
+    pts = np.concatenate([f.control_points.reshape(8, 3) for f in ffds])
+    s, s_inv, _ = normalising_transform(pts)
+    return s, s_inv
+
+
+def _free_weights(a: BirationalFFD, b: BirationalFFD, t: float) -> np.ndarray:
+    return np.exp((1.0 - t) * np.log(a.free_weights) + t * np.log(b.free_weights))
+
+
+def _hexahedral(a, b, t, s, s_inv, free) -> BirationalFFD:
+    planes = []
+    for name in PLANE_ORDER:
+        pa, pb = (s_inv.T @ np.asarray(f.planes[name], float) for f in (a, b))
+        pa, pb = pa / np.linalg.norm(pa[1:]), pb / np.linalg.norm(pb[1:])
+        p = (1.0 - t) * pa + t * pb
+        norm = np.linalg.norm(p[1:])
+        if norm <= 1e-9:
+            raise NotBirationalError(f"face {name} turns by 180 degrees between the keyframes")
+        planes.append(s.T @ (p / norm))
+    return from_planes(*planes, free_weights=free)
+
+
+def _permutation(quadric_axis: int) -> tuple[int, int, int]:
+    """Axis order putting the quadric axis last (new axis m = old axis perm[m])."""
+    rest = [a for a in range(3) if a != quadric_axis]
+    return (rest[0], rest[1], quadric_axis)
+
+
+def _apex_parts(ffd: BirationalFFD, s: np.ndarray):
+    """Apex (unit homogeneous 4-vector, oriented), line midpoints, half-lengths, line signs.
+
+    All in the normalised frame `s` and the permuted frame (quadric axis last).
+    """
+    perm = _permutation(ffd.quadric_axis)
+    cp = ffd.control_points.transpose(perm + (3,))
+    cpn = (homogeneous(cp) @ s.T)[..., 1:]
+    v = s @ np.asarray(ffd.apex, float)
+    v = v / np.linalg.norm(v)
+    mid = (cpn[:, :, 0] + cpn[:, :, 1]) / 2
+    seg = cpn[:, :, 1] - cpn[:, :, 0]
+    toward = v[1:] - v[0] * mid
+    if np.sum(toward[0, 0] * seg[0, 0]) < 0:
+        v = -v
+        toward = -toward
+    sign = np.where(np.sum(toward * seg, axis=-1) >= 0, 1.0, -1.0)
+    half = np.linalg.norm(seg, axis=-1) / 2
+    return v, mid, half, sign
+
+
+def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
+    cos = float(np.clip(a @ b, -1.0, 1.0))
+    angle = math.acos(cos)
+    if angle < 1e-9:
+        out = (1.0 - t) * a + t * b
+    elif angle > math.pi - 1e-6:
+        raise NotBirationalError(
+            "the apex V of one keyframe is that of the other with the lines reversed "
+            "(antipodal homogeneous vectors); no continuous path between them"
+        )
+    else:
+        out = (math.sin((1.0 - t) * angle) * a + math.sin(t * angle) * b) / math.sin(angle)
+    return out / np.linalg.norm(out)
+
+
+def _apex(a, b, t, s, s_inv, free) -> BirationalFFD:
+    va, ma, ha, sa = _apex_parts(a, s)
+    vb, mb, hb, sb = _apex_parts(b, s)
+    if not np.array_equal(sa, sb):
+        i, j = (int(x) for x in np.argwhere(sa != sb)[0])
+        raise NotBirationalError(
+            f"along line {i}{j} the control points run towards the apex V in one keyframe "
+            "and away from it in the other"
+        )
+    v = _slerp(va, vb, t)
+    mid = (1.0 - t) * ma + t * mb
+    half = (1.0 - t) * ha + t * hb
+    toward = v[1:] - v[0] * mid
+    length = np.linalg.norm(toward, axis=-1, keepdims=True)
+    if np.any(length <= 1e-9):
+        raise NotBirationalError("the interpolated apex V meets a line's midpoint")
+    e = toward / length * sa[..., None]
+    # Back to world units (a uniform scale and a shift: directions are unchanged).
+    scale = s_inv[1, 1]
+    mid_w = mid * scale + s_inv[1:, 0]
+    half_w = half * scale
+    offsets = np.stack([-half_w, half_w], axis=-1)  # (2, 2, 2): k = 0, 1
+    if abs(v[0]) < INFINITE_APEX:
+        d = np.mean(e * sa[..., None], axis=(0, 1))
+        d /= np.linalg.norm(d)
+        dist = offsets * (sa[..., None])
+        canon = from_apex(np.concatenate([[0.0], d]), mid_w, dist)
+    else:
+        apex = (s_inv @ v)[1:] / (s_inv @ v)[0]
+        points = mid_w[:, :, None, :] + offsets[..., None] * e[:, :, None, :]
+        dist = np.einsum("ijkc,ijc->ijk", points - apex, e)
+        canon = from_apex(apex, e, dist)
+    perm = _permutation(a.quadric_axis)
+    cp = canon.control_points.transpose(tuple(int(p) for p in np.argsort(perm)) + (3,))
+    return solve(cp, free)
+
+
+def _interpolate(a: BirationalFFD, b: BirationalFFD, t: float, pair: str, when: str):
+    if a.kind != b.kind:
+        raise KeyframeError(
+            f"cannot interpolate {pair}: they are of different kinds ({a.kind} and {b.kind}); "
+            "keyframes to be interpolated must belong to the same class"
+        )
+    if t == 0.0:
+        return a
+    if t == 1.0:
+        return b
+    s, s_inv = _frame(a, b)
+    free = _free_weights(a, b, t)
+    try:
+        if a.kind == "111":
+            return _hexahedral(a, b, t, s, s_inv, free)
+        return _apex(a, b, t, s, s_inv, free)
+    except NotBirationalError as exc:
+        raise KeyframeError(f"{when} is not birational: {exc}") from None
+
+
+def interpolate(ffd_a: BirationalFFD, ffd_b: BirationalFFD, t: float) -> BirationalFFD:
+    """The birational net at fraction `t` in [0, 1] from `ffd_a` (t = 0) to `ffd_b` (t = 1).
+
+    Raises `KeyframeError` (a `NotBirationalError`) when the kinds differ or the frame
+    is not birational.
+    """
+    _check_ffd(ffd_a, "ffd_a")
+    _check_ffd(ffd_b, "ffd_b")
+    t = float(t)
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"t must be in [0, 1], got {t}")
+    return _interpolate(ffd_a, ffd_b, t, "keyframes a and b", f"the frame at t = {t:g}")
+
+
+def _check_keys(keyframes) -> list[tuple[float, BirationalFFD]]:
+    keys = []
+    for n, item in enumerate(keyframes):
+        try:
+            time, ffd = item
+        except (TypeError, ValueError):
+            raise TypeError(f"keyframe {n} must be a (time, BirationalFFD) pair") from None
+        time = float(time)
+        if not math.isfinite(time):
+            raise ValueError(f"keyframe {n} has a non-finite time {time}")
+        if keys and time <= keys[-1][0]:
+            raise ValueError(
+                f"keyframe times must increase strictly: keyframe {n} at {time:g} follows "
+                f"keyframe {n - 1} at {keys[-1][0]:g}"
+            )
+        keys.append((time, _check_ffd(ffd, f"keyframe {n}")))
+    if not keys:
+        raise ValueError("need at least one keyframe")
+    for n in range(1, len(keys)):
+        (ta, a), (tb, b) = keys[n - 1], keys[n]
+        if a.kind != b.kind:
+            raise KeyframeError(
+                f"cannot interpolate keyframes {n - 1} (time {ta:g}, kind {a.kind}) and {n} "
+                f"(time {tb:g}, kind {b.kind}): they are of different kinds"
+            )
+    return keys
+
+
+def _at(keys: list[tuple[float, BirationalFFD]], time: float) -> BirationalFFD:
+    time = float(time)
+    if not math.isfinite(time):
+        raise ValueError(f"frame time must be finite, got {time}")
+    if time <= keys[0][0]:
+        return keys[0][1]
+    if time >= keys[-1][0]:
+        return keys[-1][1]
+    n = next(i for i in range(1, len(keys)) if time <= keys[i][0])
+    (ta, a), (tb, b) = keys[n - 1], keys[n]
+    t = (time - ta) / (tb - ta)
+    return _interpolate(
+        a, b, t, f"keyframes {n - 1} and {n}",
+        f"the frame at time {time:g} (between keyframes {n - 1} at {ta:g} and {n} at {tb:g})",
+    )
+
+
+def frame_at(keyframes: Sequence[tuple[float, BirationalFFD]], time: float) -> BirationalFFD:
+    """The net at `time`, piecewise between consecutive keyframes (clamped outside)."""
+    return _at(_check_keys(keyframes), time)
+
+
+def keyframe_sequence(keyframes: Sequence[tuple[float, BirationalFFD]],
+                      times: Iterable[float]) -> list[BirationalFFD]:
+    """The nets at `times`: piecewise interpolation between consecutive `(time, ffd)` keys.
+
+    Key times must increase strictly; times outside the keys clamp to the first/last key.
+    Raises `KeyframeError` for keyframes of different kinds (naming both) or for a frame
+    that is not birational (naming its time).
+    """
+    keys = _check_keys(keyframes)
+    return [_at(keys, time) for time in times]
