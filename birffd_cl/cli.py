@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 from pathlib import Path
 
@@ -113,12 +115,600 @@ def cmd_solve(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# option parsing helpers
+
+DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float16", "float32",
+          "float64")
+_SIZE_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argparse parser whose errors are one line on stderr (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _numbers(text: str, kind, count: tuple[int, ...], what: str) -> tuple:
+    parts = [p for p in text.replace("x", ",").replace(" ", ",").split(",") if p]
+    try:
+        values = tuple(kind(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: cannot read {text!r}") from None
+    if len(values) not in count:
+        need = " or ".join(str(c) for c in count)
+        raise argparse.ArgumentTypeError(f"{what}: expected {need} numbers, got {text!r}")
+    if not all(np.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{what}: values must be finite, got {text!r}")
+    return values
+
+
+def parse_shape(text: str) -> tuple[int, int, int]:
+    """`Z,Y,X` voxel counts (all >= 1)."""
+    shape = _numbers(text, int, (3,), "shape Z,Y,X")
+    if min(shape) < 1:
+        raise argparse.ArgumentTypeError(f"shape Z,Y,X must be positive, got {text!r}")
+    return shape
+
+
+def parse_spacing(text: str) -> tuple[float, float, float]:
+    """`X,Y,Z` voxel sizes, or one size for all three (all > 0)."""
+    values = _numbers(text, float, (1, 3), "spacing X,Y,Z")
+    if min(values) <= 0:
+        raise argparse.ArgumentTypeError(f"spacing must be positive, got {text!r}")
+    return values * 3 if len(values) == 1 else values
+
+
+def parse_point(text: str) -> tuple[float, float, float]:
+    """`X,Y,Z` world coordinates."""
+    return _numbers(text, float, (3,), "point X,Y,Z")
+
+
+def parse_window(text: str) -> tuple[int, int]:
+    """`W,H` (or `WxH`) in pixels."""
+    size = _numbers(text, int, (2,), "size W,H")
+    if min(size) < 1 or max(size) > 16384:
+        raise argparse.ArgumentTypeError(f"size W,H must be between 1 and 16384, got {text!r}")
+    return size
+
+
+def parse_clim(text: str) -> tuple[float, float]:
+    lo, hi = _numbers(text, float, (2,), "range LO,HI")
+    if not hi > lo:
+        raise argparse.ArgumentTypeError(f"range LO,HI needs HI > LO, got {text!r}")
+    return lo, hi
+
+
+def parse_bytes(text: str) -> int:
+    """A byte count such as `2G`, `512M`, `1.5GiB` or `1000000` (K/M/G/T are powers of 1024)."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?)(?:i?b)?\s*", text, re.IGNORECASE)
+    if not m:
+        raise argparse.ArgumentTypeError(
+            f"memory limit: cannot read {text!r} (use e.g. 2G, 512M, 1.5GiB)")
+    value = int(float(m.group(1)) * _SIZE_UNITS[m.group(2).lower()])
+    if value < 1 << 20:
+        raise argparse.ArgumentTypeError(f"memory limit {text!r} is below 1 MiB")
+    return value
+
+
+def parse_dtype(text: str) -> str:
+    try:
+        name = np.dtype(text.strip()).name
+    except TypeError:
+        name = None
+    if name not in DTYPES:
+        raise argparse.ArgumentTypeError(
+            f"dtype: {text!r} is not one of {', '.join(DTYPES)}")
+    return name
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _show_progress(args) -> bool:
+    return not _quiet(args) and sys.stderr.isatty()
+
+
+def _quiet(args) -> bool:
+    return bool(getattr(args, "quiet", False) or getattr(args, "global_quiet", False))
+
+
+def _check_output_path(path: str, what: str = "output") -> None:
+    """Fail early (before any work) on an output path write_volume would refuse."""
+    from . import volume_io
+
+    detect = getattr(volume_io, "_detect", None)
+    if detect is not None:
+        detect(path, for_write=True)
+    target = Path(path)
+    parent = target.parent.parent if volume_io._is_pattern(path) else target.parent
+    if not parent.is_dir():
+        raise UserError(f"{path}: {what} directory {parent} does not exist")
+
+
+def _lattice_inputs(name: str) -> list[str]:
+    return [name] if Path(name).is_file() else []
+
+
+def _check_backend(args) -> None:
+    if args.backend == "numpy" and args.device:
+        raise UserError("--device applies to --backend opencl only")
+
+
+# --------------------------------------------------------------------------------------------
+# warp
+
+
+def cmd_warp(args) -> int:
+    import time
+
+    from .volume_io import read_volume, refuse_overwrite, same_file, write_volume
+    from .warp import WarpStats, jacobian_volume, warp_volume
+
+    _check_backend(args)
+    grid_opts = {"output_shape": args.output_shape, "output_spacing": args.output_spacing,
+                 "output_origin": args.output_origin}
+    if args.like and any(v is not None for v in grid_opts.values()):
+        raise UserError("--like gives the whole output grid; drop --output-shape, "
+                        "--output-spacing and --output-origin")
+    inputs = [args.input] + ([args.like] if args.like else []) + _lattice_inputs(args.lattice)
+    _check_output_path(args.output)
+    refuse_overwrite(args.output, *inputs)
+    if args.jacobian:
+        if same_file(args.jacobian, args.output):
+            raise UserError(f"--jacobian {args.jacobian} is the same file as OUTPUT")
+        _check_output_path(args.jacobian, "--jacobian")
+        refuse_overwrite(args.jacobian, args.output, *inputs)
+        refuse_overwrite(args.output, args.jacobian)
+    ffd = _resolve_lattice(args.lattice)
+    volume = read_volume(args.input)
+    like = read_volume(args.like) if args.like else None
+    grid = {"like": like} if like is not None else grid_opts
+    stats = WarpStats()
+    t0 = time.perf_counter()
+    try:
+        out = warp_volume(volume, ffd, order=args.order, mode=args.mode, cval=args.cval,
+                          backend=args.backend, device=args.device, output_dtype=args.dtype,
+                          mass_preserving=args.mass_preserving, memory_limit=args.memory_limit,
+                          progress=True if _show_progress(args) else None, stats=stats, **grid)
+        jac = None
+        if args.jacobian:
+            jac = jacobian_volume(volume, ffd, backend=args.backend, device=args.device, **grid)
+    except TypeError as exc:
+        if "unsupported dtype" not in str(exc):
+            raise
+        raise UserError(f"{args.input}: input dtype {volume.data.dtype}: {exc}") from None
+    except MemoryError as exc:
+        raise UserError(f"out of memory: {exc or 'allocation failed'}; lower --memory-limit "
+                        "or use a smaller output grid") from None
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    seconds = time.perf_counter() - t0
+    write_volume(args.output, out)
+    if jac is not None:
+        write_volume(args.jacobian, jac)
+    if not _quiet(args):
+        shape = "x".join(str(n) for n in out.shape) + (
+            f"x{out.channels}ch" if out.channels > 1 else "")
+        mvox = float(np.prod(out.shape)) / max(seconds, 1e-9) / 1e6
+        extra = f", Jacobian -> {args.jacobian}" if jac is not None else ""
+        print(f"{args.output}: {shape} (z,y,x) {out.data.dtype}, {seconds:.2f} s, "
+              f"{mvox:.3g} Mvoxel/s ({args.backend}, order {args.order}, {stats.slabs} "
+              f"slab{'s' if stats.slabs != 1 else ''}){extra}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# info
+
+
+def _is_lattice_arg(name: str) -> bool:
+    path = Path(name)
+    if name.lower().endswith(".json"):
+        return True
+    return not path.exists() and not path.suffix and "/" not in name and "%" not in name
+
+
+def lattice_info(ffd, source: str) -> dict:
+    """Summary of a lattice for `birffd info`."""
+    meta = ffd.details.get("file", {})
+    lo, hi = ffd.bounds()
+    return {
+        "file": source,
+        "type": "lattice",
+        "kind": ffd.kind,
+        "name": meta.get("name"),
+        "description": meta.get("description"),
+        "units": meta.get("units"),
+        "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
+                    for i in range(2) for j in range(2) for k in range(2)},
+        "free_weights": ffd.free_weights.tolist(),
+        "bounds": [lo.tolist(), hi.tolist()],
+    }
+
+
+def volume_info(volume, source: str) -> dict:
+    """`describe_volume` plus the file name and world box, for `birffd info`."""
+    from .grid import Grid
+    from .volume_io import describe_volume
+
+    info = {"file": source, "type": "volume", **describe_volume(volume)}
+    if volume.is_axis_aligned:
+        lo, hi = Grid(volume.shape, volume.spacing, volume.origin).box()
+        info["box"] = [lo.tolist(), hi.tolist()]
+    return info
+
+
+def _fmt_vec(values) -> str:
+    return "(" + ", ".join(f"{float(v):.6g}" for v in values) + ")"
+
+
+def cmd_info(args) -> int:
+    if _is_lattice_arg(args.file):
+        ffd = _resolve_lattice(args.file)
+        info = lattice_info(ffd, args.file)
+        if args.json:
+            print(json.dumps(info, indent=2))
+            return 0
+        print(f"{args.file}: lattice, kind {info['kind']}"
+              + (f" ({info['name']})" if info["name"] else ""))
+        if info["description"]:
+            print(f"  description: {info['description']}")
+        print("  weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
+        print(f"  free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
+        lo, hi = info["bounds"]
+        print(f"  bounds (x, y, z): {_fmt_vec(lo)} .. {_fmt_vec(hi)}"
+              + (f" {info['units']}" if info["units"] not in (None, "", "1") else ""))
+        return 0
+    from .volume_io import read_volume
+
+    volume = read_volume(args.file)
+    info = volume_info(volume, args.file)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    fmt = f" ({info['format']})" if info.get("format") else ""
+    print(f"{args.file}: volume{fmt}")
+    print(f"  shape (z, y, x): {' x '.join(str(n) for n in info['shape'])}")
+    print(f"  channels: {info['channels']}")
+    print(f"  dtype: {info['dtype']} ({info['nbytes'] / 2**20:.2f} MiB)")
+    print(f"  spacing (x, y, z): {_fmt_vec(info['spacing'])}")
+    print(f"  origin (x, y, z): {_fmt_vec(info['origin'])}  (centre of voxel 0)")
+    direction = np.asarray(info["direction"])
+    if np.allclose(direction, np.eye(3)):
+        print("  direction: identity")
+    else:
+        print("  direction: " + ", ".join(_fmt_vec(row) for row in direction))
+    if "box" in info:
+        print(f"  box (x, y, z): {_fmt_vec(info['box'][0])} .. {_fmt_vec(info['box'][1])}")
+    if info["min"] is None:
+        print("  value range: (no finite values)")
+    else:
+        nan = f", {info['nan_count']} NaN" if info["nan_count"] else ""
+        print(f"  value range: {info['min']:.6g} .. {info['max']:.6g}{nan}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# render
+
+
+def _umask_mode(path: Path) -> None:
+    """Give a file written through mkstemp (mode 0600) the usual umask permissions."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def cmd_render(args) -> int:
+    from .demo import vtk_warnings_off
+    from .volume_io import read_volume, refuse_overwrite
+
+    style = "mip" if args.mip else "slices" if args.slices else "volume"
+    if style == "mip" and args.lattice:
+        raise UserError("--mip cannot draw a lattice; drop --lattice or use --slices")
+    out = Path(args.output)
+    if not out.parent.is_dir():
+        raise UserError(f"{out}: output directory {out.parent} does not exist")
+    refuse_overwrite(args.output, args.volume, *(_lattice_inputs(args.lattice)
+                                                 if args.lattice else []))
+    ffd = _resolve_lattice(args.lattice) if args.lattice else None
+    volume = read_volume(args.volume)
+    from .render import render_volume
+
+    try:
+        with vtk_warnings_off():
+            path = render_volume(volume, out, ffd=ffd, style=style, window_size=args.size,
+                                 cmap=args.cmap, clim=args.clim, channel=args.channel,
+                                 axis=args.axis)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    _umask_mode(path)
+    if not _quiet(args):
+        what = f"MIP along {args.axis}" if style == "mip" else (
+            f"{style}, {args.size[0]}x{args.size[1]}")
+        print(f"{path}: {what}" + (f", lattice {args.lattice}" if ffd is not None else ""))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# devices
+
+
+def device_report() -> dict:
+    """OpenCL platforms and devices, the default device and PoCL's cache dir."""
+    from .opencl import get_runtime, list_devices
+
+    devices = list_devices()
+    import pyopencl as cl
+
+    default = get_runtime(None).device
+    rows = []
+    for pi, di, dev in devices:
+        rows.append({
+            "id": f"{pi}:{di}",
+            "default": dev.int_ptr == default.int_ptr,
+            "platform": dev.platform.name,
+            "platform_version": dev.platform.version,
+            "device": dev.name,
+            "type": cl.device_type.to_string(dev.type),
+            "compute_units": int(dev.max_compute_units),
+            "max_clock_mhz": int(dev.max_clock_frequency),
+            "global_mem_bytes": int(dev.global_mem_size),
+            "max_work_group_size": int(dev.max_work_group_size),
+            "version": dev.version,
+            "opencl_c_version": dev.opencl_c_version,
+            "driver_version": dev.driver_version,
+            "fp64": bool(dev.double_fp_config),
+        })
+    env = {k: os.environ[k] for k in ("BIRFFD_DEVICE", "PYOPENCL_CTX") if os.environ.get(k)}
+    return {"pocl_cache_dir": os.environ.get("POCL_CACHE_DIR"), "environment": env,
+            "devices": rows}
+
+
+def cmd_devices(args) -> int:
+    report = device_report()
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for row in report["devices"]:
+        mark = "  (default)" if row["default"] else ""
+        print(f"[{row['id']}] {row['device']}{mark}")
+        print(f"    platform: {row['platform']} ({row['platform_version']})")
+        print(f"    type {row['type']}, {row['compute_units']} compute units, "
+              f"{row['max_clock_mhz']} MHz, {row['global_mem_bytes'] / 2**30:.1f} GiB, "
+              f"fp64 {'yes' if row['fp64'] else 'no'}")
+        print(f"    {row['version']}; {row['opencl_c_version']}; driver {row['driver_version']}")
+    print(f"PoCL kernel cache: {report['pocl_cache_dir']}")
+    for key, value in report["environment"].items():
+        print(f"{key}={value}")
+    print("choose one with --device ID (e.g. --device 0:0) or a name substring; "
+          "BIRFFD_DEVICE sets the default")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# demo, batch
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    _check_backend(args)
+    try:
+        run_demo(args.outdir, size=args.size, quiet=_quiet(args), backend=args.backend,
+                 device=args.device, progress=_show_progress(args))
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return 0
+
+
+def cmd_batch(args) -> int:
+    import importlib
+
+    try:
+        batch = importlib.import_module(f"{__package__}.batch")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__package__}.batch":
+            raise
+        raise UserError("batch jobs are not available in this build "
+                        "(birffd_cl.batch is missing)") from None
+    try:
+        summary = batch.run_batch(args.jobs, device=args.device, quiet=_quiet(args),
+                                  allow_outside=args.allow_outside)
+    except batch.BatchFileError as exc:
+        raise UserError(str(exc)) from None
+    if not _quiet(args):
+        print(summary)
+    return 1 if summary.failed else 0
+
+
+# --------------------------------------------------------------------------------------------
+# parser
+
+_RAW = argparse.RawDescriptionHelpFormatter
+
+
+def _add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar and no summary line (progress bars only ever show "
+                        "on a terminal)")
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
+                   help="opencl (default; PoCL on the CPU) or the float64 numpy reference, "
+                        "the fallback when OpenCL is unavailable")
+    p.add_argument("--device", metavar="D",
+                   help="OpenCL device: 'PLATFORM:DEVICE' index or a name substring "
+                        "(see `birffd devices`); default $BIRFFD_DEVICE or the first CPU")
+
+
+def _add_warp(sub) -> None:
+    p = sub.add_parser(
+        "warp", formatter_class=_RAW,
+        help="warp a volume through a lattice",
+        description="Warp INPUT through the birational FFD of LATTICE and write OUTPUT.\n\n"
+                    "The parameter cube [0,1]^3 is INPUT's box (edge to edge); the control "
+                    "points are\nin world units. The output grid defaults to the deformed "
+                    "region at the input\nspacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz, "
+                    ".vti, .npy, slice patterns\n(DIR/%04d.png) and, for input, directories "
+                    "of slices. Writes are atomic; OUTPUT\nmay not be INPUT (or any other "
+                    "input).",
+        epilog="examples:\n"
+               "  birffd warp head.nii.gz warped.nii.gz --lattice figure2\n"
+               "  birffd warp stack.tif out.tif --lattice net.json --order 3 --dtype uint16\n"
+               "  birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 "
+               "--jacobian jac.nii.gz\n"
+               "  birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz",
+    )
+    p.add_argument("input", metavar="INPUT", help="input volume file, slice pattern or folder")
+    p.add_argument("output", metavar="OUTPUT", help="output volume (format from the extension)")
+    p.add_argument("-l", "--lattice", required=True, metavar="LATTICE",
+                   help="lattice JSON file or a bundled example (figure2, figure3)")
+    p.add_argument("--order", type=int, choices=(0, 1, 3), default=1,
+                   help="interpolation: 0 nearest, 1 trilinear (default), 3 cubic B-spline")
+    p.add_argument("--mode", choices=("constant", "nearest"), default="constant",
+                   help="outside the deformed region: cval (constant, default) or the "
+                        "nearest face of the input (nearest)")
+    p.add_argument("--cval", type=float, default=0.0, metavar="V",
+                   help="value outside the deformed region (default 0)")
+    p.add_argument("--output-shape", type=parse_shape, metavar="Z,Y,X",
+                   help="output voxel counts; spacing then fits the deformed region")
+    p.add_argument("--output-spacing", type=parse_spacing, metavar="X,Y,Z",
+                   help="output voxel size (one number for all axes); default the input's")
+    p.add_argument("--output-origin", type=parse_point, metavar="X,Y,Z",
+                   help="world position of the centre of output voxel 0 (write negative "
+                        "values as --output-origin=-1,0,0)")
+    p.add_argument("--like", metavar="REF",
+                   help="use the grid (shape, spacing, origin) of volume REF for the output")
+    p.add_argument("--jacobian", metavar="OUT",
+                   help="also write the Jacobian determinant map (float32) on the output grid")
+    p.add_argument("--mass-preserving", action="store_true",
+                   help="scale by the inverse Jacobian so densities keep their integral")
+    p.add_argument("--dtype", type=parse_dtype, metavar="D",
+                   help=f"output dtype ({', '.join(DTYPES)}); default the input's; "
+                        "integers are rounded and saturated")
+    _add_backend(p)
+    p.add_argument("--memory-limit", type=parse_bytes, metavar="SIZE",
+                   help="working-memory cap such as 2G or 512M (default half the free RAM); "
+                        "the output is computed in z slabs that fit")
+    _add_quiet(p)
+    p.set_defaults(func=cmd_warp)
+
+
+def _add_info(sub) -> None:
+    p = sub.add_parser(
+        "info", formatter_class=_RAW,
+        help="describe a volume or a lattice file",
+        description="Print a volume's shape, dtype, channels, spacing, origin, direction and "
+                    "value range,\nor a lattice's kind, weights and bounds.",
+        epilog="examples:\n  birffd info head.nii.gz\n  birffd info slices/%04d.png --json\n"
+               "  birffd info figure2        (a bundled lattice)",
+    )
+    p.add_argument("file", metavar="FILE", help="volume file / slice pattern / folder, or a "
+                                                "lattice .json (or bundled name)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_info)
+
+
+def _add_render(sub) -> None:
+    p = sub.add_parser(
+        "render", formatter_class=_RAW,
+        help="render a volume to an image (off-screen)",
+        description="Render VOLUME off-screen: a volume rendering (default), three orthogonal "
+                    "slices\n(--slices) or a maximum intensity projection (--mip, written "
+                    "as .png or .exr).\n--lattice draws a control net (not with --mip).",
+        epilog="examples:\n"
+               "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
+               "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
+               "  birffd render warped.nii.gz -o mip.png --mip --axis y",
+    )
+    p.add_argument("volume", metavar="VOLUME", help="volume file, slice pattern or folder")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.png",
+                   help="image to write (.png; also .jpg/.tif, or .exr for --mip)")
+    p.add_argument("-l", "--lattice", metavar="L",
+                   help="lattice JSON file or bundled example to draw as a wireframe")
+    style = p.add_mutually_exclusive_group()
+    style.add_argument("--slices", action="store_true", help="three orthogonal slices")
+    style.add_argument("--mip", action="store_true", help="maximum intensity projection")
+    p.add_argument("--axis", choices=("x", "y", "z"), default="z",
+                   help="projection axis for --mip (default z)")
+    p.add_argument("--size", type=parse_window, default=(800, 600), metavar="W,H",
+                   help="image size in pixels (default 800,600; not for --mip)")
+    p.add_argument("--cmap", default="gray", help="matplotlib colour map (default gray)")
+    p.add_argument("--clim", type=parse_clim, metavar="LO,HI",
+                   help="value range mapped to the colour map (default the data range)")
+    p.add_argument("--channel", type=int, metavar="C", help="channel of a multi-channel volume")
+    _add_quiet(p)
+    p.set_defaults(func=cmd_render)
+
+
+def _add_devices(sub) -> None:
+    p = sub.add_parser(
+        "devices", formatter_class=_RAW,
+        help="list OpenCL platforms and devices",
+        description="List OpenCL platforms and devices (compute units, versions), the default "
+                    "device\nand PoCL's kernel cache directory.",
+        epilog="examples:\n  birffd devices\n  birffd devices --json\n"
+               "  BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2",
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_devices)
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo", formatter_class=_RAW,
+        help="warp a 3D Shepp-Logan phantom through the paper's nets",
+        description="Build a 3D Shepp-Logan phantom, warp it through the bundled figure2 and "
+                    "figure3\nnets, and write the warped volumes (.nii.gz, .vti), Jacobian "
+                    "maps, before/after\nrenders and an index.md into OUTDIR. Re-running "
+                    "overwrites the demo's own files.",
+        epilog="examples:\n  birffd demo\n  birffd demo /tmp/birffd-demo --size 64",
+    )
+    p.add_argument("outdir", metavar="OUTDIR", nargs="?", default="birffd-demo",
+                   help="output directory (default ./birffd-demo; created if needed)")
+    p.add_argument("--size", type=int, default=128, metavar="N",
+                   help="phantom size N^3 (default 128)")
+    _add_backend(p)
+    _add_quiet(p)
+    p.set_defaults(func=cmd_demo)
+
+
+def _add_batch(sub) -> None:
+    p = sub.add_parser(
+        "batch", formatter_class=_RAW,
+        help="run the warp jobs listed in a jobs file",
+        description="Run the warp jobs of a jobs file. Exit status 1 if any job failed, 2 "
+                    "for a bad\njobs file.",
+        epilog="examples:\n  birffd batch jobs.json\n  birffd batch jobs.json --quiet "
+               "--device 0:0",
+    )
+    p.add_argument("jobs", metavar="JOBS", help="jobs file")
+    p.add_argument("--device", metavar="D", help="OpenCL device (see `birffd devices`)")
+    p.add_argument("--allow-outside", action="store_true",
+                   help="allow job paths outside the jobs file's directory")
+    _add_quiet(p)
+    p.set_defaults(func=cmd_batch)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="birffd",
         description="Birational free-form deformations of 3D volumes (closed-form inverse, "
                     "OpenCL on PoCL).",
+        formatter_class=_RAW,
+        epilog="examples:\n  birffd demo                 phantom through the paper's nets\n"
+               "  birffd solve figure2        weights and closed-form inverse of a net\n"
+               "  birffd warp in.nii.gz out.nii.gz --lattice figure2\n"
+               "run `birffd COMMAND --help` for a command's options",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("-q", "--quiet", dest="global_quiet", action="store_true",
+                        help="no progress bars or summary lines in any command")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser(
         "solve",
@@ -133,23 +723,60 @@ def build_parser() -> argparse.ArgumentParser:
                         "(figure2, figure3); default figure2")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_solve)
+    for add in (_add_warp, _add_info, _add_render, _add_devices, _add_demo, _add_batch):
+        add(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    from .lattice import LatticeFileError
-    from .solver import NotBirationalError
+def _version() -> str:
+    from . import __version__
 
+    return __version__
+
+
+def _error_message(exc: BaseException) -> str | None:
+    """The one-line message for a user-fixable error, or None for an internal one."""
+    from .lattice import LatticeFileError
+    from .opencl import OpenCLUnavailableError
+    from .solver import NotBirationalError
+    from .volume_io import VolumeFileError
+
+    if isinstance(exc, UserError | LatticeFileError | NotBirationalError | VolumeFileError):
+        return str(exc)
+    if isinstance(exc, OpenCLUnavailableError):
+        msg = str(exc).replace("use backend='numpy' as a fallback", "").replace(
+            "or use backend='numpy'", "").rstrip("; ")
+        return f"{msg}; --backend numpy is the fallback"
+    if "pyopencl" in sys.modules:
+        import pyopencl as cl
+
+        if isinstance(exc, cl.Error):
+            return f"OpenCL error: {exc}; --backend numpy is the fallback"
+    if isinstance(exc, MemoryError):
+        return f"out of memory ({exc or 'allocation failed'})"
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror or exc}"
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (UserError, LatticeFileError, NotBirationalError, FileNotFoundError) as exc:
-        print(f"birffd {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
     except KeyboardInterrupt:
         print(f"birffd {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `birffd info x --json | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except Exception as exc:
+        message = _error_message(exc)
+        if message is None:
+            raise
+        print(f"birffd {args.command}: error: {_one_line(message)}", file=sys.stderr)
+        return EXIT_USER_ERROR
 
 
 if __name__ == "__main__":

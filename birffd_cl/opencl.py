@@ -76,10 +76,15 @@ class Runtime:
                 try:
                     prg = cl.Program(self.context, source).build(options=list(options))
                 except cl.RuntimeError as exc:
-                    raise OpenCLUnavailableError(
+                    log = str(exc)
+                    first = next((ln.split("error:", 1)[1].strip() for ln in log.splitlines()
+                                  if "error:" in ln), log.splitlines()[0] if log else "")
+                    err = OpenCLUnavailableError(
                         f"OpenCL build of {program} failed on {self.device.name} with "
-                        f"{' '.join(options)}: {exc}; use backend='numpy' as a fallback"
-                    ) from exc
+                        f"{' '.join(options)}: {first}; use backend='numpy' as a fallback"
+                    )
+                    err.build_log = log
+                    raise err from exc
                 self._programs[key] = prg
             kkey = (key, name)
             kern = self._kernels.get(kkey)

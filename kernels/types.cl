@@ -13,6 +13,7 @@
 #endif
 #ifndef DST_T
 #define DST_T float
+#define DST_FLOAT 1
 #endif
 
 #define PASTE_SAT(T) convert_##T##_sat_rte

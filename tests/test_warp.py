@@ -123,6 +123,19 @@ def test_opencl_matches_reference_kinds_orders_modes(kind, order, mode):
     assert 0.1 < inside.mean() < 0.9
 
 
+@pytest.mark.parametrize("kind", sorted(NETS))
+@pytest.mark.parametrize("order", [0, 1, 3])
+def test_voxel_variant_matches_reference(kind, order):
+    ffd = NETS[kind]
+    vol = smooth_volume(SHAPE, seed=11).astype(np.float32)
+    geom = place(ffd)
+    kw = dict(order=order, output_shape=(17, 18, 19), **geom)
+    cl = warp(vol, ffd, variant="voxel", **kw)
+    ref = warp(vol, ffd, backend="numpy", **kw)
+    pn, n = reference_params(ffd, SHAPE, geom, output_shape=(17, 18, 19))
+    assert_matches_reference(cl, ref, vol, pn, n, order, "constant", np.float32)
+
+
 @pytest.mark.parametrize("dtype", ["uint8", "uint16", "int16", "float16", "float32", "float64"])
 @pytest.mark.parametrize("order", [0, 1, 3])
 def test_opencl_matches_reference_dtypes(dtype, order):
