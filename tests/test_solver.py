@@ -278,37 +278,65 @@ def test_reject_configuration_2():
         solve(cp)
 
 
-def test_reject_degenerate():
+def unit_cube():
+    return np.array(list(itertools.product(range(2), repeat=3)), float).reshape(2, 2, 2, 3)
+
+
+def test_reject_degenerate_repeated_points():
     cp = fig2()
     cp[1, 1, 1] = cp[0, 1, 1]
-    with pytest.raises(NotBirationalError, match="coincide"):
+    with pytest.raises(NotBirationalError, match="p011 and p111 coincide"):
         solve(cp)
-    cp = fig2()
-    face = cp[0]
-    cp[0, 1, 1] = face[0, 0] + 2.0 * (face[1, 0] - face[0, 0]) / 2.0 * 0.999999999999
-    cp[0, 0, 1] = face[0, 0] + 0.5 * (face[1, 0] - face[0, 0])
-    with pytest.raises(NotBirationalError, match="degenerate|planar"):
+
+
+def test_reject_degenerate_collinear_face():
+    cp = unit_cube()
+    # Face Σ0 squashed onto the line x = 0, y = z.
+    for j, k in itertools.product(range(2), repeat=2):
+        cp[0, j, k] = [0.0, 0.5 * j + k, 0.5 * j + k]
+    with pytest.raises(NotBirationalError, match="points of face Σ0 are collinear"):
         solve(cp)
-    with pytest.raises(NotBirationalError, match="not finite"):
-        bad = fig2()
-        bad[0, 0, 0, 0] = np.nan
+
+
+def test_reject_three_planes_through_one_line():
+    # Σ0, T0 and T1 all contain the z axis: Σ0's four points then lie on that line.
+    cp = np.zeros((2, 2, 2, 3))
+    for i, j, k in itertools.product(range(2), repeat=3):
+        radius = 0.0 if i == 0 else 1.0
+        angle = 0.3 + 0.6 * j
+        cp[i, j, k] = [radius * np.cos(angle), radius * np.sin(angle), k * (1 + 0.3 * i * j) + j]
+    with pytest.raises(NotBirationalError, match="collinear|coincide"):
+        solve(cp)
+
+
+def test_reject_zero_delta_planes_without_a_vertex():
+    # Σ1 coincides with T1: the planes of vertex p11k share a line (Δ11k = 0).
+    planes = [[0, 1, 0, 0], [1, -1, -1, 0], [0, 0, 1, 0], [1, -1, -1, 0],
+              [0, 0, 0, 1], [1, 0, 0, -1]]
+    with pytest.raises(NotBirationalError, match="do not meet in one point"):
+        from_planes(*planes)
+
+
+def test_reject_control_point_at_apex():
+    # δ = 0 needs a control point on the line T0 ∩ T1; the nearest such net puts p110 at V,
+    # which Configuration 2 already rejects (p110 on the plane T0).
+    cp = fig3()
+    cp[1, 1, 0] = FIG3_V
+    with pytest.raises(NotBirationalError, match="Configuration 2 .* p110"):
+        solve(cp)
+
+
+def test_reject_bad_input():
+    bad = fig2()
+    bad[0, 0, 0, 0] = np.nan
+    with pytest.raises(NotBirationalError, match="p000 are not finite"):
         solve(bad)
     with pytest.raises(NotBirationalError, match="shape"):
         solve(np.zeros((3, 3)))
     with pytest.raises(NotBirationalError, match="free weights"):
         solve(fig2(), [1, -1, 1, 1])
-
-
-def test_reject_three_planes_through_a_line():
-    # Σ0, Σ1 and T0 all contain the z axis: a degenerate "wedge" net.
-    cp = np.zeros((2, 2, 2, 3))
-    ang = {(0, 0): 0.0, (1, 0): 0.0, (0, 1): 1.0, (1, 1): 1.0}
-    for i, j, k in itertools.product(range(2), repeat=3):
-        r = 1.0 + i
-        a = 0.4 * j + 0.1 * i
-        cp[i, j, k] = [r * np.cos(a + ang[i, j] * 0), r * np.sin(a), k * (1 + 0.2 * i * j)]
-    with pytest.raises(NotBirationalError):
-        solve(cp)
+    with pytest.raises(NotBirationalError, match="free_weights"):
+        solve(fig2(), [1, 1, 1])
 
 
 # --- snapping and designer constructors ---------------------------------------------------
