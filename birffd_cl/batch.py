@@ -23,7 +23,7 @@ A jobs file holds a list of warp jobs, an animation, or both::
     frames = 24
     output = "frames/frame_%04d.nii.gz"   # one %d field: the frame index from 0
     render = "frames/frame_%04d.png"      # optional
-    render_style = "slices"               # "volume", "slices" or "mip"
+    render_style = "volume"               # "volume" (default), "slices" or "mip"
     render_size = [640, 480]
     keyframes = [{time = 0, lattice = "a.json"}, {time = 1, lattice = "b.json"}]
     # optional too: order, mode, cval, output_shape, output_spacing, backend, dtype,
@@ -148,13 +148,14 @@ class AnimationJob:
     """A keyframed animation: `frames` volumes (and renders) from `keyframes`."""
 
     name: str
+    root: Path
     input: Path
     keyframes: tuple[tuple[float, Path], ...]
     frames: int
     output: str
     options: WarpOptions
     render: str | None = None
-    render_style: str = "slices"
+    render_style: str = "volume"
     render_size: tuple[int, int] = (640, 480)
     render_net: bool = True
 
@@ -162,10 +163,11 @@ class AnimationJob:
         return np.linspace(self.keyframes[0][0], self.keyframes[-1][0], self.frames)
 
     def frame_output(self, n: int) -> Path:
-        return Path(_fill(self.output, n))
+        """Volume path of frame `n` (`output` is relative to `root` or absolute)."""
+        return self.root / _fill(self.output, n)
 
     def frame_render(self, n: int) -> Path | None:
-        return None if self.render is None else Path(_fill(self.render, n))
+        return None if self.render is None else self.root / _fill(self.render, n)
 
 
 @dataclass(frozen=True)
@@ -287,7 +289,20 @@ class _Checker:
                       f"(e.g. frames/frame_%04d{suffixes[0]}), got {text!r}")
         if not os.path.basename(_fill(text, 0)).lower().endswith(suffixes):
             self.fail(where, f"{text!r} must end in one of {', '.join(suffixes)}")
-        return os.fspath(self.root / os.path.expanduser(text))
+        return os.path.expanduser(text)
+
+    def lattice(self, value, where: str) -> Path:
+        """A lattice path, or the bundled example named by a bare word (`figure2`)."""
+        from .lattice import LatticeFileError, example_path
+
+        text = self.string(value, where)
+        path = self.path_of(text, where)
+        if not path.exists() and "/" not in text and os.sep not in text and "." not in text:
+            try:
+                return example_path(text)
+            except LatticeFileError:
+                pass
+        return path
 
     def options(self, doc: dict, where: str) -> WarpOptions:
         kw: dict[str, Any] = {}
@@ -357,7 +372,7 @@ def _warp_job(check: _Checker, doc, index: int) -> WarpJob:
             else f"jobs[{index}] {doc['output']}")
     return WarpJob(
         index=index, name=name, input=check.path_of(doc["input"], f"{where}.input"),
-        lattice=check.path_of(doc["lattice"], f"{where}.lattice"), output=output,
+        lattice=check.lattice(doc["lattice"], f"{where}.lattice"), output=output,
         options=options, like=like, jacobian=jacobian,
     )
 
@@ -379,8 +394,8 @@ def _animation(check: _Checker, doc) -> AnimationJob:
         if keys and t <= keys[-1][0]:
             check.fail(f"{kw}.time", f"keyframe times must increase strictly, got {t:g} "
                        f"after {keys[-1][0]:g}")
-        keys.append((t, check.path_of(key["lattice"], f"{kw}.lattice")))
-    style = check.choice(doc.get("render_style", "slices"), f"{where}.render_style",
+        keys.append((t, check.lattice(key["lattice"], f"{kw}.lattice")))
+    style = check.choice(doc.get("render_style", "volume"), f"{where}.render_style",
                          RENDER_STYLES)
     render = None
     if "render" in doc:
@@ -392,7 +407,8 @@ def _animation(check: _Checker, doc) -> AnimationJob:
     render_net = check.boolean(doc.get("render_net", True), f"{where}.render_net")
     name = check.string(doc.get("name", "animation"), f"{where}.name")
     return AnimationJob(
-        name=name, input=check.path_of(doc["input"], f"{where}.input"), keyframes=tuple(keys),
+        name=name, root=check.root, input=check.path_of(doc["input"], f"{where}.input"),
+        keyframes=tuple(keys),
         frames=check.integer(doc["frames"], f"{where}.frames"),
         output=check.frame_pattern(doc["output"], f"{where}.output", VOLUME_SUFFIXES),
         options=options, render=render, render_style=style, render_size=tuple(size),
@@ -501,8 +517,10 @@ class _Manifest:
                 warn(f"ignoring unreadable manifest {self.path} ({exc}); redoing every job")
 
     def key(self, output: Path) -> str:
+        """`output` relative to the jobs file's directory (POSIX), or absolute outside it."""
         rel = os.path.relpath(os.path.normpath(os.fspath(output)), self.root)
-        return Path(rel).as_posix() if not rel.startswith("..") else os.fspath(output)
+        outside = rel == os.pardir or rel.startswith(os.pardir + os.sep)
+        return os.fspath(output) if outside else Path(rel).as_posix()
 
     def complete(self, outputs: list[Path], digest: str) -> bool:
         for out in outputs:
@@ -530,6 +548,7 @@ class _Manifest:
             try:
                 with os.fdopen(fd, "w", encoding="utf-8") as fh:
                     fh.write(text)
+                os.chmod(tmp, 0o644)
                 os.replace(tmp, self.path)
             except BaseException:
                 Path(tmp).unlink(missing_ok=True)
@@ -548,18 +567,11 @@ def _digest(doc: dict) -> str:
 
 
 def _lattice_path(path: Path) -> Path:
-    """The lattice file, or the bundled example of that name (e.g. `figure2`)."""
-    from .lattice import LatticeFileError, example_path
+    from .lattice import LatticeFileError
 
-    if path.exists():
-        return path
-    name = path.name
-    if not path.suffix and name == os.path.basename(os.path.normpath(os.fspath(path))):
-        try:
-            return example_path(name)
-        except LatticeFileError:
-            pass
-    raise LatticeFileError(f"{path}: no such lattice file")
+    if not path.is_file():
+        raise LatticeFileError(f"{path}: no such lattice file")
+    return path
 
 
 def _file_digest(path: Path) -> str:
@@ -695,9 +707,7 @@ class _Runner:
             self.manifest.record(outputs, key, name)
         except _Skip:
             self.summary.skipped.append(name)
-        except (KeyboardInterrupt, SystemExit):
-            raise
-        except BaseException as exc:  # noqa: BLE001 - one failing job must not stop the rest
+        except Exception as exc:  # one failing job must not stop the rest
             msg = _message(exc)
             self.summary.failed.append((name, msg))
             self.warn(f"FAILED {name}: {msg}")
@@ -711,13 +721,13 @@ class _Runner:
         def digest():
             lattice = _lattice_path(job.lattice)
             return _digest({
-                "kind": "warp", "input": os.fspath(job.input),
+                "kind": "warp", "input": self.manifest.key(job.input),
                 "input_signature": _input_signature(job.input),
                 "lattice": _file_digest(lattice),
-                "like": None if job.like is None else [os.fspath(job.like),
+                "like": None if job.like is None else [self.manifest.key(job.like),
                                                        _input_signature(job.like)],
                 "options": job.options.as_dict(),
-                "outputs": [os.fspath(p) for p in job.outputs],
+                "outputs": [self.manifest.key(p) for p in job.outputs],
             })
 
         def work():
@@ -756,7 +766,7 @@ class _Runner:
             keys = [(t, load_lattice(_lattice_path(p))) for t, p in anim.keyframes]
             key_digests = [(t, _file_digest(_lattice_path(p))) for t, p in anim.keyframes]
             frame_at(keys, times[0])  # kinds of consecutive keyframes are checked here
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             msg = _message(exc)
             self.summary.failed.append((anim.name, msg))
             self.warn(f"FAILED {anim.name}: {msg}")
@@ -787,7 +797,7 @@ class _Runner:
             return state
 
         common = {
-            "kind": "animation", "input": os.fspath(anim.input),
+            "kind": "animation", "input": self.manifest.key(anim.input),
             "options": anim.options.as_dict(), "frames": anim.frames,
             "render": [anim.render, anim.render_style, list(anim.render_size), anim.render_net],
         }
@@ -796,12 +806,12 @@ class _Runner:
             if anim.render:
                 outputs.append(anim.frame_render(n))
 
-            def digest(n=n, t=t):
+            def digest(n=n, t=t, outputs=outputs):
                 if errors[n] is not None:
                     raise KeyframeError(errors[n])
                 return _digest({**common, "input_signature": _input_signature(anim.input),
                                 "keyframes": key_digests, "frame": n, "time": float(t),
-                                "outputs": [os.fspath(p) for p in outputs]})
+                                "outputs": [self.manifest.key(p) for p in outputs]})
 
             def work(n=n, ffd=ffd, outputs=outputs):
                 from .volume_io import write_volume

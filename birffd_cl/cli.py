@@ -217,13 +217,11 @@ def _quiet(args) -> bool:
 
 def _check_output_path(path: str, what: str = "output") -> None:
     """Fail early (before any work) on an output path write_volume would refuse."""
-    from . import volume_io
+    from .volume_io import _detect, _is_pattern
 
-    detect = getattr(volume_io, "_detect", None)
-    if detect is not None:
-        detect(path, for_write=True)
+    _detect(path, for_write=True)  # unknown or 2D-only extensions
     target = Path(path)
-    parent = target.parent.parent if volume_io._is_pattern(path) else target.parent
+    parent = target.parent.parent if _is_pattern(path) else target.parent
     if not parent.is_dir():
         raise UserError(f"{path}: {what} directory {parent} does not exist")
 
@@ -247,6 +245,7 @@ def cmd_warp(args) -> int:
     from .volume_io import read_volume, refuse_overwrite, same_file, write_volume
     from .warp import WarpStats, jacobian_volume, warp_volume
 
+    t_start = time.perf_counter()
     _check_backend(args)
     grid_opts = {"output_shape": args.output_shape, "output_spacing": args.output_spacing,
                  "output_origin": args.output_origin}
@@ -267,7 +266,6 @@ def cmd_warp(args) -> int:
     like = read_volume(args.like) if args.like else None
     grid = {"like": like} if like is not None else grid_opts
     stats = WarpStats()
-    t0 = time.perf_counter()
     try:
         out = warp_volume(volume, ffd, order=args.order, mode=args.mode, cval=args.cval,
                           backend=args.backend, device=args.device, output_dtype=args.dtype,
@@ -281,22 +279,26 @@ def cmd_warp(args) -> int:
             raise
         raise UserError(f"{args.input}: input dtype {volume.data.dtype}: {exc}") from None
     except MemoryError as exc:
-        raise UserError(f"out of memory: {exc or 'allocation failed'}; lower --memory-limit "
-                        "or use a smaller output grid") from None
+        text = str(exc).replace("memory_limit", "--memory-limit")
+        if "memory limit" not in text:
+            text = (f"{text or 'allocation failed'}; use a smaller output grid "
+                    "(--output-shape / --output-spacing)")
+        raise UserError(f"out of memory: {text}") from None
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    seconds = time.perf_counter() - t0
     write_volume(args.output, out)
     if jac is not None:
         write_volume(args.jacobian, jac)
     if not _quiet(args):
         shape = "x".join(str(n) for n in out.shape) + (
             f"x{out.channels}ch" if out.channels > 1 else "")
-        mvox = float(np.prod(out.shape)) / max(seconds, 1e-9) / 1e6
+        warp_s = stats.total_seconds
+        mvox = float(np.prod(out.shape)) / max(warp_s, 1e-9) / 1e6
         extra = f", Jacobian -> {args.jacobian}" if jac is not None else ""
-        print(f"{args.output}: {shape} (z,y,x) {out.data.dtype}, {seconds:.2f} s, "
+        print(f"{args.output}: {shape} (z,y,x) {out.data.dtype}; warp {warp_s:.2f} s, "
               f"{mvox:.3g} Mvoxel/s ({args.backend}, order {args.order}, {stats.slabs} "
-              f"slab{'s' if stats.slabs != 1 else ''}){extra}")
+              f"slab{'s' if stats.slabs != 1 else ''}); total "
+              f"{time.perf_counter() - t_start:.2f} s{extra}")
     return 0
 
 
@@ -395,13 +397,6 @@ def cmd_info(args) -> int:
 # render
 
 
-def _umask_mode(path: Path) -> None:
-    """Give a file written through mkstemp (mode 0600) the usual umask permissions."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
 def cmd_render(args) -> int:
     from .demo import vtk_warnings_off
     from .volume_io import read_volume, refuse_overwrite
@@ -425,7 +420,6 @@ def cmd_render(args) -> int:
                                  axis=args.axis)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    _umask_mode(path)
     if not _quiet(args):
         what = f"MIP along {args.axis}" if style == "mip" else (
             f"{style}, {args.size[0]}x{args.size[1]}")
@@ -533,8 +527,8 @@ _RAW = argparse.RawDescriptionHelpFormatter
 
 def _add_quiet(p: argparse.ArgumentParser) -> None:
     p.add_argument("-q", "--quiet", action="store_true",
-                   help="no progress bar and no summary line (progress bars only ever show "
-                        "on a terminal)")
+                   help="no progress bar and no summary line (warp, render and demo show "
+                        "progress only on a terminal)")
 
 
 def _add_backend(p: argparse.ArgumentParser) -> None:
@@ -682,15 +676,23 @@ def _add_batch(sub) -> None:
     p = sub.add_parser(
         "batch", formatter_class=_RAW,
         help="run the warp jobs listed in a jobs file",
-        description="Run the warp jobs of a jobs file. Exit status 1 if any job failed, 2 "
-                    "for a bad\njobs file.",
-        epilog="examples:\n  birffd batch jobs.json\n  birffd batch jobs.json --quiet "
+        description="Run the warp jobs (and keyframed animation) of a JSON or TOML jobs "
+                    "file; relative\npaths are relative to the file, outputs must stay in its "
+                    "directory, and jobs whose\noutputs are up to date are skipped. Exit "
+                    "status 1 if any job failed, 2 for a bad\njobs file.",
+        epilog="example jobs.toml:\n"
+               "  [[jobs]]\n"
+               "  input = \"head.nii.gz\"\n"
+               "  lattice = \"figure2\"\n"
+               "  output = \"out/head_fig2.nii.gz\"\n"
+               "  jacobian = \"out/head_fig2_jac.nii.gz\"\n\n"
+               "examples:\n  birffd batch jobs.toml\n  birffd batch jobs.json --quiet "
                "--device 0:0",
     )
     p.add_argument("jobs", metavar="JOBS", help="jobs file")
     p.add_argument("--device", metavar="D", help="OpenCL device (see `birffd devices`)")
     p.add_argument("--allow-outside", action="store_true",
-                   help="allow job paths outside the jobs file's directory")
+                   help="allow outputs outside the jobs file's directory")
     _add_quiet(p)
     p.set_defaults(func=cmd_batch)
 

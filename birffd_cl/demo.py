@@ -13,13 +13,13 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .volume import Volume
 
 __all__ = ["DEMO_NETS", "run_demo", "vtk_warnings_off"]
@@ -44,17 +44,6 @@ def vtk_warnings_off() -> Iterator[None]:
         yield
     finally:
         vtkLogger.SetStderrVerbosity(old)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class _Steps:
@@ -139,8 +128,8 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
             extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")
                      else {})
             with steps(f"{name}: render {fname}"):
-                render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE,
-                              **extra)
+                render_volume(vol, out / fname, ffd=net, style=style,
+                              window_size=WINDOW_SIZE, **extra)
             files.append((fname, what))
     info = {
         "kind": ffd.kind,
@@ -216,7 +205,8 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
                                                 device=device, steps=steps)
         seconds = time.perf_counter() - t0
         with steps("index.md"):
-            _atomic_text(out / "index.md", _index_text(out, size, files, info, seconds, backend))
+            text = _index_text(out, size, files, info, seconds, backend)
+            atomic_write_text(out / "index.md", text)
     finally:
         steps.close()
     seconds = time.perf_counter() - t0

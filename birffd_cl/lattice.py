@@ -19,12 +19,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .solver import BirationalFFD, solve
 
 FORMAT = "birffd-lattice"
@@ -169,19 +169,7 @@ def lattice_document(ffd: BirationalFFD, **meta) -> dict:
 
 def save_lattice(path: str | os.PathLike, ffd: BirationalFFD, **meta) -> Path:
     """Write `ffd` as a lattice file, atomically (temporary file + rename)."""
-    path = Path(path)
-    text = json.dumps(lattice_document(ffd, **meta), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_text(path, json.dumps(lattice_document(ffd, **meta), indent=2) + "\n")
 
 
 def example_path(name: str) -> Path:

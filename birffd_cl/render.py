@@ -12,9 +12,7 @@ backend can be loaded, VTK 9.7 segfaults rather than raising.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Sequence
-from contextlib import suppress
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -22,6 +20,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pyvista as pv
 
+from birffd_cl.atomic import atomic_path
 from birffd_cl.volume import Volume
 
 __all__ = [
@@ -162,18 +161,10 @@ def _clim(data: np.ndarray, clim: tuple[float, float] | None) -> tuple[float, fl
 def _atomic_write(path: Path, write: Callable[[Path], Any]) -> Path:
     """Call ``write(tmp)`` on a temp file beside ``path`` (same suffix), then ``os.replace``."""
     path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
         if not tmp.is_file() or tmp.stat().st_size == 0:
             raise RuntimeError(f"renderer wrote nothing to {tmp}")
-        os.replace(tmp, path)
-    except BaseException:
-        with suppress(OSError):
-            tmp.unlink()
-        raise
     return path
 
 

@@ -39,9 +39,7 @@ import json
 import logging
 import os
 import re
-import secrets
 import shutil
-import stat
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from birffd_cl.atomic import atomic_path, fsync_path, temp_sibling
 from birffd_cl.volume import Volume
 
 __all__ = [
@@ -376,27 +375,6 @@ def describe_volume(volume: Volume) -> dict[str, Any]:
 # --------------------------------------------------------------------------- atomic writing
 
 
-def _tmp_name(target: Path, *, directory: bool = False) -> Path:
-    name = target.name
-    if directory:
-        stem, ext = name, ""
-    elif name.lower().endswith(".nii.gz"):
-        stem, ext = name[: -len(".nii.gz")], name[-len(".nii.gz"):]
-    else:
-        stem, ext = os.path.splitext(name)
-    return target.parent / f".{stem}.tmp-{secrets.token_hex(4)}{ext}"
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    except OSError:  # some filesystems refuse fsync on directories
-        pass
-    finally:
-        os.close(fd)
-
-
 def _check_target(target: Path, *, overwrite: bool) -> None:
     if not target.parent.is_dir():
         raise VolumeFileError(target, f"directory {target.parent} does not exist")
@@ -410,24 +388,13 @@ def _check_target(target: Path, *, overwrite: bool) -> None:
 def _atomic_file(target: Path, *, overwrite: bool) -> Iterator[Path]:
     """Yield a temp path next to `target`; on success fsync and move it onto `target`."""
     _check_target(target, overwrite=overwrite)
-    tmp = _tmp_name(target)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    os.close(fd)
     try:
-        if target.exists():
-            os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
-        yield tmp
-        if not tmp.exists() or tmp.stat().st_size == 0:
-            raise VolumeFileError(target, "writer produced no data")
-        _fsync_path(tmp)
-        if not overwrite and target.exists():
-            raise VolumeFileError(target, "already exists (overwrite=False)")
-        os.replace(tmp, target)
-        _fsync_path(target.parent)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
+        with atomic_path(target, overwrite=overwrite) as tmp:
+            yield tmp
+            if not tmp.exists() or tmp.stat().st_size == 0:
+                raise VolumeFileError(target, "writer produced no data")
+    except FileExistsError:
+        raise VolumeFileError(target, "already exists (overwrite=False)") from None
 
 
 # --------------------------------------------------------------------------- geometry metadata
@@ -782,7 +749,7 @@ def _write_slice(path: Path, image: np.ndarray, volume: Volume, z: int, label: s
         del out
     if not closed:
         raise VolumeFileError(label, f"closing slice file {path.name} failed")
-    _fsync_path(path)
+    fsync_path(path)
 
 
 def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
@@ -808,15 +775,15 @@ def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
                 f"(e.g. {strangers[0]}); refusing to replace it"
             )
     data = _channels_last(_native(volume.data))
-    tmp = _tmp_name(directory, directory=True)
+    tmp = temp_sibling(directory, directory=True)
     tmp.mkdir()
     backup = None
     try:
         for z in range(data.shape[0]):
             _write_slice(tmp / (template % z), data[z], volume, z, pattern)
-        _fsync_path(tmp)
+        fsync_path(tmp)
         if directory.exists():
-            backup = _tmp_name(directory, directory=True)
+            backup = temp_sibling(directory, directory=True)
             os.rename(directory, backup)
         try:
             os.rename(tmp, directory)
@@ -825,7 +792,7 @@ def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
                 os.rename(backup, directory)
                 backup = None
             raise
-        _fsync_path(directory.parent)
+        fsync_path(directory.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

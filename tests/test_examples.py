@@ -1,0 +1,93 @@
+"""Every example runs with --small (as a user would, in a subprocess) and writes sensible output."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+import birffd_cl as b
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def run_example(name: str, out: Path, *extra: str) -> str:
+    proc = subprocess.run([sys.executable, str(EXAMPLES / name), "--small", "--out", str(out),
+                           *extra], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def read_png(path: Path) -> np.ndarray:
+    buf = oiio.ImageBuf(str(path))
+    assert not buf.has_error, buf.geterror()
+    return buf.get_pixels(oiio.UINT8)
+
+
+def test_examples_have_docstring_and_main():
+    scripts = sorted(EXAMPLES.glob("*.py"))
+    assert {p.name for p in scripts} >= {"paper_figures.py", "mri_nifti.py", "frog_labels.py",
+                                         "animation.py"}
+    for path in scripts:
+        text = path.read_text(encoding="utf-8")
+        assert text.startswith('"""'), path
+        assert 'if __name__ == "__main__":' in text and "--small" in text, path
+
+
+def test_paper_figures(tmp_path):
+    out = run_example("paper_figures.py", tmp_path)
+    for fraction in ("81326/64389", "20881/28561", "41134/64389", "936662/837057",
+                     "19/18", "361/414", "361/351"):
+        assert fraction in out
+    for name in ("figure2", "figure3"):
+        img = read_png(tmp_path / f"{name}.png")
+        assert img.shape[:2] == (240, 480)
+        # Both colours are drawn: orange (unit weights) left, blue (solved weights) right.
+        left, right = img[:, :240, :3].astype(int), img[:, 240:, :3].astype(int)
+        assert ((left[..., 0] > 200) & (left[..., 2] < 100)).sum() > 100
+        assert ((right[..., 2] > 180) & (right[..., 0] < 120)).sum() > 100
+
+
+def test_mri_nifti(tmp_path):
+    import nibabel as nib
+
+    out = run_example("mri_nifti.py", tmp_path)
+    assert "scanner axes (direction matrix) kept: True" in out
+    src = nib.load(str(Path(nib.__file__).parent / "tests" / "data" / "anatomical.nii"))
+    img = nib.load(str(tmp_path / "anatomical_warped.nii.gz"))
+    np.testing.assert_allclose(img.affine[:3, :3], src.affine[:3, :3] * 2.0)  # 4 mm voxels
+    assert int(img.header["sform_code"]) == int(src.header["sform_code"])
+    data = np.asarray(img.dataobj)
+    assert data.dtype == np.int16 and data.max() > 0
+    ffd = b.load_lattice(tmp_path / "anatomical_net.json")
+    assert ffd.kind == "111"
+    for name in ("before", "after"):
+        assert read_png(tmp_path / f"anatomical_mip_{name}.png").max() > 0
+
+
+def test_frog_labels(tmp_path):
+    out = run_example("frog_labels.py", tmp_path)
+    assert "label set preserved" in out
+    counts = json.loads((tmp_path / "frog_labels.json").read_text())
+    assert set(counts["before"]) == set(counts["after"]) and len(counts["after"]) > 10
+    warped = b.read_volume(tmp_path / "frog_warped.vti")
+    assert warped.data.dtype == np.uint8
+    assert {str(v) for v in np.unique(warped.data)} == set(counts["before"])
+
+
+def test_animation(tmp_path):
+    out = run_example("animation.py", tmp_path, "--quiet")
+    assert "4 ok, 0 skipped, 0 failed" in out
+    frames = tmp_path / "frames"
+    vols = [b.read_volume(frames / f"frame_{n:04d}.nii.gz") for n in range(4)]
+    pngs = [read_png(frames / f"frame_{n:04d}.png") for n in range(4)]
+    assert all(v.shape == vols[0].shape for v in vols)
+    assert all(p.shape[:2] == (150, 200) and p.max() > 0 for p in pngs)
+    assert not np.array_equal(vols[1].data, vols[0].data)
+    assert not np.array_equal(pngs[1], pngs[0])
+    # Running it again rewrites the same jobs and lattices: every frame is skipped.
+    assert "0 ok, 4 skipped" in run_example("animation.py", tmp_path, "--quiet")
