@@ -10,8 +10,8 @@ A jobs file holds a list of warp jobs, an animation, or both::
     order = 1                       # 0, 1 or 3
     mode = "constant"               # or "nearest"
     cval = 0.0
-    output_shape = [64, 64, 64]     # (z, y, x); or output_spacing = 1.0 / [sx, sy, sz]
-    like = "reference.nii.gz"       # output on this volume's grid (not with shape/spacing)
+    output_shape = [64, 64, 64]     # (z, y, x); or output_spacing = 1.0 / [sx, sy, sz],
+                                    # or like = "ref.nii.gz" (that volume's grid)
     jacobian = "out/brain_jac.nii.gz"  # also write the Jacobian determinant (float32)
     backend = "opencl"              # or "numpy"
     dtype = "float32"               # output dtype (default: the input's)

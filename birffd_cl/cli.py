@@ -398,7 +398,6 @@ def cmd_info(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .demo import vtk_warnings_off
     from .volume_io import read_volume, refuse_overwrite
 
     style = "mip" if args.mip else "slices" if args.slices else "volume"
@@ -414,10 +413,9 @@ def cmd_render(args) -> int:
     from .render import render_volume
 
     try:
-        with vtk_warnings_off():
-            path = render_volume(volume, out, ffd=ffd, style=style, window_size=args.size,
-                                 cmap=args.cmap, clim=args.clim, channel=args.channel,
-                                 axis=args.axis)
+        path = render_volume(volume, out, ffd=ffd, style=style, window_size=args.size,
+                             cmap=args.cmap, clim=args.clim, channel=args.channel,
+                             axis=args.axis)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     if not _quiet(args):

@@ -22,28 +22,11 @@ import numpy as np
 from .atomic import atomic_write_text
 from .volume import Volume
 
-__all__ = ["DEMO_NETS", "run_demo", "vtk_warnings_off"]
+__all__ = ["DEMO_NETS", "run_demo"]
 
 DEMO_NETS = ("figure2", "figure3")
 WINDOW_SIZE = (640, 480)
 _STEPS_PER_NET = 15  # 3 computations, 5 volume files, 7 renders (see _demo_net)
-
-
-@contextlib.contextmanager
-def vtk_warnings_off() -> Iterator[None]:
-    """Hide VTK's stderr warnings (e.g. "bad X server connection" on headless machines);
-    VTK errors still show."""
-    try:
-        from vtkmodules.vtkCommonCore import vtkLogger
-    except ImportError:  # pragma: no cover - vtk ships with pyvista
-        yield
-        return
-    old = vtkLogger.GetCurrentVerbosityCutoff()
-    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
-    try:
-        yield
-    finally:
-        vtkLogger.SetStderrVerbosity(old)
 
 
 class _Steps:
@@ -122,15 +105,14 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
          "slices of the Jacobian determinant (blue < 0 < red)"),
     ]
     lim = float(np.abs(jac.data).max()) or 1.0
-    with vtk_warnings_off():
-        for tag, vol, net, style, what in renders:
-            fname = f"{name}_{tag}.png"
-            extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")
-                     else {})
-            with steps(f"{name}: render {fname}"):
-                render_volume(vol, out / fname, ffd=net, style=style,
-                              window_size=WINDOW_SIZE, **extra)
-            files.append((fname, what))
+    for tag, vol, net, style, what in renders:
+        fname = f"{name}_{tag}.png"
+        extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")
+                 else {})
+        with steps(f"{name}: render {fname}"):
+            render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE,
+                          **extra)
+        files.append((fname, what))
     info = {
         "kind": ffd.kind,
         "input_shape": list(before.shape),

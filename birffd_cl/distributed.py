@@ -62,7 +62,13 @@ except ImportError:  # pragma: no cover - warp_dask works with dask alone
 
 CUBIC_MARGIN = 32
 """Extra input voxels around a block's region for its local cubic prefilter."""
+REFINE_SAMPLES = 25
+"""Samples per axis of the parameter lattice of each refinement of a block's box."""
+REFINE_ROUNDS = 6
+REFINE_REACH = 0.5
 NEAREST_STRIDE = 8
+DEFAULT_REGION_BYTES = 256 << 20
+"""Input bytes one block task may hold before its block is computed in z slabs."""
 """Output-voxel stride of the inverse samples that bound a block's region in mode nearest."""
 DONE_DIR = ".birffd-done"
 """Folder, inside the output Zarr array, of one marker file per finished block."""
@@ -135,14 +141,20 @@ def _worker_name() -> str | None:
 
 
 class PoclCachePlugin(_WorkerPlugin):
-    """`distributed` WorkerPlugin: a per-worker `POCL_CACHE_DIR` set at worker start."""
+    """`distributed` WorkerPlugin: a per-worker `POCL_CACHE_DIR` set at worker start and,
+    with `max_cu`, PoCL's thread count per worker (`POCL_MAX_PTHREAD_COUNT`, PoCL <= 3,
+    and `POCL_CPU_MAX_CU_COUNT`, later PoCL) unless already set."""
 
     name = "birffd-pocl-cache"
 
-    def __init__(self, base: str | None = None):
+    def __init__(self, base: str | None = None, max_cu: int | None = None):
         self.base = base
+        self.max_cu = max_cu
 
     def setup(self, worker) -> None:
+        if self.max_cu and "pyopencl" not in sys.modules:
+            for var in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT"):
+                os.environ.setdefault(var, str(int(self.max_cu)))
         ensure_process_cache_dir(str(worker.name), self.base)
 
 
@@ -183,6 +195,7 @@ class BlockPlan:
     read_lo: tuple[int, int, int] | None
     read_hi: tuple[int, int, int] | None
     pieces: tuple = field(default=(), compare=False)
+    parts: tuple = field(default=(), compare=False)
 
     @property
     def slices(self) -> tuple[slice, slice, slice]:
@@ -208,26 +221,50 @@ class BlockRegionFinder(RegionFinder):
 
     def __init__(self, ffd, in_grid: Grid, out_grid: Grid, stencil: int):
         super().__init__(ffd, in_grid, out_grid, stencil)
-        m = REGION_SAMPLES
-        world = ffd.forward(self.params).reshape(m, m, m, 3)
-        idx = (world - np.asarray(out_grid.origin)) / np.asarray(out_grid.spacing)
-        self.index = idx.reshape(-1, 3)
-        self.reaches = np.array([
-            sum(float(np.abs(np.diff(idx[..., c], axis=a)).max()) for a in range(3)) + 1.0
-            for c in range(3)])
+        self.ffd = ffd
+        self.out_origin = np.asarray(out_grid.origin)
+        self.out_spacing = np.asarray(out_grid.spacing)
+        _, self.index, self.reaches, _ = self._lattice(np.zeros(3), np.ones(3),
+                                                       REGION_SAMPLES)
 
     def box(self, start, shape):
         """Input box `(lo, hi)` `(x, y, z)` of output block `start`/`shape` `(z, y, x)`,
-        or None when no input maps into it."""
+        or None when no input maps into it.
+
+        The whole-cube lattice gives a first parameter box; each refinement samples φ on
+        a `REFINE_SAMPLES³` lattice over the current box and applies the same rule, so
+        the box keeps every parameter that maps into the block and shrinks towards it.
+        """
         first = np.asarray(start[::-1], float)
         last = first + np.asarray(shape[::-1], float) - 1
-        sel = np.all((self.index >= first - self.reaches) & (self.index <= last + self.reaches),
-                     axis=1)
-        if not sel.any():
-            return None
-        p = self.params[sel]
-        return _param_box(p.min(axis=0) - self.step, p.max(axis=0) + self.step, self.n,
-                          self.stencil)
+        params, index, reaches, step = self.params, self.index, self.reaches, self.step
+        plo, phi = np.zeros(3), np.ones(3)
+        for _ in range(REFINE_ROUNDS + 1):
+            sel = np.all((index >= first - reaches) & (index <= last + reaches), axis=1)
+            if not sel.any():
+                return None
+            p = params[sel]
+            nlo = np.maximum(plo, p.min(axis=0) - step)
+            nhi = np.minimum(phi, p.max(axis=0) + step)
+            shrink = np.max((nlo - plo) + (phi - nhi))
+            plo, phi = nlo, nhi
+            if shrink * self.n.max() < 1.0:
+                break
+            params, index, reaches, step = self._lattice(plo, phi)
+        return _param_box(plo, phi, self.n, self.stencil)
+
+    def _lattice(self, plo, phi, m=None):
+        m = m or REFINE_SAMPLES
+        axes = [np.linspace(plo[a], phi[a], m) for a in range(3)]
+        params = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        world = self.ffd.forward(params.reshape(-1, 3)).reshape(m, m, m, 3)
+        idx = (world - self.out_origin) / self.out_spacing
+        # the nearest lattice point of any parameter is half a step away along each axis
+        factor = 1.0 if m == REGION_SAMPLES else REFINE_REACH
+        reaches = np.array([
+            factor * sum(float(np.abs(np.diff(idx[..., c], axis=a)).max()) for a in range(3))
+            + 1.0 for c in range(3)])
+        return params.reshape(-1, 3), idx.reshape(-1, 3), reaches, (phi - plo) / (m - 1)
 
 
 def _param_box(plo, phi, n, stencil):
@@ -284,26 +321,65 @@ def _read_box(settings: Settings, lo, hi):
     return tuple(int(v) for v in rlo), tuple(int(v) for v in rhi)
 
 
-def plan_blocks(settings: Settings, chunks) -> list[BlockPlan]:
-    """The blocks of the output for dask-style `chunks` `((z...), (y...), (x...))`."""
+def _read_cost(settings: Settings, plan: BlockPlan) -> int:
+    """Bytes a block task holds for its input: the region, plus order 3's float64 filter
+    buffers."""
+    if plan.read_lo is None:
+        return 0
+    voxels = int(np.prod(np.subtract(plan.read_hi, plan.read_lo)))
+    per = np.dtype(settings.in_dtype).itemsize + (28 if settings.order == 3 else 0)
+    return voxels * per * settings.channels
+
+
+def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
+                ) -> list[BlockPlan]:
+    """The blocks of the output for dask-style `chunks` `((z...), (y...), (x...))`.
+
+    A block whose input region would cost more than `max_region_bytes` gets `parts`:
+    z slabs of itself, each with its own smaller region, computed one after the other
+    by the block's task (same x/y frame, so the result is bitwise the same).
+    """
     stencil = 2 if settings.order == 3 else 1
     finder = None
     if settings.mode == "constant":
         finder = BlockRegionFinder(settings.ffd, settings.in_grid, settings.out_grid, stencil)
-    bounds = [np.r_[0, np.cumsum(c)].astype(int) for c in chunks]
-    plans = []
-    for index in np.ndindex(*(len(c) for c in chunks)):
-        start = tuple(int(bounds[a][i]) for a, i in enumerate(index))
-        shape = tuple(int(chunks[a][i]) for a, i in enumerate(index))
+
+    def plan_for(index, start, shape):
         if finder is not None:
             box = finder.box(start, shape)
         else:
             box = _nearest_box(settings, start, shape, stencil)
         if box is None:
-            plans.append(BlockPlan(tuple(index), start, shape, None, None, None, None))
-            continue
+            return BlockPlan(index, start, shape, None, None, None, None)
         rlo, rhi = _read_box(settings, *box)
-        plans.append(BlockPlan(tuple(index), start, shape, box[0], box[1], rlo, rhi))
+        return BlockPlan(index, start, shape, box[0], box[1], rlo, rhi)
+
+    def split(plan):
+        if (max_region_bytes is None or plan.shape[0] < 2
+                or _read_cost(settings, plan) <= max_region_bytes):
+            return [plan]
+        half = plan.shape[0] // 2
+        out = []
+        for z0, nz in ((0, half), (half, plan.shape[0] - half)):
+            start = (plan.start[0] + z0,) + plan.start[1:]
+            out.extend(split(plan_for(plan.index, start, (nz,) + plan.shape[1:])))
+        return out
+
+    bounds = [np.r_[0, np.cumsum(c)].astype(int) for c in chunks]
+    plans = []
+    for index in np.ndindex(*(len(c) for c in chunks)):
+        start = tuple(int(bounds[a][i]) for a, i in enumerate(index))
+        shape = tuple(int(chunks[a][i]) for a, i in enumerate(index))
+        plan = plan_for(tuple(index), start, shape)
+        pieces = split(plan)
+        if len(pieces) > 1:
+            parts = tuple(p for p in pieces if p.lo is not None)
+            if not parts:
+                plan = BlockPlan(plan.index, start, shape, None, None, None, None)
+            else:
+                plan = BlockPlan(plan.index, start, shape, plan.lo, plan.hi, plan.read_lo,
+                                 plan.read_hi, parts=parts)
+        plans.append(plan)
     return plans
 
 
@@ -370,10 +446,16 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
 
 
 def _block_from_zarr(settings: Settings, plan: BlockPlan, source) -> np.ndarray:
-    region = None
-    if plan.lo is not None:
-        region = np.asarray(source[plan.read_slices])
-    return warp_block(region, settings, plan)
+    """One block read straight from a Zarr array (part by part when it has `parts`)."""
+    if plan.lo is None or not plan.parts:
+        region = None if plan.lo is None else np.asarray(source[plan.read_slices])
+        return warp_block(region, settings, plan)
+    out = warp_block(None, settings, plan)  # cval where no part maps
+    for part in plan.parts:
+        dz = part.start[0] - plan.start[0]
+        out[dz:dz + part.shape[0]] = warp_block(np.asarray(source[part.read_slices]),
+                                                settings, part)
+    return out
 
 
 def _block_from_chunks(settings: Settings, plan: BlockPlan, parts: list) -> np.ndarray:
@@ -463,13 +545,16 @@ def _normalize_chunks(chunks, shape, dtype):
 def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant",
               cval: float = 0.0, spacing=None, origin=None, output_shape=None,
               output_spacing=None, output_origin=None, like=None, output_dtype=None,
-              backend: str = "opencl", device: str | None = None) -> da.Array:
+              backend: str = "opencl", device: str | None = None,
+              max_region_bytes: int | None = DEFAULT_REGION_BYTES) -> da.Array:
     """Lazy `warp()` of a dask array, Zarr array or Zarr path, block by block.
 
     `chunks` (dask syntax: an int, a `(z, y, x)` tuple with -1 for whole axes, or
     explicit sizes) sets the output blocks; each block task reads only its input box
     (from the Zarr array directly, or from the dask chunks it overlaps). Other
-    arguments are those of `warp()`. See the module docstring for exactness.
+    arguments are those of `warp()`. Blocks read from Zarr whose region would cost more
+    than `max_region_bytes` are computed in z slabs (bitwise the same). See the module
+    docstring for exactness.
     """
     x, zsrc = _open_source(source)
     arr = x if x is not None else zsrc
@@ -480,7 +565,7 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
                               device=device)
     out_chunks = _normalize_chunks(chunks, settings.out_grid.shape,
                                    np.dtype(settings.out_dtype))
-    plans = plan_blocks(settings, out_chunks)
+    plans = plan_blocks(settings, out_chunks, max_region_bytes if zsrc is not None else None)
     from dask.base import tokenize
     from dask.highlevelgraph import HighLevelGraph
 
@@ -597,7 +682,8 @@ def _client(scheduler, n_workers: int, memory_limit):
         with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                           memory_limit=memory_limit, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
-            client.register_plugin(PoclCachePlugin())
+            cores = max(1, (os.cpu_count() or 1) // n_workers)
+            client.register_plugin(PoclCachePlugin(max_cu=cores))
             yield client
         return
     if isinstance(scheduler, Client):
@@ -614,7 +700,7 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
               output_spacing=None, output_origin=None, like=None, output_dtype=None,
               backend: str = "opencl", device: str | None = None, resume: bool = False,
               overwrite: bool = False, n_workers: int = 2, memory_limit="auto",
-              progress=None) -> dict:
+              max_region_bytes: int | None = None, progress=None) -> dict:
     """Warp a Zarr array into a new Zarr array, one task per output chunk.
 
     Geometry (`spacing`, `origin`, `direction`) comes from the input's attributes and
@@ -624,7 +710,10 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
     output made with the same settings. `scheduler`: None or `"local"` starts a
     LocalCluster (`n_workers` processes, one thread each, `memory_limit` per worker),
     an address or a `distributed.Client` uses that cluster, `"synchronous"`/`"threads"`
-    use dask's local schedulers. `progress(done, total)` is called as blocks finish.
+    use dask's local schedulers. A block whose input region costs more than
+    `max_region_bytes` (default: a quarter of an explicit `memory_limit`, else
+    `DEFAULT_REGION_BYTES`) is computed in z slabs. `progress(done, total)` is called
+    as blocks finish.
     Returns a summary (blocks total/skipped/computed, seconds, Mvoxel/s).
     """
     import zarr
@@ -685,7 +774,15 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
                           chunks=chunk_shape + out_shape[3:], dtype=out_dtype,
                           fill_value=fill, attributes=attrs)
     _done_dir(output_path).mkdir(exist_ok=True)
-    plans = [p for p in plan_blocks(settings, out_chunks) if p.index not in done]
+    if max_region_bytes is None:
+        max_region_bytes = DEFAULT_REGION_BYTES
+        if memory_limit not in (None, "auto", 0):
+            from dask.utils import parse_bytes
+
+            limit = parse_bytes(memory_limit) if isinstance(memory_limit, str) else memory_limit
+            max_region_bytes = int(limit) // 4
+    plans = [p for p in plan_blocks(settings, out_chunks, max_region_bytes)
+             if p.index not in done]
     total = int(np.prod([len(c) for c in out_chunks]))
     summary = {"blocks": total, "skipped": total - len(plans), "computed": 0,
                "output_shape": out_shape, "chunks": chunk_shape}

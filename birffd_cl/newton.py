@@ -33,23 +33,24 @@ def _monomial_coefficients(ffd) -> np.ndarray:
 class FusedEvaluator:
     """φ and its analytic Jacobian from the monomial form of its numerator/denominator.
 
-    The same rational map and quotient rule as `BirationalFFD.forward`/`.jacobian`,
-    evaluated with a few `(n, 8) @ (8, 4)` products instead of einsums.
+    The same rational map and quotient rule as `BirationalFFD.forward`/`.jacobian`:
+    `H = (w x, w)` and its three partial derivatives are linear in the monomials
+    `1, s, t, u, st, su, tu, stu`, so one `(n, 8) @ (8, 16)` product gives all of them.
     """
 
     def __init__(self, ffd):
         c = _monomial_coefficients(ffd)
+        k = np.zeros((8, 4, 4))  # monomial row, (H, dH/ds, dH/dt, dH/du), component
+        k[:, 0] = c
+        for block, rows in ((1, {0: 1, 2: 4, 3: 5, 6: 7}), (2, {0: 2, 1: 4, 3: 6, 5: 7}),
+                            (3, {0: 3, 1: 5, 2: 6, 4: 7})):
+            for row, mono in rows.items():
+                k[row, block] = c[mono]
         self.c = c
-        self.cs = c[[1, 4, 5, 7]]  # dH/ds on 1, t, u, tu
-        self.ct = c[[2, 4, 6, 7]]  # dH/dt on 1, s, u, su
-        self.cu = c[[3, 5, 6, 7]]  # dH/du on 1, s, t, st
+        self.k = k.reshape(8, 16)
 
-    def value(self, stu: np.ndarray) -> np.ndarray:
-        """φ at parameters `(n, 3)`."""
-        h = self._monomials(stu) @ self.c
-        return h[:, :3] / h[:, 3:]
-
-    def _monomials(self, stu):
+    @staticmethod
+    def _monomials(stu):
         s, t, u = stu[:, 0], stu[:, 1], stu[:, 2]
         m = np.empty((len(stu), 8))
         m[:, 0] = 1.0
@@ -60,18 +61,18 @@ class FusedEvaluator:
         np.multiply(m[:, 4], u, out=m[:, 7])
         return m
 
+    def value(self, stu: np.ndarray) -> np.ndarray:
+        """φ at parameters `(n, 3)`."""
+        h = self._monomials(stu) @ self.c
+        return h[:, :3] / h[:, 3:]
+
     def value_and_jacobian(self, stu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """φ `(n, 3)` and `dφ/d(s, t, u)` `(n, 3, 3)` (row = world axis, column = parameter)."""
-        m = self._monomials(stu)
-        h = m @ self.c
-        w = h[:, 3:]
-        x = h[:, :3] / w
-        jac = np.empty((len(stu), 3, 3))
-        for col, (coef, idx) in enumerate(((self.cs, (0, 2, 3, 6)), (self.ct, (0, 1, 3, 5)),
-                                           (self.cu, (0, 1, 2, 4)))):
-            dh = m[:, idx] @ coef
-            jac[:, :, col] = (dh[:, :3] - x * dh[:, 3:]) / w
-        return x, jac
+        d = (self._monomials(stu) @ self.k).reshape(-1, 4, 4)
+        w = d[:, 0, 3:]
+        x = d[:, 0, :3] / w
+        jac = (d[:, 1:, :3] - d[:, 1:, 3:] * x[:, None, :]) / w[:, :, None]
+        return x, jac.transpose(0, 2, 1)
 
 
 class _FfdEvaluator:

@@ -12,7 +12,8 @@ backend can be loaded, VTK 9.7 segfaults rather than raising.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -219,15 +220,33 @@ def _write_mip(path: Path, proj: np.ndarray, data: np.ndarray, clim) -> None:
 # plotter renders
 
 
+@contextmanager
+def vtk_warnings_off() -> Iterator[None]:
+    """Hide VTK's stderr warnings (e.g. "bad X server connection" on headless machines);
+    VTK errors still show."""
+    from vtkmodules.vtkCommonCore import vtkLogger
+
+    old = vtkLogger.GetCurrentVerbosityCutoff()
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        yield
+    finally:
+        vtkLogger.SetStderrVerbosity(old)
+
+
 def _frame_isometric(plotter: pv.Plotter, bounds: np.ndarray) -> None:
-    """Fixed isometric camera (from +x+y+z, z up) framing ``bounds``."""
+    """Fixed isometric camera (from +x+y+z, z up) centred on and framing ``bounds``."""
     center = np.array([bounds[0] + bounds[1], bounds[2] + bounds[3], bounds[4] + bounds[5]]) / 2
+    radius = 0.5 * float(np.linalg.norm([bounds[1] - bounds[0], bounds[3] - bounds[2],
+                                         bounds[5] - bounds[4]]))
     cam = plotter.camera
+    angle = np.radians(cam.view_angle)
+    distance = max(radius, 1e-9) / np.sin(angle / 2) * 1.02
     cam.focal_point = tuple(center)
-    cam.position = tuple(center + 1.0)
+    cam.position = tuple(center + distance * np.ones(3) / np.sqrt(3))
     cam.up = (0.0, 0.0, 1.0)
-    plotter.renderer.ResetCamera(*bounds)
-    plotter.renderer.ResetCameraClippingRange(*bounds)
+    cam.clipping_range = (max(distance - 2 * radius, distance * 1e-3), distance + 2 * radius)
+    plotter.camera_set = True
 
 
 def _render_plotter(
@@ -241,7 +260,8 @@ def _render_plotter(
     background: str,
     net_color: str,
 ) -> None:
-    plotter = pv.Plotter(off_screen=True, window_size=list(window_size))
+    with vtk_warnings_off():
+        plotter = pv.Plotter(off_screen=True, window_size=list(window_size))
     try:
         plotter.set_background(background)
         if style == "volume":
@@ -263,6 +283,7 @@ def _render_plotter(
                 clim=clim,
                 show_scalar_bar=False,
                 lighting=False,
+                opacity=0.8 if ffd is not None else 1.0,  # the net shows through
                 reset_camera=False,
             )
         bounds = [grid.bounds]
@@ -293,7 +314,8 @@ def _render_plotter(
             )
             bounds += [net.bounds, cps.bounds]
         _frame_isometric(plotter, _union_bounds(*bounds))
-        plotter.screenshot(str(path), return_img=False)
+        with vtk_warnings_off():
+            plotter.screenshot(str(path), return_img=False)
     finally:
         plotter.close()
 

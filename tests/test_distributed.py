@@ -1,0 +1,237 @@
+"""warp_dask / warp_zarr on a real 2-process LocalCluster: equality with warp(), regions,
+per-worker PoCL caches, Zarr geometry, a worker killed mid-run, and resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+da = pytest.importorskip("dask.array")
+distributed = pytest.importorskip("distributed")
+zarr = pytest.importorskip("zarr")
+
+from birffd_cl import PARAM_ERROR_BOUND, Volume, load_lattice, warp, warp_volume  # noqa: E402
+from birffd_cl.distributed import (  # noqa: E402
+    DONE_DIR,
+    done_blocks,
+    geometry_attrs,
+    plan_blocks,
+    read_geometry,
+    warp_dask,
+    warp_zarr,
+)
+from birffd_cl.lattice import example_path, parse_lattice  # noqa: E402
+from birffd_cl.warp import WarpStats  # noqa: E402
+
+NETS = ("figure2", "figure3")
+EXACT_CHUNKS = [(16, -1, -1), (13, -1, -1)]  # whole x/y: bitwise equal to warp()
+BLOCK_CHUNKS = [16, (20, 17, 23)]  # split along y/x: float32-parameter tolerance
+
+
+@pytest.fixture(scope="module")
+def client():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as c:
+        yield c
+
+
+def placed(name, shape, seed=0, channels=None):
+    """Net, a random volume and the geometry that puts its box on the net's bounds."""
+    ffd = load_lattice(example_path(name))
+    lo, hi = ffd.bounds()
+    spacing = (hi - lo) / np.array(shape[::-1])
+    origin = lo + spacing / 2
+    full = shape + ((channels,) if channels else ())
+    vol = (np.random.default_rng(seed).random(full, dtype=np.float32) * 1000).astype(np.float32)
+    return ffd, vol, tuple(spacing), tuple(origin)
+
+
+def tolerance(vol):
+    """|Δ| bound for blocks split along y/x (module docstring of birffd_cl.distributed)."""
+    return 4 * PARAM_ERROR_BOUND * max(vol.shape[:3]) * float(vol.max() - vol.min())
+
+
+def check_close(out, ref, order, exact):
+    assert out.shape == ref.shape and out.dtype == ref.dtype
+    if exact:
+        np.testing.assert_array_equal(out, ref)
+    elif order == 0:
+        assert np.mean(out != ref) <= 1e-4
+    else:
+        np.testing.assert_allclose(out, ref, rtol=0, atol=tolerance(ref))
+
+
+@pytest.mark.parametrize("order", [0, 1, 3])
+@pytest.mark.parametrize("name", NETS)
+def test_matches_warp(client, name, order):
+    ffd, vol, sp, org = placed(name, (48, 52, 56))
+    ref = warp(vol, ffd, order=order, spacing=sp, origin=org)
+    x = da.from_array(vol, chunks=(20, 24, 28))
+    for chunks in EXACT_CHUNKS + BLOCK_CHUNKS:
+        out = warp_dask(x, ffd, chunks=chunks, order=order, spacing=sp, origin=org).compute()
+        check_close(out, ref, order, chunks in EXACT_CHUNKS)
+
+
+def test_options_match_warp(client, tmp_path):
+    ffd, vol, sp, org = placed("figure3", (40, 44, 48), seed=1, channels=2)
+    kw = dict(spacing=sp, origin=org, order=1, output_shape=(36, 40, 44), output_dtype=np.uint16)
+    ref = warp(vol, ffd, **kw)
+    out = warp_dask(da.from_array(vol, chunks=(16, 16, 16, 1)), ffd, chunks=(9, -1, -1), **kw)
+    np.testing.assert_array_equal(out.compute(), ref)
+    vol1 = vol[..., 0]
+    for mode, cval in (("nearest", 0.0), ("constant", -5.0)):
+        ref = warp(vol1, ffd, mode=mode, cval=cval, spacing=sp, origin=org)
+        z = zarr.create_array(store=str(tmp_path / f"{mode}.zarr"), shape=vol1.shape,
+                              chunks=(16, 16, 16), dtype=vol1.dtype)
+        z[...] = vol1
+        for chunks in ((10, -1, -1), 15):
+            out = warp_dask(z, ffd, chunks=chunks, mode=mode, cval=cval, spacing=sp,
+                            origin=org).compute()
+            check_close(out, ref, 1, chunks == (10, -1, -1))
+
+
+def test_blocks_read_only_their_region(client, tmp_path):
+    import cloudpickle
+
+    ffd, vol, sp, org = placed("figure2", (64, 64, 64))
+    x = da.from_array(vol, chunks=16)
+    out = warp_dask(x, ffd, chunks=16, spacing=sp, origin=org)
+    graph = out.__dask_graph__()
+    deps = graph.get_all_dependencies()
+    n_in = len(x.__dask_keys__()) * 0 + int(np.prod(x.numblocks))
+    sizes = [len(deps[k]) for k in out.__dask_keys__() for k in np.ravel(k, order="K")
+             ] if False else [len(deps[k]) for k in _flat(out.__dask_keys__())]
+    assert max(sizes) < n_in and np.mean(sizes) < n_in / 4
+    # every block's box is well under the whole input, and the graph holds no OpenCL state
+    from birffd_cl.distributed import Settings
+
+    s = Settings(ffd, *_grids(vol, ffd, sp, org), 1, "constant", 0.0, "<f4", "<f4", 1,
+                 "opencl", None)
+    plans = [p for p in plan_blocks(s, out.chunks) if p.lo is not None]
+    boxes = [np.prod(np.subtract(p.read_hi, p.read_lo)) for p in plans]
+    assert max(boxes) < vol.size / 2 and np.mean(boxes) < vol.size / 8
+    assert b"pyopencl" not in cloudpickle.dumps(dict(graph))
+    np.testing.assert_allclose(out.compute(), warp(vol, ffd, spacing=sp, origin=org),
+                               rtol=0, atol=tolerance(vol))
+
+
+def _flat(keys):
+    if isinstance(keys, list):
+        return [k for sub in keys for k in _flat(sub)]
+    return [keys]
+
+
+def _grids(vol, ffd, sp, org):
+    stats = WarpStats()
+    warp(vol[:2, :2, :2], ffd, spacing=1, origin=0, like=None, stats=stats, backend="numpy")
+    from birffd_cl.grid import Grid, output_grid
+
+    g = Grid(vol.shape, sp, org)
+    return g, output_grid(ffd, g)
+
+
+def test_per_worker_pocl_cache(client):
+    ffd, vol, sp, org = placed("figure3", (32, 32, 32))
+    warp_dask(da.from_array(vol, chunks=16), ffd, chunks=8, spacing=sp, origin=org).compute()
+    dirs = client.run(lambda: os.environ.get("POCL_CACHE_DIR"))
+    assert len(set(dirs.values())) == len(dirs) == 2
+    for d in dirs.values():
+        assert d and os.path.isdir(d) and d != os.environ.get("POCL_CACHE_DIR")
+    assert all(client.run(lambda: "pyopencl" in __import__("sys").modules).values())
+
+
+def write_input(path, vol, sp, org, direction=None, chunks=16):
+    z = zarr.create_array(store=str(path), shape=vol.shape, chunks=(chunks,) * 3,
+                          dtype=vol.dtype, attributes=geometry_attrs(sp, org, direction))
+    z[...] = vol
+    return z
+
+
+@pytest.mark.parametrize("rotated", [False, True])
+def test_zarr_round_trip(client, tmp_path, rotated):
+    ffd, vol, sp, org = placed("figure2", (40, 40, 40), seed=2)
+    c, s = np.cos(0.3), np.sin(0.3)
+    direction = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) if rotated else np.eye(3)
+    write_input(tmp_path / "in.zarr", vol, sp, org, direction)
+    summary = warp_zarr(tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=(16, -1, -1),
+                        scheduler=client.scheduler.address, order=1)
+    assert summary["computed"] == summary["blocks"] == 3
+    ref = warp_volume(Volume(vol, sp, org, direction), ffd, order=1)
+    out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")
+    np.testing.assert_array_equal(out[...], ref.data)
+    geom = read_geometry(out.attrs)
+    np.testing.assert_allclose(geom["spacing"], ref.spacing)
+    np.testing.assert_allclose(geom["origin"], ref.origin, atol=1e-12)
+    np.testing.assert_allclose(geom["direction"], direction)
+    stored = parse_lattice(dict(out.attrs)["birffd"]["lattice"])
+    assert stored.kind == ffd.kind
+    np.testing.assert_allclose(stored.control_points, ffd.control_points)
+    np.testing.assert_allclose(stored.weights, ffd.weights)
+    assert len(done_blocks(tmp_path / "out.zarr")) == 3
+    lazy = da.from_zarr(str(tmp_path / "out.zarr"))
+    np.testing.assert_array_equal(lazy.compute(), ref.data)
+    with pytest.raises(FileExistsError):
+        warp_zarr(tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, scheduler="synchronous")
+
+
+def test_zarr_default_local_cluster(tmp_path):
+    ffd, vol, sp, org = placed("figure3", (24, 24, 24), seed=3)
+    write_input(tmp_path / "in.zarr", vol, sp, org)
+    summary = warp_zarr(tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=8,
+                        order=0, memory_limit="1GiB")
+    assert len(summary["workers"]) == 2
+    out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")[...]
+    assert np.mean(out != warp(vol, ffd, order=0, spacing=sp, origin=org)) <= 1e-4
+
+
+def test_worker_killed_then_resume(client, tmp_path):
+    ffd, vol, sp, org = placed("figure3", (64, 64, 64), seed=4)
+    write_input(tmp_path / "in.zarr", vol, sp, org)
+    ref = warp(vol, ffd, spacing=sp, origin=org)
+    out_path = tmp_path / "out.zarr"
+    pids = client.run(os.getpid)
+    victim = next(iter(pids.values()))
+    result, killed_at = {}, []
+
+    def run():
+        result["summary"] = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8,
+                                      scheduler=client)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and thread.is_alive():
+        n = len(done_blocks(out_path)) if (out_path / DONE_DIR).is_dir() else 0
+        if n >= 20:
+            os.kill(victim, signal.SIGKILL)
+            killed_at.append(n)
+            break
+        time.sleep(0.005)
+    thread.join(120)
+    summary = result["summary"]
+    total = summary["blocks"]
+    assert killed_at and killed_at[0] < total  # killed while blocks were computing
+    assert summary["computed"] >= total - summary["skipped"]
+    assert victim not in client.run(os.getpid).values()
+    out = zarr.open_array(str(out_path), mode="r+")
+    np.testing.assert_allclose(out[...], ref, rtol=0, atol=tolerance(vol))
+    assert len(done_blocks(out_path)) == total
+
+    # lose some blocks (no marker, garbage data): resume redoes exactly those
+    lost = sorted(done_blocks(out_path))[::37]
+    for idx in lost:
+        (out_path / DONE_DIR / ".".join(map(str, idx))).unlink()
+        out[tuple(slice(8 * i, 8 * i + 8) for i in idx)] = np.nan
+    summary = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
+                        resume=True)
+    assert summary["computed"] == len(lost) and summary["skipped"] == total - len(lost)
+    np.testing.assert_allclose(out[...], ref, rtol=0, atol=tolerance(vol))
+    with pytest.raises(ValueError, match="cannot resume"):
+        warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
+                  resume=True, order=0)
