@@ -695,6 +695,29 @@ def _add_batch(sub) -> None:
     p.set_defaults(func=cmd_batch)
 
 
+def cmd_bench(args) -> int:
+    from .bench import bench_main
+
+    return bench_main(args)
+
+
+def _add_bench(sub) -> None:
+    from .bench import add_bench_arguments
+
+    p = sub.add_parser(
+        "bench", formatter_class=_RAW,
+        help="benchmark the kernels against numpy, scipy, Newton inversion and VTK",
+        description="Warp throughput of every method side by side, on the same data and the "
+                    "same output\ngrid: OpenCL (kernel only, end to end, row and voxel "
+                    "variants), the numpy reference,\nnumpy + scipy map_coordinates, per-voxel "
+                    "Newton inversion, VTK's inverted grid\ntransform, and the copy floor.",
+        epilog="examples:\n  birffd bench --sizes 128,256 --orders 1 --dtypes float32\n"
+               "  birffd bench --json bench.json --plot bench.png",
+    )
+    add_bench_arguments(p)
+    p.set_defaults(func=cmd_bench)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="birffd",
@@ -723,7 +746,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(figure2, figure3); default figure2")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_solve)
-    for add in (_add_warp, _add_info, _add_render, _add_devices, _add_demo, _add_batch):
+    for add in (_add_warp, _add_info, _add_render, _add_devices, _add_demo, _add_batch,
+                _add_bench):
         add(sub)
     return parser
 

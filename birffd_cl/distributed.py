@@ -9,12 +9,14 @@ Exactness: the kernels evaluate the inverse in the *full* output grid's index fr
 take a z offset, so blocks spanning the whole output x/y extent (`chunks=(cz, -1, -1)`)
 are bitwise equal to `warp()`. Blocks split along y or x use the coefficient block
 translated to the block's corner (float64 on the host, then float32), so their parameters
-differ from `warp()`'s by a few float32 ulps (well within `PARAM_ERROR_BOUND`): order 1
-agrees to `|Δ| <= 4 * PARAM_ERROR_BOUND * max(n_in) * max|input step|` and order 0 agrees
-except for rare voxels whose continuous index lies within that distance of a voxel
-boundary (they take the neighbouring voxel's value). Order 3 prefilters each block's
-region locally with `CUBIC_MARGIN` extra voxels of context: the B-spline filter's pole
-(≈ -0.268) makes the cut's effect ≈ 1e-18, far below float32 rounding.
+differ from `warp()`'s by a few float32 ulps (well within `PARAM_ERROR_BOUND`): orders 1
+and 3 agree to `|Δ| <= 4 * PARAM_ERROR_BOUND * max(n_in) * max|input step|` and order 0
+is equal, except for rare voxels (measured ~2e-5 of them) whose parameter lies within
+float32 error of a decision: the cube's faces (`cval` on one side, the edge value on
+the other) or, for order 0, a voxel boundary (the neighbour's value). Order 3
+prefilters each block's region locally with `CUBIC_MARGIN` extra voxels of context: the
+B-spline filter's pole (≈ -0.268) makes the cut's effect ≈ 1e-18, far below float32
+rounding (z-slab blocks measured bitwise equal).
 
 Workers keep their own OpenCL context (`get_runtime` caches per process; nothing in the
 graph holds one) and their own PoCL kernel cache (`POCL_CACHE_DIR`, one directory per
@@ -67,9 +69,9 @@ REFINE_SAMPLES = 25
 REFINE_ROUNDS = 6
 REFINE_REACH = 0.5
 NEAREST_STRIDE = 8
+"""Output-voxel stride of the inverse samples that bound a block's region in mode nearest."""
 DEFAULT_REGION_BYTES = 256 << 20
 """Input bytes one block task may hold before its block is computed in z slabs."""
-"""Output-voxel stride of the inverse samples that bound a block's region in mode nearest."""
 DONE_DIR = ".birffd-done"
 """Folder, inside the output Zarr array, of one marker file per finished block."""
 ATTRS_KEY = "birffd"
@@ -225,7 +227,7 @@ class BlockRegionFinder(RegionFinder):
         self.out_origin = np.asarray(out_grid.origin)
         self.out_spacing = np.asarray(out_grid.spacing)
         _, self.index, self.reaches, _ = self._lattice(np.zeros(3), np.ones(3),
-                                                       REGION_SAMPLES)
+                                                       REGION_SAMPLES, 1.0)
 
     def box(self, start, shape):
         """Input box `(lo, hi)` `(x, y, z)` of output block `start`/`shape` `(z, y, x)`,
@@ -248,23 +250,31 @@ class BlockRegionFinder(RegionFinder):
             nhi = np.minimum(phi, p.max(axis=0) + step)
             shrink = np.max((nlo - plo) + (phi - nhi))
             plo, phi = nlo, nhi
-            if shrink * self.n.max() < 1.0:
+            if shrink * self.n.max() < max(1.0, 0.05 * float(np.max((phi - plo) * self.n))):
                 break
             params, index, reaches, step = self._lattice(plo, phi)
         return _param_box(plo, phi, self.n, self.stencil)
 
-    def _lattice(self, plo, phi, m=None):
-        m = m or REFINE_SAMPLES
+    def _lattice(self, plo, phi, m=REFINE_SAMPLES, factor=REFINE_REACH):
         axes = [np.linspace(plo[a], phi[a], m) for a in range(3)]
         params = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-        world = self.ffd.forward(params.reshape(-1, 3)).reshape(m, m, m, 3)
-        idx = (world - self.out_origin) / self.out_spacing
-        # the nearest lattice point of any parameter is half a step away along each axis
-        factor = 1.0 if m == REGION_SAMPLES else REFINE_REACH
+        idx = (_forward_lattice(self.ffd, axes) - self.out_origin) / self.out_spacing
+        # refinements: the nearest lattice point of a parameter is half a step away on
+        # each axis (REFINE_REACH = 1/2); the whole-cube lattice keeps RegionFinder's rule
         reaches = np.array([
             factor * sum(float(np.abs(np.diff(idx[..., c], axis=a)).max()) for a in range(3))
             + 1.0 for c in range(3)])
         return params.reshape(-1, 3), idx.reshape(-1, 3), reaches, (phi - plo) / (m - 1)
+
+
+def _forward_lattice(ffd, axes) -> np.ndarray:
+    """φ on the tensor lattice `axes` (s, t, u values): `(ms, mt, mu, 3)`, by separable
+    contraction of the weighted control points (same map as `ffd.forward`)."""
+    w = ffd.weights[..., None]
+    hom = np.concatenate([w * ffd.control_points, w], axis=-1)
+    bs, bt, bu = (np.stack([1.0 - a, a], axis=-1) for a in axes)
+    out = np.einsum("ai,bj,ck,ijkd->abcd", bs, bt, bu, hom, optimize=True)
+    return out[..., :3] / out[..., 3:]
 
 
 def _param_box(plo, phi, n, stencil):
@@ -445,16 +455,26 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     return dst if settings.channels > 1 else dst[..., 0]
 
 
-def _block_from_zarr(settings: Settings, plan: BlockPlan, source) -> np.ndarray:
+def _block_from_zarr(settings: Settings, plan: BlockPlan, source,
+                     timing: dict | None = None) -> np.ndarray:
     """One block read straight from a Zarr array (part by part when it has `parts`)."""
+    timing = {"read": 0.0, "warp": 0.0} if timing is None else timing
+
+    def run(part):
+        t0 = time.perf_counter()
+        region = None if part.lo is None else np.asarray(source[part.read_slices])
+        t1 = time.perf_counter()
+        block = warp_block(region, settings, part)
+        timing["read"] += t1 - t0
+        timing["warp"] += time.perf_counter() - t1
+        return block
+
     if plan.lo is None or not plan.parts:
-        region = None if plan.lo is None else np.asarray(source[plan.read_slices])
-        return warp_block(region, settings, plan)
+        return run(plan)
     out = warp_block(None, settings, plan)  # cval where no part maps
     for part in plan.parts:
         dz = part.start[0] - plan.start[0]
-        out[dz:dz + part.shape[0]] = warp_block(np.asarray(source[part.read_slices]),
-                                                settings, part)
+        out[dz:dz + part.shape[0]] = run(part)
     return out
 
 
@@ -542,6 +562,40 @@ def _normalize_chunks(chunks, shape, dtype):
     return normalize_chunks(chunks, shape=tuple(shape), dtype=dtype)
 
 
+def _prepare(source, ffd, chunks, max_region_bytes, **options):
+    x, zsrc = _open_source(source)
+    arr = x if x is not None else zsrc
+    if zsrc is not None and "spacing" in dict(zsrc.attrs):
+        geom = read_geometry(zsrc.attrs)
+        if not np.allclose(geom["direction"], np.eye(3), atol=1e-9):
+            raise ValueError("the Zarr input has a rotated direction matrix; use warp_zarr()")
+        for key in ("spacing", "origin"):
+            if options.get(key) is None:
+                options[key] = geom[key]
+    settings = _make_settings(arr.shape, arr.dtype, ffd, **options)
+    out_chunks = _normalize_chunks(chunks, settings.out_grid.shape,
+                                   np.dtype(settings.out_dtype))
+    plans = plan_blocks(settings, out_chunks, max_region_bytes if zsrc is not None else None)
+    return x, zsrc, settings, out_chunks, plans
+
+
+def block_plans(source, ffd, *, chunks=128, max_region_bytes: int | None = DEFAULT_REGION_BYTES,
+                **options) -> list[BlockPlan]:
+    """The blocks `warp_dask(source, ffd, chunks=chunks, **options)` computes, with the
+    input box each reads (to inspect a run's memory before starting it)."""
+    return _prepare(source, ffd, chunks, max_region_bytes, **_with_defaults(options))[4]
+
+
+def _with_defaults(options: dict) -> dict:
+    defaults = dict(order=1, mode="constant", cval=0.0, spacing=None, origin=None,
+                    output_shape=None, output_spacing=None, output_origin=None, like=None,
+                    output_dtype=None, backend="opencl", device=None)
+    unknown = set(options) - set(defaults)
+    if unknown:
+        raise TypeError(f"unknown option(s): {', '.join(sorted(unknown))}")
+    return {**defaults, **options}
+
+
 def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant",
               cval: float = 0.0, spacing=None, origin=None, output_shape=None,
               output_spacing=None, output_origin=None, like=None, output_dtype=None,
@@ -551,21 +605,17 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
 
     `chunks` (dask syntax: an int, a `(z, y, x)` tuple with -1 for whole axes, or
     explicit sizes) sets the output blocks; each block task reads only its input box
-    (from the Zarr array directly, or from the dask chunks it overlaps). Other
-    arguments are those of `warp()`. Blocks read from Zarr whose region would cost more
-    than `max_region_bytes` are computed in z slabs (bitwise the same). See the module
+    (from the Zarr array directly, or from the dask chunks it overlaps). A Zarr input's
+    `spacing`/`origin` attributes are the defaults. Other arguments are those of
+    `warp()`. Blocks read from Zarr whose region would cost more than
+    `max_region_bytes` are computed in z slabs (bitwise the same). See the module
     docstring for exactness.
     """
-    x, zsrc = _open_source(source)
-    arr = x if x is not None else zsrc
-    settings = _make_settings(arr.shape, arr.dtype, ffd, order=order, mode=mode, cval=cval,
-                              spacing=spacing, origin=origin, output_shape=output_shape,
-                              output_spacing=output_spacing, output_origin=output_origin,
-                              like=like, output_dtype=output_dtype, backend=backend,
-                              device=device)
-    out_chunks = _normalize_chunks(chunks, settings.out_grid.shape,
-                                   np.dtype(settings.out_dtype))
-    plans = plan_blocks(settings, out_chunks, max_region_bytes if zsrc is not None else None)
+    x, zsrc, settings, out_chunks, plans = _prepare(
+        source, ffd, chunks, max_region_bytes, order=order, mode=mode, cval=cval,
+        spacing=spacing, origin=origin, output_shape=output_shape,
+        output_spacing=output_spacing, output_origin=output_origin, like=like,
+        output_dtype=output_dtype, backend=backend, device=device)
     from dask.base import tokenize
     from dask.highlevelgraph import HighLevelGraph
 
@@ -649,7 +699,9 @@ def _open_output(path: str):
 def _warp_store(settings: Settings, plan: BlockPlan, source, output_path: str) -> dict:
     """Warp one block, write it into the output array, then record it as done."""
     t0 = time.perf_counter()
-    block = _block_from_zarr(settings, plan, source)
+    timing = {"read": 0.0, "warp": 0.0}
+    block = _block_from_zarr(settings, plan, source, timing)
+    t1 = time.perf_counter()
     out = _open_output(output_path)
     out[plan.slices] = block
     d = _done_dir(output_path)
@@ -657,7 +709,7 @@ def _warp_store(settings: Settings, plan: BlockPlan, source, output_path: str) -
     tmp.write_text(json.dumps({"start": plan.start, "shape": plan.shape}))
     os.replace(tmp, d / _marker(plan.index))
     return {"index": plan.index, "seconds": time.perf_counter() - t0, "pid": os.getpid(),
-            "voxels": int(np.prod(plan.shape))}
+            "voxels": int(np.prod(plan.shape)), "write": time.perf_counter() - t1, **timing}
 
 
 def _run_config(settings: Settings, input_path, chunks) -> dict:
@@ -680,7 +732,7 @@ def _client(scheduler, n_workers: int, memory_limit):
 
     if scheduler is None or scheduler == "local":
         with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                          memory_limit=memory_limit, dashboard_address=None) as cluster, \
+                          memory_limit=memory_limit, dashboard_address=":0") as cluster, \
                 Client(cluster) as client:
             cores = max(1, (os.cpu_count() or 1) // n_workers)
             client.register_plugin(PoclCachePlugin(max_cu=cores))
@@ -785,12 +837,15 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
              if p.index not in done]
     total = int(np.prod([len(c) for c in out_chunks]))
     summary = {"blocks": total, "skipped": total - len(plans), "computed": 0,
-               "output_shape": out_shape, "chunks": chunk_shape}
-    t_run = time.perf_counter()
-    results = _compute_blocks(settings, plans, src, output_path, scheduler, n_workers,
-                              memory_limit, progress, total - len(plans), total)
-    seconds = time.perf_counter() - t_run
+               "output_shape": out_shape, "chunks": chunk_shape,
+               "split_blocks": sum(1 for p in plans if p.parts),
+               "max_region_bytes": max([_read_cost(settings, q) for p in plans
+                                        for q in (p.parts or (p,))], default=0)}
+    results, seconds = _compute_blocks(settings, plans, src, output_path, scheduler,
+                                       n_workers, memory_limit, progress,
+                                       total - len(plans), total)
     voxels = sum(r["voxels"] for r in results)
+    summary.update({k: sum(r[k] for r in results) for k in ("read", "warp", "write")})
     summary.update(computed=len(results), seconds=seconds,
                    total_seconds=time.perf_counter() - t_start,
                    mvoxel_per_s=voxels / seconds / 1e6 if seconds > 0 else 0.0,
@@ -799,14 +854,18 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
 
 
 def _compute_blocks(settings, plans, src, output_path, scheduler, n_workers, memory_limit,
-                    progress, already, total) -> list[dict]:
+                    progress, already, total) -> tuple[list[dict], float]:
+    """Run the block tasks; returns their reports and the seconds they took (cluster
+    start-up excluded)."""
     if not plans:
-        return []
+        return [], 0.0
     with _client(scheduler, n_workers, memory_limit) as client:
+        t0 = time.perf_counter()
         if client is None:
             tasks = [dask.delayed(_warp_store, pure=False)(settings, p, src, output_path)
                      for p in plans]
-            return list(dask.compute(*tasks, scheduler=scheduler))
+            results = list(dask.compute(*tasks, scheduler=scheduler))
+            return results, time.perf_counter() - t0
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
@@ -833,4 +892,4 @@ def _compute_blocks(settings, plans, src, output_path, scheduler, n_workers, mem
                 f"warp_zarr failed after {already + len(results)} of {total} blocks "
                 f"({type(exc).__name__}: {exc}); finished blocks are recorded, rerun with "
                 "resume=True to finish the rest") from exc
-        return results
+        return results, time.perf_counter() - t0

@@ -64,9 +64,14 @@ def normalising_transform(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
     frame the net is centred with unit size. Returns `(S, S_inverse, d)`.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
-    centre = pts.mean(axis=0)
-    diff = pts[:, None, :] - pts[None, :, :]
-    diameter = float(np.sqrt((diff**2).sum(-1)).max())
+    # Work at the scale of the largest coordinate (a power of two: exact), so that sums,
+    # differences and squares neither overflow for huge nets nor underflow for tiny ones.
+    biggest = float(np.abs(pts).max()) if pts.size else 0.0
+    scale = 2.0 ** (np.frexp(biggest)[1] - 1) if np.isfinite(biggest) and biggest > 0 else 1.0
+    q = pts / scale
+    centre = q.mean(axis=0) * scale
+    diff = q[:, None, :] - q[None, :, :]
+    diameter = float(np.sqrt((diff**2).sum(-1)).max()) * scale
     if not np.isfinite(diameter) or diameter <= 0:
         diameter = 1.0
     s = np.eye(4)

@@ -12,7 +12,9 @@ import numpy as np
 
 from .warp import PARAM_ERROR_BOUND
 
-CHUNK_POINTS = 1 << 17
+CHUNK_POINTS = 1 << 12
+"""Points per vectorised batch: small batches stay in cache and keep BLAS single-threaded
+(measured fastest on 2 cores)."""
 EVALUATORS = ("fused", "ffd")
 
 
@@ -157,7 +159,7 @@ def _newton_chunk(ev, x, guess, tol, max_iter, max_step, margin, stu, iterations
         value, jac = ev.value_and_jacobian(s_act)
         step = solve3(jac, value - x_act)
         size = np.abs(step).max(axis=1)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.minimum(1.0, max_step / size)
         s_new = s_act - step * scale[:, None]
         iterations[active] = it

@@ -28,6 +28,13 @@ from .geometry import (
 DEFAULT_TOL = 1e-8
 """Default relative tolerance: planarity residuals, Property C distances and
 degeneracy tests are measured in units of the net's diameter."""
+ROUND_TRIP_TOL = 1e-6
+"""Every solved map is checked in float64 on a lattice of parameters (faces included):
+`|φ⁻¹(φ(p)) - p| <= max(ROUND_TRIP_TOL, 100 * tol)` and both terms of every inverse
+denominator non-negative with a positive sum. A net that passes the theorems' tests but
+not this one (e.g. coordinates so large or so far from the origin that float64 cannot
+resolve the net) is refused with `NotBirationalError`."""
+_CHECK_SAMPLES = 5
 
 AXIS_NAMES = ("s", "t", "u")
 FACE_NAMES = ("Σ", "T", "Υ")
@@ -459,16 +466,58 @@ def _bernstein_derivatives(stu: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def _verify(ffd: BirationalFFD, tol: float) -> None:
+    """The numerical self-check of `ROUND_TRIP_TOL` (raises `NotBirationalError`)."""
+    g = np.linspace(0.0, 1.0, _CHECK_SAMPLES)
+    stu = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    xyz = ffd.forward(stu)
+    n, m = closed_form.numerators(closed_form.plane_values(ffd._block, xyz))
+    back = n / (n + m)
+    err = np.abs(back - stu).max() if np.all(np.isfinite(back)) else np.inf
+    limit = max(ROUND_TRIP_TOL, 100.0 * tol)
+    if not err <= limit:
+        miss = (f"misses φ by {err:.3g} in parameter units" if np.isfinite(err)
+                else "is not finite on φ([0,1]³)")
+        raise NotBirationalError(
+            f"numerically unusable net: the closed-form inverse {miss} "
+            f"(limit {limit:.1g}); the net is too close to degenerate or its "
+            "coordinates are too large or too far from the origin for float64 (move it near "
+            "the origin, rescale it, or snap() it)"
+        )
+    scale = np.abs(n) + np.abs(m)
+    if not (np.all(n + m > 0) and np.all(np.minimum(n, m) >= -limit * scale)):
+        raise NotBirationalError(
+            "numerically unusable net: an inverse denominator N + M changes sign or "
+            "vanishes on φ([0,1]³)"
+        )
+
+
 def solve(control_points, free_weights=None, *, tol: float | None = None) -> BirationalFFD:
     """Classify the net, check the configuration, compute the 8 weights.
 
     `free_weights` are `(w000, w100, w010, w001)`, default all 1, each > 0.
     `tol` (default `DEFAULT_TOL`) is relative to the net's diameter. Raises
-    `NotBirationalError` naming the property that fails.
+    `NotBirationalError` naming the property that fails; every returned map has passed
+    the float64 round trip and denominator check described at `ROUND_TRIP_TOL`.
     """
     tol = DEFAULT_TOL if tol is None else float(tol)
+    if not 0.0 < tol < 1.0:
+        raise ValueError(f"tol must be in (0, 1), relative to the net's diameter, got {tol!r}")
     cp = _as_control_points(control_points)
     w_free = _as_free_weights(free_weights)
+    try:
+        with np.errstate(all="ignore"):
+            if not np.all(np.isfinite(np.ptp(cp.reshape(8, 3), axis=0))):
+                raise NotBirationalError(
+                    "control points span more than float64 can represent; rescale the net")
+            ffd = _solve(cp, w_free, tol)
+            _verify(ffd, tol)
+    except (np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as exc:
+        raise NotBirationalError(f"numerically degenerate net ({exc})") from None
+    return ffd
+
+
+def _solve(cp: np.ndarray, w_free: np.ndarray, tol: float) -> BirationalFFD:
     s, s_inv, diameter = normalising_transform(cp)
     frame = _Frame(s, s_inv, diameter)
     cpn = (cp - s_inv[1:, 0]) / diameter

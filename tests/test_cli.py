@@ -494,3 +494,13 @@ def test_batch_real_jobs(tmp_path, capsys, fig2):
 def test_module_entry_point_help():
     r = cli_subprocess("--help")
     assert r.returncode == 0 and "birffd" in r.stdout
+
+
+def test_bench_command_quick(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "birffd_cl.cli", "bench", "--quick",
+                           "--methods", "opencl,scipy,copy", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(out.read_text())
+    assert report and "environment" in report

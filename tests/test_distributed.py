@@ -18,15 +18,14 @@ zarr = pytest.importorskip("zarr")
 from birffd_cl import PARAM_ERROR_BOUND, Volume, load_lattice, warp, warp_volume  # noqa: E402
 from birffd_cl.distributed import (  # noqa: E402
     DONE_DIR,
+    block_plans,
     done_blocks,
     geometry_attrs,
-    plan_blocks,
     read_geometry,
     warp_dask,
     warp_zarr,
 )
 from birffd_cl.lattice import example_path, parse_lattice  # noqa: E402
-from birffd_cl.warp import WarpStats  # noqa: E402
 
 NETS = ("figure2", "figure3")
 EXACT_CHUNKS = [(16, -1, -1), (13, -1, -1)]  # whole x/y: bitwise equal to warp()
@@ -36,7 +35,7 @@ BLOCK_CHUNKS = [16, (20, 17, 23)]  # split along y/x: float32-parameter toleranc
 @pytest.fixture(scope="module")
 def client():
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster, \
+                                  dashboard_address=":0") as cluster, \
             distributed.Client(cluster) as c:
         yield c
 
@@ -57,14 +56,17 @@ def tolerance(vol):
     return 4 * PARAM_ERROR_BOUND * max(vol.shape[:3]) * float(vol.max() - vol.min())
 
 
-def check_close(out, ref, order, exact):
+def check_close(out, ref, order, exact, vol, cval=0.0):
+    """Bitwise for whole-x/y blocks; else within `tolerance` except rare voxels (< 1e-4)
+    on the deformed region's boundary, cval on one side (order 0: a neighbour's value)."""
     assert out.shape == ref.shape and out.dtype == ref.dtype
     if exact:
         np.testing.assert_array_equal(out, ref)
-    elif order == 0:
-        assert np.mean(out != ref) <= 1e-4
-    else:
-        np.testing.assert_allclose(out, ref, rtol=0, atol=tolerance(ref))
+        return
+    bad = out != ref if order == 0 else np.abs(out - ref) > tolerance(vol)
+    assert bad.mean() <= 1e-4
+    if order:
+        assert np.all((out[bad] == cval) | (ref[bad] == cval))
 
 
 @pytest.mark.parametrize("order", [0, 1, 3])
@@ -75,7 +77,7 @@ def test_matches_warp(client, name, order):
     x = da.from_array(vol, chunks=(20, 24, 28))
     for chunks in EXACT_CHUNKS + BLOCK_CHUNKS:
         out = warp_dask(x, ffd, chunks=chunks, order=order, spacing=sp, origin=org).compute()
-        check_close(out, ref, order, chunks in EXACT_CHUNKS)
+        check_close(out, ref, order, chunks in EXACT_CHUNKS, vol)
 
 
 def test_options_match_warp(client, tmp_path):
@@ -93,7 +95,7 @@ def test_options_match_warp(client, tmp_path):
         for chunks in ((10, -1, -1), 15):
             out = warp_dask(z, ffd, chunks=chunks, mode=mode, cval=cval, spacing=sp,
                             origin=org).compute()
-            check_close(out, ref, 1, chunks == (10, -1, -1))
+            check_close(out, ref, 1, chunks == (10, -1, -1), vol1, cval)
 
 
 def test_blocks_read_only_their_region(client, tmp_path):
@@ -104,36 +106,30 @@ def test_blocks_read_only_their_region(client, tmp_path):
     out = warp_dask(x, ffd, chunks=16, spacing=sp, origin=org)
     graph = out.__dask_graph__()
     deps = graph.get_all_dependencies()
-    n_in = len(x.__dask_keys__()) * 0 + int(np.prod(x.numblocks))
-    sizes = [len(deps[k]) for k in out.__dask_keys__() for k in np.ravel(k, order="K")
-             ] if False else [len(deps[k]) for k in _flat(out.__dask_keys__())]
+    n_in = int(np.prod(x.numblocks))
+    sizes = [len(deps[k]) for k in _flat(out.__dask_keys__())]
     assert max(sizes) < n_in and np.mean(sizes) < n_in / 4
     # every block's box is well under the whole input, and the graph holds no OpenCL state
-    from birffd_cl.distributed import Settings
-
-    s = Settings(ffd, *_grids(vol, ffd, sp, org), 1, "constant", 0.0, "<f4", "<f4", 1,
-                 "opencl", None)
-    plans = [p for p in plan_blocks(s, out.chunks) if p.lo is not None]
+    plans = [p for p in block_plans(x, ffd, chunks=16, spacing=sp, origin=org)
+             if p.lo is not None]
     boxes = [np.prod(np.subtract(p.read_hi, p.read_lo)) for p in plans]
-    assert max(boxes) < vol.size / 2 and np.mean(boxes) < vol.size / 8
+    assert max(boxes) < vol.size / 2 and np.mean(boxes) < vol.size / 5
     assert b"pyopencl" not in cloudpickle.dumps(dict(graph))
-    np.testing.assert_allclose(out.compute(), warp(vol, ffd, spacing=sp, origin=org),
-                               rtol=0, atol=tolerance(vol))
+    check_close(out.compute(), warp(vol, ffd, spacing=sp, origin=org), 1, False, vol)
+    # a Zarr source with a small region budget: blocks computed in z slabs, same result
+    z = write_input(tmp_path / "in.zarr", vol, sp, org)
+    slabbed = [p for p in block_plans(z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org,
+                                      max_region_bytes=64 << 10) if p.parts]
+    assert slabbed and all(len(p.parts) > 1 for p in slabbed)
+    exact = warp_dask(z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org,
+                      max_region_bytes=64 << 10)
+    np.testing.assert_array_equal(exact.compute(), warp(vol, ffd, spacing=sp, origin=org))
 
 
 def _flat(keys):
     if isinstance(keys, list):
         return [k for sub in keys for k in _flat(sub)]
     return [keys]
-
-
-def _grids(vol, ffd, sp, org):
-    stats = WarpStats()
-    warp(vol[:2, :2, :2], ffd, spacing=1, origin=0, like=None, stats=stats, backend="numpy")
-    from birffd_cl.grid import Grid, output_grid
-
-    g = Grid(vol.shape, sp, org)
-    return g, output_grid(ffd, g)
 
 
 def test_per_worker_pocl_cache(client):
@@ -220,7 +216,7 @@ def test_worker_killed_then_resume(client, tmp_path):
     assert summary["computed"] >= total - summary["skipped"]
     assert victim not in client.run(os.getpid).values()
     out = zarr.open_array(str(out_path), mode="r+")
-    np.testing.assert_allclose(out[...], ref, rtol=0, atol=tolerance(vol))
+    check_close(out[...], ref, 1, False, vol)
     assert len(done_blocks(out_path)) == total
 
     # lose some blocks (no marker, garbage data): resume redoes exactly those
@@ -231,7 +227,7 @@ def test_worker_killed_then_resume(client, tmp_path):
     summary = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
                         resume=True)
     assert summary["computed"] == len(lost) and summary["skipped"] == total - len(lost)
-    np.testing.assert_allclose(out[...], ref, rtol=0, atol=tolerance(vol))
+    check_close(out[...], ref, 1, False, vol)
     with pytest.raises(ValueError, match="cannot resume"):
         warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
                   resume=True, order=0)

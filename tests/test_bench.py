@@ -1,0 +1,291 @@
+"""The benchmark's baselines (Newton, VTK, scipy) and a quick end-to-end run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+from nets import PERMUTATIONS, fig2, fig3, parallelepiped, permute_net, random_apex_net
+
+from birffd_cl import bench, solve
+from birffd_cl.grid import Grid
+from birffd_cl.lattice import example_path, load_lattice
+from birffd_cl.newton import FusedEvaluator, affine_guess, newton_inverse, solve3
+from birffd_cl.warp import PARAM_ERROR_BOUND, warp
+
+
+@pytest.fixture(scope="module", params=["figure2", "figure3"])
+def paper_ffd(request):
+    return load_lattice(example_path(request.param))
+
+
+def cube_points(n, seed=0):
+    return np.random.default_rng(seed).random((n, 3))
+
+
+# --- Newton -----------------------------------------------------------------------------------
+
+
+def test_fused_evaluator_matches_ffd(paper_ffd):
+    stu = cube_points(500) * 1.4 - 0.2
+    value, jac = FusedEvaluator(paper_ffd).value_and_jacobian(stu)
+    np.testing.assert_allclose(value, paper_ffd.forward(stu), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jac, paper_ffd.jacobian(stu), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(FusedEvaluator(paper_ffd).value(stu), value, atol=1e-13)
+
+
+@pytest.mark.parametrize("evaluator", ["fused", "ffd"])
+def test_newton_matches_closed_form(paper_ffd, evaluator):
+    stu = cube_points(3000, seed=1)
+    xyz = paper_ffd.forward(stu)
+    found, iters, conv = newton_inverse(paper_ffd, xyz, evaluator=evaluator)
+    assert conv.all()
+    # The step that falls below tol leaves a quadratically smaller error.
+    assert np.abs(found - stu).max() < 1e-3 * PARAM_ERROR_BOUND
+    assert np.abs(found - paper_ffd.inverse(xyz)).max() < 1e-3 * PARAM_ERROR_BOUND
+    assert iters.min() >= 1 and iters.max() <= 12
+    assert 2 <= iters.mean() <= 8
+
+
+def test_newton_on_other_classes():
+    rng = np.random.default_rng(5)
+    nets = [solve(permute_net(fig2(), p)) for p in PERMUTATIONS[:3]]
+    nets += [solve(permute_net(fig3(), p)) for p in PERMUTATIONS[3:]]
+    nets += [solve(random_apex_net(rng)), solve(parallelepiped(rng))]
+    for ffd in nets:
+        stu = cube_points(400, seed=2)
+        found, _, conv = newton_inverse(ffd, ffd.forward(stu))
+        assert conv.all(), ffd.kind
+        np.testing.assert_allclose(found, stu, atol=1e-8)
+
+
+def test_newton_iteration_reporting(paper_ffd):
+    # An affine net: the affine start is exact, the first step is ~0: one iteration.
+    box = solve(parallelepiped(np.random.default_rng(3)))
+    stu = cube_points(200)
+    found, iters, conv = newton_inverse(box, box.forward(stu))
+    assert conv.all() and (iters == 1).all()
+    np.testing.assert_allclose(found, stu, atol=1e-10)
+    # One iteration is not enough for a curved net: counted, flagged, not converged.
+    xyz = paper_ffd.forward(cube_points(500, seed=4))
+    _, iters, conv = newton_inverse(paper_ffd, xyz, max_iter=1)
+    assert (iters == 1).all() and not conv.any()
+    # A looser tolerance needs no more iterations than a tighter one.
+    _, loose, _ = newton_inverse(paper_ffd, xyz, tol=1e-3)
+    _, tight, _ = newton_inverse(paper_ffd, xyz, tol=1e-12)
+    assert (loose <= tight).all() and loose.sum() < tight.sum()
+
+
+def test_newton_points_outside(paper_ffd):
+    lo, hi = paper_ffd.bounds()
+    far = np.array([lo - 50 * (hi - lo), hi + 50 * (hi - lo)])
+    stu, iters, conv = newton_inverse(paper_ffd, far)
+    assert not conv.any() and (iters >= 1).all()
+    with np.errstate(invalid="ignore"):
+        assert not np.all((stu >= 0) & (stu <= 1), axis=1).any()
+
+
+def test_newton_arguments():
+    ffd = load_lattice(example_path("figure2"))
+    with pytest.raises(ValueError, match="evaluator"):
+        newton_inverse(ffd, np.zeros((1, 3)), evaluator="nope")
+    with pytest.raises(ValueError, match="tol"):
+        newton_inverse(ffd, np.zeros((1, 3)), tol=0)
+
+
+def test_solve3_and_affine_guess():
+    rng = np.random.default_rng(0)
+    jac = rng.normal(size=(50, 3, 3)) + 3 * np.eye(3)
+    rhs = rng.normal(size=(50, 3))
+    np.testing.assert_allclose(solve3(jac, rhs), np.linalg.solve(jac, rhs[..., None])[..., 0],
+                               atol=1e-12)
+    cp = parallelepiped(rng)
+    a, b = affine_guess(solve(cp))
+    np.testing.assert_allclose(b, cp[0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(a[:, 0], cp[1, 0, 0] - cp[0, 0, 0], atol=1e-12)
+
+
+# --- sampling convention, scipy, VTK ----------------------------------------------------------
+
+
+def test_sample_at_params_index_convention():
+    vol = np.random.default_rng(0).random((5, 6, 7), dtype=np.float32)
+    iz, iy, ix = np.meshgrid(*(np.arange(n) for n in vol.shape), indexing="ij")
+    n = np.array(vol.shape[::-1], float)
+    stu = (np.stack([ix, iy, iz], axis=-1) + 0.5) / n  # voxel centres
+    np.testing.assert_allclose(bench.sample_at_params(vol, stu), vol, atol=1e-6)
+    assert bench.sample_at_params(vol, np.full((2, 3), 1.5)).tolist() == [0.0, 0.0]
+
+
+@pytest.fixture(scope="module")
+def small_case():
+    return bench.Case("figure3", load_lattice(example_path("figure3")), 14, 14)
+
+
+def test_scipy_baseline_and_newton_match_reference(small_case):
+    ref, _ = bench.run_numpy_reference(small_case)(False)
+    band = bench.face_band(small_case)
+    assert band.mean() < 0.05
+    for run in (bench.run_scipy(small_case), bench.run_newton(small_case)):
+        out, secs = run(True)
+        assert secs["e2e"] > 0
+        err = bench._error(out, ref.astype(np.float64), band)
+        assert err["max_abs_error"] < 1e-4 and err["fraction_off"] == 0
+
+
+def test_newton_run_reports(small_case):
+    info = {}
+    out, _ = bench.run_newton(small_case, info=info, planes=3)(True)
+    assert out.shape == small_case.out_grid.shape
+    assert info["inside_voxels"] > 0
+    assert info["nonconverged_inside_fraction"] == 0
+    assert 1 <= info["iterations_inside_mean"] <= info["iterations_inside_max"] <= 20
+    assert info["param_error_max_inside"] < 1e-3 * PARAM_ERROR_BOUND
+
+
+def test_vtk_reslice_error_is_reported(small_case):
+    cfg = bench.VtkConfig(32, "cubic", 2.0, 1e-6, 50)
+    out, secs = bench.run_vtk(small_case, cfg)(False)
+    assert out.shape == small_case.out_grid.shape and out.dtype == np.float32
+    assert secs["e2e"] > secs["reslice"] > 0
+    ref, _ = bench.run_numpy_reference(small_case)(False)
+    err = bench._error(out, ref.astype(np.float64), bench.face_band(small_case))
+    assert np.isfinite(err["max_abs_error"]) and 0 <= err["fraction_off"] < 0.05
+    # VTK's inverse maps output points to input points: compare with the closed form.
+    ffd = small_case.ffd
+    stu = cube_points(300, seed=7) * 0.9 + 0.05
+    _, inverse = bench.vtk_grid_transform(small_case, cfg)
+    got = bench.vtk_map_points(inverse, ffd.forward(stu))
+    ext = small_case.hi - small_case.lo
+    assert np.median(np.abs((got - small_case.lo) / ext - stu)) < 1e-4
+
+
+def test_vtk_calibration_table(small_case):
+    cfg, table, reached = bench.vtk_calibrate(small_case, quick=True, n_points=300)
+    assert sum(bool(r.get("chosen")) for r in table) == 1
+    assert all(np.isfinite(r["param_error_median"]) and r["all_mpts_s"] > 0 for r in table)
+    assert isinstance(reached, bool) and cfg.nodes in (16, 32)
+
+
+# --- timing helpers, OpenCL pieces ------------------------------------------------------------
+
+
+def test_timed_slow_rule_and_memory():
+    calls = []
+
+    def run(first):
+        calls.append(first)
+        big = np.ones(6 << 20) if first else None  # 48 MiB
+        return big, {"e2e": 11.0 if first else 0.1}
+
+    t = bench.timed(run, repeats=5, slow_repeats=2, warmup=lambda: None)
+    assert t.slow and t.runs == 2 and calls == [True, False]
+    assert t.traced_peak >= 6 << 23
+    fast = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
+    assert not fast.slow and fast.runs == 5
+    assert fast.figures("e2e", 10**6)["best_mvox_s"] == pytest.approx(100.0)
+
+
+def test_memory_probe_sees_rss():
+    with bench.MemoryProbe() as probe:
+        a = np.ones(8 << 20)  # 64 MiB, touched
+        a[::512] = 2
+        del a
+    assert probe.traced_peak >= 8 << 23
+    assert probe.rss_peak is not None and probe.rss_peak >= 32 << 20
+
+
+def test_kernel_launcher_matches_warp(small_case):
+    from birffd_cl.opencl import get_runtime
+
+    rt = get_runtime()
+    for variant in ("row", "voxel"):
+        run, output = bench.kernel_launcher(rt, small_case, variant)
+        assert run(bench.DEFAULT_LOCAL[variant]) > 0
+        expected = warp(small_case.volume("float32"), small_case.ffd, variant=variant,
+                        **small_case.warp_kwargs())
+        np.testing.assert_array_equal(output(), expected)
+        assert run(2) > 0  # another work-group size, same kernel
+        np.testing.assert_array_equal(output(), expected)
+
+
+def test_environment_fields():
+    from birffd_cl.opencl import get_runtime
+
+    env = bench.environment(get_runtime())
+    for key in ("cpu", "pocl", "llvm", "compute_units", "env", "work_group", "vtk"):
+        assert key in env
+    assert env["compute_units"] >= 1
+
+
+# --- the whole run ----------------------------------------------------------------------------
+
+
+def test_run_bench_quick(tmp_path):
+    lines = []
+    json_path, png = tmp_path / "bench.json", tmp_path / "bench.png"
+    res = bench.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, quick=True,
+                          json_path=str(json_path), plot_path=str(png), out=lines.append)
+    methods = {r["method"] for r in res["rows"]}
+    for expected in ("numpy reference", "numpy closed form + map_coordinates",
+                     "newton + map_coordinates", "newton (ffd.forward/.jacobian)",
+                     "vtk reslice (inverse grid transform)", "vtk reslice, Update() only",
+                     "opencl row kernel only",
+                     "opencl row end to end", "opencl voxel kernel only",
+                     "opencl voxel end to end"):
+        assert expected in methods
+    assert all(r["best_mvox_s"] > 0 and r["median_mvox_s"] > 0 for r in res["rows"])
+    assert all(r["runs"] == 2 for r in res["rows"])
+    assert {r["size"] for r in res["rows"]} == set(bench.QUICK_SIZES)
+    assert res["floors"] and all(f["copy_kernel"]["best_mvox_s"] > 0 for f in res["floors"])
+    assert res["newton"] and res["vtk_calibration"] and res["workgroup_sweep"]
+    assert res["scaling"] and res["targets"]
+    e2e = [r for r in res["rows"] if r["clock"] == "e2e"]
+    assert all(r["rss_mib"] is not None for r in e2e)
+    f32 = [r for r in res["rows"] if r["method"].startswith("opencl row")
+           and r["order"] == 1 and r["dtype"] == "float32"]
+    assert all(r["x_newton"] > 1 and r["max_abs_error"] < 1e-3 for r in f32)
+    text = "\n".join(lines)
+    assert "PoCL" in text and "LLVM" in text and "slow repeats" in text
+    loaded = json.loads(json_path.read_text())
+    assert loaded["settings"]["slow_repeats"] == 1 and len(loaded["rows"]) == len(res["rows"])
+    import matplotlib.image
+
+    img = matplotlib.image.imread(str(png))
+    assert img.shape[0] > 200 and img.shape[1] > 400
+    rgb = img[..., :3]
+    assert rgb.std() > 0.05 and (rgb < 0.5).mean() > 0.001  # lines drawn, not blank
+
+
+def test_cli_entry(tmp_path):
+    parser = bench.add_bench_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--quick", "--sizes", "10", "--methods", "opencl,copy",
+                              "--orders", "1", "--dtypes", "float32", "--repeats", "1",
+                              "--nets", "figure2", "--json", str(tmp_path / "b.json")])
+    assert bench.bench_main(args) == 0
+    data = json.loads((tmp_path / "b.json").read_text())
+    assert {r["method"] for r in data["rows"]} == {
+        f"opencl {v} {c}" for v in ("row", "voxel") for c in ("kernel only", "end to end")}
+    with pytest.raises(ValueError, match="unknown methods"):
+        bench.run_bench((10,), (1,), ("float32",), methods=("magic",), out=lambda s: None)
+    assert bench.bench_main(parser.parse_args(["--methods", "magic"])) == 2
+
+
+def test_grid_and_case_placement():
+    case = bench.Case("figure2", load_lattice(example_path("figure2")), 10, 12)
+    lo, hi = case.ffd.bounds()
+    in_box = Grid((10,) * 3, tuple(case.spacing), tuple(case.origin)).box()
+    np.testing.assert_allclose(in_box[0], lo)
+    np.testing.assert_allclose(in_box[1], hi)
+    np.testing.assert_allclose(case.out_grid.box()[0], lo)
+    assert case.out_grid.shape == (12, 12, 12)
+    assert case.volume("uint8").dtype == np.uint8
+
+
+def test_slow_methods_skipped_when_predicted_too_slow():
+    res = bench.run_bench((8, 10), (1,), ("float32",), repeats=1, methods=("numpy", "newton"),
+                          nets=("figure2",), slow_max_seconds=1e-9, out=lambda s: None)
+    sizes = {r["size"] for r in res["rows"] if r["method"].startswith("newton")}
+    assert sizes == {8} and len(res["skipped"]) == 1 and "predicted" in res["skipped"][0]
