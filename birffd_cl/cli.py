@@ -242,6 +242,8 @@ def _check_backend(args) -> None:
 def cmd_warp(args) -> int:
     import time
 
+    if _is_zarr(args.input) or _is_zarr(args.output):
+        return cmd_warp_zarr(args)
     from .volume_io import read_volume, refuse_overwrite, same_file, write_volume
     from .warp import WarpStats, jacobian_volume, warp_volume
 
@@ -586,9 +588,81 @@ def _add_warp(sub) -> None:
     _add_backend(p)
     p.add_argument("--memory-limit", type=parse_bytes, metavar="SIZE",
                    help="working-memory cap such as 2G or 512M (default half the free RAM); "
-                        "the output is computed in z slabs that fit")
+                        "the output is computed in z slabs that fit (Zarr: per Dask worker)")
+    z = p.add_argument_group("Zarr in, Zarr out (out-of-core, on Dask)")
+    z.add_argument("--chunks", type=parse_chunks, default=(128,), metavar="N|Z,Y,X",
+                   help="output chunk size (default 128)")
+    z.add_argument("--scheduler", metavar="ADDRESS|local",
+                   help="Dask scheduler address; default (or 'local'): a LocalCluster here")
+    z.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="workers of the LocalCluster (default 2)")
+    z.add_argument("--resume", action="store_true",
+                   help="finish an interrupted run: skip the blocks already written")
+    z.add_argument("--force", action="store_true", help="replace an existing Zarr output")
     _add_quiet(p)
     p.set_defaults(func=cmd_warp)
+
+
+def parse_chunks(text: str) -> tuple[int, ...]:
+    """`128` or `64,128,128` (z, y, x) as positive ints."""
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N or Z,Y,X, got {text!r}") from None
+    if len(values) not in (1, 3) or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected N or Z,Y,X of positive sizes, got {text!r}")
+    return values
+
+
+def _is_zarr(path: str) -> bool:
+    return str(path).rstrip("/").lower().endswith(".zarr")
+
+
+def cmd_warp_zarr(args) -> int:
+    """`birffd warp in.zarr out.zarr`: chunked, out-of-core, on Dask."""
+    from .distributed import warp_zarr
+
+    if not (_is_zarr(args.input) and _is_zarr(args.output)):
+        raise UserError("Zarr warps need a .zarr INPUT and a .zarr OUTPUT")
+    for flag, value in (("--jacobian", args.jacobian), ("--mass-preserving",
+                        args.mass_preserving), ("--like", args.like)):
+        if value:
+            raise UserError(f"{flag} is not available for Zarr warps")
+    if not os.path.isdir(args.input):
+        raise UserError(f"{args.input}: no such Zarr array")
+    ffd = _resolve_lattice(args.lattice)
+    chunks = args.chunks[0] if len(args.chunks) == 1 else args.chunks
+    bar = None
+    if _show_progress(args):
+        from tqdm.auto import tqdm
+
+        bar = tqdm(unit="block", leave=False)
+
+    def progress(done, total):
+        if bar is not None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+    try:
+        summary = warp_zarr(
+            args.input, args.output, ffd, chunks=chunks, scheduler=args.scheduler,
+            order=args.order, mode=args.mode, cval=args.cval, output_shape=args.output_shape,
+            output_spacing=args.output_spacing, output_origin=args.output_origin,
+            output_dtype=args.dtype, backend=args.backend, device=args.device,
+            resume=args.resume, overwrite=args.force, n_workers=args.workers,
+            memory_limit=args.memory_limit or "auto", progress=progress)
+    except (FileExistsError, RuntimeError, ValueError) as exc:
+        text = str(exc).replace("overwrite=True", "--force").replace("resume=True", "--resume")
+        raise UserError(text) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    if not _quiet(args):
+        print(f"{args.output}: {summary['computed']} blocks computed, {summary['skipped']} "
+              f"skipped, of {summary['blocks']}; {summary['seconds']:.2f} s, "
+              f"{summary['mvoxel_per_s']:.3g} Mvoxel/s on {len(summary['workers'])} "
+              f"worker process(es)")
+    return 0
 
 
 def _add_info(sub) -> None:

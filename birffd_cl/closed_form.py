@@ -111,15 +111,16 @@ def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
 
 
 def inverse_map_grid(block: np.ndarray, z_range: tuple[int, int], ny: int, nx: int,
-                     dtype=np.float64) -> np.ndarray:
-    """`inverse_map` on the index grid `iz in z_range, iy < ny, ix < nx`: `(nz', ny, nx, 3)`.
+                     dtype=np.float64, *, y0: int = 0, x0: int = 0) -> np.ndarray:
+    """`inverse_map` on the index grid `iz in z_range`, `y0 <= iy < y0 + ny`,
+    `x0 <= ix < x0 + nx`: `(nz', ny, nx, 3)`.
 
     Plane values are sums of broadcast 1D terms, and the constant planes of a planar
     axis (P = 1, Q = B0 = B1 = 0) are not evaluated at all.
     """
     planes = as_planes(block).astype(dtype)
-    ix = np.arange(nx, dtype=dtype)[None, None, :]
-    iy = np.arange(ny, dtype=dtype)[None, :, None]
+    ix = np.arange(x0, x0 + nx, dtype=dtype)[None, None, :]
+    iy = np.arange(y0, y0 + ny, dtype=dtype)[None, :, None]
     iz = np.arange(*z_range, dtype=dtype)[:, None, None]
 
     def value(pl):

@@ -6,17 +6,10 @@ block is one task that reads that box, warps it with the OpenCL kernels (or the 
 reference) and returns or writes its block. No neighbour exchange, no iteration.
 
 Exactness: the kernels evaluate the inverse in the *full* output grid's index frame and
-take a z offset, so blocks spanning the whole output x/y extent (`chunks=(cz, -1, -1)`)
-are bitwise equal to `warp()`. Blocks split along y or x use the coefficient block
-translated to the block's corner (float64 on the host, then float32), so their parameters
-differ from `warp()`'s by a few float32 ulps (well within `PARAM_ERROR_BOUND`): orders 1
-and 3 agree to `|Δ| <= 4 * PARAM_ERROR_BOUND * max(n_in) * max|input step|` and order 0
-is equal, except for rare voxels (measured ~2e-5 of them) whose parameter lies within
-float32 error of a decision: the cube's faces (`cval` on one side, the edge value on
-the other) or, for order 0, a voxel boundary (the neighbour's value). Order 3
-prefilters each block's region locally with `CUBIC_MARGIN` extra voxels of context: the
-B-spline filter's pole (≈ -0.268) makes the cut's effect ≈ 1e-18, far below float32
-rounding (z-slab blocks measured bitwise equal).
+take the block's start `(x0, y0, z0)` in that frame, so orders 0 and 1 are bitwise equal to
+`warp()` for every chunking. Order 3 prefilters each block's region locally with
+`CUBIC_MARGIN` extra voxels of context: the B-spline filter's pole (≈ -0.268) makes the
+cut's effect ≈ 1e-18 relative, so results agree with `warp()` to float32 rounding.
 
 Workers keep their own OpenCL context (`get_runtime` caches per process; nothing in the
 graph holds one) and their own PoCL kernel cache (`POCL_CACHE_DIR`, one directory per
@@ -285,15 +278,11 @@ def _param_box(plo, phi, n, stencil):
     return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
 
 
-def _index_block(settings: Settings, x0: int = 0, y0: int = 0) -> np.ndarray:
-    """Inverse coefficients in output-index coordinates of the full output grid, with its
-    x/y origin moved to `(x0, y0)` (z is offset by the kernels themselves)."""
-    h = settings.out_grid.index_to_world()
-    if x0 or y0:
-        shift = np.eye(4)
-        shift[1, 0], shift[2, 0] = x0, y0
-        h = h @ shift
-    return closed_form.compose_affine(settings.ffd.inverse_coefficients(), h)
+def _index_block(settings: Settings) -> np.ndarray:
+    """Inverse coefficients in output-index coordinates of the full output grid (blocks
+    are placed in that frame by the runners, so every chunking gives the same bits)."""
+    return closed_form.compose_affine(settings.ffd.inverse_coefficients(),
+                                      settings.out_grid.index_to_world())
 
 
 def _nearest_box(settings: Settings, start, shape, stencil):
@@ -444,11 +433,11 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
         offset, full = plan.read_lo, n
     src = np.ascontiguousarray(src, dtype=runner.src_dtype(src.dtype, order))
     z0, y0, x0 = plan.start
-    block = _index_block(settings, x0, y0)
+    block = _index_block(settings)
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
     dst = np.empty(plan.shape + (settings.channels,), out_dtype)
-    runner.run(src, tuple(int(v) for v in offset), block, dst, z0, stats=WarpStats(),
+    runner.run(src, tuple(int(v) for v in offset), block, dst, (x0, y0, z0), stats=WarpStats(),
                n_in=n, out_extent=max(out_grid.shape), order=order, mode=settings.mode,
                cval=float(settings.cval), mass_preserving=False, det_scale=det_scale,
                quadric_axis=settings.ffd.quadric_axis, channels=settings.channels, full=full)

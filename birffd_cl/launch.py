@@ -92,10 +92,10 @@ def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preser
 
 
 def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, *,
-                src_shape, src_offset, src_full, dst_shape, n_in, cval: float,
-                det_scale: float, local_size=None):
-    """Enqueue one warp over an output slab. Shapes are `(x, y, z)`; `dst_shape` has the
-    slab's first output plane as a fourth entry."""
+                src_shape, src_offset, src_full, dst_shape, dst_first=(0, 0, 0), n_in,
+                cval: float, det_scale: float, local_size=None):
+    """Enqueue one warp over an output box of `dst_shape` voxels starting at `dst_first` in
+    the block's output-index frame. All shapes and offsets are `(x, y, z)`."""
     nx, ny, nz = dst_shape[:3]
     if variant == "voxel":
         lx = local_size or 16
@@ -105,8 +105,8 @@ def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, 
         gsize, lsize = (ny, nz), (local_size or 1, 1)
     return kernel(
         rt.queue, gsize, lsize, src_buf, dst_buf, block_buf,
-        _int4(*src_shape), _int4(*src_offset), _int4(*src_full), _int4(*dst_shape),
-        _float4(*n_in), np.float32(cval), np.float32(det_scale),
+        _int4(*src_shape), _int4(*src_offset), _int4(*src_full), _int4(*dst_shape[:3]),
+        _int4(*dst_first), _float4(*n_in), np.float32(cval), np.float32(det_scale),
     )
 
 

@@ -13,11 +13,11 @@ import numpy as np
 from . import closed_form
 
 
-def _index_grid(dst_shape, z_range) -> np.ndarray:
+def _index_grid(dst_shape, z_range, y0: int = 0, x0: int = 0) -> np.ndarray:
     """Output-index points `(ix, iy, iz)` of planes `z_range` as `(n, 3)`."""
     _, ny, nx = dst_shape
-    iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(ny), np.arange(nx),
-                             indexing="ij")
+    iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(y0, y0 + ny),
+                             np.arange(x0, x0 + nx), indexing="ij")
     return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=-1).astype(float)
 
 
@@ -80,14 +80,16 @@ SAMPLERS = {0: sample_nearest, 1: sample_linear, 3: sample_cubic}
 
 
 def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mode, cval,
-                mass_preserving=False, det_scale=1.0, cubic_pad=0) -> np.ndarray:
-    """Warp output planes `z_range` (output indices): float64 `(nz', ny, nx, c)`.
+                mass_preserving=False, det_scale=1.0, cubic_pad=0, y0=0, x0=0) -> np.ndarray:
+    """Warp output planes `z_range`, rows `y0:y0+ny`, columns `x0:x0+nx` (output indices):
+    float64 `(nz', ny, nx, c)`.
 
     `src` is the input block `(z, y, x, c)` (or cubic coefficients), `offset` its
     start `(x, y, z)` in the full volume of shape `full` `(x, y, z)`; `block` is in
     output-index coordinates.
     """
-    stu = closed_form.inverse_map_grid(block, z_range, dst_shape[1], dst_shape[2]).reshape(-1, 3)
+    stu = closed_form.inverse_map_grid(block, z_range, dst_shape[1], dst_shape[2], y0=y0,
+                                       x0=x0).reshape(-1, 3)
     if mode == "nearest":
         valid = ~np.isnan(stu).any(axis=1)
         stu = np.clip(np.nan_to_num(stu), 0.0, 1.0)
@@ -99,7 +101,7 @@ def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mo
     if len(f):
         v = SAMPLERS[order](src, offset, full, f)
         if mass_preserving:
-            x = _index_grid(dst_shape, z_range)[valid]
+            x = _index_grid(dst_shape, z_range, y0, x0)[valid]
             det = np.linalg.det(closed_form.inverse_jacobian(block, x))
             v = v * np.abs(det * det_scale)[:, None]
         out[valid] = v

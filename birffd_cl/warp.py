@@ -7,6 +7,7 @@ input is sampled at continuous index `param * n - 1/2`, outside it is `cval`
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Callable
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import closed_form, launch, reference
+from . import closed_form, launch, memory, reference
 from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
 from .volume import Volume
@@ -32,14 +33,8 @@ REGION_SAMPLES = 33
 
 def default_memory_limit() -> int:
     """Half of the memory available now (MemAvailable), or 4 GiB if unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024 // 2
-    except OSError:
-        pass
-    return 4 << 30
+    avail = memory.available_memory()
+    return avail // 2 if avail else 4 << 30
 
 
 @dataclass
@@ -148,6 +143,41 @@ def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
     return values.astype(dtype)
 
 
+
+
+def _check_finite(data: np.ndarray) -> None:
+    """Refuse non-finite input for order 3: the B-spline prefilter is a recursive filter along
+    whole lines, so one NaN or inf would spread over every line through it, on all axes."""
+    if data.dtype.kind not in "fc":
+        return
+    step = max(1, (1 << 24) // max(1, data[0].size))
+    bad = 0
+    for z0 in range(0, data.shape[0], step):
+        bad += int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
+    if bad:
+        raise ValueError(
+            f"order=3 needs finite input, but {bad} voxel(s) are NaN or inf: the cubic "
+            "B-spline prefilter would spread them over whole lines of the volume; use "
+            "order=0 or 1 (non-finite values then reach only the output voxels whose "
+            "stencil holds them) or replace them first (e.g. numpy.nan_to_num)"
+        )
+
+
+def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool) -> None:
+    """Fail fast, before allocating, when the output (and cubic coefficients) cannot fit."""
+    need, parts = 0, []
+    if allocate_out:
+        need += math.prod(out_shape) * out_dtype.itemsize
+        parts.append(f"the output array {tuple(out_shape)} {out_dtype}")
+    if order == 3:
+        padded = math.prod(n + 2 * CUBIC_PAD for n in data.shape[:3])
+        channels = 1 if data.ndim == 3 else data.shape[3]
+        need += 3 * padded * channels * 8  # padded float64 copy, filter output, float32 copy
+        parts.append("the cubic B-spline coefficients")
+    if need:
+        memory.check_allocation(need, " and ".join(parts),
+                                "; use a smaller output grid (output_shape / output_spacing) "
+                                "or pass out= (e.g. a numpy.memmap)")
 
 
 def cubic_coefficients(data: np.ndarray, dtype=np.float32) -> np.ndarray:
@@ -278,6 +308,9 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     channels = 1 if data.ndim == 3 else data.shape[3]
     out_dtype = np.dtype(output_dtype if output_dtype is not None else data.dtype)
     out_shape = out_grid.shape + (() if data.ndim == 3 else (channels,))
+    if order == 3:
+        _check_finite(data)
+    _check_memory(out_shape, out_dtype, data, order, allocate_out=out is None)
     if out is None:
         out = np.empty(out_shape, dtype=out_dtype)
     elif out.shape != out_shape or out.dtype != out_dtype:
@@ -320,7 +353,7 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
                 src, offset = _input_block(source, slab, needs_copy, src_dtype)
             if src.base is None or src is not source:
                 stats.copied_input_bytes += src.nbytes if needs_copy else 0
-            runner.run(src, offset, block, dst, slab.z0, stats=stats, **common)
+            runner.run(src, offset, block, dst, (0, 0, slab.z0), stats=stats, **common)
         if isinstance(out, np.memmap):
             out.flush()
         if report:
@@ -331,14 +364,23 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     return out
 
 
+def _first_xyz(first) -> tuple[int, int, int]:
+    """An output box start `(x, y, z)`; a bare int is a z start."""
+    if isinstance(first, int | np.integer):
+        return (0, 0, int(first))
+    return tuple(int(v) for v in first)
+
+
 class _NumpyRunner:
     """The float64 numpy reference over one slab, in chunks of planes."""
 
     def src_dtype(self, dtype, order):
         return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
 
-    def run(self, src, offset, block, dst, z_first, *, stats, n_in, out_extent, order, mode,
+    def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
             cval, mass_preserving, det_scale, quadric_axis, channels, full):
+        """`dst` is the output box starting at `first` `(x, y, z)` (or a z start)."""
+        x_first, y_first, z_first = _first_xyz(first)
         nz, ny, nx = dst.shape[:3]
         per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
         pad = CUBIC_PAD if order == 3 else 0
@@ -347,7 +389,7 @@ class _NumpyRunner:
             values = reference.warp_planes(
                 src, offset, full, block, (nz, ny, nx), (z_first + z0, z_first + z1),
                 n_in=n_in, order=order, mode=mode, cval=cval, mass_preserving=mass_preserving,
-                det_scale=det_scale, cubic_pad=pad)
+                det_scale=det_scale, cubic_pad=pad, y0=y_first, x0=x_first)
             dst[z0:z1] = to_dtype(values, dst.dtype)
 
 
@@ -365,8 +407,9 @@ class _OpenCLRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
 
-    def run(self, src, offset, block, dst, z_first, *, stats, n_in, out_extent, order, mode,
+    def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
             cval, mass_preserving, det_scale, quadric_axis, channels, full):
+        """`dst` is the output box starting at `first` `(x, y, z)` (or a z start)."""
         rt = self.rt
         dst_dtype = launch.device_dtype(rt, dst.dtype)
         direct = dst.flags.c_contiguous and dst.dtype == dst_dtype and not isinstance(
@@ -385,8 +428,8 @@ class _OpenCLRunner:
         event = launch.launch_warp(
             rt, kernel, self.variant, src_buf, dst_buf, block_buf,
             src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
-            dst_shape=staging.shape[2::-1] + (z_first,), n_in=tuple(n_in), cval=cval,
-            det_scale=det_scale)
+            dst_shape=staging.shape[2::-1], dst_first=_first_xyz(first), n_in=tuple(n_in),
+            cval=cval, det_scale=det_scale)
         event.wait()
         stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
         launch.sync_to_host(rt, dst_buf, staging)
@@ -418,6 +461,7 @@ def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
     block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
+    _check_memory(out_grid.shape, np.dtype(np.float32), data, 1, allocate_out=True)
     if backend == "numpy":
         out = np.empty(out_grid.shape, np.float32)
         nz, ny, nx = out_grid.shape

@@ -3,8 +3,8 @@
 // interpolation.cl. Mirrored by birffd_cl/reference.py.
 //
 // The block is given in output-index coordinates of the whole output (x = (ix, iy, iz));
-// a launch covers the slab of planes dst_shape.w .. dst_shape.w + dst_shape.z, so slabbed
-// and one-pass results are bitwise identical. pn =
+// a launch covers the box of dst_shape voxels starting at dst_first in that frame, so
+// slabbed, tiled and one-pass results are bitwise identical. pn =
 // param * n_in is the parameter in input voxels and the input continuous index is
 // f = pn - 0.5 (the parameter cube spans the input box edge to edge).
 //
@@ -78,14 +78,15 @@ inline void warp_store(global const SRC_T *src, const src_geometry *g, const war
 
 kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant const float *blk,
                        int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
-                       float4 n_in, float cval, float det_scale)
+                       int4 dst_first, float4 n_in, float cval, float det_scale)
 {
     int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
     if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
         return;
     src_geometry g = {src_shape, src_offset, src_full};
     warp_params w = {n_in.xyz, cval, det_scale};
-    float3 x = (float3)((float)ix, (float)iy, (float)(iz + dst_shape.w));
+    float3 x = (float3)((float)(ix + dst_first.x), (float)(iy + dst_first.y),
+                        (float)(iz + dst_first.z));
     size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
     warp_store(src, &g, &w, blk, x, scaled_inverse(blk, x, w.n_in), dst, o);
 }
@@ -223,21 +224,22 @@ inline void store_cval_run(global DST_T *dst, size_t o, int count, float cval)
 
 kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const float *blk,
                      int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
-                     float4 n_in, float cval, float det_scale)
+                     int4 dst_first, float4 n_in, float cval, float det_scale)
 {
     int iy = get_global_id(0), iz = get_global_id(1);
     if (iy >= dst_shape.y || iz >= dst_shape.z)
         return;
     src_geometry g = {src_shape, src_offset, src_full};
     warp_params w = {n_in.xyz, cval, det_scale};
-    float y = (float)iy, z = (float)(iz + dst_shape.w);
+    float y = (float)(iy + dst_first.y), z = (float)(iz + dst_first.z);
     axis_row rs = make_axis_row(blk, 0, y, z);
     axis_row rt = make_axis_row(blk, 1, y, z);
     axis_row ru = make_axis_row(blk, 2, y, z);
-    int nx = dst_shape.x;
+    int nx = dst_shape.x, x_first = dst_first.x;
     int lo = 0, hi = nx - 1;
 #if !MODE_NEAREST
-    float flo = -1.0f, fhi = (float)nx;
+    // Clip in the full output frame, then move to this launch's columns.
+    float flo = (float)(x_first - 1), fhi = (float)(x_first + nx);
     if (QUADRIC_AXIS != 0) { clip_form(rs.a0, &flo, &fhi); clip_form(rs.a1, &flo, &fhi); }
     if (QUADRIC_AXIS != 1) { clip_form(rt.a0, &flo, &fhi); clip_form(rt.a1, &flo, &fhi); }
     if (QUADRIC_AXIS != 2) { clip_form(ru.a0, &flo, &fhi); clip_form(ru.a1, &flo, &fhi); }
@@ -245,8 +247,8 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
         lo = nx;
         hi = nx - 1;
     } else {
-        lo = max(0, (int)ceil(fmax(flo, -1.0f)) - 1);
-        hi = min(nx - 1, (int)floor(fmin(fhi, (float)nx)) + 1);
+        lo = max(0, (int)ceil(fmax(flo, (float)(x_first - 1))) - 1 - x_first);
+        hi = min(nx - 1, (int)floor(fmin(fhi, (float)(x_first + nx))) + 1 - x_first);
     }
 #endif
     size_t row = ((size_t)iz * dst_shape.y + iy) * nx;
@@ -255,7 +257,7 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     store_cval_run(dst, (row + stop) * CHANNELS, nx - stop, cval);
     for (int x0 = start; x0 < stop; x0 += VW) {
         int count = min(VW, stop - x0);
-        floatV x = (float)x0 + LANES;
+        floatV x = (float)(x0 + x_first) + LANES;
         floatV s = row_param(&rs, 0, x, w.n_in.x), t = row_param(&rt, 1, x, w.n_in.y);
         floatV u = row_param(&ru, 2, x, w.n_in.z);
         int8 lane_ok = convert_int8(LANES) < count;
@@ -303,8 +305,8 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
             float v[CHANNELS];
             SAMPLE(src, &g, (float3)(fxs[l], fys[l], fzs[l]), v);
 #if MASS_PRESERVING
-            float scale = fabs(inverse_jacobian_det(blk, (float3)((float)(x0 + l), y, z))
-                               * w.det_scale);
+            float scale = fabs(inverse_jacobian_det(blk, (float3)((float)(x0 + l + x_first), y,
+                                                                  z)) * w.det_scale);
             for (int c = 0; c < CHANNELS; ++c)
                 v[c] *= scale;
 #endif

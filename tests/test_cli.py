@@ -504,3 +504,29 @@ def test_bench_command_quick(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
     assert report and "environment" in report
+
+
+def test_warp_zarr_to_zarr(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    ffd = load_lattice(example_path("figure3"))
+    lo, hi = ffd.bounds()
+    vol = np.random.default_rng(3).random((24, 26, 28), dtype=np.float32)
+    spacing = (hi - lo) / np.array(vol.shape[::-1])
+    src = zarr.create_array(store=str(tmp_path / "in.zarr"), shape=vol.shape, chunks=(8, 8, 8),
+                            dtype=vol.dtype)
+    src[...] = vol
+    src.attrs["spacing"] = spacing.tolist()
+    src.attrs["origin"] = (lo + spacing / 2).tolist()
+    cmd = [sys.executable, "-m", "birffd_cl.cli", "warp", str(tmp_path / "in.zarr"),
+           str(tmp_path / "out.zarr"), "-l", "figure3", "--chunks", "10",
+           "--scheduler", "synchronous"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")
+    ref = warp_volume(Volume(vol, spacing, lo + spacing / 2), ffd)
+    np.testing.assert_array_equal(out[...], ref.data)
+    np.testing.assert_allclose(out.attrs["spacing"], ref.spacing)
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+    resumed = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and "0 blocks computed" in resumed.stdout

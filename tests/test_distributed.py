@@ -15,7 +15,7 @@ da = pytest.importorskip("dask.array")
 distributed = pytest.importorskip("distributed")
 zarr = pytest.importorskip("zarr")
 
-from birffd_cl import PARAM_ERROR_BOUND, Volume, load_lattice, warp, warp_volume  # noqa: E402
+from birffd_cl import Volume, load_lattice, warp, warp_volume  # noqa: E402
 from birffd_cl.distributed import (  # noqa: E402
     DONE_DIR,
     block_plans,
@@ -28,8 +28,8 @@ from birffd_cl.distributed import (  # noqa: E402
 from birffd_cl.lattice import example_path, parse_lattice  # noqa: E402
 
 NETS = ("figure2", "figure3")
-EXACT_CHUNKS = [(16, -1, -1), (13, -1, -1)]  # whole x/y: bitwise equal to warp()
-BLOCK_CHUNKS = [16, (20, 17, 23)]  # split along y/x: float32-parameter tolerance
+EXACT_CHUNKS = [(16, -1, -1), (13, -1, -1)]  # whole x/y
+BLOCK_CHUNKS = [16, (20, 17, 23)]  # split along y/x too
 
 
 @pytest.fixture(scope="module")
@@ -52,21 +52,19 @@ def placed(name, shape, seed=0, channels=None):
 
 
 def tolerance(vol):
-    """|Δ| bound for blocks split along y/x (module docstring of birffd_cl.distributed)."""
-    return 4 * PARAM_ERROR_BOUND * max(vol.shape[:3]) * float(vol.max() - vol.min())
+    """Order 3 with blocks: float32 rounding of the locally prefiltered coefficients."""
+    return 1e-5 * float(np.abs(vol).max())
 
 
 def check_close(out, ref, order, exact, vol, cval=0.0):
-    """Bitwise for whole-x/y blocks; else within `tolerance` except rare voxels (< 1e-4)
-    on the deformed region's boundary, cval on one side (order 0: a neighbour's value)."""
+    """Orders 0 and 1: bitwise for every chunking (blocks are evaluated in the full output
+    frame); order 3: bitwise for whole-x/y blocks, else within float32 rounding of the
+    locally prefiltered coefficients."""
     assert out.shape == ref.shape and out.dtype == ref.dtype
-    if exact:
+    if exact or order < 3:
         np.testing.assert_array_equal(out, ref)
         return
-    bad = out != ref if order == 0 else np.abs(out - ref) > tolerance(vol)
-    assert bad.mean() <= 1e-4
-    if order:
-        assert np.all((out[bad] == cval) | (ref[bad] == cval))
+    assert np.abs(out.astype(float) - ref.astype(float)).max() <= tolerance(vol)
 
 
 @pytest.mark.parametrize("order", [0, 1, 3])

@@ -1,0 +1,41 @@
+"""How much memory is available, and refusing allocations that cannot fit *before* making
+them: with Linux's overcommit a too-large `np.empty` may succeed and the process is then
+killed by the OOM killer when the pages are touched, with no message and no cleanup."""
+
+from __future__ import annotations
+
+import os
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (Linux `MemAvailable`), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def format_bytes(n: float) -> str:
+    """`1536` -> `'1.5 KiB'`."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"):
+        if abs(n) < 1024 or unit == "EiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.3g} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
+
+
+def check_allocation(nbytes: int, what: str, hint: str = "") -> None:
+    """Raise `MemoryError` naming `what` if `nbytes` exceed the memory available now."""
+    avail = available_memory()
+    if avail is not None and nbytes > avail:
+        raise MemoryError(
+            f"{what} needs {format_bytes(nbytes)}, more than the {format_bytes(avail)} of "
+            f"memory available{hint}"
+        )
