@@ -1,27 +1,72 @@
 """Atomic writes: a temporary sibling, fsync, rename. A failed or interrupted write leaves
-the old file (or no file), never a partial one."""
+the old file (or no file), never a partial one.
+
+A write that raises removes its temporary. A writer killed outright (SIGKILL, power loss)
+cannot: its hidden sibling `.NAME.tmp-XXXXXXXX.EXT` stays behind. The next successful write
+of the same target removes such siblings once they are `STALE_TEMP_SECONDS` old (younger
+ones may belong to another writer that is still running)."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import secrets
+import shutil
 import stat
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 MULTI_SUFFIXES = (".nii.gz", ".tar.gz")
+STALE_TEMP_SECONDS = 3600.0
 
 
-def temp_sibling(target: Path, *, directory: bool = False) -> Path:
-    """A fresh hidden name beside `target` that keeps its extension (`.nii.gz` included)."""
+def _stem_ext(target: Path, directory: bool) -> tuple[str, str]:
     name = target.name
     ext = ""
     if not directory:
         ext = next((s for s in MULTI_SUFFIXES if name.lower().endswith(s)), "")
         ext = name[-len(ext):] if ext else os.path.splitext(name)[1]
-    stem = name[: len(name) - len(ext)] if ext else name
+    return (name[: len(name) - len(ext)] if ext else name), ext
+
+
+def temp_sibling(target: Path, *, directory: bool = False) -> Path:
+    """A fresh hidden name beside `target` that keeps its extension (`.nii.gz` included)."""
+    stem, ext = _stem_ext(target, directory)
     return target.parent / f".{stem}.tmp-{secrets.token_hex(4)}{ext}"
+
+
+def remove_stale_temps(target: str | os.PathLike, *, directory: bool = False,
+                       max_age: float = STALE_TEMP_SECONDS) -> list[Path]:
+    """Remove `target`'s temporary siblings (see `temp_sibling`) older than `max_age`
+    seconds, left by killed writers; returns what was removed. Never raises."""
+    target = Path(target)
+    stem, ext = _stem_ext(target, directory)
+    pattern = re.compile(re.escape(f".{stem}.tmp-") + "[0-9a-f]{8}" + re.escape(ext))
+    removed = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(target.parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if now - st.st_mtime < max_age:
+                continue
+            if stat.S_ISDIR(st.st_mode):
+                if not directory:
+                    continue
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            pass
+    return removed
 
 
 def fsync_path(path: Path) -> None:
@@ -56,6 +101,7 @@ def atomic_path(target: str | os.PathLike, *, overwrite: bool = True) -> Iterato
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+    remove_stale_temps(target)
 
 
 def atomic_write_text(target: str | os.PathLike, text: str) -> Path:

@@ -282,6 +282,8 @@ def cmd_warp(args) -> int:
         raise UserError(f"{args.input}: input dtype {volume.data.dtype}: {exc}") from None
     except MemoryError as exc:
         text = str(exc).replace("memory_limit", "--memory-limit")
+        if "memory available" in text:  # refused before allocating; drop the API hint
+            text = text.split("; ")[0]
         if "memory limit" not in text:
             text = (f"{text or 'allocation failed'}; use a smaller output grid "
                     "(--output-shape / --output-spacing)")

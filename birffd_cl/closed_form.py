@@ -107,6 +107,16 @@ def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
             planes[axis, 4] = -a0
             planes[axis, 4, 0] += n_in[axis]
             mask |= 1 << axis
+    # Keep float32 in range: N/(N+M) is invariant under scaling (P, Q) together and
+    # (A0, B0, A1, B1) together; powers of two are exact, and only far-out blocks change.
+    for axis in range(3):
+        if (mask >> axis) & 1:
+            continue
+        groups = [[0, 1], [2, 3, 4, 5]] if axis == quadric_axis else [[2, 3, 4, 5]]
+        for group in groups:
+            big = float(np.abs(planes[axis, group]).max())
+            if np.isfinite(big) and big > 0 and not 2.0**-60 <= big <= 2.0**60:
+                planes[axis, group] *= 2.0 ** -int(np.frexp(big)[1])
     return planes.reshape(BLOCK_SIZE), mask
 
 

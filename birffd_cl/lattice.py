@@ -44,10 +44,16 @@ def _number(value, where: str, path: Path) -> float:
     if isinstance(value, bool):
         raise LatticeFileError(f"{path}: {where} must be a number, got {value!r}")
     if isinstance(value, int | float):
-        out = float(value)
+        try:
+            out = float(value)
+        except OverflowError:
+            out = math.inf
     elif isinstance(value, str):
         try:
-            out = float(Fraction(value.strip()))
+            # Decimal text through float() (a huge exponent such as "1e999999999" would make
+            # Fraction build a gigantic integer); only "p/q" goes through Fraction (exact).
+            text = value.strip()
+            out = float(Fraction(text)) if "/" in text else float(text)
         except OverflowError:
             out = math.inf
         except (ValueError, ZeroDivisionError):
@@ -57,7 +63,10 @@ def _number(value, where: str, path: Path) -> float:
     else:
         raise LatticeFileError(f"{path}: {where} must be a number, got {type(value).__name__}")
     if not math.isfinite(out):
-        raise LatticeFileError(f"{path}: {where} is not finite ({value!r})")
+        raise LatticeFileError(
+            f"{path}: {where} is not finite ({value!r}: beyond float64's range)"
+            if math.isinf(out) else
+            f"{path}: {where} is not finite ({value!r})")
     return out
 
 
@@ -127,10 +136,23 @@ def parse_lattice(doc, path: str | os.PathLike = "<lattice>") -> BirationalFFD:
     return ffd
 
 
+def _json_int(text: str):
+    """JSON integers: Python ints, but floats (possibly inf) past float64's range, so that
+    a 5000-digit literal is "not finite" rather than an int-conversion error."""
+    return int(text) if len(text) <= 300 else float(text)
+
+
+MAX_LATTICE_BYTES = 16 << 20
+
+
 def load_lattice(path: str | os.PathLike) -> BirationalFFD:
     """Read, validate and solve a lattice JSON file."""
     path = Path(path)
     try:
+        if path.is_file() and path.stat().st_size > MAX_LATTICE_BYTES:
+            raise LatticeFileError(
+                f"{path}: {path.stat().st_size} bytes is too large for a lattice file "
+                f"(limit {MAX_LATTICE_BYTES >> 20} MiB)")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise LatticeFileError(f"{path}: no such lattice file") from None
@@ -139,11 +161,13 @@ def load_lattice(path: str | os.PathLike) -> BirationalFFD:
     if not text.strip():
         raise LatticeFileError(f"{path}: lattice file is empty")
     try:
-        doc = json.loads(text, parse_constant=lambda c: float("nan"))
+        doc = json.loads(text, parse_constant=lambda c: float("nan"), parse_int=_json_int)
     except json.JSONDecodeError as exc:
         raise LatticeFileError(
             f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
         ) from None
+    except ValueError as exc:
+        raise LatticeFileError(f"{path}: not valid JSON ({exc})") from None
     except RecursionError:
         raise LatticeFileError(f"{path}: JSON nested too deeply") from None
     return parse_lattice(doc, path)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -19,6 +21,33 @@ DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
 
 class OpenCLUnavailableError(RuntimeError):
     """No usable OpenCL platform/device; the message says how to get one."""
+
+
+class OpenCLRuntimeError(OpenCLUnavailableError):
+    """An OpenCL call failed on a working device (out of resources, allocation failure...)."""
+
+
+_RESOURCE_ERRORS = ("OUT_OF_RESOURCES", "MEM_OBJECT_ALLOCATION_FAILURE", "OUT_OF_HOST_MEMORY",
+                    "INVALID_BUFFER_SIZE", "INVALID_WORK_GROUP_SIZE")
+
+
+@contextlib.contextmanager
+def reported(rt, what: str) -> Iterator[None]:
+    """Turn a pyopencl error raised while `what` into an `OpenCLRuntimeError` that names
+    the device, the failing call and the fallback."""
+    import pyopencl as cl
+
+    try:
+        yield
+    except cl.Error as exc:
+        text = " ".join(str(exc).split())
+        hint = ("; a smaller memory limit (memory_limit, --memory-limit) makes smaller slabs"
+                if isinstance(exc, cl.MemoryError) or any(e in text for e in _RESOURCE_ERRORS)
+                else "")
+        raise OpenCLRuntimeError(
+            f"OpenCL failed on {getattr(rt.device, 'name', 'the device')} while {what} "
+            f"({type(exc).__name__}: {text}){hint}; use backend='numpy' as a fallback"
+        ) from exc
 
 
 def default_cache_dir() -> Path:

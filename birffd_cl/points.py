@@ -27,7 +27,7 @@ def _check_points(points, name):
 def inverse_points(ffd, xyz, *, backend: str = "opencl", device=None) -> np.ndarray:
     """φ⁻¹ of world points `(n, 3)` (float32 on the device, returned as float64)."""
     from . import launch
-    from .opencl import get_runtime
+    from .opencl import get_runtime, reported
 
     if backend != "opencl":
         raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
@@ -36,14 +36,15 @@ def inverse_points(ffd, xyz, *, backend: str = "opencl", device=None) -> np.ndar
     local = (xyz - s_inv[1:, 0]) * s[1, 1]
     block = closed_form.compose_affine(ffd.inverse_coefficients(), s_inv)
     rt = get_runtime(device)
-    return launch.launch_points(rt, "inverse_points", ffd.quadric_axis, local, block).astype(
-        np.float64)
+    with reported(rt, "mapping points through φ⁻¹"):
+        return launch.launch_points(rt, "inverse_points", ffd.quadric_axis, local,
+                                    block).astype(np.float64)
 
 
 def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndarray:
     """φ of parameters `(n, 3)` (float32 on the device, returned as float64)."""
     from . import launch
-    from .opencl import get_runtime
+    from .opencl import get_runtime, reported
 
     if backend != "opencl":
         raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
@@ -53,5 +54,6 @@ def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndar
     w = ffd.weights[..., None]
     coeffs = np.concatenate([w * cp_local, w], axis=-1).reshape(32)
     rt = get_runtime(device)
-    local = launch.launch_points(rt, "forward_points", -1, stu, coeffs).astype(np.float64)
+    with reported(rt, "mapping points through φ"):
+        local = launch.launch_points(rt, "forward_points", -1, stu, coeffs).astype(np.float64)
     return local * s_inv[1, 1] + s_inv[1:, 0]

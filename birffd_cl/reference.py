@@ -99,7 +99,8 @@ def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mo
     out = np.full((len(stu), src.shape[3]), float(cval))
     f = stu[valid] * np.asarray(n_in, float) - 0.5 + cubic_pad
     if len(f):
-        v = SAMPLERS[order](src, offset, full, f)
+        with np.errstate(invalid="ignore"):  # 0 * NaN in a stencil: NaN, as in the kernels
+            v = SAMPLERS[order](src, offset, full, f)
         if mass_preserving:
             x = _index_grid(dst_shape, z_range, y0, x0)[valid]
             det = np.linalg.det(closed_form.inverse_jacobian(block, x))

@@ -28,7 +28,13 @@ float16 is widened to float32 on write. Everything else is stored as-is or refus
 
 Writes are atomic: data goes to a hidden temporary file (or directory for slice
 sequences) next to the target, is fsynced, and is moved into place with
-:func:`os.replace`; on error the temporary is removed and the old target is untouched.
+:func:`os.replace`; on error the temporary is removed and the old target is untouched. A
+writer killed outright leaves its hidden temporary behind; the next successful write of the
+same target removes those older than an hour (:mod:`birffd_cl.atomic`).
+
+Reads check what a header claims (array shape, NIfTI dimensions, VTK extents and block
+headers, TIFF page sizes) against the file size and the available memory before allocating
+anything; see ``docs/reliability.md``.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import contextlib
 import functools
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -47,7 +54,8 @@ from typing import Any
 
 import numpy as np
 
-from birffd_cl.atomic import atomic_path, fsync_path, temp_sibling
+from birffd_cl import memory
+from birffd_cl.atomic import atomic_path, fsync_path, remove_stale_temps, temp_sibling
 from birffd_cl.volume import Volume
 
 __all__ = [
@@ -219,6 +227,36 @@ def _check_readable_file(path: Path) -> None:
         raise VolumeFileError(path, "file is empty (0 bytes)")
 
 
+_MAX_COMPRESSION_RATIO = 1100
+"""Upper bound on uncompressed / compressed size (deflate cannot exceed about 1032:1)."""
+
+
+def _check_claimed_size(path: PathArg, nbytes: int, what: str, *, stored: int | None = None,
+                        compressed: bool = False) -> None:
+    """Refuse, before allocating, a header whose data cannot be in the file or in memory.
+
+    `stored` is how many bytes of an uncompressed file can hold the data; `compressed`
+    bounds the data by `_MAX_COMPRESSION_RATIO` times the file size.
+    """
+    size = os.path.getsize(path)
+    fmt = memory.format_bytes
+    if stored is not None and nbytes > stored:
+        raise VolumeFileError(
+            path, f"{what} needs {fmt(nbytes)} of voxel data but the file holds only "
+            f"{fmt(max(stored, 0))}: truncated file or corrupt header"
+        )
+    if compressed and nbytes > _MAX_COMPRESSION_RATIO * size + (1 << 20):
+        raise VolumeFileError(
+            path, f"{what} claims {fmt(nbytes)} of voxel data, more than a compressed file "
+            f"of {fmt(size)} can hold: corrupt header"
+        )
+    avail = memory.available_memory()
+    if avail is not None and nbytes > avail:
+        raise VolumeFileError(
+            path, f"{what} needs {fmt(nbytes)}, more than the {fmt(avail)} of memory available"
+        )
+
+
 def _native(arr: np.ndarray) -> np.ndarray:
     if not arr.dtype.isnative:
         arr = arr.astype(arr.dtype.newbyteorder("="))
@@ -273,6 +311,8 @@ def write_volume(path: PathArg, volume: Volume, *, overwrite: bool = True) -> Pa
         raise TypeError(f"write_volume needs a Volume, got {type(volume).__name__}")
     kind = _detect(path, for_write=True)
     p = os.fspath(path)
+    if volume.data.size == 0:
+        raise VolumeFileError(p, f"refusing to write an empty volume (shape {volume.data.shape})")
     try:
         if kind == "pattern":
             return _write_pattern(p, volume, overwrite=overwrite)
@@ -448,6 +488,8 @@ def _geometry_from_spec(spec, path: PathArg) -> dict[str, Any]:
 
 
 def _make_volume(data: np.ndarray, geom: dict[str, Any], path: PathArg, meta: dict) -> Volume:
+    if data.size == 0:
+        raise VolumeFileError(path, f"holds no voxels (shape {data.shape})")
     try:
         return Volume(
             data=data,
@@ -522,7 +564,10 @@ def _read_oiio_stack(path: str) -> Volume:
     try:
         slabs, first = [], None
         index = 0
+        total = 0
         while inp.seek_subimage(index, 0):
+            total += inp.spec().image_bytes()
+            _check_claimed_size(path, total, f"slices 0..{index}")
             arr, spec = _read_subimage(inp, index, path)
             if first is None:
                 first = spec
@@ -679,10 +724,13 @@ def _pattern_files(pattern: str) -> list[Path]:
 
 def _read_slices(files: list[Path], label: str, meta: dict) -> Volume:
     slabs, first, first_spec = [], None, None
+    total = 0
     for f in files:
         _check_readable_file(f)
         inp = _open_input(f)
         try:
+            total += inp.spec().image_bytes()
+            _check_claimed_size(f, total, f"the slices up to {f.name}")
             arr, spec = _read_subimage(inp, 0, f)
             if inp.seek_subimage(1, 0):
                 raise VolumeFileError(f, "slice file holds several images; expected one 2D image")
@@ -799,6 +847,7 @@ def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
     finally:
         if backup is not None:
             shutil.rmtree(backup, ignore_errors=True)
+    remove_stale_temps(directory, directory=True)
     return directory
 
 
@@ -814,6 +863,14 @@ def _read_nifti(path: str) -> Volume:
         raise VolumeFileError(path, f"not a readable NIfTI file: {exc}") from exc
     if not isinstance(img, nib.Nifti1Image | nib.Nifti2Image):
         raise VolumeFileError(path, f"expected NIfTI, nibabel read {type(img).__name__}")
+    shape = tuple(int(n) for n in img.header.get_data_shape())
+    if any(n < 1 for n in shape):
+        raise VolumeFileError(path, f"NIfTI header has shape {shape}: no voxels")
+    nbytes = math.prod(shape) * img.header.get_data_dtype().itemsize
+    compressed = path.lower().endswith(".gz")
+    offset = max(int(getattr(img.dataobj, "offset", 0)), int(img.header.get_data_offset()))
+    _check_claimed_size(path, nbytes, f"NIfTI header shape {shape}", compressed=compressed,
+                        stored=None if compressed else os.path.getsize(path) - offset)
     try:
         arr = np.asanyarray(img.dataobj)
     except Exception as exc:  # EOFError, zlib.error, OSError on truncated data
@@ -924,10 +981,132 @@ def _check_vti_envelope(path: str) -> None:
         raise VolumeFileError(path, "VTK XML file is truncated (no closing </VTKFile>)")
 
 
+_VTK_TYPE_SIZES = {"Int8": 1, "UInt8": 1, "Char": 1, "Int16": 2, "UInt16": 2, "Int32": 4,
+                   "UInt32": 4, "Int64": 8, "UInt64": 8, "Float32": 4, "Float64": 8}
+_VTI_TAG_RE = re.compile(rb"<(VTKFile|ImageData|Piece|PointData|CellData|DataArray|AppendedData)"
+                         rb"\b([^>]*)>")
+_XML_ATTR_RE = re.compile(rb'([A-Za-z_][\w:.-]*)\s*=\s*"([^"]*)"')
+
+
+def _vti_extent(text: str | None, path: str, what: str) -> list[int]:
+    try:
+        ext = [int(v) for v in (text or "").split()]
+    except ValueError:
+        ext = []
+    if len(ext) != 6:
+        raise VolumeFileError(path, f"VTK {what} {text!r} is not 6 integers")
+    dims = [ext[2 * a + 1] - ext[2 * a] + 1 for a in range(3)]
+    if min(dims) < 1:
+        raise VolumeFileError(path, f"VTK {what} {text!r} is empty or negative")
+    return dims
+
+
+def _vti_header_ints(mm, pos: int, count: int, isz: int, order: str, base64: bool) -> list:
+    """`count` header integers of `isz` bytes at `pos` (raw bytes or base64 text)."""
+    import base64 as b64
+    import binascii
+
+    nbytes = count * isz
+    if base64:
+        while pos < len(mm) and mm[pos:pos + 1].isspace():
+            pos += 1
+        chars = -(-nbytes // 3) * 4
+        try:
+            raw = b64.b64decode(bytes(mm[pos:pos + chars]), validate=True)[:nbytes]
+        except (binascii.Error, ValueError):
+            raw = b""
+    else:
+        raw = bytes(mm[pos:pos + nbytes])
+    if len(raw) != nbytes:
+        return []
+    return list(np.frombuffer(raw, dtype=f"{order}u{isz}").astype(object))
+
+
+def _check_vti_layout(path: str) -> None:
+    """Check the sizes a VTK XML image file declares before VTK reads it.
+
+    VTK allocates what the extents and the compressed-block headers say; a corrupt or
+    hostile header can make it throw `std::bad_alloc`, which aborts the whole process.
+    """
+    import mmap
+
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+        app = mm.find(b"<AppendedData")
+        top: dict[str, str] = {}
+        count = {"PointData": None, "CellData": None}
+        section = None
+        arrays = []
+        for m in _VTI_TAG_RE.finditer(mm, 0, size if app < 0 else app):
+            tag = m.group(1).decode()
+            attrs = {k.decode(): v.decode("latin-1") for k, v in _XML_ATTR_RE.findall(m.group(2))}
+            if tag == "VTKFile":
+                top = attrs
+            elif tag == "ImageData":
+                _vti_extent(attrs.get("WholeExtent"), path, "WholeExtent")
+            elif tag == "Piece":
+                dims = _vti_extent(attrs.get("Extent"), path, "piece Extent")
+                count = {"PointData": math.prod(dims),
+                         "CellData": math.prod(max(d - 1, 1) for d in dims)}
+            elif tag in count:
+                section = tag
+            elif tag == "DataArray" and section is not None and count[section] is not None:
+                tsize = _VTK_TYPE_SIZES.get(attrs.get("type", ""))
+                try:
+                    comps = int(attrs.get("NumberOfComponents", "1"))
+                    offset = int(attrs.get("offset", "0"))
+                except ValueError:
+                    raise VolumeFileError(path, "VTK DataArray has a malformed attribute") from None
+                if tsize is None:
+                    continue
+                if comps < 1 or offset < 0:
+                    raise VolumeFileError(path, f"VTK DataArray {attrs.get('Name')!r} has "
+                                                f"{comps} components at offset {offset}")
+                arrays.append((attrs.get("Name"), count[section] * comps * tsize,
+                               attrs.get("format", "ascii"), m.end(), offset))
+        compressed = bool(top.get("compressor"))
+        total = sum(a[1] for a in arrays)
+        _check_claimed_size(path, total, "the VTK header", stored=None if compressed else size,
+                            compressed=compressed)
+        isz = 8 if top.get("header_type") == "UInt64" else 4
+        order = ">" if top.get("byte_order") == "BigEndian" else "<"
+        data_start, app_base64 = None, False
+        if app >= 0:
+            m = _VTI_TAG_RE.match(mm, app)
+            under = mm.find(b"_", m.end() if m else app)
+            if m is None or under < 0:
+                raise VolumeFileError(path, "VTK AppendedData section is malformed")
+            data_start = under + 1
+            app_base64 = b'encoding="base64"' in m.group(2)
+        for name, expected, fmt, content, offset in arrays:
+            if fmt == "binary":
+                pos, base64 = content, True
+            elif fmt == "appended" and data_start is not None:
+                pos, base64 = data_start + offset, app_base64
+            else:
+                continue  # ascii: VTK parses the text it finds
+            if compressed:
+                head = _vti_header_ints(mm, pos, 3, isz, order, base64)
+                ok = len(head) == 3 and head[0] >= 1 and head[1] >= 1 and head[2] <= head[1]
+                got = (head[0] - 1) * head[1] + (head[2] or head[1]) if ok else None
+                ok = ok and (3 + head[0]) * isz <= size
+            else:
+                head = _vti_header_ints(mm, pos, 1, isz, order, base64)
+                got = head[0] if head else None
+                ok = got is not None
+            if not ok or got != expected:
+                said = "an inconsistent block layout" if got is None else f"{got} bytes"
+                raise VolumeFileError(
+                    path, f"VTK array {name!r}: its data header gives {said}, the extent and "
+                    f"type need {expected}: corrupt file"
+                )
+
+
 def _read_vti(path: str) -> Volume:
     import pyvista as pv
 
     _check_vti_envelope(path)
+    _check_vti_layout(path)
     try:
         with _quiet_vtk():
             ds = pv.read(path)
@@ -994,11 +1173,34 @@ def _sidecar(path: PathArg) -> Path:
     return Path(os.fspath(path) + SIDECAR_SUFFIX)
 
 
+def _check_npy_header(path: str) -> None:
+    """Validate a version 1/2 `.npy` header (dtype, dimensions, size) before loading."""
+    fmt = np.lib.format
+    with open(path, "rb") as fh:
+        try:
+            version = fmt.read_magic(fh)
+            readers = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+            if version not in readers:
+                return  # np.load decides
+            shape, _, dtype = readers[version](fh)
+        except (ValueError, EOFError, OSError, SyntaxError) as exc:
+            raise VolumeFileError(path, f"bad .npy header: {exc}") from None
+        offset = fh.tell()
+    if dtype.hasobject or dtype.kind not in "biufc":
+        raise VolumeFileError(path, f"dtype {dtype} is not numeric")
+    if len(shape) not in (3, 4):
+        raise VolumeFileError(path, f"array has shape {shape}; need (z, y, x[, c])")
+    _check_claimed_size(path, math.prod(shape) * dtype.itemsize,
+                        f".npy header shape {shape} {dtype}",
+                        stored=os.path.getsize(path) - offset)
+
+
 def _read_npy(path: str) -> Volume:
     with open(path, "rb") as fh:
         magic = fh.read(6)
     if magic != b"\x93NUMPY":
         raise VolumeFileError(path, "not a .npy file (bad magic bytes)")
+    _check_npy_header(path)
     try:
         arr = np.load(path, allow_pickle=False)
     except Exception as exc:
@@ -1043,6 +1245,9 @@ def _write_npy(target: Path, volume: Volume, *, overwrite: bool) -> Path:
     with _atomic_file(target, overwrite=overwrite) as tmp:
         with open(tmp, "wb") as fh:
             np.save(fh, np.ascontiguousarray(data), allow_pickle=False)
+        # The long fsync first: the sidecar is then replaced just before the array, so a
+        # kill can leave a new sidecar beside the old array only for one rename.
+        fsync_path(tmp)
         with _atomic_file(side, overwrite=overwrite) as tmp_side:
             tmp_side.write_text(json.dumps(sidecar, indent=2) + "\n", encoding="utf-8")
     return target

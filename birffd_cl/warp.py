@@ -193,7 +193,8 @@ def cubic_coefficients(data: np.ndarray, dtype=np.float32) -> np.ndarray:
     for axis in range(3):
         padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror",
                                          output=np.float64)
-    return padded.astype(dtype, copy=False)
+    with np.errstate(over="ignore"):  # overflow to inf is refused by warp()
+        return padded.astype(dtype, copy=False)
 
 
 def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
@@ -296,7 +297,11 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     prefiltered like scipy's `mode="nearest"`). Integer outputs are rounded and
     saturated. `mass_preserving` multiplies by the inverse Jacobian determinant
     (density volumes keep their integral). Output is computed in z slabs whose
-    working set fits `memory_limit` bytes (default half the available RAM).
+    working set fits `memory_limit` bytes (default half the available RAM); an output
+    that cannot fit in the available memory is refused with `MemoryError` before it is
+    allocated (pass `out=`, e.g. a `numpy.memmap`, to go beyond). Non-finite input
+    voxels reach only the output voxels whose order 0/1 stencil reads them; order 3
+    refuses non-finite input (docs/reliability.md).
     """
     t_start = time.perf_counter()
     _check_options(order, mode, backend, cval)
@@ -329,6 +334,9 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     if order == 3:
         source = cubic_coefficients(source, np.float64 if backend == "numpy" else np.float32)
         needs_copy = False
+        if not np.all(np.isfinite(source)):
+            raise ValueError("the cubic B-spline coefficients of this input overflow float32 "
+                             "(values near the float32 limit); use backend='numpy' or order 1")
     block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
@@ -397,8 +405,9 @@ class _OpenCLRunner:
     """The warp kernels over one slab on an OpenCL device."""
 
     def __init__(self, device, variant):
-        from .opencl import get_runtime
+        from .opencl import get_runtime, reported
 
+        self.reported = reported
         if variant not in launch.VARIANTS:
             raise ValueError(f"variant must be one of {launch.VARIANTS}, got {variant!r}")
         self.rt = get_runtime(device)
@@ -416,23 +425,34 @@ class _OpenCLRunner:
             dst, np.memmap) and not isinstance(getattr(dst, "base", None), np.memmap)
         staging = dst if direct else np.empty(dst.shape, dtype=dst_dtype)
         kblock, affine_mask = closed_form.kernel_block(block, n_in, out_extent, quadric_axis)
+        with np.errstate(over="ignore"):
+            finite32 = np.all(np.isfinite(kblock.astype(np.float32)))
+        if not finite32:
+            raise ValueError("the map's coefficients on this output grid overflow float32; "
+                             "use backend='numpy' (float64)")
+        if max(dst.shape[:3] + src.shape[:3]) >= 2**31 - 1:
+            raise ValueError("the OpenCL kernels take fewer than 2**31 - 1 voxels per axis; "
+                             "use backend='numpy'")
         src = np.ascontiguousarray(src)
-        wide = max(src.size, staging.size) >= 2**31 - 1
-        kernel = launch.warp_kernel(
-            rt, variant=self.variant, order=order, mode=mode, mass_preserving=mass_preserving,
-            channels=channels, quadric_axis=quadric_axis, affine_mask=affine_mask,
-            wide_index=wide, src_dtype=src.dtype, dst_dtype=dst_dtype)
-        src_buf = launch.host_buffer(rt, src, write=False)
-        dst_buf = launch.host_buffer(rt, staging, write=True)
-        block_buf = launch.constant_buffer(rt, kblock)
-        event = launch.launch_warp(
-            rt, kernel, self.variant, src_buf, dst_buf, block_buf,
-            src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
-            dst_shape=staging.shape[2::-1], dst_first=_first_xyz(first), n_in=tuple(n_in),
-            cval=cval, det_scale=det_scale)
-        event.wait()
-        stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
-        launch.sync_to_host(rt, dst_buf, staging)
+        z_first = _first_xyz(first)[2]
+        with self.reported(rt, f"warping output planes {z_first}..{z_first + dst.shape[0] - 1}"):
+            wide = max(src.size, staging.size) >= 2**31 - 1
+            kernel = launch.warp_kernel(
+                rt, variant=self.variant, order=order, mode=mode,
+                mass_preserving=mass_preserving, channels=channels, quadric_axis=quadric_axis,
+                affine_mask=affine_mask, wide_index=wide, src_dtype=src.dtype,
+                dst_dtype=dst_dtype)
+            src_buf = launch.host_buffer(rt, src, write=False)
+            dst_buf = launch.host_buffer(rt, staging, write=True)
+            block_buf = launch.constant_buffer(rt, kblock)
+            event = launch.launch_warp(
+                rt, kernel, self.variant, src_buf, dst_buf, block_buf,
+                src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
+                dst_shape=staging.shape[2::-1], dst_first=_first_xyz(first),
+                n_in=tuple(n_in), cval=cval, det_scale=det_scale)
+            event.wait()
+            stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
+            launch.sync_to_host(rt, dst_buf, staging)
         if not direct:
             dst[...] = staging if dst.dtype == staging.dtype else staging.astype(dst.dtype)
         stats.peak_working_bytes = max(stats.peak_working_bytes,
@@ -471,14 +491,16 @@ def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
             out[z0:z1] = reference.jacobian_planes(block, out_grid.shape, (z0, z1), cval=cval,
                                                    det_scale=det_scale)
         return out
-    from .opencl import get_runtime
+    from .opencl import get_runtime, reported
 
     rt = get_runtime(device)
     out = np.empty(out_grid.shape, np.float32)
-    buf = launch.host_buffer(rt, out, write=True)
-    launch.launch_jacobian(rt, ffd.quadric_axis, buf, launch.constant_buffer(rt, block),
-                           dst_shape=out.shape[::-1], cval=cval, det_scale=det_scale).wait()
-    launch.sync_to_host(rt, buf, out)
+    with reported(rt, "computing the Jacobian map"):
+        buf = launch.host_buffer(rt, out, write=True)
+        launch.launch_jacobian(rt, ffd.quadric_axis, buf, launch.constant_buffer(rt, block),
+                               dst_shape=out.shape[::-1], cval=cval,
+                               det_scale=det_scale).wait()
+        launch.sync_to_host(rt, buf, out)
     return out
 
 
