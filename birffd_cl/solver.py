@@ -475,12 +475,13 @@ def _verify(ffd: BirationalFFD, tol: float) -> None:
     back = n / (n + m)
     err = np.abs(back - stu).max() if np.all(np.isfinite(back)) else np.inf
     limit = max(ROUND_TRIP_TOL, 100.0 * tol)
-    if not err <= limit:
+    # Checked on a lattice with a 4x margin, so the guarantee holds between its points too.
+    if not err <= limit / 4:
         miss = (f"misses φ by {err:.3g} in parameter units" if np.isfinite(err)
                 else "is not finite on φ([0,1]³)")
         raise NotBirationalError(
             f"numerically unusable net: the closed-form inverse {miss} "
-            f"(limit {limit:.1g}); the net is too close to degenerate or its "
+            f"(limit {limit / 4:.1g}); the net is too close to degenerate or its "
             "coordinates are too large or too far from the origin for float64 (move it near "
             "the origin, rescale it, or snap() it)"
         )

@@ -1,0 +1,69 @@
+"""Markdown tables for the README from a `birffd bench` / `benchmarks/warp.py` JSON file.
+
+    python benchmarks/readme_table.py bench.json [--orders 1] [--dtypes float32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _fmt(v, digits=1):
+    return "–" if v is None else f"{v:,.{digits}f}"
+
+
+def tables(doc: dict, orders=None, dtypes=None) -> str:
+    env = doc["environment"]
+    lines = []
+    lines.append(
+        f"{env.get('cpu', '?')}, {env.get('cores', '?')} cores; PoCL {env.get('pocl', '?')}, "
+        f"LLVM {env.get('llvm', '?')}, {env.get('compute_units', '?')} compute units; "
+        f"POCL env {env.get('env', {})}; work-groups: row kernel (1, 1) over (y, z), voxel "
+        f"kernel (16, 1, 1); best and median of {doc.get('settings', {}).get('repeats', '?')} "
+        "runs after a warm-up (`runs` column). Mvoxel/s of output voxels.")
+    lines.append("")
+    floors = {f["size"]: f for f in doc.get("floors", [])}
+    header = ("| net | input | output | method | order | dtype | runs | best | median | "
+              "× numpy ref | × Newton | × VTK | % copy | peak MiB (rss) |")
+    lines += [header, "|" + "---|" * 14]
+    for r in doc["rows"]:
+        if orders and r.get("order") not in orders and r["method"].startswith("opencl"):
+            continue
+        if dtypes and r.get("dtype") not in dtypes and r["method"].startswith("opencl"):
+            continue
+        out = r.get("output_edge", r["size"])
+        lines.append(
+            f"| {r['net']} | {r['size']}³ | {out}³ | {r['method']} | {r.get('order', '')} | "
+            f"{r.get('dtype', '')} | {r.get('runs', '')} | {_fmt(r['best_mvox_s'])} | "
+            f"{_fmt(r['median_mvox_s'])} | {_fmt(r.get('x_numpy'))} | "
+            f"{_fmt(r.get('x_newton'))} | {_fmt(r.get('x_vtk'))} | "
+            f"{_fmt(r.get('percent_of_copy'))} | {_fmt(r.get('rss_mib'), 0)} |")
+    if floors:
+        lines.append("")
+        lines.append("| size | copy kernel best (floor) | median | numpy memcpy best |")
+        lines.append("|---|---|---|---|")
+        for size, f in sorted(floors.items()):
+            lines.append(f"| {size}³ | {_fmt(f['copy_kernel']['best_mvox_s'], 0)} | "
+                         f"{_fmt(f['copy_kernel']['median_mvox_s'], 0)} | "
+                         f"{_fmt(f['numpy_memcpy']['best_mvox_s'], 0)} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("json")
+    parser.add_argument("--orders", default="", help="only these OpenCL orders")
+    parser.add_argument("--dtypes", default="", help="only these OpenCL dtypes")
+    args = parser.parse_args(argv)
+    with open(args.json) as fh:
+        doc = json.load(fh)
+    orders = [int(o) for o in args.orders.split(",") if o]
+    dtypes = [d for d in args.dtypes.split(",") if d]
+    print(tables(doc, orders or None, dtypes or None))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
