@@ -114,32 +114,9 @@ _OIIO_WRITE_DTYPES = {
     "targa": ("uint8",),
 }
 
-_NIFTI_DTYPES = (
-    "uint8",
-    "int8",
-    "uint16",
-    "int16",
-    "uint32",
-    "int32",
-    "uint64",
-    "int64",
-    "float32",
-    "float64",
-    "complex64",
-    "complex128",
-)
-_VTK_DTYPES = (
-    "uint8",
-    "int8",
-    "uint16",
-    "int16",
-    "uint32",
-    "int32",
-    "uint64",
-    "int64",
-    "float32",
-    "float64",
-)
+_VTK_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
+               "float32", "float64")
+_NIFTI_DTYPES = _VTK_DTYPES + ("complex64", "complex128")
 
 
 class VolumeFileError(ValueError):
