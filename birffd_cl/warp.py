@@ -354,13 +354,13 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
             dst[...] = to_dtype(np.asarray(float(cval)), out_dtype)
         else:
             if order == 3:
-                pad_slab = Slab(slab.z0, slab.z1, tuple(v for v in slab.lo),
+                pad_slab = Slab(slab.z0, slab.z1, slab.lo,
                                 tuple(v + 2 * CUBIC_PAD for v in slab.hi))
                 src, offset = _input_block(source, pad_slab, needs_copy, src_dtype)
             else:
                 src, offset = _input_block(source, slab, needs_copy, src_dtype)
-            if src.base is None or src is not source:
-                stats.copied_input_bytes += src.nbytes if needs_copy else 0
+            if needs_copy:
+                stats.copied_input_bytes += src.nbytes
             runner.run(src, offset, block, dst, (0, 0, slab.z0), stats=stats, **common)
         if isinstance(out, np.memmap):
             out.flush()
