@@ -414,13 +414,13 @@ def cmd_render(args) -> int:
                                                  if args.lattice else []))
     ffd = _resolve_lattice(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
-    from .render import render_volume
+    from .render import RenderUnavailableError, render_volume
 
     try:
         path = render_volume(volume, out, ffd=ffd, style=style, window_size=args.size,
                              cmap=args.cmap, clim=args.clim, channel=args.channel,
                              axis=args.axis)
-    except ValueError as exc:
+    except (ValueError, RenderUnavailableError) as exc:
         raise UserError(str(exc)) from None
     if not _quiet(args):
         what = f"MIP along {args.axis}" if style == "mip" else (

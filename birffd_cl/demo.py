@@ -58,7 +58,7 @@ class _Steps:
 def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
               backend: str, device, steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
     from .lattice import example_path, load_lattice
-    from .render import render_volume
+    from .render import RenderUnavailableError, render_volume, require_offscreen
     from .solver import BirationalFFD
     from .volume_io import write_volume
     from .warp import jacobian_volume, warp_volume
@@ -105,6 +105,11 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
          "slices of the Jacobian determinant (blue < 0 < red)"),
     ]
     lim = float(np.abs(jac.data).max()) or 1.0
+    try:
+        require_offscreen()
+    except RenderUnavailableError as exc:
+        print(f"birffd demo: skipping the pictures: {exc}", file=sys.stderr)
+        renders = [r for r in renders if r[3] == "mip"]  # MIPs need no GL
     for tag, vol, net, style, what in renders:
         fname = f"{name}_{tag}.png"
         extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")

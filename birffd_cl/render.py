@@ -220,6 +220,47 @@ def _write_mip(path: Path, proj: np.ndarray, data: np.ndarray, clim) -> None:
 # plotter renders
 
 
+APT_HINT = "apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri"
+_PROBE = """
+import pyvista as pv
+p = pv.Plotter(off_screen=True, window_size=(32, 24))
+p.add_mesh(pv.Sphere())
+img = p.screenshot(return_img=True)
+p.close()
+assert img.shape[:2] == (24, 32) and img.std() > 1
+"""
+_OFFSCREEN: list[str | None] = []
+
+
+class RenderUnavailableError(RuntimeError):
+    """No off-screen OpenGL here; the message names the packages that provide it."""
+
+
+def require_offscreen() -> None:
+    """Check once per process, in a child process, that pyvista can render off screen.
+
+    Without a GL backend VTK crashes the process instead of raising: probing in a
+    child turns that into a clear `RenderUnavailableError`.
+    """
+    if not _OFFSCREEN:
+        import subprocess
+        import sys
+
+        try:
+            proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True,
+                                  text=True, timeout=120)
+            ok = proc.returncode == 0
+            detail = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            ok, detail = False, str(exc)
+        _OFFSCREEN.append(None if ok else detail)
+    if _OFFSCREEN[0] is not None:
+        raise RenderUnavailableError(
+            f"pyvista cannot render off screen here ({_OFFSCREEN[0]}); EGL and Mesa provide "
+            f"it (Debian/Ubuntu: {APT_HINT})"
+        )
+
+
 @contextmanager
 def vtk_warnings_off() -> Iterator[None]:
     """Hide VTK's stderr warnings (e.g. "bad X server connection" on headless machines);
@@ -372,6 +413,7 @@ def render_volume(
         raise ValueError(f"window_size must be positive, got {window_size}")
     grid = volume_to_imagedata(volume, channel=channel)
     lim = _clim(data, clim)
+    require_offscreen()
     return _atomic_write(
         path,
         lambda tmp: _render_plotter(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -336,3 +337,28 @@ def test_mip_multichannel_and_nan(tmp_path):
     np.testing.assert_array_equal(mip(vol, channel=1)[2, 3], 3.0)
     img = _read(render_volume(vol, tmp_path / "m.exr", style="mip", channel=1))
     assert img[2, 3, 0] == 3.0 and np.isfinite(img).all()
+
+
+def test_missing_gl_is_a_clear_error_not_a_crash(tmp_path):
+    """With no usable GL (EGL pointed at nothing), rendering raises instead of crashing."""
+    code = (
+        "import numpy as np, birffd_cl as bf\n"
+        "from birffd_cl.render import RenderUnavailableError, render_volume\n"
+        "v = bf.Volume(np.zeros((4, 4, 4), np.float32))\n"
+        "try:\n"
+        f"    render_volume(v, {str(tmp_path / 'x.png')!r})\n"
+        "except RenderUnavailableError as e:\n"
+        "    print('CLEAR', e)\n"
+        f"render_volume(v, {str(tmp_path / 'm.png')!r}, style='mip')\n"
+        "print('MIP OK')\n"
+    )
+    env = {**os.environ, "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent.json",
+           "LIBGL_DRIVERS_PATH": "/nonexistent", "DISPLAY": ""}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "MIP OK" in proc.stdout
+    if "CLEAR" not in proc.stdout:
+        pytest.skip("this machine still renders with GL hidden; nothing to check")
+    assert "libegl1" in proc.stdout
+    assert not (tmp_path / "x.png").exists()
