@@ -83,18 +83,6 @@ def normalising_transform(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
     return s, s_inv, diameter
 
 
-def intersect_lines_point(anchors: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Least-squares point closest to lines `anchor + t * direction`."""
-    a = np.zeros((3, 3))
-    b = np.zeros(3)
-    for p, d in zip(anchors, directions, strict=True):
-        d = d / np.linalg.norm(d)
-        proj = np.eye(3) - np.outer(d, d)
-        a += proj
-        b += proj @ p
-    return np.linalg.lstsq(a, b, rcond=None)[0]
-
-
 def project_to_planes(point: np.ndarray, planes: np.ndarray) -> np.ndarray:
     """Closest point to `point` that lies on every plane in `planes` `(m, 4)`."""
     normals = planes[:, 1:]

@@ -434,11 +434,6 @@ class BirationalFFD:
         """
         return self._block.reshape(closed_form.BLOCK_SIZE).copy()
 
-    def forward_coefficients(self) -> np.ndarray:
-        """Flat `(32,)` block: for each `[i, j, k]` in C order, `(w p_x, w p_y, w p_z, w)`."""
-        w = self.weights[..., None]
-        return np.concatenate([w * self.control_points, w], axis=-1).reshape(32)
-
     def transformed(self, h: np.ndarray) -> BirationalFFD:
         """This map followed by the affine map `x -> h[:3, :3] @ x + h[:3, 3]` (4x4)."""
         h = np.asarray(h, dtype=float)

@@ -230,11 +230,10 @@ def test_reject_one_face_planar_other_not():
     with pytest.raises(NotBirationalError, match="planar"):
         solve(cp)
     cp = fig3()
-    cp[0, 0, 0] = cp[0, 0, 0] + 0.0  # Υ faces quadrics; make Υ0 planar by moving p110
+    # Figure 3's Υ faces are quadrics: make Υ0 planar by sliding p110 along its line through V.
     y0 = cp[:, :, 0].reshape(4, 3)
     normal = np.cross(y0[1] - y0[0], y0[2] - y0[0])
     target = cp[1, 1, 0]
-    # slide p110 along its line through V until it lies on the plane of p000, p001... Υ0
     v = np.array(FIG3_V)
     d = target - v
     t = normal @ (y0[0] - v) / (normal @ d)

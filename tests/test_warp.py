@@ -241,12 +241,14 @@ def test_parallelepiped_equals_scipy_affine_transform():
             offset = base[::-1]
             theirs = ndimage.affine_transform(vol, matrix, offset, output_shape=out_shape,
                                               order=order, mode="nearest")
-            inside = np.ones(out_shape, bool)
-            tol = 2e-5 if backend == "opencl" else 1e-9
-            if order == 3:
-                tol = max(tol, 1e-6)
             pn, nn = reference_params(ffd, vol.shape, geom, output_shape=out_shape)
-            inside &= np.all((pn >= 0) & (pn <= nn), axis=-1)
+            inside = np.all((pn >= 0) & (pn <= nn), axis=-1)
+            if backend == "opencl":  # float32: the module docstring's bound
+                lip = sum(np.abs(np.diff(vol, axis=a)).max() for a in range(3))
+                tol = ((2 if order == 3 else 1) * lip * PARAM_ERROR_BOUND * nn.max()
+                       + 16 * np.finfo(np.float32).eps)
+            else:  # float64 on both sides; cubic: scipy's padded prefilter vs ours
+                tol = 1e-9 if order == 1 else 1e-7
             np.testing.assert_allclose(ours[inside], theirs[inside], atol=tol, rtol=0)
             assert inside.mean() > 0.05
 
