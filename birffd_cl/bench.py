@@ -49,10 +49,12 @@ SLOW_SECONDS = 10.0
 SLOW_MAX_SECONDS = 300.0
 NEWTON_MAX_ITER = 20
 WARMUP_EDGE = 16
-DEFAULT_LOCAL = {"row": 1, "voxel": 16}
+DEFAULT_LOCAL = {"row": launch.ROW_LOCAL, "voxel": launch.VOXEL_LOCAL}
 """Work-group sizes `launch.launch_warp` uses when given none (row: (1, 1) over (y, z);
 voxel: (16, 1, 1) over (x, y, z))."""
-SWEEP_LOCAL = {"row": (1, 2, 4, 8, 16, 32), "voxel": (4, 8, 16, 32, 64, 128, 256)}
+SWEEP_LOCAL = {"row": ((1, 1), (8, 1), (32, 1), (4, 4), (4, 8), (8, 4), (8, 8), (4, 16),
+                       (16, 8)),
+               "voxel": (4, 8, 16, 32, 64, 128, 256)}
 FLAT_RATIO = 1.25
 """Cost per voxel counts as flat across sizes when its max/min ratio is at most this."""
 OFF_THRESHOLD = 1e-3
@@ -83,8 +85,8 @@ def environment(rt=None) -> dict:
             "llvm": llvm.group(1) if llvm else None, "device": d["device"],
             "device_version": d["device_version"], "compute_units": d["compute_units"],
             "max_work_group_size": d["max_work_group_size"],
-            "work_group": {"row": f"({DEFAULT_LOCAL['row']}, 1) over (y, z): one output row "
-                                  "per work-item, 8-wide chunks",
+            "work_group": {"row": f"{DEFAULT_LOCAL['row']} over (y, z): one output row "
+                                  "per work-item, 8-wide chunks, a tile of rows per group",
                            "voxel": f"({DEFAULT_LOCAL['voxel']}, 1, 1) over (x, y, z): one "
                                     "voxel per work-item"},
         })
@@ -643,9 +645,7 @@ def kernel_launcher(rt, case: Case, variant: str, order: int = 1, dtype: str = "
     vol = case.volume(dtype)
     src = np.ascontiguousarray(vol[..., None])
     if order == 3:
-        from .warp import cubic_coefficients
-
-        src = cubic_coefficients(src, np.float32)
+        src = launch.cubic_coefficients(rt, src)
     dst = np.empty(case.out_grid.shape + (1,), launch.device_dtype(rt, vol.dtype))
     n_in = tuple(float(v) for v in (case.size,) * 3)
     block = closed_form.compose_affine(case.ffd.inverse_coefficients(),
@@ -676,15 +676,19 @@ def kernel_launcher(rt, case: Case, variant: str, order: int = 1, dtype: str = "
     return run, output
 
 
+def _local_label(ls) -> str:
+    return "x".join(str(v) for v in ls) if isinstance(ls, tuple | list) else str(ls)
+
+
 def workgroup_sweep(rt, case: Case, repeats: int) -> list[dict]:
     """Kernel-only time of both variants (order 1, float32) per work-group size."""
     rows = []
-    nx, ny = case.out_grid.shape[2], case.out_grid.shape[1]
+    nx = case.out_grid.shape[2]
     for variant, sizes in SWEEP_LOCAL.items():
         run, _ = kernel_launcher(rt, case, variant)
         limit = rt.device.max_work_group_size
         for ls in sizes:
-            if ls > limit or (variant == "row" and ny % ls) or (variant == "voxel" and ls > 4 * nx):
+            if np.prod(ls) > limit or (variant == "voxel" and ls > 4 * nx):
                 continue
             run(ls)
             times = [run(ls) for _ in range(repeats)]
@@ -1057,13 +1061,14 @@ def _report_tail(results: dict, sizes, out) -> None:
     if results["workgroup_sweep"]:
         out("\n# work-group sweep (kernel only, order 1, float32; * = the library's default)")
         for r in results["workgroup_sweep"]:
-            out(f"  {r['net']:8} {r['size']:>5} {r['variant']:6} local {r['local_size']:>4}"
+            out(f"  {r['net']:8} {r['size']:>5} {r['variant']:6} local "
+                f"{_local_label(r['local_size']):>7}"
                 f"{'*' if r['default'] else ' '} best {r['best_mvox_s']:9.1f} median "
                 f"{r['median_mvox_s']:9.1f} Mvoxel/s")
         for net in sorted({r["net"] for r in results["workgroup_sweep"]}):
             sw = [r for r in results["workgroup_sweep"] if r["net"] == net]
             top = max(sw, key=lambda r: r["best_mvox_s"])
-            out(f"  fastest for {net}: {top['variant']} local {top['local_size']}")
+            out(f"  fastest for {net}: {top['variant']} local {_local_label(top['local_size'])}")
     # scaling: ns per output voxel across sizes
     scaling = {}
     for r in rows:

@@ -321,8 +321,8 @@ def _read_box(settings: Settings, lo, hi):
 
 
 def _read_cost(settings: Settings, plan: BlockPlan) -> int:
-    """Bytes a block task holds for its input: the region, plus order 3's float64 filter
-    buffers."""
+    """Bytes a block task holds for its input: the region, plus order 3's filter buffers
+    (float64 on the numpy backend)."""
     if plan.read_lo is None:
         return 0
     voxels = int(np.prod(np.subtract(plan.read_hi, plan.read_lo)))
@@ -385,21 +385,17 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
 # --------------------------------------------------------------------------- one block
 
 
-def _local_coefficients(region: np.ndarray, read_lo, read_hi, lo, hi, n) -> tuple:
+def _local_coefficients(region: np.ndarray, read_lo, read_hi, lo, hi, n, runner) -> tuple:
     """Cubic coefficients over the padded-frame box `[lo, hi + 2 PAD)` (what `warp()`
-    reads for a slab) from the input read over `[read_lo, read_hi)` (x, y, z): edge
-    padding where the read reaches the volume's faces, as `cubic_coefficients` does."""
-    from scipy import ndimage
-
+    reads for a slab) from the input read over `[read_lo, read_hi)` (x, y, z), by the
+    runner's prefilter: edge padding where the read reaches the volume's faces, as for
+    the whole volume."""
     pad = []
     for a in range(3):  # region axes are (z, y, x)
         ax = 2 - a
         pad.append((CUBIC_PAD if read_lo[ax] == 0 else 0,
                     CUBIC_PAD if read_hi[ax] == n[ax] else 0))
-    padded = np.pad(region.astype(np.float64, copy=False), pad + [(0, 0)], mode="edge")
-    for axis in range(3):
-        padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror",
-                                         output=np.float64)
+    padded = runner.cubic_coefficients(region, None, pad)
     # padded-frame index of padded[0] along each axis (x, y, z)
     first = [read_lo[ax] + CUBIC_PAD - pad[2 - ax][0] for ax in range(3)]
     want_lo = [lo[ax] for ax in range(3)]
@@ -427,7 +423,8 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     src = region if region.ndim == 4 else region[..., None]
     n = tuple(int(v) for v in in_grid.size_xyz)
     if order == 3:
-        src, offset = _local_coefficients(src, plan.read_lo, plan.read_hi, plan.lo, plan.hi, n)
+        src, offset = _local_coefficients(src, plan.read_lo, plan.read_hi, plan.lo, plan.hi, n,
+                                          runner)
         full = tuple(v + 2 * CUBIC_PAD for v in n)
     else:
         offset, full = plan.read_lo, n

@@ -15,6 +15,12 @@ CL_TYPES = {
 }
 CUBIC_PAD = 12
 VARIANTS = ("row", "voxel")
+PREFILTER_LANES = 16  # LANES in prefilter.cl
+ROW_LOCAL = (4, 8)
+"""Row variant work-group: a tile of 4 x 8 output rows (y, z), run by one thread, so that
+neighbouring rows, which read neighbouring input, share the cache (measured by
+`birffd bench`'s work-group sweep: 25-35% faster than single rows)."""
+VOXEL_LOCAL = 16
 
 
 def device_dtype(rt: Runtime, dtype) -> np.dtype:
@@ -95,14 +101,19 @@ def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, 
                 src_shape, src_offset, src_full, dst_shape, dst_first=(0, 0, 0), n_in,
                 cval: float, det_scale: float, local_size=None):
     """Enqueue one warp over an output box of `dst_shape` voxels starting at `dst_first` in
-    the block's output-index frame. All shapes and offsets are `(x, y, z)`."""
+    the block's output-index frame. All shapes and offsets are `(x, y, z)`. `local_size`:
+    the voxel variant's work-group along x, or the row variant's `(y, z)` tile of rows (an
+    int: rows along y)."""
     nx, ny, nz = dst_shape[:3]
     if variant == "voxel":
-        lx = local_size or 16
+        lx = local_size or VOXEL_LOCAL
         gsize = (-(-nx // lx) * lx, ny, nz)
         lsize = (lx, 1, 1)
     else:
-        gsize, lsize = (ny, nz), (local_size or 1, 1)
+        local = local_size or ROW_LOCAL
+        ly, lz = (local, 1) if isinstance(local, int | np.integer) else local
+        ly, lz = max(1, min(ly, ny)), max(1, min(lz, nz))
+        gsize, lsize = (-(-ny // ly) * ly, -(-nz // lz) * lz), (ly, lz)
     return kernel(
         rt.queue, gsize, lsize, src_buf, dst_buf, block_buf,
         _int4(*src_shape), _int4(*src_offset), _int4(*src_full), _int4(*dst_shape[:3]),
@@ -134,6 +145,41 @@ def launch_points(rt: Runtime, name: str, quadric_axis: int, src: np.ndarray,
     kernel(rt.queue, (n,), None, src_buf, dst_buf, coeff_buf, np.int32(n))
     sync_to_host(rt, dst_buf, dst)
     return dst
+
+
+def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
+    """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
+    values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
+    x_hi))` as for `numpy.pad`.
+
+    Three line-filter passes (z from the input, y in place, x into the output) over a
+    work volume in double where the device supports it (8 bytes per padded voxel, else
+    in place in float32); `warp.cubic_coefficients` is the float64 mirror."""
+    import pyopencl as cl
+
+    src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
+    nz, ny, nx, nc = src.shape
+    pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
+    out = np.empty(tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True))
+                   + (nc,), np.float32)
+    nzp, nyp, nxp = out.shape[:3]
+    fp64 = bool(rt.device.double_fp_config)
+    defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
+    src_buf = host_buffer(rt, src, write=False)
+    dst_buf = host_buffer(rt, out, write=True)
+    work = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, out.size * (8 if fp64 else 4))
+    pad_shape = _int4(nxp, nyp, nzp, nc)
+    kz = rt.kernel("prefilter", "prefilter_z", defines)
+    ky = rt.kernel("prefilter", "prefilter_y", defines)
+    kx = rt.kernel("prefilter", "prefilter_x", defines)
+    groups = -(-nxp * nc // PREFILTER_LANES)
+    kz(rt.queue, (groups, nyp), None, src_buf, work, _int4(nx, ny, nz, nc), pad_shape,
+       _int4(pads[2][0], pads[1][0], pads[0][0]))
+    ky(rt.queue, (groups, nzp), None, work, pad_shape)
+    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), nzp), None, work, dst_buf, pad_shape).wait()
+    work.release()
+    sync_to_host(rt, dst_buf, out)
+    return out
 
 
 def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):

@@ -15,6 +15,7 @@ PROGRAM_FILES = {
     "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "warp.cl"),
     "points": ("closed_form.cl", "points.cl"),
     "copy": ("copy.cl",),
+    "prefilter": ("types.cl", "prefilter.cl"),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
 

@@ -28,6 +28,9 @@ PARAM_ERROR_BOUND = 2e-6
 17 float32 ulps of 1; measured worst case about 7e-7): the continuous input index is
 within `PARAM_ERROR_BOUND * n` voxels of the exact one along an axis of n voxels."""
 NUMPY_CHUNK_POINTS = 1 << 19
+CUBIC_GAIN = 27.0
+"""Largest ratio of a cubic B-spline coefficient to the largest input magnitude: the
+prefilter's gain on an alternating line, 3 per axis (its impulse response's l1 norm)."""
 REGION_SAMPLES = 33
 
 
@@ -145,26 +148,37 @@ def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
 
 
 
-def _check_finite(data: np.ndarray) -> None:
+def _check_finite(data: np.ndarray) -> float:
     """Refuse non-finite input for order 3: the B-spline prefilter is a recursive filter along
-    whole lines, so one NaN or inf would spread over every line through it, on all axes."""
+    whole lines, so one NaN or inf would spread over every line through it, on all axes.
+    Returns the largest magnitude (bounds the coefficients: `CUBIC_GAIN` times it)."""
     if data.dtype.kind not in "fc":
-        return
+        info = np.iinfo(np.uint8 if data.dtype == np.bool_ else data.dtype)
+        return float(max(abs(int(info.min)), int(info.max)))
     step = max(1, (1 << 24) // max(1, data[0].size))
-    bad = 0
+    largest = 0.0
     for z0 in range(0, data.shape[0], step):
-        bad += int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
-    if bad:
+        chunk = float(np.abs(data[z0:z0 + step]).max())  # NaN if any is NaN
+        largest = chunk if not np.isfinite(chunk) else max(largest, chunk)
+        if not np.isfinite(largest):
+            break
+    if not np.isfinite(largest):
+        bad = 0
+        for z0 in range(0, data.shape[0], step):
+            bad += int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
         raise ValueError(
             f"order=3 needs finite input, but {bad} voxel(s) are NaN or inf: the cubic "
             "B-spline prefilter would spread them over whole lines of the volume; use "
             "order=0 or 1 (non-finite values then reach only the output voxels whose "
             "stencil holds them) or replace them first (e.g. numpy.nan_to_num)"
         )
+    return largest
 
 
-def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool) -> None:
-    """Fail fast, before allocating, when the output (and cubic coefficients) cannot fit."""
+def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool,
+                  cubic_bytes: int = 24) -> None:
+    """Fail fast, before allocating, when the output (and cubic coefficients, `cubic_bytes`
+    per padded voxel and channel) cannot fit."""
     need, parts = 0, []
     if allocate_out:
         need += math.prod(out_shape) * out_dtype.itemsize
@@ -172,7 +186,7 @@ def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool) -> N
     if order == 3:
         padded = math.prod(n + 2 * CUBIC_PAD for n in data.shape[:3])
         channels = 1 if data.ndim == 3 else data.shape[3]
-        need += 3 * padded * channels * 8  # padded float64 copy, filter output, float32 copy
+        need += padded * channels * cubic_bytes
         parts.append("the cubic B-spline coefficients")
     if need:
         memory.check_allocation(need, " and ".join(parts),
@@ -180,16 +194,18 @@ def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool) -> N
                                 "or pass out= (e.g. a numpy.memmap)")
 
 
-def cubic_coefficients(data: np.ndarray, dtype=np.float32) -> np.ndarray:
-    """Cubic B-spline coefficients of `(z, y, x, c)` data, padded by `CUBIC_PAD` per side.
+def cubic_coefficients(data: np.ndarray, dtype=np.float32, pad=CUBIC_PAD) -> np.ndarray:
+    """Cubic B-spline coefficients of `(z, y, x, c)` data, padded by `pad` voxels per side
+    (or `((z_lo, z_hi), (y_lo, y_hi), (x_lo, x_hi))`), in float64 (scipy).
 
     Padding replicates the edge voxels and the filter uses mirror boundaries: the same
-    construction as `scipy.ndimage.map_coordinates(order=3, mode="nearest")`.
+    construction as `scipy.ndimage.map_coordinates(order=3, mode="nearest")`. The OpenCL
+    backend's mirror is `launch.cubic_coefficients` (kernels/prefilter.cl).
     """
     from scipy import ndimage
 
-    pad = [(CUBIC_PAD, CUBIC_PAD)] * 3 + [(0, 0)]
-    padded = np.pad(data.astype(np.float64, copy=False), pad, mode="edge")
+    pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
+    padded = np.pad(data.astype(np.float64, copy=False), pads + [(0, 0)], mode="edge")
     for axis in range(3):
         padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror",
                                          output=np.float64)
@@ -313,9 +329,9 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     channels = 1 if data.ndim == 3 else data.shape[3]
     out_dtype = np.dtype(output_dtype if output_dtype is not None else data.dtype)
     out_shape = out_grid.shape + (() if data.ndim == 3 else (channels,))
-    if order == 3:
-        _check_finite(data)
-    _check_memory(out_shape, out_dtype, data, order, allocate_out=out is None)
+    largest = _check_finite(data) if order == 3 else None
+    _check_memory(out_shape, out_dtype, data, order, allocate_out=out is None,
+                  cubic_bytes=24 if backend == "numpy" else 12)
     if out is None:
         out = np.empty(out_shape, dtype=out_dtype)
     elif out.shape != out_shape or out.dtype != out_dtype:
@@ -332,11 +348,8 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
                        needs_copy=needs_copy, backend=backend)
     source = data if data.ndim == 4 else data[..., None]
     if order == 3:
-        source = cubic_coefficients(source, np.float64 if backend == "numpy" else np.float32)
+        source = runner.cubic_coefficients(source, largest)
         needs_copy = False
-        if not np.all(np.isfinite(source)):
-            raise ValueError("the cubic B-spline coefficients of this input overflow float32 "
-                             "(values near the float32 limit); use backend='numpy' or order 1")
     block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
     box_lo, box_hi = in_grid.box()
     det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
@@ -385,6 +398,10 @@ class _NumpyRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
 
+    def cubic_coefficients(self, source: np.ndarray, largest: float | None,
+                           pad=CUBIC_PAD) -> np.ndarray:
+        return cubic_coefficients(source, np.float64, pad)
+
     def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
             cval, mass_preserving, det_scale, quadric_axis, channels, full):
         """`dst` is the output box starting at `first` `(x, y, z)` (or a z start)."""
@@ -415,6 +432,18 @@ class _OpenCLRunner:
 
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
+
+    def cubic_coefficients(self, source: np.ndarray, largest: float | None,
+                           pad=CUBIC_PAD) -> np.ndarray:
+        """float32 coefficients from the device prefilter; checked for overflow unless
+        `largest` (the input's largest magnitude) keeps them below the float32 limit."""
+        with self.reported(self.rt, "prefiltering the input for order 3"):
+            coeffs = launch.cubic_coefficients(self.rt, source, pad)
+        safe = largest is not None and largest * CUBIC_GAIN * 1.01 < float(np.finfo(np.float32).max)
+        if not safe and not np.all(np.isfinite(coeffs)):
+            raise ValueError("the cubic B-spline coefficients of this input overflow float32 "
+                             "(values near the float32 limit); use backend='numpy' or order 1")
+        return coeffs
 
     def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
             cval, mass_preserving, det_scale, quadric_axis, channels, full):

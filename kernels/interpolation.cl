@@ -79,6 +79,16 @@ inline float4 bspline_weights(float t)
                     1.0f + 3.0f * t + 3.0f * t2 - 3.0f * t3, t3) * (1.0f / 6.0f);
 }
 
+// The same weights for 8 lanes.
+inline void bspline_weights_v(float8 t, float8 *w)
+{
+    float8 t2 = t * t, t3 = t2 * t, s = 1.0f - t;
+    w[0] = (s * s * s) * (1.0f / 6.0f);
+    w[1] = (4.0f - 6.0f * t2 + 3.0f * t3) * (1.0f / 6.0f);
+    w[2] = (1.0f + 3.0f * t + 3.0f * t2 - 3.0f * t3) * (1.0f / 6.0f);
+    w[3] = t3 * (1.0f / 6.0f);
+}
+
 // Cubic B-spline from prefiltered coefficients. The coefficient block is the full volume
 // padded by CUBIC_PAD voxels on each side (offset already accounts for the pad), so the
 // 4-tap stencil never needs clamping inside the parameter cube.

@@ -178,9 +178,9 @@ inline indexV local_v(int8 i, int offset, int size, int stride)
     return CONVERT_INDEX(clamp(i - offset, 0, size - 1)) * stride;
 }
 
-#if CHANNELS == 1 && ORDER <= 1 && !MASS_PRESERVING
+#if CHANNELS == 1 && !MASS_PRESERVING
 #define VECTOR_SAMPLING 1
-// Nearest or trilinear sample of 8 lanes at full-volume indices (fx, fy, fz).
+// Nearest, trilinear or cubic sample of 8 lanes at full-volume indices (fx, fy, fz).
 inline floatV sample_v(global const SRC_T *src, const src_geometry *g, floatV fx, floatV fy,
                        floatV fz)
 {
@@ -192,7 +192,7 @@ inline floatV sample_v(global const SRC_T *src, const src_geometry *g, floatV fx
     return gather_v(src, local_v(ix, g->offset.x, g->shape.x, 1)
                          + local_v(iy, g->offset.y, g->shape.y, sy)
                          + local_v(iz, g->offset.z, g->shape.z, sz));
-#else
+#elif ORDER == 1
     fx = clamp(fx, 0.0f, (float)(g->full.x - 1));
     fy = clamp(fy, 0.0f, (float)(g->full.y - 1));
     fz = clamp(fz, 0.0f, (float)(g->full.z - 1));
@@ -212,6 +212,29 @@ inline floatV sample_v(global const SRC_T *src, const src_geometry *g, floatV fx
     floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
     floatV c11 = LERP(gather_v(src, lz1 + ly1 + lx0), gather_v(src, lz1 + ly1 + lx1), wx);
     return LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
+#elif ORDER == 3
+    // The padded coefficient block holds every stencil inside the cube (sample_cubic), so
+    // the 4x4x4 stencil is placed once per lane (clamped to the block for safety) and its
+    // taps are fixed offsets from there; sums in sample_cubic's order.
+    floatV flx = floor(fx), fly = floor(fy), flz = floor(fz);
+    floatV wx[4], wy[4], wz[4];
+    bspline_weights_v(fx - flx, wx);
+    bspline_weights_v(fy - fly, wy);
+    bspline_weights_v(fz - flz, wz);
+    int8 x0 = clamp(convert_int8(flx) - 1 - g->offset.x, 0, max(g->shape.x - 4, 0));
+    int8 y0 = clamp(convert_int8(fly) - 1 - g->offset.y, 0, max(g->shape.y - 4, 0));
+    int8 z0 = clamp(convert_int8(flz) - 1 - g->offset.z, 0, max(g->shape.z - 4, 0));
+    indexV base = CONVERT_INDEX(x0) + CONVERT_INDEX(y0) * sy + CONVERT_INDEX(z0) * sz;
+    floatV acc = (floatV)(0.0f);
+    for (int k = 0; k < 4; ++k) {
+        for (int j = 0; j < 4; ++j) {
+            floatV wjk = wy[j] * wz[k];
+            indexV r = base + (j * sy + k * sz);
+            for (int i = 0; i < 4; ++i)
+                acc += (wx[i] * wjk) * gather_v(src, r + i);
+        }
+    }
+    return acc;
 #endif
 }
 #endif

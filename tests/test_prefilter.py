@@ -1,0 +1,87 @@
+"""The device cubic B-spline prefilter (kernels/prefilter.cl) against scipy's float64 one.
+
+Tolerance, derived: on a device with fp64 the work volume and all arithmetic are double,
+so before the final store the coefficients are within a few float64 rounding errors of
+scipy's (the recursion is stable: |z| < 1, and the line gain is at most 3 per axis);
+storing rounds them to float32 once. Hence |got - exact| <= eps32/2 |exact| (the
+rounding) + 1e-12 max|exact| (the double arithmetic, generously). The truncated causal
+initial sum adds |z|^24 < 2e-14 relative. On a device without fp64 the passes run in
+float32 and the test is skipped (none of the machines this runs on lack fp64).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from birffd_cl import launch
+from birffd_cl.launch import CUBIC_PAD
+from birffd_cl.opencl import get_runtime
+from birffd_cl.warp import CUBIC_GAIN, cubic_coefficients
+
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+@pytest.fixture(scope="module")
+def rt():
+    rt = get_runtime()
+    if not rt.device.double_fp_config:
+        pytest.skip("the strict bound needs a device with fp64")
+    return rt
+
+
+def assert_rounded_from(got, exact):
+    assert got.dtype == np.float32 and got.shape == exact.shape
+    bound = 0.5 * EPS32 * np.abs(exact) + 1e-12 * np.abs(exact).max()
+    excess = np.abs(got.astype(np.float64) - exact) - bound
+    assert excess.max() <= 0, f"worst excess {excess.max():.3g} over the rounding bound"
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 1, 7), (3, 1, 4), (2, 30, 2), (5, 7, 9),
+                                   (18, 21, 24), (40, 3, 33)])
+def test_matches_scipy_float64(rt, shape):
+    data = np.random.default_rng(sum(shape)).normal(size=shape + (1,)).astype(np.float32)
+    assert_rounded_from(launch.cubic_coefficients(rt, data), cubic_coefficients(data, np.float64))
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "int16", "uint16", "float16", "float64"])
+def test_input_dtypes_and_channels(rt, dtype):
+    rng = np.random.default_rng(2)
+    data = rng.random((9, 11, 13, 3)) * (200 if np.dtype(dtype).kind in "iu" else 4) - (
+        0 if np.dtype(dtype).kind == "u" else 2)
+    data = data.astype(dtype)
+    # the device reads float64 input as float32, so the exact reference uses that too
+    exact_in = data.astype(np.float32) if dtype == "float64" else data
+    assert_rounded_from(launch.cubic_coefficients(rt, data),
+                        cubic_coefficients(exact_in, np.float64))
+
+
+def test_uneven_padding_as_numpy_pad(rt):
+    data = np.random.default_rng(5).random((10, 12, 14, 1)).astype(np.float32)
+    pad = ((CUBIC_PAD, 0), (0, 3), (5, CUBIC_PAD))
+    got = launch.cubic_coefficients(rt, data, pad)
+    assert got.shape == (10 + CUBIC_PAD, 12 + 3, 14 + 5 + CUBIC_PAD, 1)
+    assert_rounded_from(got, cubic_coefficients(data, np.float64, pad))
+
+
+def test_interpolates_the_padded_input(rt):
+    """Independent of scipy's prefilter: sampling the B-spline with the coefficients at
+    integer positions gives the (edge-padded) input back, the defining property."""
+    data = np.random.default_rng(7).random((12, 10, 14, 1))
+    c = launch.cubic_coefficients(rt, data.astype(np.float32)).astype(np.float64)[..., 0]
+    k = np.array([1.0, 4.0, 1.0]) / 6.0  # B-spline values at -1, 0, 1
+    back = c
+    for axis in range(3):
+        back = ndimage.correlate1d(back, k, axis=axis, mode="mirror")
+    padded = np.pad(data[..., 0], CUBIC_PAD, mode="edge")
+    np.testing.assert_allclose(back, padded, atol=8 * EPS32)
+
+
+def test_checkerboard_reaches_the_gain_bound(rt):
+    """`CUBIC_GAIN` (27) is the largest |coefficient| / |input|: reached by an alternating
+    volume, never exceeded (the overflow check relies on it)."""
+    idx = np.indices((30, 30, 30)).sum(axis=0)
+    data = np.where(idx % 2 == 0, 1.0, -1.0)[..., None].astype(np.float32)
+    c = launch.cubic_coefficients(rt, data)
+    assert 0.97 * CUBIC_GAIN <= np.abs(c).max() <= CUBIC_GAIN
