@@ -645,7 +645,7 @@ def kernel_launcher(rt, case: Case, variant: str, order: int = 1, dtype: str = "
     vol = case.volume(dtype)
     src = np.ascontiguousarray(vol[..., None])
     if order == 3:
-        src = launch.cubic_coefficients(rt, src)
+        src, _ = launch.cubic_coefficients(rt, src)
     dst = np.empty(case.out_grid.shape + (1,), launch.device_dtype(rt, vol.dtype))
     n_in = tuple(float(v) for v in (case.size,) * 3)
     block = closed_form.compose_affine(case.ffd.inverse_coefficients(),

@@ -395,7 +395,7 @@ def _local_coefficients(region: np.ndarray, read_lo, read_hi, lo, hi, n, runner)
         ax = 2 - a
         pad.append((CUBIC_PAD if read_lo[ax] == 0 else 0,
                     CUBIC_PAD if read_hi[ax] == n[ax] else 0))
-    padded = runner.cubic_coefficients(region, None, pad)
+    padded = runner.cubic_coefficients(region, pad)
     # padded-frame index of padded[0] along each axis (x, y, z)
     first = [read_lo[ax] + CUBIC_PAD - pad[2 - ax][0] for ax in range(3)]
     want_lo = [lo[ax] for ax in range(3)]

@@ -147,14 +147,17 @@ def launch_points(rt: Runtime, name: str, quadric_axis: int, src: np.ndarray,
     return dst
 
 
-def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
+def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
+                       ) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
     x_hi))` as for `numpy.pad`.
 
     Three line-filter passes (z from the input, y in place, x into the output) over a
     work volume in double where the device supports it (8 bytes per padded voxel, else
-    in place in float32); `warp.cubic_coefficients` is the float64 mirror."""
+    in place in float32); `warp.cubic_coefficients` is the float64 mirror. Returns the
+    coefficients and whether all of them are finite (false for NaN or inf input, or
+    coefficients beyond the float32 range)."""
     import pyopencl as cl
 
     src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
@@ -176,10 +179,15 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> np.ndarr
     kz(rt.queue, (groups, nyp), None, src_buf, work, _int4(nx, ny, nz, nc), pad_shape,
        _int4(pads[2][0], pads[1][0], pads[0][0]))
     ky(rt.queue, (groups, nzp), None, work, pad_shape)
-    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), nzp), None, work, dst_buf, pad_shape).wait()
+    status = np.zeros(1, np.int32)
+    status_buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
+                           hostbuf=status)
+    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), nzp), None, work, dst_buf, pad_shape,
+       status_buf)
+    cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
-    return out
+    return out, not status[0]
 
 
 def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):

@@ -30,7 +30,8 @@ within `PARAM_ERROR_BOUND * n` voxels of the exact one along an axis of n voxels
 NUMPY_CHUNK_POINTS = 1 << 19
 CUBIC_GAIN = 27.0
 """Largest ratio of a cubic B-spline coefficient to the largest input magnitude: the
-prefilter's gain on an alternating line, 3 per axis (its impulse response's l1 norm)."""
+prefilter's gain on an alternating line, 3 per axis (its impulse response's l1 norm), so
+float32 input below float32-max / 27 cannot overflow."""
 REGION_SAMPLES = 33
 
 
@@ -148,31 +149,30 @@ def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
 
 
 
-def _check_finite(data: np.ndarray) -> float:
+def _count_non_finite(data: np.ndarray) -> int:
+    if data.dtype.kind not in "fc":
+        return 0
+    step = max(1, (1 << 24) // max(1, data[0].size))
+    return sum(int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
+               for z0 in range(0, data.shape[0], step))
+
+
+def _non_finite_error(bad: int) -> ValueError:
+    return ValueError(
+        f"order=3 needs finite input, but {bad} voxel(s) are NaN or inf: the cubic "
+        "B-spline prefilter would spread them over whole lines of the volume; use "
+        "order=0 or 1 (non-finite values then reach only the output voxels whose "
+        "stencil holds them) or replace them first (e.g. numpy.nan_to_num)"
+    )
+
+
+def _check_finite(data: np.ndarray) -> None:
     """Refuse non-finite input for order 3: the B-spline prefilter is a recursive filter along
     whole lines, so one NaN or inf would spread over every line through it, on all axes.
-    Returns the largest magnitude (bounds the coefficients: `CUBIC_GAIN` times it)."""
-    if data.dtype.kind not in "fc":
-        info = np.iinfo(np.uint8 if data.dtype == np.bool_ else data.dtype)
-        return float(max(abs(int(info.min)), int(info.max)))
-    step = max(1, (1 << 24) // max(1, data[0].size))
-    largest = 0.0
-    for z0 in range(0, data.shape[0], step):
-        chunk = float(np.abs(data[z0:z0 + step]).max())  # NaN if any is NaN
-        largest = chunk if not np.isfinite(chunk) else max(largest, chunk)
-        if not np.isfinite(largest):
-            break
-    if not np.isfinite(largest):
-        bad = 0
-        for z0 in range(0, data.shape[0], step):
-            bad += int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
-        raise ValueError(
-            f"order=3 needs finite input, but {bad} voxel(s) are NaN or inf: the cubic "
-            "B-spline prefilter would spread them over whole lines of the volume; use "
-            "order=0 or 1 (non-finite values then reach only the output voxels whose "
-            "stencil holds them) or replace them first (e.g. numpy.nan_to_num)"
-        )
-    return largest
+    (The OpenCL prefilter reports non-finite coefficients itself, see `_OpenCLRunner`.)"""
+    bad = _count_non_finite(data)
+    if bad:
+        raise _non_finite_error(bad)
 
 
 def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool,
@@ -329,7 +329,8 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     channels = 1 if data.ndim == 3 else data.shape[3]
     out_dtype = np.dtype(output_dtype if output_dtype is not None else data.dtype)
     out_shape = out_grid.shape + (() if data.ndim == 3 else (channels,))
-    largest = _check_finite(data) if order == 3 else None
+    if order == 3 and backend == "numpy":
+        _check_finite(data)
     _check_memory(out_shape, out_dtype, data, order, allocate_out=out is None,
                   cubic_bytes=24 if backend == "numpy" else 12)
     if out is None:
@@ -348,7 +349,7 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
                        needs_copy=needs_copy, backend=backend)
     source = data if data.ndim == 4 else data[..., None]
     if order == 3:
-        source = runner.cubic_coefficients(source, largest)
+        source = runner.cubic_coefficients(source)
         needs_copy = False
     block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
     box_lo, box_hi = in_grid.box()
@@ -398,8 +399,7 @@ class _NumpyRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
 
-    def cubic_coefficients(self, source: np.ndarray, largest: float | None,
-                           pad=CUBIC_PAD) -> np.ndarray:
+    def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
         return cubic_coefficients(source, np.float64, pad)
 
     def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
@@ -433,14 +433,15 @@ class _OpenCLRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
 
-    def cubic_coefficients(self, source: np.ndarray, largest: float | None,
-                           pad=CUBIC_PAD) -> np.ndarray:
-        """float32 coefficients from the device prefilter; checked for overflow unless
-        `largest` (the input's largest magnitude) keeps them below the float32 limit."""
+    def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
+        """float32 coefficients from the device prefilter, which also reports non-finite
+        ones: from NaN or inf input (refused as `_check_finite` does) or from overflow."""
         with self.reported(self.rt, "prefiltering the input for order 3"):
-            coeffs = launch.cubic_coefficients(self.rt, source, pad)
-        safe = largest is not None and largest * CUBIC_GAIN * 1.01 < float(np.finfo(np.float32).max)
-        if not safe and not np.all(np.isfinite(coeffs)):
+            coeffs, finite = launch.cubic_coefficients(self.rt, source, pad)
+        if not finite:
+            bad = _count_non_finite(source)
+            if bad:
+                raise _non_finite_error(bad)
             raise ValueError("the cubic B-spline coefficients of this input overflow float32 "
                              "(values near the float32 limit); use backend='numpy' or order 1")
         return coeffs

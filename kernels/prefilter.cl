@@ -68,32 +68,38 @@ inline void store_lanes(global ACC_T *p, size_t lane, int nl, accV v)
         p[(size_t)l * lane] = t[l];
 }
 
-inline void store_lanes_float(global float *p, size_t lane, int nl, accV v)
+// Returns non-zero when a stored value is not finite (NaN or inf input, or a coefficient
+// beyond the float32 range).
+inline int store_lanes_float(global float *p, size_t lane, int nl, accV v)
 {
     float16 f = convert_float16(v);
+    int bad = any(isinf(f) | isnan(f));
     if (nl == LANES) {
         if (lane == 1)
             vstore16(f, 0, p);
         else
             SCATTER_LANES(p, lane, f);
-        return;
+        return bad;
     }
     float t[LANES];
     vstore16(f, 0, t);
     for (int l = 0; l < nl; ++l)
         p[(size_t)l * lane] = t[l];
+    return bad;
 }
 
 // Filter n elements (stride apart) of nl lines in place in p; with out, the final values
-// go to out (float32, same layout) instead.
-inline void filter_lines(global ACC_T *p, global float *out, int n, size_t stride,
-                         size_t lane, int nl)
+// go to out (float32, same layout) instead, and the result is non-zero when one of them
+// is not finite.
+inline int filter_lines(global ACC_T *p, global float *out, int n, size_t stride,
+                        size_t lane, int nl)
 {
     const ACC_T z = POLE;
+    int bad = 0;
 #define AT(k) (p + (size_t)(k) * stride)
 #define STORE_FINAL(k, v) do { \
         if (out) \
-            store_lanes_float(out + (size_t)(k) * stride, lane, nl, (v)); \
+            bad |= store_lanes_float(out + (size_t)(k) * stride, lane, nl, (v)); \
         else \
             store_lanes(AT(k), lane, nl, (v)); \
     } while (0)
@@ -102,7 +108,7 @@ inline void filter_lines(global ACC_T *p, global float *out, int n, size_t strid
             accV only = load_lanes(AT(0), lane, nl);
             STORE_FINAL(0, only);
         }
-        return;
+        return bad;
     }
     // Causal initial value for a mirror-symmetric extension: exact (scipy's sum) for short
     // lines, the truncated geometric sum for long ones.
@@ -139,6 +145,7 @@ inline void filter_lines(global ACC_T *p, global float *out, int n, size_t strid
     }
 #undef STORE_FINAL
 #undef AT
+    return bad;
 }
 
 // One work-item per LANES adjacent (x*c + ch) columns at one y of the padded volume: copy
@@ -179,14 +186,18 @@ kernel void prefilter_y(global ACC_T *work, int4 pad_shape)
 }
 
 // One work-item per LANES adjacent rows (y) of one channel at one z: filter along x into
-// the output.
-kernel void prefilter_x(global ACC_T *work, global float *dst, int4 pad_shape)
+// the output; status[0] is set to 1 when an output value is not finite (the input held
+// NaN or inf, which the linear passes carry to every line through it, or a coefficient
+// overflowed float32).
+kernel void prefilter_x(global ACC_T *work, global float *dst, int4 pad_shape,
+                        global int *status)
 {
     int ch = get_global_id(0), yp0 = get_global_id(1) * LANES, zp = get_global_id(2);
     int nc = pad_shape.w, nxp = pad_shape.x, nyp = pad_shape.y;
     if (ch >= nc || yp0 >= nyp || zp >= pad_shape.z)
         return;
     size_t first = (((size_t)zp * nyp + yp0) * nxp) * nc + ch;
-    filter_lines(work + first, dst + first, nxp, (size_t)nc, (size_t)nxp * nc,
-                 min(LANES, nyp - yp0));
+    if (filter_lines(work + first, dst + first, nxp, (size_t)nc, (size_t)nxp * nc,
+                     min(LANES, nyp - yp0)))
+        status[0] = 1;
 }

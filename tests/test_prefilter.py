@@ -31,6 +31,12 @@ def rt():
     return rt
 
 
+def coefficients(rt, data, pad=CUBIC_PAD):
+    c, finite = launch.cubic_coefficients(rt, data, pad)
+    assert finite
+    return c
+
+
 def assert_rounded_from(got, exact):
     assert got.dtype == np.float32 and got.shape == exact.shape
     bound = 0.5 * EPS32 * np.abs(exact) + 1e-12 * np.abs(exact).max()
@@ -42,7 +48,7 @@ def assert_rounded_from(got, exact):
                                    (18, 21, 24), (40, 3, 33)])
 def test_matches_scipy_float64(rt, shape):
     data = np.random.default_rng(sum(shape)).normal(size=shape + (1,)).astype(np.float32)
-    assert_rounded_from(launch.cubic_coefficients(rt, data), cubic_coefficients(data, np.float64))
+    assert_rounded_from(coefficients(rt, data), cubic_coefficients(data, np.float64))
 
 
 @pytest.mark.parametrize("dtype", ["uint8", "int16", "uint16", "float16", "float64"])
@@ -53,14 +59,14 @@ def test_input_dtypes_and_channels(rt, dtype):
     data = data.astype(dtype)
     # the device reads float64 input as float32, so the exact reference uses that too
     exact_in = data.astype(np.float32) if dtype == "float64" else data
-    assert_rounded_from(launch.cubic_coefficients(rt, data),
+    assert_rounded_from(coefficients(rt, data),
                         cubic_coefficients(exact_in, np.float64))
 
 
 def test_uneven_padding_as_numpy_pad(rt):
     data = np.random.default_rng(5).random((10, 12, 14, 1)).astype(np.float32)
     pad = ((CUBIC_PAD, 0), (0, 3), (5, CUBIC_PAD))
-    got = launch.cubic_coefficients(rt, data, pad)
+    got = coefficients(rt, data, pad)
     assert got.shape == (10 + CUBIC_PAD, 12 + 3, 14 + 5 + CUBIC_PAD, 1)
     assert_rounded_from(got, cubic_coefficients(data, np.float64, pad))
 
@@ -69,7 +75,7 @@ def test_interpolates_the_padded_input(rt):
     """Independent of scipy's prefilter: sampling the B-spline with the coefficients at
     integer positions gives the (edge-padded) input back, the defining property."""
     data = np.random.default_rng(7).random((12, 10, 14, 1))
-    c = launch.cubic_coefficients(rt, data.astype(np.float32)).astype(np.float64)[..., 0]
+    c = coefficients(rt, data.astype(np.float32)).astype(np.float64)[..., 0]
     k = np.array([1.0, 4.0, 1.0]) / 6.0  # B-spline values at -1, 0, 1
     back = c
     for axis in range(3):
@@ -83,5 +89,22 @@ def test_checkerboard_reaches_the_gain_bound(rt):
     volume, never exceeded (the overflow check relies on it)."""
     idx = np.indices((30, 30, 30)).sum(axis=0)
     data = np.where(idx % 2 == 0, 1.0, -1.0)[..., None].astype(np.float32)
-    c = launch.cubic_coefficients(rt, data)
+    c = coefficients(rt, data)
     assert 0.97 * CUBIC_GAIN <= np.abs(c).max() <= CUBIC_GAIN
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_is_reported(rt, bad):
+    data = np.random.default_rng(1).random((6, 7, 8, 1)).astype(np.float32)
+    data[3, 2, 5] = bad
+    _, finite = launch.cubic_coefficients(rt, data)
+    assert not finite
+
+
+def test_float32_overflow_is_reported(rt):
+    data = np.full((6, 6, 6, 1), 3e38, np.float32)
+    data[::2] = -3e38
+    _, finite = launch.cubic_coefficients(rt, data)
+    assert not finite
+    _, finite = launch.cubic_coefficients(rt, data / 1e3)
+    assert finite
