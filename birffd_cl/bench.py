@@ -888,7 +888,7 @@ class _Run:
 def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
               orders: Sequence[int] | str | None = DEFAULT_ORDERS,
               dtypes: Sequence[str] | str | None = DEFAULT_DTYPES, *, repeats: int = 5,
-              slow_repeats: int = 1, json_path: str | None = None,
+              slow_repeats: int = 5, json_path: str | None = None,
               plot_path: str | None = None, quick: bool = False,
               out: Callable[[str], object] = print, nets: Sequence[str] = NETS,
               output_size: int | None = None, methods: Sequence[str] | str = METHODS,
@@ -1200,8 +1200,9 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="skip Newton/VTK at a size where one run is predicted to take "
                              f"longer (default {SLOW_MAX_SECONDS:g}; 0: never skip)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure (5)")
-    parser.add_argument("--slow-repeats", type=int, default=1,
-                        help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run (1)")
+    parser.add_argument("--slow-repeats", type=int, default=5,
+                        help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run "
+                        "(5; fewer for a quicker run)")
     parser.add_argument("--json", metavar="OUT", help="write all results as JSON")
     parser.add_argument("--plot", metavar="OUT.png", help="plot throughput against size")
     parser.add_argument("--quick", action="store_true",

@@ -226,8 +226,9 @@ def test_environment_fields():
 def test_run_bench_quick(tmp_path):
     lines = []
     json_path, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    res = bench.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, quick=True,
-                          json_path=str(json_path), plot_path=str(png), out=lines.append)
+    res = bench.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, slow_repeats=1,
+                          quick=True, json_path=str(json_path), plot_path=str(png),
+                          out=lines.append)
     methods = {r["method"] for r in res["rows"]}
     for expected in ("numpy reference", "numpy closed form + map_coordinates",
                      "newton + map_coordinates", "newton (ffd.forward/.jacobian)",
