@@ -1,6 +1,7 @@
 """Markdown tables for the README from a `birffd bench` / `benchmarks/warp.py` JSON file.
 
     python benchmarks/readme_table.py bench.json [--orders 1] [--dtypes float32]
+    python benchmarks/readme_table.py bench.json --targets   # or --scaling
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ def tables(doc: dict, orders=None, dtypes=None) -> str:
     lines.append(
         f"{env.get('cpu', '?')}, {env.get('cores', '?')} cores; PoCL {env.get('pocl', '?')}, "
         f"LLVM {env.get('llvm', '?')}, {env.get('compute_units', '?')} compute units; "
-        f"POCL env {env.get('env', {})}; work-groups: row kernel (1, 1) over (y, z), voxel "
-        f"kernel (16, 1, 1); best and median of {doc.get('settings', {}).get('repeats', '?')} "
-        "runs after a warm-up (`runs` column). Mvoxel/s of output voxels.")
+        f"POCL env {env.get('env', {})}; work-groups: row kernel "
+        f"{env.get('work_group', {}).get('row', '?')}; voxel kernel "
+        f"{env.get('work_group', {}).get('voxel', '?')}; best and median of "
+        f"{doc.get('settings', {}).get('repeats', '?')} runs after a warm-up (`runs` column). "
+        "Mvoxel/s of output voxels.")
     lines.append("")
     floors = {f["size"]: f for f in doc.get("floors", [])}
     header = ("| net | input | output | method | order | dtype | runs | best | median | "
@@ -51,14 +54,50 @@ def tables(doc: dict, orders=None, dtypes=None) -> str:
     return "\n".join(lines)
 
 
+def targets(doc: dict) -> str:
+    """The issue's end-to-end targets (order 1, float32, best OpenCL variant) per net/size."""
+    lines = ["| net | N (N³ in and out) | OpenCL end to end, Mvoxel/s | × Newton (≥ 300) | "
+             "× VTK at equal accuracy (≥ 100) |", "|---|---|---|---|---|"]
+
+    def ratio(v, ok):
+        return "not run" if v is None else f"{v:,.0f}× ({'met' if ok else 'NOT met'})"
+
+    for t in doc.get("targets", []):
+        lines.append(f"| {t['net']} | {t['size']} | {t['mvox_s']:,.0f} | "
+                     f"{ratio(t.get('x_newton'), t.get('newton_ok'))} | "
+                     f"{ratio(t.get('x_vtk'), t.get('vtk_ok'))} |")
+    return "\n".join(lines)
+
+
+def scaling(doc: dict, methods=("opencl row end to end", "opencl row kernel only")) -> str:
+    """ns per output voxel by size and the max/min ratio, for the chosen methods."""
+    sizes = sorted({int(k) for s in doc.get("scaling", []) for k in s["ns_per_voxel"]})
+    lines = ["| net | method | order | dtype | " + " | ".join(f"{n}³" for n in sizes)
+             + " | max/min |", "|---|---|---|---|" + "---|" * (len(sizes) + 1)]
+    for s in doc.get("scaling", []):
+        if s["method"] not in methods:
+            continue
+        per = [s["ns_per_voxel"].get(str(n)) for n in sizes]
+        lines.append(f"| {s['net']} | {s['method']} | {s['order']} | {s['dtype']} | "
+                     + " | ".join(_fmt(v, 2) for v in per) + f" | {s['ratio']:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("json")
     parser.add_argument("--orders", default="", help="only these OpenCL orders")
     parser.add_argument("--dtypes", default="", help="only these OpenCL dtypes")
+    parser.add_argument("--targets", action="store_true",
+                        help="the targets table (Newton, VTK) instead")
+    parser.add_argument("--scaling", action="store_true",
+                        help="the cost-per-voxel table of the row kernel instead")
     args = parser.parse_args(argv)
     with open(args.json) as fh:
         doc = json.load(fh)
+    if args.targets or args.scaling:
+        print(targets(doc) if args.targets else scaling(doc))
+        return 0
     orders = [int(o) for o in args.orders.split(",") if o]
     dtypes = [d for d in args.dtypes.split(",") if d]
     print(tables(doc, orders or None, dtypes or None))

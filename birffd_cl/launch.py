@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import pool
 from .opencl import Runtime
 
 CL_TYPES = {
@@ -163,14 +164,16 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
     src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
     nz, ny, nx, nc = src.shape
     pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
-    out = np.empty(tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True))
-                   + (nc,), np.float32)
+    out = pool.empty(tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True))
+                     + (nc,), np.float32)
     nzp, nyp, nxp = out.shape[:3]
     fp64 = bool(rt.device.double_fp_config)
     defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
-    work = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, out.size * (8 if fp64 else 4))
+    scratch = pool.empty(out.shape, np.float64 if fp64 else np.float32)
+    work = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR,
+                     hostbuf=scratch)
     pad_shape = _int4(nxp, nyp, nzp, nc)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
     ky = rt.kernel("prefilter", "prefilter_y", defines)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import closed_form, launch, memory, reference
+from . import closed_form, launch, memory, pool, reference
 from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
 from .volume import Volume
@@ -334,7 +334,7 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     _check_memory(out_shape, out_dtype, data, order, allocate_out=out is None,
                   cubic_bytes=24 if backend == "numpy" else 12)
     if out is None:
-        out = np.empty(out_shape, dtype=out_dtype)
+        out = pool.empty(out_shape, out_dtype)
     elif out.shape != out_shape or out.dtype != out_dtype:
         raise ValueError(f"out must have shape {out_shape} and dtype {out_dtype}, "
                          f"got {out.shape} {out.dtype}")

@@ -258,6 +258,27 @@ def test_run_bench_quick(tmp_path):
     assert img.shape[0] > 200 and img.shape[1] > 400
     rgb = img[..., :3]
     assert rgb.std() > 0.05 and (rgb < 0.5).mean() > 0.001  # lines drawn, not blank
+    # the README's tables come from this JSON
+    table = _readme_table()
+    lines = table.tables(loaded).splitlines()
+    assert "work-groups: row kernel (4, 8)" in lines[0]
+    assert len([ln for ln in lines if ln.startswith("| figure")]) == len(loaded["rows"])
+    targets = table.targets(loaded).splitlines()
+    assert len(targets) == 2 + len(loaded["targets"]) and "met" in targets[2]
+    scaling = table.scaling(loaded).splitlines()
+    cells = 6 + len(bench.QUICK_SIZES)
+    assert len(scaling) > 2 and all(ln.count("|") == cells for ln in scaling[2:])
+
+
+def _readme_table():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "readme_table.py"
+    spec = importlib.util.spec_from_file_location("readme_table", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_cli_entry(tmp_path):
