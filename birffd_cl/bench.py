@@ -37,6 +37,7 @@ from . import closed_form, launch
 from .grid import Grid
 from .lattice import example_path, load_lattice
 from .newton import newton_inverse
+from .pool import POOL
 from .warp import PARAM_ERROR_BOUND, WarpStats, env_summary, warp
 
 DEFAULT_SIZES = (128, 256, 384)
@@ -191,7 +192,8 @@ def timed(run: Callable[..., tuple], *, repeats: int, slow_repeats: int,
     """Warm up, then time `run(first)` `repeats` times (`slow_repeats` if a run is slow).
 
     `run(first: bool) -> (output, {clock: seconds})`; `first` is true for the first timed
-    run, which also measures peak memory. A method is slow when its first timed run
+    run, which also measures peak memory (the host pool is emptied first, so memory
+    recycled from earlier runs does not hide what the method allocates). A method is slow when its first timed run
     (its first clock) takes more than `slow_seconds`.
     """
     timing = Timing()
@@ -203,6 +205,7 @@ def timed(run: Callable[..., tuple], *, repeats: int, slow_repeats: int,
     while i < total:
         timing.output = None
         if i == 0:
+            POOL.clear()  # the probed run allocates what it needs, as in a fresh process
             with MemoryProbe() as probe:
                 out, secs = run(True)
             timing.traced_peak, timing.rss_peak = probe.traced_peak, probe.rss_peak
