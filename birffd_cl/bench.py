@@ -47,6 +47,10 @@ NETS = ("figure2", "figure3")
 QUICK_SIZES = (12, 20)
 METHODS = ("opencl", "numpy", "scipy", "newton", "vtk", "copy")
 SLOW_SECONDS = 10.0
+MIN_TIMED_SECONDS = 0.5
+"""Fast methods get more timed runs (up to `MAX_REPEATS`) until this much was timed: a
+128³ warp takes a few ms, and on a shared machine five such runs can all be disturbed."""
+MAX_REPEATS = 40
 SLOW_MAX_SECONDS = 300.0
 NEWTON_MAX_ITER = 20
 WARMUP_EDGE = 16
@@ -188,13 +192,15 @@ class Timing:
 
 def timed(run: Callable[..., tuple], *, repeats: int, slow_repeats: int,
           warmup: Callable[[], object] | None = None,
-          slow_seconds: float = SLOW_SECONDS) -> Timing:
-    """Warm up, then time `run(first)` `repeats` times (`slow_repeats` if a run is slow).
+          slow_seconds: float = SLOW_SECONDS,
+          min_seconds: float = MIN_TIMED_SECONDS) -> Timing:
+    """Warm up, then time `run(first)` `repeats` times (`slow_repeats` if a run is slow), or
+    more, up to `MAX_REPEATS`, until `min_seconds` were timed.
 
     `run(first: bool) -> (output, {clock: seconds})`; `first` is true for the first timed
     run, which also measures peak memory (the host pool is emptied first, so memory
-    recycled from earlier runs does not hide what the method allocates). A method is slow when its first timed run
-    (its first clock) takes more than `slow_seconds`.
+    recycled from earlier runs does not hide what the method allocates). A method is slow
+    when its first timed run (its first clock) takes more than `slow_seconds`.
     """
     timing = Timing()
     t0 = time.perf_counter()
@@ -202,7 +208,14 @@ def timed(run: Callable[..., tuple], *, repeats: int, slow_repeats: int,
     timing.warmup_s = time.perf_counter() - t0
     total = repeats
     i = 0
-    while i < total:
+
+    def more() -> bool:
+        if i < total:
+            return True
+        timed_s = sum(next(iter(timing.times.values()), [0.0]))
+        return not timing.slow and i < max(total, MAX_REPEATS) and timed_s < min_seconds
+
+    while more():
         timing.output = None
         if i == 0:
             POOL.clear()  # the probed run allocates what it needs, as in a fresh process
@@ -810,7 +823,8 @@ class _Run:
 
     def timed(self, run, warmup=None) -> Timing:
         return timed(run, repeats=self.repeats, slow_repeats=self.slow_repeats,
-                     warmup=warmup, slow_seconds=self.slow_seconds)
+                     warmup=warmup, slow_seconds=self.slow_seconds,
+                     min_seconds=0.0 if self.quick else MIN_TIMED_SECONDS)
 
     def floors(self, size: int, n_out: int, out) -> float:
         t_copy = self.timed(copy_kernel(self.rt, n_out))
@@ -970,7 +984,9 @@ def _settings(sizes, orders, dtypes, nets, output_size, repeats, slow_repeats, s
         "nets": list(nets), "output": f"{output_size}^3" if output_size else "N^3 (= input)",
         "repeats": repeats, "slow_repeats": slow_repeats, "slow_seconds": slow_seconds,
         "slow_sizes": list(slow_sizes) or "all", "quick": quick, "methods": list(methods),
-        "timing": (f"best and median of {repeats} timed runs after one warm-up; a method whose "
+        "timing": (f"best and median of at least {repeats} timed runs (fast methods: more, up "
+                   f"to {MAX_REPEATS}, until {MIN_TIMED_SECONDS:g} s were timed) after one "
+                   "warm-up; a method whose "
                    f"first timed run takes over {slow_seconds:g} s gets {slow_repeats} timed "
                    f"run(s) instead ('runs' column). Warm-up: a {WARMUP_EDGE}^3 warp for "
                    "OpenCL (builds the kernel the timed runs use); a "
@@ -1202,7 +1218,9 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--slow-max-seconds", type=float, default=SLOW_MAX_SECONDS,
                         help="skip Newton/VTK at a size where one run is predicted to take "
                              f"longer (default {SLOW_MAX_SECONDS:g}; 0: never skip)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure (5)")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed runs per figure, at least (5; fast methods run until "
+                        f"{MIN_TIMED_SECONDS:g} s were timed, at most {MAX_REPEATS} runs)")
     parser.add_argument("--slow-repeats", type=int, default=5,
                         help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run "
                         "(5; fewer for a quicker run)")

@@ -183,8 +183,13 @@ def test_timed_slow_rule_and_memory():
     t = bench.timed(run, repeats=5, slow_repeats=2, warmup=lambda: None)
     assert t.slow and t.runs == 2 and calls == [True, False]
     assert t.traced_peak >= 6 << 23
-    fast = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
+    fast = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1,
+                       min_seconds=0.0)
     assert not fast.slow and fast.runs == 5
+    more = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
+    assert more.runs == bench.MAX_REPEATS  # 40 x 0.01 s < MIN_TIMED_SECONDS
+    enough = bench.timed(lambda first: (None, {"e2e": 0.2}), repeats=5, slow_repeats=1)
+    assert enough.runs == 5
     assert fast.figures("e2e", 10**6)["best_mvox_s"] == pytest.approx(100.0)
 
 
