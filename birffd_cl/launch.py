@@ -17,6 +17,9 @@ CL_TYPES = {
 CUBIC_PAD = 12
 VARIANTS = ("row", "voxel")
 PREFILTER_LANES = 16  # LANES in prefilter.cl
+PREFILTER_GROUP = 4
+"""Prefilter work-items per work-group: PoCL's default puts a 128³ volume's 1,520 lines in
+one group, run by one core (37 ms; with 4: 19 ms)."""
 ROW_LOCAL = (4, 8)
 """Row variant work-group: a tile of 4 x 8 output rows (y, z), run by one thread, so that
 neighbouring rows, which read neighbouring input, share the cache (measured by
@@ -179,14 +182,19 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
     ky = rt.kernel("prefilter", "prefilter_y", defines)
     kx = rt.kernel("prefilter", "prefilter_x", defines)
     groups = -(-nxp * nc // PREFILTER_LANES)
-    kz(rt.queue, (groups, nyp), None, src_buf, work, _int4(nx, ny, nz, nc), pad_shape,
-       _int4(pads[2][0], pads[1][0], pads[0][0]))
-    ky(rt.queue, (groups, nzp), None, work, pad_shape)
+    lines = PREFILTER_GROUP  # work-items per work-group, along the last axis
+
+    def up(n):
+        return -(-n // lines) * lines
+
+    kz(rt.queue, (groups, up(nyp)), (1, lines), src_buf, work, _int4(nx, ny, nz, nc),
+       pad_shape, _int4(pads[2][0], pads[1][0], pads[0][0]))
+    ky(rt.queue, (groups, up(nzp)), (1, lines), work, pad_shape)
     status = np.zeros(1, np.int32)
     status_buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
                            hostbuf=status)
-    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), nzp), None, work, dst_buf, pad_shape,
-       status_buf)
+    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), up(nzp)), (1, 1, lines), work, dst_buf,
+       pad_shape, status_buf)
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
