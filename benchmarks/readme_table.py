@@ -15,16 +15,22 @@ def _fmt(v, digits=1):
     return "–" if v is None else f"{v:,.{digits}f}"
 
 
+def _pocl_vars(env: dict) -> str:
+    names = sorted(k for k in env.get("env", {}) if k.startswith("POCL_"))
+    return ", ".join(f"`{k}`" for k in names) or "none"
+
+
 def tables(doc: dict, orders=None, dtypes=None) -> str:
     env = doc["environment"]
     lines = []
     lines.append(
         f"{env.get('cpu', '?')}, {env.get('cores', '?')} cores; PoCL {env.get('pocl', '?')}, "
         f"LLVM {env.get('llvm', '?')}, {env.get('compute_units', '?')} compute units; "
-        f"POCL env {env.get('env', {})}; work-groups: row kernel "
+        f"POCL_* variables set: {_pocl_vars(env)}; work-groups: row kernel "
         f"{env.get('work_group', {}).get('row', '?')}; voxel kernel "
         f"{env.get('work_group', {}).get('voxel', '?')}; best and median of "
-        f"{doc.get('settings', {}).get('repeats', '?')} runs after a warm-up (`runs` column). "
+        f"at least {doc.get('settings', {}).get('repeats', '?')} runs after a warm-up "
+        "(`runs` column). "
         "Mvoxel/s of output voxels.")
     lines.append("")
     floors = {f["size"]: f for f in doc.get("floors", [])}
