@@ -23,7 +23,7 @@ one group, run by one core (37 ms; with 4: 19 ms)."""
 ROW_LOCAL = (4, 8)
 """Row variant work-group: a tile of 4 x 8 output rows (y, z), run by one thread, so that
 neighbouring rows, which read neighbouring input, share the cache (measured by
-`birffd bench`'s work-group sweep: 25-35% faster than single rows)."""
+`birffd bench`'s work-group sweep: 1.3-1.6x faster than single rows)."""
 VOXEL_LOCAL = 16
 
 
