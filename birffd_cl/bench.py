@@ -55,8 +55,8 @@ SLOW_MAX_SECONDS = 300.0
 NEWTON_MAX_ITER = 20
 WARMUP_EDGE = 16
 DEFAULT_LOCAL = {"row": launch.ROW_LOCAL, "voxel": launch.VOXEL_LOCAL}
-"""Work-group sizes `launch.launch_warp` uses when given none (row: (1, 1) over (y, z);
-voxel: (16, 1, 1) over (x, y, z))."""
+"""Work-group sizes `launch.launch_warp` uses when given none (row: a (4, 8) tile of rows
+over (y, z); voxel: (16, 1, 1) over (x, y, z))."""
 SWEEP_LOCAL = {"row": ((1, 1), (8, 1), (32, 1), (4, 4), (4, 8), (8, 4), (8, 8), (4, 16),
                        (16, 8)),
                "voxel": (4, 8, 16, 32, 64, 128, 256)}

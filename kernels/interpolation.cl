@@ -70,23 +70,24 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
     }
 }
 
-// Cubic B-spline weights of the 4 taps floor(f)-1 .. floor(f)+2.
-inline float4 bspline_weights(float t)
+// Cubic B-spline weights w[0..3] of the 4 taps floor(f)-1 .. floor(f)+2 at t = f - floor(f),
+// for T float (sample_cubic) or float8 (the row kernel's lanes).
+#define BSPLINE_WEIGHTS(T, t, w) do { \
+        T t2_ = (t) * (t), t3_ = t2_ * (t), s_ = 1.0f - (t); \
+        (w)[0] = (s_ * s_ * s_) * (1.0f / 6.0f); \
+        (w)[1] = (4.0f - 6.0f * t2_ + 3.0f * t3_) * (1.0f / 6.0f); \
+        (w)[2] = (1.0f + 3.0f * (t) + 3.0f * t2_ - 3.0f * t3_) * (1.0f / 6.0f); \
+        (w)[3] = t3_ * (1.0f / 6.0f); \
+    } while (0)
+
+inline void bspline_weights(float t, float *w)
 {
-    float t2 = t * t, t3 = t2 * t;
-    float s = 1.0f - t;
-    return (float4)(s * s * s, 4.0f - 6.0f * t2 + 3.0f * t3,
-                    1.0f + 3.0f * t + 3.0f * t2 - 3.0f * t3, t3) * (1.0f / 6.0f);
+    BSPLINE_WEIGHTS(float, t, w);
 }
 
-// The same weights for 8 lanes.
 inline void bspline_weights_v(float8 t, float8 *w)
 {
-    float8 t2 = t * t, t3 = t2 * t, s = 1.0f - t;
-    w[0] = (s * s * s) * (1.0f / 6.0f);
-    w[1] = (4.0f - 6.0f * t2 + 3.0f * t3) * (1.0f / 6.0f);
-    w[2] = (1.0f + 3.0f * t + 3.0f * t2 - 3.0f * t3) * (1.0f / 6.0f);
-    w[3] = t3 * (1.0f / 6.0f);
+    BSPLINE_WEIGHTS(float8, t, w);
 }
 
 // Cubic B-spline from prefiltered coefficients. The coefficient block is the full volume
@@ -95,11 +96,11 @@ inline void bspline_weights_v(float8 t, float8 *w)
 inline void sample_cubic(global const SRC_T *src, const src_geometry *g, float3 f, float *out)
 {
     float fx = floor(f.x), fy = floor(f.y), fz = floor(f.z);
-    float4 wx = bspline_weights(f.x - fx), wy = bspline_weights(f.y - fy);
-    float4 wz = bspline_weights(f.z - fz);
+    float wxs[4], wys[4], wzs[4];
+    bspline_weights(f.x - fx, wxs);
+    bspline_weights(f.y - fy, wys);
+    bspline_weights(f.z - fz, wzs);
     int x0 = (int)fx - 1, y0 = (int)fy - 1, z0 = (int)fz - 1;
-    float wxs[4] = {wx.x, wx.y, wx.z, wx.w}, wys[4] = {wy.x, wy.y, wy.z, wy.w};
-    float wzs[4] = {wz.x, wz.y, wz.z, wz.w};
     for (int c = 0; c < CHANNELS; ++c)
         out[c] = 0.0f;
     for (int k = 0; k < 4; ++k) {

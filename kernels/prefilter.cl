@@ -16,11 +16,9 @@
 #if USE_FP64
 typedef double ACC_T;
 typedef double16 accV;
-#define CONVERT_ACC convert_double16
 #else
 typedef float ACC_T;
 typedef float16 accV;
-#define CONVERT_ACC convert_float16
 #endif
 
 #define POLE ((ACC_T)-0.26794919243112270647)  // sqrt(3) - 2
@@ -53,39 +51,32 @@ inline accV load_lanes(global const ACC_T *p, size_t lane, int nl)
     return vload16(0, v);
 }
 
+// Store lanes v (element type T) at p: one vector store, a scatter, or the first nl lanes.
+#define STORE_LANES(T, p, lane, nl, v) do { \
+        if ((nl) == LANES && (lane) == 1) { \
+            vstore16((v), 0, (p)); \
+        } else if ((nl) == LANES) { \
+            SCATTER_LANES(p, lane, v); \
+        } else { \
+            T t_[LANES]; \
+            vstore16((v), 0, t_); \
+            for (int l_ = 0; l_ < (nl); ++l_) \
+                (p)[(size_t)l_ * (lane)] = t_[l_]; \
+        } \
+    } while (0)
+
 inline void store_lanes(global ACC_T *p, size_t lane, int nl, accV v)
 {
-    if (nl == LANES) {
-        if (lane == 1)
-            vstore16(v, 0, p);
-        else
-            SCATTER_LANES(p, lane, v);
-        return;
-    }
-    ACC_T t[LANES];
-    vstore16(v, 0, t);
-    for (int l = 0; l < nl; ++l)
-        p[(size_t)l * lane] = t[l];
+    STORE_LANES(ACC_T, p, lane, nl, v);
 }
 
-// Returns non-zero when a stored value is not finite (NaN or inf input, or a coefficient
-// beyond the float32 range).
+// Stores float32 lanes; returns non-zero when one is not finite (NaN or inf input, or a
+// coefficient beyond the float32 range).
 inline int store_lanes_float(global float *p, size_t lane, int nl, accV v)
 {
     float16 f = convert_float16(v);
-    int bad = any(isinf(f) | isnan(f));
-    if (nl == LANES) {
-        if (lane == 1)
-            vstore16(f, 0, p);
-        else
-            SCATTER_LANES(p, lane, f);
-        return bad;
-    }
-    float t[LANES];
-    vstore16(f, 0, t);
-    for (int l = 0; l < nl; ++l)
-        p[(size_t)l * lane] = t[l];
-    return bad;
+    STORE_LANES(float, p, lane, nl, f);
+    return any(isinf(f) | isnan(f));
 }
 
 // Filter n elements (stride apart) of nl lines in place in p; with out, the final values
