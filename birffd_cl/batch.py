@@ -748,7 +748,7 @@ class _Runner:
             out, stats = self.warp(volume, ffd, job.options, **grid)
             write_volume(job.output, out)
             if job.jacobian is not None:
-                jac = jacobian_volume(volume, ffd, like=stats.details["output_grid"],
+                jac = jacobian_volume(volume, ffd, like=stats.grid,
                                       backend=job.options.backend, device=self.device)
                 write_volume(job.jacobian, jac)
 
@@ -829,29 +829,27 @@ class _Runner:
             self.unit(names[n], outputs, [anim.input], digest, work)
 
 
-class _Box:
-    """Stands in for an FFD where only `bounds()` is needed."""
+class _Union:
+    """The union of several deformations, where only `bounds(direction)` is needed."""
 
-    def __init__(self, lo, hi):
-        self._bounds = (lo, hi)
+    def __init__(self, maps):
+        self.maps = maps
 
-    def bounds(self):
-        return self._bounds
+    def bounds(self, direction=None):
+        boxes = [m.bounds(direction) for m in self.maps]
+        return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
 
 
 def _union_grid(volume, ffds: list, options: WarpOptions):
-    """One output grid covering every frame (in the volume's own axis-aligned frame)."""
+    """One output grid covering every frame, along the volume's own axes."""
     from .grid import Grid, output_grid
+    from .warp import resolve
 
-    in_grid = Grid(volume.shape, volume.spacing, volume.origin)
+    in_grid = Grid.of(volume)
     if not ffds:
         return in_grid
-    direction = np.asarray(volume.direction, float)
-    origin = np.asarray(volume.origin, float)
-    pts = np.concatenate([f.control_points.reshape(8, 3) for f in ffds])
-    local = (pts - origin) @ direction + origin  # rows: direction.T @ (p - origin) + origin
-    box = _Box(local.min(axis=0), local.max(axis=0))
-    return output_grid(box, in_grid, output_shape=options.output_shape,
+    union = _Union([resolve(f, in_grid) for f in ffds])
+    return output_grid(union, in_grid, output_shape=options.output_shape,
                        output_spacing=options.output_spacing)
 
 

@@ -107,17 +107,27 @@ def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
             planes[axis, 4] = -a0
             planes[axis, 4, 0] += n_in[axis]
             mask |= 1 << axis
-    # Keep float32 in range: N/(N+M) is invariant under scaling (P, Q) together and
-    # (A0, B0, A1, B1) together; powers of two are exact, and only far-out blocks change.
+    return fit_float32(planes, mask, quadric_axis), mask
+
+
+def fit_float32(block: np.ndarray, mask: int = 0, quadric_axis: int | None = None) -> np.ndarray:
+    """The block with its plane groups rescaled by powers of two into float32's range.
+
+    `N/(N+M)` is invariant under scaling `(P, Q)` together and `(A0, B0, A1, B1)` together;
+    powers of two are exact, and only far-out blocks change. Axes in `mask` are left as
+    they are; `quadric_axis=None` treats every axis in the full form (later chain stages).
+    """
+    planes = as_planes(block).copy()
     for axis in range(3):
         if (mask >> axis) & 1:
             continue
-        groups = [[0, 1], [2, 3, 4, 5]] if axis == quadric_axis else [[2, 3, 4, 5]]
+        full = quadric_axis is None or axis == quadric_axis
+        groups = [[0, 1], [2, 3, 4, 5]] if full else [[2, 3, 4, 5]]
         for group in groups:
             big = float(np.abs(planes[axis, group]).max())
             if np.isfinite(big) and big > 0 and not 2.0**-60 <= big <= 2.0**60:
                 planes[axis, group] *= 2.0 ** -int(np.frexp(big)[1])
-    return planes.reshape(BLOCK_SIZE), mask
+    return planes.reshape(BLOCK_SIZE)
 
 
 def inverse_map_grid(block: np.ndarray, z_range: tuple[int, int], ny: int, nx: int,

@@ -28,18 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import closed_form
+from . import warpmap
 from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
-from .volume import Volume
+from .warpmap import WarpMap
 from .warp import (
     REGION_SAMPLES,
     RegionFinder,
     WarpStats,
     _check_options,
-    _local_ffd,
     _NumpyRunner,
     _OpenCLRunner,
+    resolve,
     to_dtype,
 )
 
@@ -163,6 +163,7 @@ class Settings:
     ffd: object
     in_grid: Grid
     out_grid: Grid
+    wmap: WarpMap
     order: int
     mode: str
     cval: float
@@ -214,11 +215,8 @@ class BlockRegionFinder(RegionFinder):
     the stencil.
     """
 
-    def __init__(self, ffd, in_grid: Grid, out_grid: Grid, stencil: int):
-        super().__init__(ffd, in_grid, out_grid, stencil)
-        self.ffd = ffd
-        self.out_origin = np.asarray(out_grid.origin)
-        self.out_spacing = np.asarray(out_grid.spacing)
+    def __init__(self, wmap: WarpMap, stencil: int):
+        super().__init__(wmap, stencil)
         _, self.index, self.reaches, _ = self._lattice(np.zeros(3), np.ones(3),
                                                        REGION_SAMPLES, 1.0)
 
@@ -235,7 +233,8 @@ class BlockRegionFinder(RegionFinder):
         params, index, reaches, step = self.params, self.index, self.reaches, self.step
         plo, phi = np.zeros(3), np.ones(3)
         for _ in range(REFINE_ROUNDS + 1):
-            sel = np.all((index >= first - reaches) & (index <= last + reaches), axis=1)
+            with np.errstate(invalid="ignore"):
+                sel = np.all((index >= first - reaches) & (index <= last + reaches), axis=1)
             if not sel.any():
                 return None
             p = params[sel]
@@ -246,55 +245,32 @@ class BlockRegionFinder(RegionFinder):
             if shrink * self.n.max() < max(1.0, 0.05 * float(np.max((phi - plo) * self.n))):
                 break
             params, index, reaches, step = self._lattice(plo, phi)
-        return _param_box(plo, phi, self.n, self.stencil)
+        return self.index_box(plo, phi)
 
     def _lattice(self, plo, phi, m=REFINE_SAMPLES, factor=REFINE_REACH):
         axes = [np.linspace(plo[a], phi[a], m) for a in range(3)]
         params = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-        idx = (_forward_lattice(self.ffd, axes) - self.out_origin) / self.out_spacing
+        world = self.wmap.chain.forward(params.reshape(-1, 3))
+        idx = self.wmap.output_index(world).reshape(params.shape)
         # refinements: the nearest lattice point of a parameter is half a step away on
         # each axis (REFINE_REACH = 1/2); the whole-cube lattice keeps RegionFinder's rule
-        reaches = np.array([
-            factor * sum(float(np.abs(np.diff(idx[..., c], axis=a)).max()) for a in range(3))
-            + 1.0 for c in range(3)])
+        with np.errstate(invalid="ignore"):
+            reaches = np.array([
+                factor * sum(float(np.nanmax(np.abs(np.diff(idx[..., c], axis=a)),
+                                             initial=0.0)) for a in range(3))
+                + 1.0 for c in range(3)])
         return params.reshape(-1, 3), idx.reshape(-1, 3), reaches, (phi - plo) / (m - 1)
-
-
-def _forward_lattice(ffd, axes) -> np.ndarray:
-    """φ on the tensor lattice `axes` (s, t, u values): `(ms, mt, mu, 3)`, by separable
-    contraction of the weighted control points (same map as `ffd.forward`)."""
-    w = ffd.weights[..., None]
-    hom = np.concatenate([w * ffd.control_points, w], axis=-1)
-    bs, bt, bu = (np.stack([1.0 - a, a], axis=-1) for a in axes)
-    out = np.einsum("ai,bj,ck,ijkd->abcd", bs, bt, bu, hom, optimize=True)
-    return out[..., :3] / out[..., 3:]
-
-
-def _param_box(plo, phi, n, stencil):
-    plo = np.clip(plo, 0.0, 1.0)
-    phi = np.clip(phi, 0.0, 1.0)
-    lo = np.clip(np.floor(plo * n - 0.5).astype(int) - stencil, 0, n - 1)
-    hi = np.clip(np.ceil(phi * n - 0.5).astype(int) + stencil + 1, 1, n)
-    return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
-
-
-def _index_block(settings: Settings) -> np.ndarray:
-    """Inverse coefficients in output-index coordinates of the full output grid (blocks
-    are placed in that frame by the runners, so every chunking gives the same bits)."""
-    return closed_form.compose_affine(settings.ffd.inverse_coefficients(),
-                                      settings.out_grid.index_to_world())
 
 
 def _nearest_box(settings: Settings, start, shape, stencil):
     """Input box of a block in mode nearest, from the exact inverse sampled on the block
     every `NEAREST_STRIDE` voxels (faces included), widened by the largest parameter
     step between samples; an axis whose samples leave [-1, 2] is read whole."""
-    blk = _index_block(settings)
     axes = [np.unique(np.r_[np.arange(s, s + k, NEAREST_STRIDE), s + k - 1])
             for s, k in zip(start, shape, strict=True)]
     iz, iy, ix = np.meshgrid(*axes, indexing="ij")
     pts = np.stack([ix, iy, iz], axis=-1).reshape(-1, 3).astype(float)
-    stu = closed_form.inverse_map(blk, pts).reshape(iz.shape + (3,))
+    stu = settings.wmap.raw_params(pts).reshape(iz.shape + (3,))
     n = settings.in_grid.size_xyz.astype(int)
     nan = np.isnan(stu).any(axis=-1)
     if nan.all():
@@ -308,7 +284,16 @@ def _nearest_box(settings: Settings, start, shape, stencil):
         step = sum(float(np.nanmax(np.abs(np.diff(v, axis=d)), initial=0.0)) for d in range(3))
         step += 2.0 / n[a]
         plo[a], phi[a] = good.min() - step, good.max() + step
-    return _param_box(plo, phi, n, stencil)
+    return RegionFinder.index_box(_BoxOnly(settings.wmap, n, stencil), plo, phi)
+
+
+@dataclass(frozen=True)
+class _BoxOnly:
+    """What `RegionFinder.index_box` needs, without sampling the deformation."""
+
+    wmap: WarpMap
+    n: np.ndarray
+    stencil: int
 
 
 def _read_box(settings: Settings, lo, hi):
@@ -341,7 +326,7 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
     stencil = 2 if settings.order == 3 else 1
     finder = None
     if settings.mode == "constant":
-        finder = BlockRegionFinder(settings.ffd, settings.in_grid, settings.out_grid, stencil)
+        finder = BlockRegionFinder(settings.wmap, stencil)
 
     def plan_for(index, start, shape):
         if finder is not None:
@@ -430,14 +415,10 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
         offset, full = plan.read_lo, n
     src = np.ascontiguousarray(src, dtype=runner.src_dtype(src.dtype, order))
     z0, y0, x0 = plan.start
-    block = _index_block(settings)
-    box_lo, box_hi = in_grid.box()
-    det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
     dst = np.empty(plan.shape + (settings.channels,), out_dtype)
-    runner.run(src, tuple(int(v) for v in offset), block, dst, (x0, y0, z0), stats=WarpStats(),
-               n_in=n, out_extent=max(out_grid.shape), order=order, mode=settings.mode,
-               cval=float(settings.cval), mass_preserving=False, det_scale=det_scale,
-               quadric_axis=settings.ffd.quadric_axis, channels=settings.channels, full=full)
+    runner.run(src, tuple(int(v) for v in offset), settings.wmap, dst, (x0, y0, z0),
+               stats=WarpStats(), order=order, mode=settings.mode, cval=float(settings.cval),
+               mass_preserving=False, channels=settings.channels, full=full)
     return dst if settings.channels > 1 else dst[..., 0]
 
 
@@ -519,7 +500,8 @@ def _open_source(source):
 
 
 def _make_settings(shape, dtype, ffd, *, order, mode, cval, spacing, origin, output_shape,
-                   output_spacing, output_origin, like, output_dtype, backend, device):
+                   output_spacing, output_origin, like, output_dtype, backend, device,
+                   direction=None, output_direction=None):
     _check_options(order, mode, backend, cval)
     if device is not None and not isinstance(device, str):
         raise TypeError("device must be a device spec string such as '0:0' (a pyopencl "
@@ -527,14 +509,14 @@ def _make_settings(shape, dtype, ffd, *, order, mode, cval, spacing, origin, out
     if len(shape) not in (3, 4):
         raise ValueError(f"volume must be (z, y, x) or (z, y, x, c), got shape {shape}")
     in_grid = Grid(shape[:3], 1.0 if spacing is None else spacing,
-                   0.0 if origin is None else origin)
-    if isinstance(like, Volume):
-        like = Grid(like.shape, like.spacing, like.origin)
+                   0.0 if origin is None else origin, direction)
+    ffd = resolve(ffd, in_grid)
     out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
                            output_spacing=output_spacing, output_origin=output_origin,
-                           like=like)
+                           output_direction=output_direction, like=like)
     out_dtype = np.dtype(output_dtype if output_dtype is not None else dtype)
-    return Settings(ffd=ffd, in_grid=in_grid, out_grid=out_grid, order=order, mode=mode,
+    return Settings(ffd=ffd, in_grid=in_grid, out_grid=out_grid,
+                    wmap=warpmap.build(ffd, in_grid, out_grid), order=order, mode=mode,
                     cval=float(cval), in_dtype=np.dtype(dtype).str, out_dtype=out_dtype.str,
                     channels=1 if len(shape) == 3 else int(shape[3]), backend=backend,
                     device=device)
@@ -553,9 +535,7 @@ def _prepare(source, ffd, chunks, max_region_bytes, **options):
     arr = x if x is not None else zsrc
     if zsrc is not None and "spacing" in dict(zsrc.attrs):
         geom = read_geometry(zsrc.attrs)
-        if not np.allclose(geom["direction"], np.eye(3), atol=1e-9):
-            raise ValueError("the Zarr input has a rotated direction matrix; use warp_zarr()")
-        for key in ("spacing", "origin"):
+        for key in ("spacing", "origin", "direction"):
             if options.get(key) is None:
                 options[key] = geom[key]
     settings = _make_settings(arr.shape, arr.dtype, ffd, **options)
@@ -574,7 +554,8 @@ def block_plans(source, ffd, *, chunks=128, max_region_bytes: int | None = DEFAU
 
 def _with_defaults(options: dict) -> dict:
     defaults = dict(order=1, mode="constant", cval=0.0, spacing=None, origin=None,
-                    output_shape=None, output_spacing=None, output_origin=None, like=None,
+                    direction=None, output_shape=None, output_spacing=None,
+                    output_origin=None, output_direction=None, like=None,
                     output_dtype=None, backend="opencl", device=None)
     unknown = set(options) - set(defaults)
     if unknown:
@@ -583,9 +564,9 @@ def _with_defaults(options: dict) -> dict:
 
 
 def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant",
-              cval: float = 0.0, spacing=None, origin=None, output_shape=None,
-              output_spacing=None, output_origin=None, like=None, output_dtype=None,
-              backend: str = "opencl", device: str | None = None,
+              cval: float = 0.0, spacing=None, origin=None, direction=None, output_shape=None,
+              output_spacing=None, output_origin=None, output_direction=None, like=None,
+              output_dtype=None, backend: str = "opencl", device: str | None = None,
               max_region_bytes: int | None = DEFAULT_REGION_BYTES) -> da.Array:
     """Lazy `warp()` of a dask array, Zarr array or Zarr path, block by block.
 
@@ -599,9 +580,10 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
     """
     x, zsrc, settings, out_chunks, plans = _prepare(
         source, ffd, chunks, max_region_bytes, order=order, mode=mode, cval=cval,
-        spacing=spacing, origin=origin, output_shape=output_shape,
-        output_spacing=output_spacing, output_origin=output_origin, like=like,
-        output_dtype=output_dtype, backend=backend, device=device)
+        spacing=spacing, origin=origin, direction=direction, output_shape=output_shape,
+        output_spacing=output_spacing, output_origin=output_origin,
+        output_direction=output_direction, like=like, output_dtype=output_dtype,
+        backend=backend, device=device)
     from dask.base import tokenize
     from dask.highlevelgraph import HighLevelGraph
 
@@ -609,9 +591,12 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
         x = x.rechunk({3: -1})
     src_token = x.name if x is not None else (str(zsrc.store), getattr(zsrc, "path", ""),
                                              zsrc.shape, str(zsrc.dtype))
+    wmap = settings.wmap
     name = "birffd-warp-" + tokenize(
-        src_token, settings.ffd.control_points, settings.ffd.weights, settings.ffd.kind,
-        settings, out_chunks)
+        src_token, wmap.blocks, wmap.index_map, wmap.scale, wmap.det_scale,
+        repr(settings.in_grid), repr(settings.out_grid), settings.order, settings.mode,
+        settings.cval, settings.in_dtype, settings.out_dtype, settings.channels,
+        settings.backend, settings.device, out_chunks)
     tail = (0,) if settings.channels > 1 else ()
     dsk = {}
     for plan in plans:
@@ -735,8 +720,9 @@ def _client(scheduler, n_workers: int, memory_limit):
 
 def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order: int = 1,
               mode: str = "constant", cval: float = 0.0, output_shape=None,
-              output_spacing=None, output_origin=None, like=None, output_dtype=None,
-              backend: str = "opencl", device: str | None = None, resume: bool = False,
+              output_spacing=None, output_origin=None, output_direction=None, like=None,
+              output_dtype=None, backend: str = "opencl", device: str | None = None,
+              resume: bool = False,
               overwrite: bool = False, n_workers: int = 2, memory_limit="auto",
               max_region_bytes: int | None = None, progress=None) -> dict:
     """Warp a Zarr array into a new Zarr array, one task per output chunk.
@@ -759,20 +745,13 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
     t_start = time.perf_counter()
     src = zarr.open_array(str(input_path), mode="r")
     geom = read_geometry(src.attrs)
-    probe = Volume(np.zeros((1, 1, 1), np.uint8), geom["spacing"], geom["origin"],
-                   geom["direction"])
-    local = _local_ffd(probe, ffd)
-    if isinstance(like, Volume):
-        from .warp import _local_origin
-
-        like = Grid(like.shape, like.spacing, _local_origin(like, probe))
-    settings = _make_settings(src.shape, src.dtype, local, order=order, mode=mode, cval=cval,
+    settings = _make_settings(src.shape, src.dtype, ffd, order=order, mode=mode, cval=cval,
                               spacing=geom["spacing"], origin=geom["origin"],
-                              output_shape=output_shape, output_spacing=output_spacing,
-                              output_origin=output_origin, like=like,
+                              direction=geom["direction"], output_shape=output_shape,
+                              output_spacing=output_spacing, output_origin=output_origin,
+                              output_direction=output_direction, like=like,
                               output_dtype=output_dtype, backend=backend, device=device)
-    # the lattice stored is the world one
-    config = _run_config(Settings(**{**settings.__dict__, "ffd": ffd}), input_path, ())
+    config = _run_config(settings, input_path, ())
     out_shape = settings.out_grid.shape + ((settings.channels,) if settings.channels > 1
                                            else ())
     if isinstance(chunks, int):
@@ -782,11 +761,8 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
     config["chunks"] = list(chunk_shape)
     out_chunks = tuple(tuple(min(c, n - s) for s in range(0, n, c))
                        for c, n in zip(chunk_shape, settings.out_grid.shape, strict=True))
-    direction = geom["direction"]
-    org = np.asarray(geom["origin"])
-    world_origin = org + direction @ (np.asarray(settings.out_grid.origin) - org)
-    attrs = {**geometry_attrs(settings.out_grid.spacing, world_origin, direction),
-             ATTRS_KEY: config}
+    grid = settings.out_grid
+    attrs = {**geometry_attrs(grid.spacing, grid.origin, grid.direction), ATTRS_KEY: config}
     out_dtype = np.dtype(settings.out_dtype)
     output_path = str(output_path)
     exists = Path(output_path).exists()

@@ -1,9 +1,9 @@
 """The numpy reference of the warp pipeline (float64), mirroring `kernels/warp.cl`.
 
-Same names and structure as the kernels: `inverse_map` of the block in output-index
-coordinates, the inside test, `f = param * n_in - 0.5`, then `sample_nearest`,
-`sample_linear` or `sample_cubic` from a block of the input that starts at `offset`.
-It differs from the kernels only in precision: float64 throughout and no index snap.
+Same names and structure as the kernels: the chain's stages from output-index
+coordinates (`WarpMap.params`, the mirror of `map_point` and `input_index`), then
+`sample_nearest`, `sample_linear` or `sample_cubic` from a block of the input that
+starts at `offset`. It differs from the kernels only in precision: float64 throughout.
 """
 
 from __future__ import annotations
@@ -79,44 +79,40 @@ def sample_cubic(src, offset, full, f):
 SAMPLERS = {0: sample_nearest, 1: sample_linear, 3: sample_cubic}
 
 
-def warp_planes(src, offset, full, block, dst_shape, z_range, *, n_in, order, mode, cval,
-                mass_preserving=False, det_scale=1.0, cubic_pad=0, y0=0, x0=0) -> np.ndarray:
+def warp_planes(src, offset, full, wmap, dst_shape, z_range, *, order, mode, cval,
+                mass_preserving=False, cubic_pad=0, y0=0, x0=0) -> np.ndarray:
     """Warp output planes `z_range`, rows `y0:y0+ny`, columns `x0:x0+nx` (output indices):
     float64 `(nz', ny, nx, c)`.
 
     `src` is the input block `(z, y, x, c)` (or cubic coefficients), `offset` its
-    start `(x, y, z)` in the full volume of shape `full` `(x, y, z)`; `block` is in
-    output-index coordinates.
+    start `(x, y, z)` in the full volume of shape `full` `(x, y, z)`; `wmap` is the
+    `WarpMap` (stage 0 in output-index coordinates of the whole output).
     """
-    stu = closed_form.inverse_map_grid(block, z_range, dst_shape[1], dst_shape[2], y0=y0,
-                                       x0=x0).reshape(-1, 3)
-    if mode == "nearest":
-        valid = ~np.isnan(stu).any(axis=1)
-        stu = np.clip(np.nan_to_num(stu), 0.0, 1.0)
-    else:
-        with np.errstate(invalid="ignore"):
-            valid = np.all((stu >= 0.0) & (stu <= 1.0), axis=1)
-    out = np.full((len(stu), src.shape[3]), float(cval))
-    f = stu[valid] * np.asarray(n_in, float) - 0.5 + cubic_pad
+    x = _index_grid(dst_shape, z_range, y0, x0)
+    _, f, valid = wmap.params(x, mode)
+    out = np.full((len(x), src.shape[3]), float(cval))
+    f = f[valid] + cubic_pad
     if len(f):
         with np.errstate(invalid="ignore"):  # 0 * NaN in a stencil: NaN, as in the kernels
             v = SAMPLERS[order](src, offset, full, f)
         if mass_preserving:
-            x = _index_grid(dst_shape, z_range, y0, x0)[valid]
-            det = np.linalg.det(closed_form.inverse_jacobian(block, x))
-            v = v * np.abs(det * det_scale)[:, None]
+            det = wmap.inverse_jacobian_det(x[valid], mode)
+            v = v * np.abs(det * wmap.det_scale)[:, None]
         out[valid] = v
     return out.reshape((z_range[1] - z_range[0],) + tuple(dst_shape[1:]) + (src.shape[3],))
 
 
-def jacobian_planes(block, dst_shape, z_range, *, cval, det_scale) -> np.ndarray:
+def jacobian_planes(wmap, z_range, *, cval) -> np.ndarray:
     """Forward volume change per output voxel of planes `z_range` (float64)."""
-    x = _index_grid(dst_shape, z_range)
-    stu = closed_form.inverse_map(block, x)
-    with np.errstate(invalid="ignore"):
-        inside = np.all((stu >= 0.0) & (stu <= 1.0), axis=1)
+    x = _index_grid(wmap.out_grid.shape, z_range)
+    inside = np.ones(len(x), bool)
+    p = x
+    for k in range(wmap.stages):
+        p = closed_form.inverse_map(wmap.blocks[k], p)
+        with np.errstate(invalid="ignore"):
+            inside &= np.all((p >= 0.0) & (p <= 1.0), axis=1)
     out = np.full(len(x), float(cval))
     if inside.any():
-        det = np.linalg.det(closed_form.inverse_jacobian(block, x[inside]))
-        out[inside] = 1.0 / (det_scale * det)
-    return out.reshape((z_range[1] - z_range[0],) + tuple(dst_shape[1:]))
+        det = wmap.inverse_jacobian_det(x[inside])
+        out[inside] = 1.0 / (wmap.det_scale * det)
+    return out.reshape((z_range[1] - z_range[0],) + tuple(wmap.out_grid.shape[1:]))

@@ -10,7 +10,7 @@ that change of frame and the inverse planes are mapped back to world units.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -343,6 +343,11 @@ class BirationalFFD:
 
     `control_points` `(2, 2, 2, 3)` indexed `[i, j, k]` (i ↔ s, j ↔ t, k ↔ u),
     `weights` `(2, 2, 2)`, `kind` one of "111", "112", "121", "211".
+
+    As a map of world space the deformation is `D = φ ∘ B⁻¹`, where `B(p) = lo + p (hi -
+    lo)` puts the parameter cube on the axis-aligned `rest_box` `(lo, hi)` (s along +x,
+    t along +y, u along +z). `rest_box=None` means "the box of the volume it is applied
+    to" (its axis-aligned world bounding box), resolved by `warp` and friends.
     """
 
     control_points: np.ndarray
@@ -353,6 +358,7 @@ class BirationalFFD:
     apex: np.ndarray | None = field(default=None, repr=False)
     planes: dict = field(default_factory=dict, repr=False)
     details: dict = field(default_factory=dict, repr=False)
+    rest_box: tuple[np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self):
         for name in ("control_points", "weights", "free_weights", "_block", "apex"):
@@ -361,6 +367,39 @@ class BirationalFFD:
                 value = np.array(value, dtype=float)
                 value.flags.writeable = False
                 object.__setattr__(self, name, value)
+        if self.rest_box is not None:
+            object.__setattr__(self, "rest_box", as_box(self.rest_box, "rest_box"))
+
+    def with_rest_box(self, rest_box) -> BirationalFFD:
+        """The same φ on another rest box (`None`: the volume's box)."""
+        return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
+
+    @property
+    def maps(self) -> tuple[BirationalFFD, ...]:
+        """The maps applied in order: a single map is a chain of one."""
+        return (self,)
+
+    def deform(self, xyz) -> np.ndarray:
+        """`D(x) = φ(B⁻¹(x))` of world points `(n, 3)` (NaN outside the rest box)."""
+        lo, hi = self._resolved_box()
+        p = (np.asarray(xyz, dtype=float) - lo) / (hi - lo)
+        out = self.forward(p)
+        out[~_in_cube(p)] = np.nan
+        return out
+
+    def deform_inverse(self, xyz) -> np.ndarray:
+        """`D⁻¹(x) = B(φ⁻¹(x))` of world points `(n, 3)` (NaN outside the deformed region)."""
+        lo, hi = self._resolved_box()
+        p = self.inverse(xyz)
+        out = lo + p * (hi - lo)
+        out[~_in_cube(p)] = np.nan
+        return out
+
+    def _resolved_box(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.rest_box is None:
+            raise ValueError("this map has no rest box: give rest_box= to solve() or call "
+                             "with_rest_box((lo, hi)) (warp() uses the input volume's box)")
+        return self.rest_box
 
     @classmethod
     def identity(cls, box) -> BirationalFFD:
@@ -371,7 +410,7 @@ class BirationalFFD:
         cp = np.zeros((2, 2, 2, 3))
         for i, j, k in itertools.product(range(2), repeat=3):
             cp[i, j, k] = np.where([i, j, k], hi, lo)
-        return solve(cp)
+        return solve(cp, rest_box=(lo, hi))
 
     @property
     def quadric_axis(self) -> int:
@@ -417,14 +456,17 @@ class BirationalFFD:
         """`dφ⁻¹/d(x, y, z)` `(n, 3, 3)`: row = parameter, column = world coordinate."""
         return closed_form.inverse_jacobian(self._block, np.asarray(xyz, dtype=float))
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned box `(lo, hi)` of φ([0,1]³).
+    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+        """Box `(lo, hi)` of φ([0,1]³): world axes, or along the columns of `direction`
+        (the extremes of `directionᵀ x`).
 
         Planar faces and doubly ruled quadric patches (negative curvature) take the
         extremes of any linear function on their edges, which are straight: the box
         of the 8 control points is exact.
         """
         pts = self.control_points.reshape(8, 3)
+        if direction is not None:
+            pts = pts @ np.asarray(direction, dtype=float)
         return pts.min(axis=0), pts.max(axis=0)
 
     def inverse_coefficients(self) -> np.ndarray:
@@ -438,10 +480,28 @@ class BirationalFFD:
         """This map followed by the affine map `x -> h[:3, :3] @ x + h[:3, 3]` (4x4)."""
         h = np.asarray(h, dtype=float)
         cp = self.control_points @ h[:3, :3].T + h[:3, 3]
-        return solve(cp, self.free_weights)
+        return solve(cp, self.free_weights, rest_box=self.rest_box)
 
     def __repr__(self) -> str:
         return f"BirationalFFD(kind={self.kind!r}, weights={self.weights.round(6).tolist()})"
+
+
+def as_box(box, name: str = "rest_box") -> tuple[np.ndarray, np.ndarray]:
+    """A checked axis-aligned box `(lo, hi)` with `hi > lo` on every axis."""
+    try:
+        lo, hi = (np.array(b, dtype=float).reshape(3) for b in box)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be two points (lo, hi) of 3 numbers, got {box!r}") from exc
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or not np.all(hi > lo):
+        raise ValueError(f"{name} needs finite lo < hi on every axis, got lo={lo.tolist()}, "
+                         f"hi={hi.tolist()}")
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
+def _in_cube(p: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.all((p >= 0.0) & (p <= 1.0), axis=-1)
 
 
 def _bernstein(stu: np.ndarray) -> np.ndarray:
@@ -488,10 +548,13 @@ def _verify(ffd: BirationalFFD, tol: float) -> None:
         )
 
 
-def solve(control_points, free_weights=None, *, tol: float | None = None) -> BirationalFFD:
+def solve(control_points, free_weights=None, *, tol: float | None = None,
+          rest_box=None) -> BirationalFFD:
     """Classify the net, check the configuration, compute the 8 weights.
 
-    `free_weights` are `(w000, w100, w010, w001)`, default all 1, each > 0.
+    `free_weights` are `(w000, w100, w010, w001)`, default all 1, each > 0. `rest_box`
+    `(lo, hi)` is the world box the parameter cube rests on (default: the box of the
+    volume the map is applied to, see `BirationalFFD`).
     `tol` (default `DEFAULT_TOL`) is relative to the net's diameter. Raises
     `NotBirationalError` naming the property that fails; every returned map has passed
     the float64 round trip and denominator check described at `ROUND_TRIP_TOL`.
@@ -510,7 +573,7 @@ def solve(control_points, free_weights=None, *, tol: float | None = None) -> Bir
             _verify(ffd, tol)
     except (np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as exc:
         raise NotBirationalError(f"numerically degenerate net ({exc})") from None
-    return ffd
+    return ffd if rest_box is None else ffd.with_rest_box(rest_box)
 
 
 def _solve(cp: np.ndarray, w_free: np.ndarray, tol: float) -> BirationalFFD:

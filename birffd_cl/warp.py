@@ -1,8 +1,10 @@
-"""Warp volumes through a `BirationalFFD`: grids, slabs, input regions, backends.
+"""Warp volumes through a deformation of world space: grids, slabs, input regions, backends.
 
-Per output voxel centre x: `(s, t, u) = φ⁻¹(x)` in closed form; inside the cube the
-input is sampled at continuous index `param * n - 1/2`, outside it is `cval`
-(`mode="constant"`) or the cube is clamped (`mode="nearest"`).
+Per output voxel centre `X` (world, from the output grid's affine): `p = D⁻¹`'s parameters
+in closed form, stage by stage for a chain (`warpmap`); inside the cube the input is
+sampled at the continuous index of the world point `B(p)` (its own inverse affine:
+spacing, origin, direction), outside it is `cval` (`mode="constant"`) or the cube is
+clamped (`mode="nearest"`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import closed_form, launch, memory, pool, reference
+from . import launch, memory, pool, reference, warpmap
+from .chain import Chain
 from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
 from .volume import Volume
@@ -64,55 +67,65 @@ class WarpStats:
     total_seconds: float = 0.0
     copied_input_bytes: int = 0
     peak_working_bytes: int = 0
+    grid: Grid | None = None
+    """The output grid of the last warp."""
     details: dict = field(default_factory=dict)
 
 
 class RegionFinder:
-    """Input index box read by a set of output planes, from samples of φ.
+    """Input index box read by a set of output planes, from samples of the deformation.
 
-    φ is sampled on a `REGION_SAMPLES³` parameter lattice; a sample belongs to a slab
-    when its image lies within the slab widened by the largest image of a lattice cell
-    (plus one voxel), and the box is the samples' parameter range widened by one
+    The last map's parameter cube is sampled on a `REGION_SAMPLES³` lattice and carried
+    forward through the chain to output indices; a sample belongs to a slab when its image
+    lies within the slab widened by the largest image of a lattice cell (plus one voxel),
+    and the box is the input indices of the samples' parameter range widened by one
     lattice step and the interpolation stencil.
     """
 
-    def __init__(self, ffd, in_grid: Grid, out_grid: Grid, stencil: int):
+    def __init__(self, wmap: warpmap.WarpMap, stencil: int):
         m = REGION_SAMPLES
         g = np.linspace(0.0, 1.0, m)
         params = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1)
-        world = ffd.forward(params.reshape(-1, 3)).reshape(m, m, m, 3)
-        zi = (world[..., 2] - out_grid.origin[2]) / out_grid.spacing[2]
-        reach = sum(float(np.abs(np.diff(zi, axis=a)).max()) for a in range(3))
+        world = wmap.chain.forward(params.reshape(-1, 3))
+        zi = wmap.output_index(world)[:, 2].reshape(m, m, m)
+        with np.errstate(invalid="ignore"):
+            diffs = [np.abs(np.diff(zi, axis=a)) for a in range(3)]
+        reach = sum(float(np.nanmax(d)) if np.isfinite(d).any() else 0.0 for d in diffs)
+        self.wmap = wmap
         self.params = params.reshape(-1, 3)
         self.zi = zi.reshape(-1)
         self.reach = reach + 1.0
         self.step = 1.0 / (m - 1)
-        self.n = in_grid.size_xyz.astype(int)
+        self.n = wmap.in_grid.size_xyz.astype(int)
         self.stencil = stencil
 
     def slab(self, z0: int, z1: int) -> Slab:
-        sel = (self.zi >= z0 - self.reach) & (self.zi <= z1 - 1 + self.reach)
+        with np.errstate(invalid="ignore"):
+            sel = (self.zi >= z0 - self.reach) & (self.zi <= z1 - 1 + self.reach)
         if not sel.any():
             return Slab(z0, z1, (0, 0, 0), (0, 0, 0))
         p = self.params[sel]
-        plo = np.clip(p.min(axis=0) - self.step, 0.0, 1.0)
-        phi = np.clip(p.max(axis=0) + self.step, 0.0, 1.0)
-        lo = np.clip(np.floor(plo * self.n - 0.5).astype(int) - self.stencil, 0, self.n - 1)
-        hi = np.clip(np.ceil(phi * self.n - 0.5).astype(int) + self.stencil + 1, 1, self.n)
-        return Slab(z0, z1, tuple(int(v) for v in lo), tuple(int(v) for v in hi))
+        lo, hi = self.index_box(p.min(axis=0) - self.step, p.max(axis=0) + self.step)
+        return Slab(z0, z1, lo, hi)
+
+    def index_box(self, plo, phi) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Input voxel box `[lo, hi)` `(x, y, z)` read from the parameter box."""
+        flo, fhi = self.wmap.index_range(np.clip(plo, 0.0, 1.0), np.clip(phi, 0.0, 1.0))
+        lo = np.clip(np.floor(flo).astype(int) - self.stencil, 0, self.n - 1)
+        hi = np.clip(np.ceil(fhi).astype(int) + self.stencil + 1, 1, self.n)
+        return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
 
 
 def _full_slab(z0, z1, n) -> Slab:
     return Slab(z0, z1, (0, 0, 0), tuple(int(v) for v in n))
 
 
-def _as_data_and_grid(volume, spacing, origin):
+def _as_data_and_grid(volume, spacing, origin, direction=None):
     if isinstance(volume, Volume):
-        if not volume.is_axis_aligned:
-            raise ValueError("volume has a rotated direction matrix; use warp_volume()")
         data = volume.data
         spacing = volume.spacing if spacing is None else spacing
         origin = volume.origin if origin is None else origin
+        direction = volume.direction if direction is None else direction
     else:
         data = volume
     if not isinstance(data, np.ndarray):
@@ -122,8 +135,21 @@ def _as_data_and_grid(volume, spacing, origin):
     if data.size == 0:
         raise ValueError(f"volume is empty (shape {data.shape})")
     grid = Grid(data.shape[:3], 1.0 if spacing is None else spacing,
-                0.0 if origin is None else origin)
+                0.0 if origin is None else origin, direction)
     return data, grid
+
+
+def resolve(deformation, in_grid: Grid):
+    """`deformation` with every missing rest box set to the input's axis-aligned world box."""
+    from .solver import BirationalFFD
+
+    box = in_grid.world_box()
+    if isinstance(deformation, Chain):
+        return deformation.with_rest_box(box)
+    if isinstance(deformation, BirationalFFD):
+        return deformation if deformation.rest_box is not None else deformation.with_rest_box(box)
+    raise TypeError(f"deformation must be a BirationalFFD or a Chain (birffd_cl.compose), "
+                    f"got {type(deformation).__name__}")
 
 
 def _check_options(order, mode, backend, cval):
@@ -230,7 +256,7 @@ def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
     return lambda done: progress(done, total)
 
 
-def plan_slabs(ffd, data: np.ndarray, in_grid: Grid, out_grid: Grid, *, order: int, mode: str,
+def plan_slabs(wmap: warpmap.WarpMap, data: np.ndarray, *, order: int, mode: str,
                out_itemsize: int, channels: int, memory_limit: int | None,
                slab_depth: int | None, needs_copy: bool, backend: str) -> list[Slab]:
     """Split the output into z slabs so the per-slab working set fits `memory_limit`.
@@ -240,6 +266,7 @@ def plan_slabs(ffd, data: np.ndarray, in_grid: Grid, out_grid: Grid, *, order: i
     and the numpy backend's temporaries. One pass reads the whole input; slabs read
     only the input region they need (`RegionFinder`, for `mode="constant"`).
     """
+    in_grid, out_grid = wmap.in_grid, wmap.out_grid
     nz = out_grid.shape[0]
     plane_out = out_grid.shape[1] * out_grid.shape[2] * channels * out_itemsize
     in_voxel = channels * (4 if order == 3 else data.dtype.itemsize)
@@ -250,7 +277,7 @@ def plan_slabs(ffd, data: np.ndarray, in_grid: Grid, out_grid: Grid, *, order: i
         if depth >= nz:
             return [_full_slab(0, nz, in_grid.size_xyz)]
         if finder is None and mode == "constant":
-            finder = RegionFinder(ffd, in_grid, out_grid, stencil=2 if order == 3 else 1)
+            finder = RegionFinder(wmap, stencil=2 if order == 3 else 1)
         out = []
         for z0 in range(0, nz, depth):
             z1 = min(nz, z0 + depth)
@@ -299,17 +326,22 @@ def _input_block(data, slab: Slab, needs_copy: bool, dtype) -> tuple[np.ndarray,
 
 
 def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0.0,
-         output_shape=None, spacing=None, origin=None, output_spacing=None, output_origin=None,
-         like=None, backend: str = "opencl", out: np.ndarray | None = None, output_dtype=None,
+         output_shape=None, spacing=None, origin=None, direction=None, output_spacing=None,
+         output_origin=None, output_direction=None, like=None, rest_box=None,
+         backend: str = "opencl", out: np.ndarray | None = None, output_dtype=None,
          mass_preserving: bool = False, memory_limit: int | None = None,
          slab_depth: int | None = None, progress=None, device=None, variant: str = "row",
          stats: WarpStats | None = None) -> np.ndarray:
-    """Warp `volume` `(z, y, x[, c])` through `ffd`; returns the output array.
+    """Warp `volume` `(z, y, x[, c])` through the deformation `ffd` (a `BirationalFFD` or
+    a chain from `compose`), a map of world space; returns the output array.
 
-    `spacing`/`origin` `(x, y, z)` place the input in world units (default 1 and 0, or
-    those of a `Volume`); the parameter cube is its box. The output grid defaults to
-    `ffd.bounds()` at the input spacing; or give `output_shape`/`output_spacing`/
-    `output_origin`, or `like=` a `Grid`/`Volume`. `order` 0, 1 or 3 (cubic B-spline,
+    `spacing`/`origin`/`direction` place the input in world space (default 1, 0 and the
+    identity, or those of a `Volume`). The map's rest box (its own, `rest_box=`, or the
+    input's axis-aligned world bounding box) carries the parameter cube. The output grid
+    is `like=` a `Grid`/`Volume` whole (shape, spacing, origin, direction), or is built
+    from `output_shape`/`output_spacing`/`output_origin`/`output_direction` (default:
+    the input's direction, covering the deformed region at the input spacing; see
+    `grid.output_grid`); `stats.grid` is the grid used. `order` 0, 1 or 3 (cubic B-spline,
     prefiltered like scipy's `mode="nearest"`). Integer outputs are rounded and
     saturated. `mass_preserving` multiplies by the inverse Jacobian determinant
     (density volumes keep their integral). Output is computed in z slabs whose
@@ -321,11 +353,14 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     """
     t_start = time.perf_counter()
     _check_options(order, mode, backend, cval)
-    data, in_grid = _as_data_and_grid(volume, spacing, origin)
-    if isinstance(like, Volume):
-        like = Grid(like.shape, like.spacing, like.origin)
+    data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
+    if rest_box is not None:
+        ffd = ffd.with_rest_box(rest_box)
+    ffd = resolve(ffd, in_grid)
     out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
-                           output_spacing=output_spacing, output_origin=output_origin, like=like)
+                           output_spacing=output_spacing, output_origin=output_origin,
+                           output_direction=output_direction, like=like)
+    wmap = warpmap.build(ffd, in_grid, out_grid)
     channels = 1 if data.ndim == 3 else data.shape[3]
     out_dtype = np.dtype(output_dtype if output_dtype is not None else data.dtype)
     out_shape = out_grid.shape + (() if data.ndim == 3 else (channels,))
@@ -343,7 +378,7 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     src_dtype = runner.src_dtype(data.dtype, order)
     needs_copy = (isinstance(data, np.memmap) or not data.flags.c_contiguous
                   or data.dtype != src_dtype)
-    slabs = plan_slabs(ffd, data, in_grid, out_grid, order=order, mode=mode,
+    slabs = plan_slabs(wmap, data, order=order, mode=mode,
                        out_itemsize=out_dtype.itemsize, channels=channels,
                        memory_limit=memory_limit, slab_depth=slab_depth,
                        needs_copy=needs_copy, backend=backend)
@@ -351,15 +386,8 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
     if order == 3:
         source = runner.cubic_coefficients(source)
         needs_copy = False
-    block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
-    box_lo, box_hi = in_grid.box()
-    det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
-    common = dict(
-        n_in=tuple(in_grid.size_xyz), out_extent=max(out_grid.shape), order=order, mode=mode,
-        cval=float(cval), mass_preserving=mass_preserving, det_scale=det_scale,
-        quadric_axis=ffd.quadric_axis, channels=channels,
-        full=tuple(int(v) for v in (np.array(source.shape[2::-1]))),
-    )
+    common = dict(order=order, mode=mode, cval=float(cval), mass_preserving=mass_preserving,
+                  channels=channels, full=tuple(int(v) for v in (np.array(source.shape[2::-1]))))
     report = _progress_callback(progress, len(slabs))
     out4 = out if out.ndim == 4 else out[..., None]
     for n_done, slab in enumerate(slabs, start=1):
@@ -375,13 +403,14 @@ def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0
                 src, offset = _input_block(source, slab, needs_copy, src_dtype)
             if needs_copy:
                 stats.copied_input_bytes += src.nbytes
-            runner.run(src, offset, block, dst, (0, 0, slab.z0), stats=stats, **common)
+            runner.run(src, offset, wmap, dst, (0, 0, slab.z0), stats=stats, **common)
         if isinstance(out, np.memmap):
             out.flush()
         if report:
             report(n_done)
     stats.slabs = len(slabs)
     stats.total_seconds = time.perf_counter() - t_start
+    stats.grid = out_grid
     stats.details.update(output_grid=out_grid, input_grid=in_grid)
     return out
 
@@ -402,8 +431,8 @@ class _NumpyRunner:
     def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
         return cubic_coefficients(source, np.float64, pad)
 
-    def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
-            cval, mass_preserving, det_scale, quadric_axis, channels, full):
+    def run(self, src, offset, wmap, dst, first, *, stats, order, mode, cval,
+            mass_preserving, channels, full):
         """`dst` is the output box starting at `first` `(x, y, z)` (or a z start)."""
         x_first, y_first, z_first = _first_xyz(first)
         nz, ny, nx = dst.shape[:3]
@@ -412,9 +441,9 @@ class _NumpyRunner:
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
             values = reference.warp_planes(
-                src, offset, full, block, (nz, ny, nx), (z_first + z0, z_first + z1),
-                n_in=n_in, order=order, mode=mode, cval=cval, mass_preserving=mass_preserving,
-                det_scale=det_scale, cubic_pad=pad, y0=y_first, x0=x_first)
+                src, offset, full, wmap, (nz, ny, nx), (z_first + z0, z_first + z1),
+                order=order, mode=mode, cval=cval, mass_preserving=mass_preserving,
+                cubic_pad=pad, y0=y_first, x0=x_first)
             dst[z0:z1] = to_dtype(values, dst.dtype)
 
 
@@ -446,15 +475,15 @@ class _OpenCLRunner:
                              "(values near the float32 limit); use backend='numpy' or order 1")
         return coeffs
 
-    def run(self, src, offset, block, dst, first, *, stats, n_in, out_extent, order, mode,
-            cval, mass_preserving, det_scale, quadric_axis, channels, full):
+    def run(self, src, offset, wmap, dst, first, *, stats, order, mode, cval,
+            mass_preserving, channels, full):
         """`dst` is the output box starting at `first` `(x, y, z)` (or a z start)."""
         rt = self.rt
         dst_dtype = launch.device_dtype(rt, dst.dtype)
         direct = dst.flags.c_contiguous and dst.dtype == dst_dtype and not isinstance(
             dst, np.memmap) and not isinstance(getattr(dst, "base", None), np.memmap)
         staging = dst if direct else np.empty(dst.shape, dtype=dst_dtype)
-        kblock, affine_mask = closed_form.kernel_block(block, n_in, out_extent, quadric_axis)
+        kblock, affine_mask = wmap.kernel_buffer()
         with np.errstate(over="ignore"):
             finite32 = np.all(np.isfinite(kblock.astype(np.float32)))
         if not finite32:
@@ -469,9 +498,10 @@ class _OpenCLRunner:
             wide = max(src.size, staging.size) >= 2**31 - 1
             kernel = launch.warp_kernel(
                 rt, variant=self.variant, order=order, mode=mode,
-                mass_preserving=mass_preserving, channels=channels, quadric_axis=quadric_axis,
-                affine_mask=affine_mask, wide_index=wide, src_dtype=src.dtype,
-                dst_dtype=dst_dtype)
+                mass_preserving=mass_preserving, channels=channels,
+                quadric_axis=wmap.quadric_axis, affine_mask=affine_mask, wide_index=wide,
+                src_dtype=src.dtype, dst_dtype=dst_dtype, chain=wmap.stages - 1,
+                index_map=not wmap.identity_index, index_box=wmap.index_box)
             src_buf = launch.host_buffer(rt, src, write=False)
             dst_buf = launch.host_buffer(rt, staging, write=True)
             block_buf = launch.constant_buffer(rt, kblock)
@@ -479,7 +509,7 @@ class _OpenCLRunner:
                 rt, kernel, self.variant, src_buf, dst_buf, block_buf,
                 src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
                 dst_shape=staging.shape[2::-1], dst_first=_first_xyz(first),
-                n_in=tuple(n_in), cval=cval, det_scale=det_scale)
+                n_in=tuple(wmap.scale), cval=cval, det_scale=wmap.det_scale)
             event.wait()
             stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
             launch.sync_to_host(rt, dst_buf, staging)
@@ -489,28 +519,33 @@ class _OpenCLRunner:
                                        (0 if direct else staging.nbytes))
 
 
-def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
-                 output_spacing=None, output_origin=None, like=None, cval: float = 0.0,
-                 backend: str = "opencl", device=None) -> np.ndarray:
+def jacobian_map(volume, ffd, *, spacing=None, origin=None, direction=None,
+                 output_shape=None, output_spacing=None, output_origin=None,
+                 output_direction=None, like=None, rest_box=None, cval: float = 0.0,
+                 backend: str = "opencl", device=None, stats: WarpStats | None = None
+                 ) -> np.ndarray:
     """Jacobian determinant of the deformation on the output grid (float32).
 
-    The deformation maps the input box (the parameter cube) to the deformed region;
-    each value is its local volume change at the preimage of the output voxel centre
-    (1 for the identity, > 1 where it expands), `cval` where no input maps. `volume`
-    is the input array, a `Volume`, or just its shape `(z, y, x)`.
+    The deformation maps its rest box to the deformed region; each value is its local
+    volume change at the preimage of the output voxel centre (1 for the identity, > 1
+    where it expands), `cval` where no input maps. `volume` is the input array, a
+    `Volume`, or just its shape `(z, y, x)`; the grid options are `warp`'s.
     """
     if isinstance(volume, tuple | list) and len(volume) == 3 and all(
             isinstance(v, int | np.integer) for v in volume):
         volume = np.broadcast_to(np.zeros((), np.uint8), tuple(volume))
     _check_options(1, "constant", backend, cval)
-    data, in_grid = _as_data_and_grid(volume, spacing, origin)
-    if isinstance(like, Volume):
-        like = Grid(like.shape, like.spacing, like.origin)
+    data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
+    if rest_box is not None:
+        ffd = ffd.with_rest_box(rest_box)
+    ffd = resolve(ffd, in_grid)
     out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
-                           output_spacing=output_spacing, output_origin=output_origin, like=like)
-    box_lo, box_hi = in_grid.box()
-    det_scale = float(np.prod(box_hi - box_lo) / np.prod(out_grid.spacing))
-    block = closed_form.compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
+                           output_spacing=output_spacing, output_origin=output_origin,
+                           output_direction=output_direction, like=like)
+    wmap = warpmap.build(ffd, in_grid, out_grid)
+    if stats is not None:
+        stats.grid = out_grid
+        stats.details.update(output_grid=out_grid, input_grid=in_grid)
     _check_memory(out_grid.shape, np.dtype(np.float32), data, 1, allocate_out=True)
     if backend == "numpy":
         out = np.empty(out_grid.shape, np.float32)
@@ -518,80 +553,55 @@ def jacobian_map(volume, ffd, *, spacing=None, origin=None, output_shape=None,
         per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
-            out[z0:z1] = reference.jacobian_planes(block, out_grid.shape, (z0, z1), cval=cval,
-                                                   det_scale=det_scale)
+            out[z0:z1] = reference.jacobian_planes(wmap, (z0, z1), cval=cval)
         return out
     from .opencl import get_runtime, reported
 
     rt = get_runtime(device)
     out = np.empty(out_grid.shape, np.float32)
+    values, mask = wmap.kernel_buffer(unit_scale=True)
     with reported(rt, "computing the Jacobian map"):
         buf = launch.host_buffer(rt, out, write=True)
-        launch.launch_jacobian(rt, ffd.quadric_axis, buf, launch.constant_buffer(rt, block),
+        launch.launch_jacobian(rt, wmap.quadric_axis, buf, launch.constant_buffer(rt, values),
                                dst_shape=out.shape[::-1], cval=cval,
-                               det_scale=det_scale).wait()
+                               det_scale=wmap.det_scale, chain=wmap.stages - 1,
+                               affine_mask=mask).wait()
         launch.sync_to_host(rt, buf, out)
     return out
 
 
-def _local_ffd(volume: Volume, ffd):
-    """`ffd` in the volume's own axis-aligned frame (rotation about its origin)."""
-    if volume.is_axis_aligned:
-        return ffd
-    direction = np.asarray(volume.direction, float)
-    origin = np.asarray(volume.origin, float)
-    to_local = np.eye(4)
-    to_local[:3, :3] = direction.T
-    to_local[:3, 3] = origin - direction.T @ origin
-    return ffd.transformed(to_local)
-
-
-def _world_volume(data, grid: Grid, volume: Volume) -> Volume:
-    direction = np.asarray(volume.direction, float)
-    origin = np.asarray(volume.origin, float)
-    out_origin = origin + direction @ (np.asarray(grid.origin) - origin)
-    return Volume(data, grid.spacing, tuple(out_origin), direction, dict(volume.metadata))
+def _result_volume(data, grid: Grid, volume: Volume, like=None) -> Volume:
+    """The output `Volume` on `grid`, with the input's metadata (and `like`'s file codes)."""
+    meta = dict(volume.metadata)
+    if isinstance(like, Volume) and isinstance(like.metadata.get("nifti"), dict):
+        nifti = dict(meta.get("nifti") or {})
+        for key in ("sform_code", "qform_code"):
+            if key in like.metadata["nifti"]:
+                nifti[key] = like.metadata["nifti"][key]
+        meta["nifti"] = nifti
+    return Volume(data, grid.spacing, grid.origin, grid.direction, meta)
 
 
 def jacobian_volume(volume: Volume, ffd, **kwargs) -> Volume:
-    """`jacobian_map` of a `Volume` (any direction), on the grid `warp_volume` would use."""
-    local = _local_ffd(volume, ffd)
-    in_grid = Grid(volume.shape, volume.spacing, volume.origin)
-    like = kwargs.pop("like", None)
-    if isinstance(like, Volume):
-        like = Grid(like.shape, like.spacing, _local_origin(like, volume))
-    grid_kw = {k: kwargs.pop(k) for k in ("output_shape", "output_spacing", "output_origin")
-               if k in kwargs}
-    grid = output_grid(local, in_grid, like=like, **grid_kw)
-    data = jacobian_map(volume.shape, local, spacing=volume.spacing, origin=volume.origin,
-                        like=grid, **kwargs)
-    return _world_volume(data, grid, volume)
-
-
-def _local_origin(like: Volume, volume: Volume) -> tuple:
-    """Origin of `like` expressed in `volume`'s axis-aligned frame."""
-    direction = np.asarray(volume.direction, float)
-    origin = np.asarray(volume.origin, float)
-    return tuple(origin + direction.T @ (np.asarray(like.origin) - origin))
+    """`jacobian_map` of a `Volume` (any direction) as a `Volume` on its output grid."""
+    stats = kwargs.pop("stats", None) or WarpStats()
+    data = jacobian_map(volume, ffd, stats=stats, **kwargs)
+    return _result_volume(data, stats.grid, volume, kwargs.get("like"))
 
 
 def warp_volume(volume: Volume, ffd, **kwargs) -> Volume:
-    """Warp a `Volume` (any direction matrix); the result shares its direction.
+    """Warp a `Volume` (any direction matrix) to a `Volume` on the output grid.
 
-    The control points are in world units. For a rotated grid the map is expressed in
-    the grid's own axis-aligned frame (a rigid change of coordinates keeps the net
-    birational with the same weights), warped there, and returned in world space.
+    The deformation is a map of world space, so the voxel order, flips and direction of
+    the file never change the result; the output grid's direction is `like`'s, or
+    `output_direction`, or by default the input's.
     """
     if kwargs.pop("spacing", None) is not None or kwargs.pop("origin", None) is not None:
         raise ValueError("warp_volume takes spacing and origin from the Volume")
-    like = kwargs.pop("like", None)
-    if isinstance(like, Volume):
-        like = Grid(like.shape, like.spacing, _local_origin(like, volume))
     if kwargs.get("stats") is None:
         kwargs["stats"] = WarpStats()
-    data = warp(volume.data, _local_ffd(volume, ffd), spacing=volume.spacing,
-                origin=volume.origin, like=like, **kwargs)
-    return _world_volume(data, kwargs["stats"].details["output_grid"], volume)
+    data = warp(volume, ffd, **kwargs)
+    return _result_volume(data, kwargs["stats"].grid, volume, kwargs.get("like"))
 
 
 def env_summary() -> dict:

@@ -32,18 +32,24 @@ inline float plane_value(constant const float *blk, int axis, int plane, float3 
     return pl[0] + pl[1] * x.x + pl[2] * x.y + pl[3] * x.z;
 }
 
-// (N_a, M_a) of one axis at point x.
-inline float2 numerators(constant const float *blk, int axis, float3 x)
+// (N_a, M_a) of one axis at point x; quadric: the full form (a planar axis gives the same
+// values in it, P = 1 and Q = B0 = B1 = 0, as later chain stages use it).
+inline float2 numerators_q(constant const float *blk, int axis, float3 x, int quadric)
 {
     float a0 = plane_value(blk, axis, PLANE_A0, x);
     float a1 = plane_value(blk, axis, PLANE_A1, x);
-    if (axis != QUADRIC_AXIS)
+    if (!quadric)
         return (float2)(a0, a1);
     float p = plane_value(blk, axis, PLANE_P, x);
     float q = plane_value(blk, axis, PLANE_Q, x);
     float b0 = plane_value(blk, axis, PLANE_B0, x);
     float b1 = plane_value(blk, axis, PLANE_B1, x);
     return (float2)(p * a0 + q * b0, p * a1 + q * b1);
+}
+
+inline float2 numerators(constant const float *blk, int axis, float3 x)
+{
+    return numerators_q(blk, axis, x, axis == QUADRIC_AXIS);
 }
 
 inline float axis_param(float2 nm)
@@ -65,8 +71,16 @@ inline float3 inverse_map(constant const float *blk, float3 x)
                     axis_param(numerators(blk, 2, x)));
 }
 
+// phi^-1 of a later chain stage (full form on every axis) at x, times scale n.
+inline float3 stage_inverse(constant const float *blk, float3 x, float3 n)
+{
+    return n * (float3)(axis_param(numerators_q(blk, 0, x, 1)),
+                        axis_param(numerators_q(blk, 1, x, 1)),
+                        axis_param(numerators_q(blk, 2, x, 1)));
+}
+
 // Gradient of param_a = N/(N+M): (M grad N - N grad M) / (N+M)^2.
-inline float3 param_gradient(constant const float *blk, int axis, float3 x)
+inline float3 param_gradient_q(constant const float *blk, int axis, float3 x, int quadric)
 {
     constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
     float3 ga0 = vload3(0, pl + 4 * PLANE_A0 + 1);
@@ -75,7 +89,7 @@ inline float3 param_gradient(constant const float *blk, int axis, float3 x)
     float a1 = plane_value(blk, axis, PLANE_A1, x);
     float n, m;
     float3 gn, gm;
-    if (axis != QUADRIC_AXIS) {
+    if (!quadric) {
         n = a0; m = a1; gn = ga0; gm = ga1;
     } else {
         float3 gp = vload3(0, pl + 4 * PLANE_P + 1);
@@ -95,13 +109,18 @@ inline float3 param_gradient(constant const float *blk, int axis, float3 x)
     return (m * gn - n * gm) / (d * d);
 }
 
-// det d(s,t,u)/d(x,y,z) at x.
+// det d(s,t,u)/d(x,y,z) at x; quadric_all: every axis in the full form (later stages).
+inline float inverse_jacobian_det_q(constant const float *blk, float3 x, int quadric_all)
+{
+    float3 gs = param_gradient_q(blk, 0, x, quadric_all | (QUADRIC_AXIS == 0));
+    float3 gt = param_gradient_q(blk, 1, x, quadric_all | (QUADRIC_AXIS == 1));
+    float3 gu = param_gradient_q(blk, 2, x, quadric_all | (QUADRIC_AXIS == 2));
+    return dot(gs, cross(gt, gu));
+}
+
 inline float inverse_jacobian_det(constant const float *blk, float3 x)
 {
-    float3 gs = param_gradient(blk, 0, x);
-    float3 gt = param_gradient(blk, 1, x);
-    float3 gu = param_gradient(blk, 2, x);
-    return dot(gs, cross(gt, gu));
+    return inverse_jacobian_det_q(blk, x, 0);
 }
 
 inline int inside_cube(float3 stu)

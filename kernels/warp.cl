@@ -1,15 +1,19 @@
 // Warp a volume through the closed-form inverse, one output voxel or one output row per
 // work-item, and the Jacobian-determinant map. Concatenated after closed_form.cl and
-// interpolation.cl. Mirrored by birffd_cl/reference.py.
+// interpolation.cl. Mirrored by birffd_cl/reference.py and birffd_cl/warpmap.py.
 //
-// The block is given in output-index coordinates of the whole output (x = (ix, iy, iz));
-// a launch covers the box of dst_shape voxels starting at dst_first in that frame, so
-// slabbed, tiled and one-pass results are bitwise identical. pn =
-// param * n_in is the parameter in input voxels and the input continuous index is
-// f = pn - 0.5 (the parameter cube spans the input box edge to edge).
+// The constant buffer holds CHAIN + 1 stage blocks, then the index map [M | c] (12 floats).
+// Stage 0 is given in output-index coordinates of the whole output (x = (ix, iy, iz)); a
+// launch covers the box of dst_shape voxels starting at dst_first in that frame, so
+// slabbed, tiled and one-pass results are bitwise identical. Stage k > 0 takes stage k-1's
+// parameters. The last stage's parameters are scaled, pn = param * n_in, and the input
+// continuous index is f = M pn + c (INDEX_MAP 1) or f = pn - 0.5 (INDEX_MAP 0: the parameter
+// cube spans the input box edge to edge, axes in order).
 //
 // Defines: ORDER (0, 1, 3), MODE_NEAREST (0: cval outside the cube, 1: clamp to the cube),
-// MASS_PRESERVING (0/1), CUBIC_PAD, DST_T, STORE(p, i, v), plus those of interpolation.cl.
+// MASS_PRESERVING (0/1), CUBIC_PAD, CHAIN (stages after the first), INDEX_MAP (0/1),
+// INDEX_BOX (1: f outside the input box [-0.5, n - 0.5] is cval, or clamped with
+// MODE_NEAREST), DST_T, STORE(p, i, v), plus those of closed_form.cl and interpolation.cl.
 
 #ifndef MODE_NEAREST
 #define MODE_NEAREST 0
@@ -20,9 +24,20 @@
 #ifndef CUBIC_PAD
 #define CUBIC_PAD 0
 #endif
+#ifndef CHAIN
+#define CHAIN 0
+#endif
+#ifndef INDEX_MAP
+#define INDEX_MAP 0
+#endif
+#ifndef INDEX_BOX
+#define INDEX_BOX 0
+#endif
+#define INDEX_OFFSET (BLOCK_SIZE * (CHAIN + 1))
 
 typedef struct {
-    float3 n_in;   // input shape (x, y, z) in voxels: param -> index scale
+    float3 n_in;   // scale of the last stage's parameters: pn = param * n_in
+    float3 n_box;  // input shape (x, y, z) in voxels, without the cubic pad
     float cval;
     float det_scale;
 } warp_params;
@@ -33,12 +48,81 @@ inline int inside_box(float3 pn, float3 n)
         && pn.z >= 0.0f && pn.z <= n.z;
 }
 
-// pn at output-index point x.
+// Stage 0's pn at output-index point x (scale n).
 inline float3 scaled_inverse(constant const float *blk, float3 x, float3 n)
 {
     return (float3)(scaled_param(numerators(blk, 0, x), 0, n.x),
                     scaled_param(numerators(blk, 1, x), 1, n.y),
                     scaled_param(numerators(blk, 2, x), 2, n.z));
+}
+
+// Test one stage's parameters against [0, n] (constant mode) or clamp them (nearest).
+inline int stage_ok(float3 *p, float3 n)
+{
+#if MODE_NEAREST
+    if (isnan(p->x) || isnan(p->y) || isnan(p->z))
+        return 0;
+    *p = clamp(*p, (float3)(0.0f), n);
+    return 1;
+#else
+    return inside_box(*p, n);
+#endif
+}
+
+// The whole chain at output-index x: the last stage's pn, and with MASS_PRESERVING the
+// product of the stages' det d(param)/d(input). 0 where no input maps.
+inline int map_point(constant const float *blk, float3 x, float3 n, float3 *pn, float *det)
+{
+#if CHAIN == 0
+    *pn = scaled_inverse(blk, x, n);
+#if MASS_PRESERVING
+    *det = inverse_jacobian_det(blk, x);
+#endif
+    return stage_ok(pn, n);
+#else
+    float3 one = (float3)(1.0f);
+    float3 p = scaled_inverse(blk, x, one);
+#if MASS_PRESERVING
+    *det = inverse_jacobian_det(blk, x);
+#endif
+    if (!stage_ok(&p, one))
+        return 0;
+    for (int k = 1; k < CHAIN; ++k) {
+#if MASS_PRESERVING
+        *det *= inverse_jacobian_det_q(blk + BLOCK_SIZE * k, p, 1);
+#endif
+        p = stage_inverse(blk + BLOCK_SIZE * k, p, one);
+        if (!stage_ok(&p, one))
+            return 0;
+    }
+#if MASS_PRESERVING
+    *det *= inverse_jacobian_det_q(blk + BLOCK_SIZE * CHAIN, p, 1);
+#endif
+    *pn = stage_inverse(blk + BLOCK_SIZE * CHAIN, p, n);
+    return stage_ok(pn, n);
+#endif
+}
+
+// Continuous input index of pn; 0 where it leaves the input box (INDEX_BOX, constant mode).
+inline int input_index(constant const float *blk, float3 pn, float3 n_box, float3 *f)
+{
+#if INDEX_MAP
+    constant const float *m = blk + INDEX_OFFSET;
+    *f = (float3)(m[0] * pn.x + m[1] * pn.y + m[2] * pn.z + m[3],
+                  m[4] * pn.x + m[5] * pn.y + m[6] * pn.z + m[7],
+                  m[8] * pn.x + m[9] * pn.y + m[10] * pn.z + m[11]);
+#else
+    *f = pn - 0.5f;
+#endif
+#if INDEX_BOX
+#if MODE_NEAREST
+    *f = clamp(*f, (float3)(-0.5f), n_box - 0.5f);
+#else
+    if (!inside_box(*f + 0.5f, n_box))
+        return 0;
+#endif
+#endif
+    return 1;
 }
 
 inline void store_cval(global DST_T *dst, size_t o, float cval)
@@ -47,33 +131,38 @@ inline void store_cval(global DST_T *dst, size_t o, float cval)
         STORE(dst, o + c, cval);
 }
 
-// Sample the input at scaled parameters pn and store the result at dst[o ...].
-inline void warp_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
-                       constant const float *blk, float3 x, float3 pn, global DST_T *dst,
-                       size_t o)
+// Sample the input at continuous index f (scaled by |det| with MASS_PRESERVING) into dst[o...].
+inline void sample_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
+                         float3 f, float det, global DST_T *dst, size_t o)
 {
-#if MODE_NEAREST
-    if (isnan(pn.x) || isnan(pn.y) || isnan(pn.z)) {
-        store_cval(dst, o, w->cval);
-        return;
-    }
-    pn = clamp(pn, (float3)(0.0f), w->n_in);
-#else
-    if (!inside_box(pn, w->n_in)) {
-        store_cval(dst, o, w->cval);
-        return;
-    }
-#endif
-    float3 f = pn - 0.5f + (float)CUBIC_PAD;
     float v[CHANNELS];
-    SAMPLE(src, g, f, v);
+    SAMPLE(src, g, f + (float)CUBIC_PAD, v);
 #if MASS_PRESERVING
-    float scale = fabs(inverse_jacobian_det(blk, x) * w->det_scale);
+    float scale = fabs(det * w->det_scale);
     for (int c = 0; c < CHANNELS; ++c)
         v[c] *= scale;
 #endif
     for (int c = 0; c < CHANNELS; ++c)
         STORE(dst, o + c, v[c]);
+}
+
+// The output voxel at output-index x: map it through the chain, sample, store at dst[o ...].
+inline void warp_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
+                       constant const float *blk, float3 x, global DST_T *dst, size_t o)
+{
+    float3 pn, f;
+    float det = 1.0f;
+    if (!map_point(blk, x, w->n_in, &pn, &det) || !input_index(blk, pn, w->n_box, &f)) {
+        store_cval(dst, o, w->cval);
+        return;
+    }
+    sample_store(src, g, w, f, det, dst, o);
+}
+
+inline float3 box_size(int4 full)
+{
+    return (float3)((float)(full.x - 2 * CUBIC_PAD), (float)(full.y - 2 * CUBIC_PAD),
+                    (float)(full.z - 2 * CUBIC_PAD));
 }
 
 kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant const float *blk,
@@ -84,11 +173,11 @@ kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant cons
     if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
         return;
     src_geometry g = {src_shape, src_offset, src_full};
-    warp_params w = {n_in.xyz, cval, det_scale};
+    warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
     float3 x = (float3)((float)(ix + dst_first.x), (float)(iy + dst_first.y),
                         (float)(iz + dst_first.z));
     size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
-    warp_store(src, &g, &w, blk, x, scaled_inverse(blk, x, w.n_in), dst, o);
+    warp_store(src, &g, &w, blk, x, dst, o);
 }
 
 // Row variant: one work-item per output row, VW = 8 voxels at a time in float8 lanes. Plane
@@ -245,6 +334,47 @@ inline void store_cval_run(global DST_T *dst, size_t o, int count, float cval)
         STORE(dst, o + i, cval);
 }
 
+// Plane value of a later chain stage at 8 points (sx, ty, uz).
+inline floatV plane_v(constant const float *pl, floatV x, floatV y, floatV z)
+{
+    return pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
+}
+
+// One later chain stage (full form on every axis) on 8 lanes, scaled by n, in place.
+inline void stage_inverse_v(constant const float *blk, floatV *s, floatV *t, floatV *u,
+                            float3 n)
+{
+    floatV p[3];
+    for (int axis = 0; axis < 3; ++axis) {
+        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
+        floatV pv = plane_v(pl + 4 * PLANE_P, *s, *t, *u);
+        floatV qv = plane_v(pl + 4 * PLANE_Q, *s, *t, *u);
+        floatV nn = pv * plane_v(pl + 4 * PLANE_A0, *s, *t, *u)
+                    + qv * plane_v(pl + 4 * PLANE_B0, *s, *t, *u);
+        floatV mm = pv * plane_v(pl + 4 * PLANE_A1, *s, *t, *u)
+                    + qv * plane_v(pl + 4 * PLANE_B1, *s, *t, *u);
+        p[axis] = nn / (nn + mm);
+    }
+    *s = n.x * p[0];
+    *t = n.y * p[1];
+    *u = n.z * p[2];
+}
+
+// Lanes whose parameters lie in [0, n] (constant mode), or all non-NaN lanes clamped there.
+inline int8 stage_ok_v(floatV *s, floatV *t, floatV *u, float3 n)
+{
+#if MODE_NEAREST
+    int8 ok = !(isnan(*s) | isnan(*t) | isnan(*u));
+    *s = clamp(*s, 0.0f, n.x);
+    *t = clamp(*t, 0.0f, n.y);
+    *u = clamp(*u, 0.0f, n.z);
+    return ok;
+#else
+    return (*s >= 0.0f) & (*s <= n.x) & (*t >= 0.0f) & (*t <= n.y) & (*u >= 0.0f)
+           & (*u <= n.z);
+#endif
+}
+
 kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const float *blk,
                      int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
                      int4 dst_first, float4 n_in, float cval, float det_scale)
@@ -253,7 +383,8 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     if (iy >= dst_shape.y || iz >= dst_shape.z)
         return;
     src_geometry g = {src_shape, src_offset, src_full};
-    warp_params w = {n_in.xyz, cval, det_scale};
+    warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
+    float3 first_n = CHAIN ? (float3)(1.0f) : w.n_in;
     float y = (float)(iy + dst_first.y), z = (float)(iz + dst_first.z);
     axis_row rs = make_axis_row(blk, 0, y, z);
     axis_row rt = make_axis_row(blk, 1, y, z);
@@ -281,27 +412,43 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     for (int x0 = start; x0 < stop; x0 += VW) {
         int count = min(VW, stop - x0);
         floatV x = (float)(x0 + x_first) + LANES;
-        floatV s = row_param(&rs, 0, x, w.n_in.x), t = row_param(&rt, 1, x, w.n_in.y);
-        floatV u = row_param(&ru, 2, x, w.n_in.z);
-        int8 lane_ok = convert_int8(LANES) < count;
-#if MODE_NEAREST
-        int8 ok = lane_ok & !(isnan(s) | isnan(t) | isnan(u));
-        s = clamp(s, 0.0f, w.n_in.x);
-        t = clamp(t, 0.0f, w.n_in.y);
-        u = clamp(u, 0.0f, w.n_in.z);
+        floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
+        floatV u = row_param(&ru, 2, x, first_n.z);
+        int8 ok = (convert_int8(LANES) < count) & stage_ok_v(&s, &t, &u, first_n);
+#if CHAIN
+        for (int k = 1; k <= CHAIN; ++k) {
+            float3 n = k == CHAIN ? w.n_in : (float3)(1.0f);
+            stage_inverse_v(blk + BLOCK_SIZE * k, &s, &t, &u, n);
+            ok &= stage_ok_v(&s, &t, &u, n);
+        }
+#endif
+#if INDEX_MAP
+        constant const float *m = blk + INDEX_OFFSET;
+        floatV fx = m[0] * s + m[1] * t + m[2] * u + m[3];
+        floatV fy = m[4] * s + m[5] * t + m[6] * u + m[7];
+        floatV fz = m[8] * s + m[9] * t + m[10] * u + m[11];
 #else
-        int8 ok = lane_ok & (s >= 0.0f) & (s <= w.n_in.x) & (t >= 0.0f) & (t <= w.n_in.y)
-                  & (u >= 0.0f) & (u <= w.n_in.z);
+        floatV fx = s - 0.5f, fy = t - 0.5f, fz = u - 0.5f;
+#endif
+#if INDEX_BOX
+#if MODE_NEAREST
+        fx = clamp(fx, -0.5f, w.n_box.x - 0.5f);
+        fy = clamp(fy, -0.5f, w.n_box.y - 0.5f);
+        fz = clamp(fz, -0.5f, w.n_box.z - 0.5f);
+#else
+        ok &= (fx >= -0.5f) & (fx <= w.n_box.x - 0.5f) & (fy >= -0.5f)
+              & (fy <= w.n_box.y - 0.5f) & (fz >= -0.5f) & (fz <= w.n_box.z - 0.5f);
+#endif
 #endif
         size_t o = (row + x0) * CHANNELS;
         if (!any(ok)) {
             store_cval_run(dst, o, count, cval);
             continue;
         }
-        floatV fx = s - (0.5f - (float)CUBIC_PAD), fy = t - (0.5f - (float)CUBIC_PAD);
-        floatV fz = u - (0.5f - (float)CUBIC_PAD);
 #ifdef VECTOR_SAMPLING
-        floatV v = select((floatV)(cval), sample_v(src, &g, fx, fy, fz), ok);
+        floatV v = select((floatV)(cval), sample_v(src, &g, fx + (float)CUBIC_PAD,
+                                                   fy + (float)CUBIC_PAD,
+                                                   fz + (float)CUBIC_PAD), ok);
 #if DST_FLOAT && !USE_FP64
         if (count == VW) {
             vstore8(v, 0, dst + o);
@@ -325,31 +472,29 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
                 store_cval(dst, ol, cval);
                 continue;
             }
-            float v[CHANNELS];
-            SAMPLE(src, &g, (float3)(fxs[l], fys[l], fzs[l]), v);
+            float det = 1.0f;
 #if MASS_PRESERVING
-            float scale = fabs(inverse_jacobian_det(blk, (float3)((float)(x0 + l + x_first), y,
-                                                                  z)) * w.det_scale);
-            for (int c = 0; c < CHANNELS; ++c)
-                v[c] *= scale;
+            float3 pn;
+            map_point(blk, (float3)((float)(x0 + l + x_first), y, z), w.n_in, &pn, &det);
 #endif
-            for (int c = 0; c < CHANNELS; ++c)
-                STORE(dst, ol + c, v[c]);
+            sample_store(src, &g, &w, (float3)(fxs[l], fys[l], fzs[l]), det, dst, ol);
         }
 #endif
     }
 }
 
 // Jacobian determinant of the forward deformation at each output voxel (volume change,
-// world units): 1 / (det_scale * det d(param)/d(index)); cval where no input maps.
+// world units): 1 / (det_scale * det d(param)/d(index)) over the chain's stages; cval
+// where no input maps. Built with MASS_PRESERVING 1 (the stages' determinants).
 kernel void jacobian_voxel(global float *dst, constant const float *blk, int4 dst_shape,
                            float cval, float det_scale)
 {
     int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
     if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
         return;
-    float3 x = (float3)((float)ix, (float)iy, (float)iz);
-    float3 stu = inverse_map(blk, x);
+    float3 x = (float3)((float)ix, (float)iy, (float)iz), pn;
+    float det = 1.0f;
+    int inside = map_point(blk, x, (float3)(1.0f), &pn, &det);
     size_t o = ((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix;
-    dst[o] = inside_cube(stu) ? 1.0f / (det_scale * inverse_jacobian_det(blk, x)) : cval;
+    dst[o] = inside ? 1.0f / (det_scale * det) : cval;
 }

@@ -1,0 +1,156 @@
+"""Chains of deformations: several maps of world space applied in order, one interpolation.
+
+`compose(d1, d2, ...)` is `D = dN ∘ … ∘ d1` (`d1` first); each `d_i = φ_i ∘ B_i⁻¹` is a
+`BirationalFFD` on its rest box. The inverse `D⁻¹ = d1⁻¹ ∘ … ∘ dN⁻¹` is still closed form,
+so the kernels evaluate the whole chain per output voxel and sample the input once.
+A chain's parameters are those of `d1`'s cube, as for a single map.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from .solver import BirationalFFD, as_box
+
+BOUNDS_FACE_SAMPLES = 129
+"""Samples per edge of each cube face used for a chain's `bounds` (a single map's are exact)."""
+
+
+def _in_cube(p: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.all((p >= 0.0) & (p <= 1.0), axis=-1)
+
+
+class Chain:
+    """Maps applied in order (`maps[0]` first), each with its own rest box."""
+
+    def __init__(self, maps: Iterable[BirationalFFD]):
+        flat: list[BirationalFFD] = []
+        for m in maps:
+            if isinstance(m, Chain):
+                flat.extend(m.maps)
+            elif isinstance(m, BirationalFFD):
+                flat.append(m)
+            else:
+                raise TypeError(f"a chain holds BirationalFFD maps or chains, got "
+                                f"{type(m).__name__}")
+        if not flat:
+            raise ValueError("a chain needs at least one map")
+        self.maps: tuple[BirationalFFD, ...] = tuple(flat)
+
+    def __len__(self) -> int:
+        return len(self.maps)
+
+    def __repr__(self) -> str:
+        return "Chain(" + ", ".join(m.kind for m in self.maps) + ")"
+
+    @property
+    def rest_box(self):
+        """The first map's rest box: the box the chain's parameters rest on."""
+        return self.maps[0].rest_box
+
+    @property
+    def kind(self) -> str:
+        return "chain of " + ", ".join(m.kind for m in self.maps)
+
+    def with_rest_box(self, rest_box) -> Chain:
+        """Every map that has no rest box gets `rest_box`."""
+        box = as_box(rest_box)
+        return Chain(m if m.rest_box is not None else m.with_rest_box(box) for m in self.maps)
+
+    def _boxes(self):
+        for m in self.maps:
+            m._resolved_box()
+        return [m.rest_box for m in self.maps]
+
+    def forward(self, stu) -> np.ndarray:
+        """`dN ∘ … ∘ d2 ∘ φ1` of parameters `(n, 3)` of the first map (NaN where a point
+        leaves the rest box of the next map)."""
+        self._boxes()
+        x = self.maps[0].forward(np.asarray(stu, dtype=float))
+        for m in self.maps[1:]:
+            x = m.deform(x)
+        return x
+
+    def inverse(self, xyz) -> np.ndarray:
+        """Parameters `(n, 3)` of the first map at world points: `φ1⁻¹ ∘ d2⁻¹ ∘ … ∘ dN⁻¹`
+        (NaN where an intermediate point leaves a deformed region)."""
+        self._boxes()
+        x = np.asarray(xyz, dtype=float)
+        for m in self.maps[:0:-1]:
+            x = m.deform_inverse(x)
+        return self.maps[0].inverse(x)
+
+    def deform(self, xyz) -> np.ndarray:
+        """`D(x)` of world points (NaN outside the domain)."""
+        x = np.asarray(xyz, dtype=float)
+        for m in self.maps:
+            x = m.deform(x)
+        return x
+
+    def deform_inverse(self, xyz) -> np.ndarray:
+        """`D⁻¹(x)` of world points (NaN outside the deformed region)."""
+        x = np.asarray(xyz, dtype=float)
+        for m in self.maps[::-1]:
+            x = m.deform_inverse(x)
+        return x
+
+    def jacobian(self, stu) -> np.ndarray:
+        """`d forward / d(s, t, u)` `(n, 3, 3)` by the chain rule."""
+        stu = np.asarray(stu, dtype=float)
+        jac = self.maps[0].jacobian(stu)
+        x = self.maps[0].forward(stu)
+        for m in self.maps[1:]:
+            lo, hi = m.rest_box
+            p = (x - lo) / (hi - lo)
+            jac = (m.jacobian(p) / (hi - lo)[None, None, :]) @ jac
+            x = m.forward(p)
+        return jac
+
+    def inverse_jacobian(self, xyz) -> np.ndarray:
+        """`d inverse / d(x, y, z)` `(n, 3, 3)` by the chain rule."""
+        self._boxes()
+        x = np.asarray(xyz, dtype=float)
+        jac = np.broadcast_to(np.eye(3), (len(x), 3, 3))
+        for m in self.maps[:0:-1]:
+            lo, hi = m.rest_box
+            jac = ((hi - lo)[None, :, None] * m.inverse_jacobian(x)) @ jac
+            x = lo + m.inverse(x) * (hi - lo)
+        return self.maps[0].inverse_jacobian(x) @ jac
+
+    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+        """Box `(lo, hi)` of the chain's image (world axes or `direction`'s columns), from
+        the images of `BOUNDS_FACE_SAMPLES²` points on each face of the first map's cube
+        (the image's boundary) and of a 33³ lattice inside it (for chains defined on part
+        of the cube only)."""
+        g = np.linspace(0.0, 1.0, BOUNDS_FACE_SAMPLES)
+        inner = np.linspace(0.0, 1.0, 33)
+        a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
+        faces = []
+        for axis in range(3):
+            for side in (0.0, 1.0):
+                p = np.empty((a.size, 3))
+                p[:, axis] = side
+                p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
+                faces.append(p)
+        faces.append(np.stack(np.meshgrid(inner, inner, inner, indexing="ij"), -1).reshape(-1, 3))
+        pts = self.forward(np.concatenate(faces))
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not len(pts):
+            raise ValueError("the chain maps no point of its first cube through every map: "
+                             "each map's image must overlap the next map's rest box")
+        if direction is not None:
+            pts = pts @ np.asarray(direction, dtype=float)
+        return pts.min(axis=0), pts.max(axis=0)
+
+
+def compose(*maps) -> Chain:
+    """The chain `d1`, then `d2`, … (a chain of chains is flattened)."""
+    return Chain(maps)
+
+
+def as_chain(deformation) -> Chain:
+    """A `Chain` for a single map or a chain."""
+    return deformation if isinstance(deformation, Chain) else Chain([deformation])

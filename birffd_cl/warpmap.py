@@ -1,0 +1,202 @@
+"""A deformation bound to an input and an output grid: exactly what the kernels evaluate.
+
+For an output voxel at index `x` (world point `X` through the output grid's affine,
+direction included) the chain `D = dN ∘ … ∘ d1` is undone stage by stage, each stage one
+closed-form inverse: stage 0 is `dN⁻¹`'s `φ_N⁻¹` written in output-index coordinates, stage
+`k` is the next map's `φ⁻¹` written in the previous stage's parameters (its rest box `B`
+folded in: planes are 4-vectors, so this is one 4x4 product). The last stage gives the
+parameters `p` of `d1`; `q = K p` (per axis, `K` chosen below) and the continuous input
+index is `f = M q + c`: `B_1` followed by the input grid's inverse affine (its spacing,
+origin and direction), so a file's voxel order, flips and direction never change the
+world result.
+
+`K` is the column norm of that affine, so `M` is exactly `±1` / `0` for inputs whose axes
+are world axes up to order and sign (`INDEX_MAP 0` when `M = I`, `c = -1/2`: today's
+`f = q - 1/2`). Where the rest box is not the input's own box (an oblique input, or a
+rest box given by the user), points inside the cube can fall outside the input; there
+`INDEX_BOX` makes them `cval` (or clamps them, `mode="nearest"`), as ITK's resampler does
+outside the buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from . import closed_form
+from .chain import Chain, as_chain
+from .grid import Grid
+
+INDEX_MAP_FLOATS = 12
+
+
+def _rest_affine(box) -> np.ndarray:
+    """4x4 `H` with `(1, x) = H @ (1, p)`: the parameter cube onto the box."""
+    lo, hi = box
+    h = np.eye(4)
+    h[1:, 0] = lo
+    h[1:, 1:] = np.diag(hi - lo)
+    return h
+
+
+def _snap(values: np.ndarray, targets, tol: float) -> np.ndarray:
+    out = np.array(values, dtype=float)
+    for t in targets:
+        out[np.abs(out - t) <= tol] = t
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class WarpMap:
+    """The stages, scale, index map and volume factor of one warp (float64)."""
+
+    chain: Chain
+    in_grid: Grid
+    out_grid: Grid
+    blocks: np.ndarray
+    """`(S, BLOCK_SIZE)`: stage 0 in output-index coordinates, stage k in stage k-1's."""
+    quadric_axis: int
+    """Stage 0's quadric axis (later stages are evaluated in the full form)."""
+    scale: np.ndarray
+    """`K` `(x, y, z)`: the last stage's parameters are scaled to `q = K p`."""
+    index_map: np.ndarray
+    """`(3, 4)` `[M | c]`: continuous input index `f = M q + c`."""
+    det_scale: float
+    """`|det dB_1| / |det (output voxel)|`: world volume change from parameter space."""
+
+    @property
+    def stages(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def first_scale(self) -> np.ndarray:
+        """Scale of stage 0's parameters: `K` for one map, 1 when more stages follow."""
+        return self.scale if self.stages == 1 else np.ones(3)
+
+    @cached_property
+    def identity_index(self) -> bool:
+        """`f = q - 1/2` exactly (`INDEX_MAP 0`)."""
+        return bool(np.array_equal(self.index_map[:, :3], np.eye(3))
+                    and np.all(self.index_map[:, 3] == -0.5))
+
+    @cached_property
+    def index_box(self) -> bool:
+        """Whether the cube maps onto more than the input box (`INDEX_BOX 1`)."""
+        m = self.index_map[:, :3]
+        perm = np.all(np.isin(m, (-1.0, 0.0, 1.0))) and np.all(np.abs(m).sum(axis=0) == 1)
+        if not perm:
+            return True
+        corners = np.array([self.scale * np.array(c) for c in np.ndindex(2, 2, 2)])
+        f = corners @ m.T + self.index_map[:, 3]
+        n = self.in_grid.size_xyz
+        return not (np.allclose(f.min(axis=0), -0.5, atol=1e-9)
+                    and np.allclose(f.max(axis=0), n - 0.5, atol=1e-9 * n))
+
+    def input_index(self, q: np.ndarray) -> np.ndarray:
+        """`f = M q + c` of scaled parameters `(n, 3)`."""
+        return q @ self.index_map[:, :3].T + self.index_map[:, 3]
+
+    def index_range(self, plo: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box of input indices `f` over the parameter box `[plo, phi]` of the last map."""
+        g = self.index_map[:, :3] * self.scale[None, :]
+        a, b = g * plo[None, :], g * phi[None, :]
+        c = self.index_map[:, 3]
+        return c + np.minimum(a, b).sum(axis=1), c + np.maximum(a, b).sum(axis=1)
+
+    def output_index(self, world: np.ndarray) -> np.ndarray:
+        """Output-grid continuous indices `(n, 3)` of world points."""
+        w = self.out_grid.world_to_index()
+        return world @ w[1:, 1:].T + w[1:, 0]
+
+    def params(self, x: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Float64 mirror of the kernels' `map_point` at output-index points `(n, 3)`:
+        `(q, f, valid)`: the last map's scaled parameters, input indices and the mask of
+        points that sample the input (`mode="nearest"` clamps each stage instead)."""
+        valid = np.ones(len(x), bool)
+        p = x
+        for k in range(self.stages):
+            scale = self.first_scale if k == 0 else (self.scale if k == self.stages - 1
+                                                     else np.ones(3))
+            p = closed_form.inverse_map(self.blocks[k], p) * scale
+            valid, p = _stage_ok(p, scale, mode, valid)
+        f = self.input_index(p)
+        if self.index_box:
+            n = self.in_grid.size_xyz
+            if mode == "nearest":
+                f = np.clip(f, -0.5, n - 0.5)
+            else:
+                with np.errstate(invalid="ignore"):
+                    valid &= np.all((f >= -0.5) & (f <= n - 0.5), axis=1)
+        return p, f, valid
+
+    def raw_params(self, x: np.ndarray) -> np.ndarray:
+        """The last map's unscaled parameters at output-index points, unclamped (NaN where
+        an earlier stage leaves its cube)."""
+        p = x
+        for k in range(self.stages):
+            p = closed_form.inverse_map(self.blocks[k], p)
+            if k < self.stages - 1:
+                with np.errstate(invalid="ignore"):
+                    p[~np.all((p >= 0.0) & (p <= 1.0), axis=1)] = np.nan
+        return p
+
+    def inverse_jacobian_det(self, x: np.ndarray, mode: str = "constant") -> np.ndarray:
+        """`det d p / d x` of the last map's (unscaled) parameters at output-index points."""
+        det = np.ones(len(x))
+        p = x
+        for k in range(self.stages):
+            det = det * np.linalg.det(closed_form.inverse_jacobian(self.blocks[k], p))
+            p = closed_form.inverse_map(self.blocks[k], p)
+            if mode == "nearest":
+                p = np.clip(p, 0.0, 1.0)
+        return det
+
+    def kernel_buffer(self, unit_scale: bool = False) -> tuple[np.ndarray, int]:
+        """The kernels' constant buffer (stage blocks, then `[M | c]`) and stage 0's
+        `AFFINE_MASK`; `unit_scale`: stage 0 normalised for unscaled parameters (the
+        Jacobian kernel)."""
+        scale = np.ones(3) if unit_scale else self.first_scale
+        first, mask = closed_form.kernel_block(self.blocks[0], scale,
+                                               max(self.out_grid.shape), self.quadric_axis)
+        rest = [closed_form.fit_float32(b) for b in self.blocks[1:]]
+        values = np.concatenate([first, *rest, self.index_map.reshape(INDEX_MAP_FLOATS)])
+        return values, mask
+
+    def defines(self, mode: str) -> dict:
+        return {"CHAIN": self.stages - 1, "INDEX_MAP": int(not self.identity_index),
+                "INDEX_BOX": int(self.index_box), "QUADRIC_AXIS": self.quadric_axis,
+                "MODE_NEAREST": int(mode == "nearest")}
+
+
+def _stage_ok(p, scale, mode, valid):
+    if mode == "nearest":
+        valid = valid & ~np.isnan(p).any(axis=1)
+        return valid, np.clip(np.nan_to_num(p), 0.0, scale)
+    with np.errstate(invalid="ignore"):
+        return valid & np.all((p >= 0.0) & (p <= scale), axis=1), p
+
+
+def build(deformation, in_grid: Grid, out_grid: Grid) -> WarpMap:
+    """Bind `deformation` (a map or a chain; maps without a rest box take the input's
+    axis-aligned world box) to the grids."""
+    chain = as_chain(deformation).with_rest_box(in_grid.world_box())
+    maps = chain.maps[::-1]
+    blocks = [closed_form.compose_affine(maps[0].inverse_coefficients(),
+                                         out_grid.index_to_world())]
+    for prev, m in zip(maps, maps[1:], strict=False):
+        blocks.append(closed_form.compose_affine(m.inverse_coefficients(),
+                                                 _rest_affine(prev.rest_box)))
+    first = chain.maps[0]
+    to_index = in_grid.world_to_index() @ _rest_affine(first.rest_box)
+    g, c = to_index[1:, 1:], to_index[1:, 0]
+    k = np.abs(g).sum(axis=0)
+    k = np.where(np.abs(k - np.rint(k)) <= 1e-9 * k, np.rint(k), k)
+    m = _snap(g / k[None, :], (0.0, 1.0, -1.0), 1e-12)
+    c = np.where(np.abs(c - np.rint(2 * c) / 2) <= 1e-9 * (1 + np.abs(c)), np.rint(2 * c) / 2, c)
+    lo, hi = first.rest_box
+    det_scale = float(np.prod(hi - lo) / np.prod(out_grid.spacing))
+    return WarpMap(chain=chain, in_grid=in_grid, out_grid=out_grid, blocks=np.stack(blocks),
+                   quadric_axis=maps[0].quadric_axis, scale=k,
+                   index_map=np.concatenate([m, c[:, None]], axis=1), det_scale=det_scale)
