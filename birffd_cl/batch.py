@@ -578,6 +578,16 @@ def _file_digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _lattice_digest(path: Path) -> str | list[str]:
+    """Digest of a lattice file, or of every file a chain file reads (its members too)."""
+    from .lattice import load_lattice
+
+    sources: list[Path] = []
+    load_lattice(_lattice_path(path), sources=sources)
+    digests = [_file_digest(p) for p in sources]
+    return digests[0] if len(digests) == 1 else digests
+
+
 # --------------------------------------------------------------------------- summary
 
 
@@ -719,11 +729,10 @@ class _Runner:
     # -- warp jobs
     def run_job(self, job: WarpJob) -> None:
         def digest():
-            lattice = _lattice_path(job.lattice)
             return _digest({
                 "kind": "warp", "input": self.manifest.key(job.input),
                 "input_signature": _input_signature(job.input),
-                "lattice": _file_digest(lattice),
+                "lattice": _lattice_digest(job.lattice),
                 "like": None if job.like is None else [self.manifest.key(job.like),
                                                        _input_signature(job.like)],
                 "options": job.options.as_dict(),
@@ -764,7 +773,7 @@ class _Runner:
         names = [f"{anim.name} frame {n} (t={t:g})" for n, t in enumerate(times)]
         try:
             keys = [(t, load_lattice(_lattice_path(p))) for t, p in anim.keyframes]
-            key_digests = [(t, _file_digest(_lattice_path(p))) for t, p in anim.keyframes]
+            key_digests = [(t, _lattice_digest(p)) for t, p in anim.keyframes]
             frame_at(keys, times[0])  # kinds of consecutive keyframes are checked here
         except Exception as exc:
             msg = _message(exc)
@@ -822,7 +831,14 @@ class _Runner:
                 if anim.render:
                     from .render import render_volume
 
-                    net = ffd if anim.render_net and anim.render_style != "mip" else None
+                    from .grid import Grid
+                    from .solver import BirationalFFD
+                    from .warp import resolve
+
+                    net = None  # a chain has no single net to draw
+                    if anim.render_net and anim.render_style != "mip":
+                        net = resolve(ffd, Grid.of(s["volume"]))
+                        net = net if isinstance(net, BirationalFFD) else None
                     render_volume(out, outputs[1], ffd=net, style=anim.render_style,
                                   window_size=anim.render_size, clim=s["clim"])
 

@@ -23,6 +23,11 @@ def _in_cube(p: np.ndarray) -> np.ndarray:
         return np.all((p >= 0.0) & (p <= 1.0), axis=-1)
 
 
+def _unresolved(m) -> bool:
+    """A net that becomes a map on a rest box (`with_rest_box`), such as a `BoxLattice`."""
+    return callable(getattr(m, "with_rest_box", None)) and getattr(m, "rest_box", 0) is None
+
+
 class Chain:
     """Maps applied in order (`maps[0]` first), each with its own rest box."""
 
@@ -31,11 +36,11 @@ class Chain:
         for m in maps:
             if isinstance(m, Chain):
                 flat.extend(m.maps)
-            elif isinstance(m, BirationalFFD):
+            elif isinstance(m, BirationalFFD) or _unresolved(m):
                 flat.append(m)
             else:
-                raise TypeError(f"a chain holds BirationalFFD maps or chains, got "
-                                f"{type(m).__name__}")
+                raise TypeError(f"a chain holds BirationalFFD maps, chains or nets waiting "
+                                f"for a rest box (BoxLattice), got {type(m).__name__}")
         if not flat:
             raise ValueError("a chain needs at least one map")
         self.maps: tuple[BirationalFFD, ...] = tuple(flat)

@@ -16,8 +16,10 @@ each class is interpolated through what it is made of (`shared/MATH.md`):
   pair's midpoint). Each line is rebuilt through `V(t)` and the interpolated midpoint, and
   its two points sit at the interpolated half-length on either side (`from_apex`).
 
-Free weights interpolate geometrically (log-linear). Every frame is solved again: a frame
-that fails the configuration inequalities raises `KeyframeError` naming its time.
+Free weights interpolate geometrically (log-linear) and rest boxes linearly (both keyframes
+have one, or neither). Chains interpolate map by map (same length, same kinds), and nets in
+box units without a rest box (`BoxLattice`) in box units. Every frame is solved again: a
+frame that fails the configuration inequalities raises `KeyframeError` naming its time.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from .chain import Chain, compose
 from .geometry import homogeneous, normalising_transform
+from .lattice import BoxLattice
 from .solver import BirationalFFD, NotBirationalError, from_apex, from_planes, solve
 
 __all__ = ["KeyframeError", "frame_at", "interpolate", "keyframe_sequence"]
@@ -41,10 +45,35 @@ class KeyframeError(NotBirationalError):
     """Two keyframes cannot be interpolated, or an interpolated frame is not birational."""
 
 
-def _check_ffd(ffd, name: str) -> BirationalFFD:
-    if not isinstance(ffd, BirationalFFD):
-        raise TypeError(f"{name} must be a BirationalFFD, got {type(ffd).__name__}")
+Keyframe = BirationalFFD | BoxLattice | Chain
+
+
+def _check_ffd(ffd, name: str) -> Keyframe:
+    if not isinstance(ffd, BirationalFFD | BoxLattice | Chain):
+        raise TypeError(f"{name} must be a BirationalFFD, a BoxLattice or a Chain, got "
+                        f"{type(ffd).__name__}")
     return ffd
+
+
+def _mismatch(a: Keyframe, b: Keyframe) -> str | None:
+    """Why `a` and `b` cannot be interpolated, or None."""
+    if isinstance(a, Chain) or isinstance(b, Chain):
+        if not (isinstance(a, Chain) and isinstance(b, Chain)):
+            return "one is a chain and the other is not"
+        if len(a) != len(b):
+            return f"they are chains of different lengths ({len(a)} and {len(b)} maps)"
+        for n, (ma, mb) in enumerate(zip(a.maps, b.maps, strict=True)):
+            why = _mismatch(ma, mb)
+            if why:
+                return f"map {n} of the chains: {why}"
+        return None
+    if isinstance(a, BoxLattice) != isinstance(b, BoxLattice):
+        return "one is in box units with no rest box yet, the other is not"
+    if a.kind != b.kind:
+        return f"they are of different kinds ({a.kind} and {b.kind})"
+    if (a.rest_box is None) != (b.rest_box is None):
+        return "one has a rest box and the other has none"
+    return None
 
 
 def _frame(*ffds: BirationalFFD) -> tuple[np.ndarray, np.ndarray]:
@@ -150,31 +179,39 @@ def _apex(a, b, t, s, s_inv, free) -> BirationalFFD:
     return solve(cp, free)
 
 
-def _interpolate(a: BirationalFFD, b: BirationalFFD, t: float, pair: str, when: str):
-    if a.kind != b.kind:
-        raise KeyframeError(
-            f"cannot interpolate {pair}: they are of different kinds ({a.kind} and {b.kind}); "
-            "keyframes to be interpolated must belong to the same class"
-        )
+def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Keyframe:
+    why = _mismatch(a, b)
+    if why:
+        raise KeyframeError(f"cannot interpolate {pair}: {why}; keyframes to be interpolated "
+                            "must belong to the same class")
     if t == 0.0:
         return a
     if t == 1.0:
         return b
+    if isinstance(a, Chain):
+        return compose(*(_interpolate(ma, mb, t, pair, f"map {n} of {when}")
+                         for n, (ma, mb) in enumerate(zip(a.maps, b.maps, strict=True))))
+    if isinstance(a, BoxLattice):
+        unit = _interpolate(a.unit, b.unit, t, pair, when)
+        return BoxLattice(unit.control_points, unit.free_weights)
     s, s_inv = _frame(a, b)
     free = _free_weights(a, b, t)
     try:
-        if a.kind == "111":
-            return _hexahedral(a, b, t, s, s_inv, free)
-        return _apex(a, b, t, s, s_inv, free)
+        out = (_hexahedral if a.kind == "111" else _apex)(a, b, t, s, s_inv, free)
     except NotBirationalError as exc:
         raise KeyframeError(f"{when} is not birational: {exc}") from None
+    if a.rest_box is None:
+        return out
+    return out.with_rest_box(tuple((1.0 - t) * pa + t * pb
+                                   for pa, pb in zip(a.rest_box, b.rest_box, strict=True)))
 
 
-def interpolate(ffd_a: BirationalFFD, ffd_b: BirationalFFD, t: float) -> BirationalFFD:
-    """The birational net at fraction `t` in [0, 1] from `ffd_a` (t = 0) to `ffd_b` (t = 1).
+def interpolate(ffd_a: Keyframe, ffd_b: Keyframe, t: float) -> Keyframe:
+    """The birational net at fraction `t` in [0, 1] from `ffd_a` (t = 0) to `ffd_b` (t = 1)
+    (maps, `BoxLattice` nets or chains of the same length).
 
-    Raises `KeyframeError` (a `NotBirationalError`) when the kinds differ or the frame
-    is not birational.
+    Raises `KeyframeError` (a `NotBirationalError`) when the kinds (or chain lengths, or
+    rest boxes being set) differ or the frame is not birational.
     """
     _check_ffd(ffd_a, "ffd_a")
     _check_ffd(ffd_b, "ffd_b")
@@ -184,13 +221,13 @@ def interpolate(ffd_a: BirationalFFD, ffd_b: BirationalFFD, t: float) -> Biratio
     return _interpolate(ffd_a, ffd_b, t, "keyframes a and b", f"the frame at t = {t:g}")
 
 
-def _check_keys(keyframes) -> list[tuple[float, BirationalFFD]]:
+def _check_keys(keyframes) -> list[tuple[float, Keyframe]]:
     keys = []
     for n, item in enumerate(keyframes):
         try:
             time, ffd = item
         except (TypeError, ValueError):
-            raise TypeError(f"keyframe {n} must be a (time, BirationalFFD) pair") from None
+            raise TypeError(f"keyframe {n} must be a (time, deformation) pair") from None
         time = float(time)
         if not math.isfinite(time):
             raise ValueError(f"keyframe {n} has a non-finite time {time}")
@@ -204,15 +241,16 @@ def _check_keys(keyframes) -> list[tuple[float, BirationalFFD]]:
         raise ValueError("need at least one keyframe")
     for n in range(1, len(keys)):
         (ta, a), (tb, b) = keys[n - 1], keys[n]
-        if a.kind != b.kind:
+        why = _mismatch(a, b)
+        if why:
             raise KeyframeError(
                 f"cannot interpolate keyframes {n - 1} (time {ta:g}, kind {a.kind}) and {n} "
-                f"(time {tb:g}, kind {b.kind}): they are of different kinds"
+                f"(time {tb:g}, kind {b.kind}): {why}"
             )
     return keys
 
 
-def _at(keys: list[tuple[float, BirationalFFD]], time: float) -> BirationalFFD:
+def _at(keys: list[tuple[float, Keyframe]], time: float) -> Keyframe:
     time = float(time)
     if not math.isfinite(time):
         raise ValueError(f"frame time must be finite, got {time}")
@@ -229,13 +267,13 @@ def _at(keys: list[tuple[float, BirationalFFD]], time: float) -> BirationalFFD:
     )
 
 
-def frame_at(keyframes: Sequence[tuple[float, BirationalFFD]], time: float) -> BirationalFFD:
+def frame_at(keyframes: Sequence[tuple[float, Keyframe]], time: float) -> Keyframe:
     """The net at `time`, piecewise between consecutive keyframes (clamped outside)."""
     return _at(_check_keys(keyframes), time)
 
 
-def keyframe_sequence(keyframes: Sequence[tuple[float, BirationalFFD]],
-                      times: Iterable[float]) -> list[BirationalFFD]:
+def keyframe_sequence(keyframes: Sequence[tuple[float, Keyframe]],
+                      times: Iterable[float]) -> list[Keyframe]:
     """The nets at `times`: piecewise interpolation between consecutive `(time, ffd)` keys.
 
     Key times must increase strictly; times outside the keys clamp to the first/last key.

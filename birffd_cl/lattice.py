@@ -2,16 +2,24 @@
 
     {
       "format": "birffd-lattice", "version": 1,
-      "units": "mm",
+      "units": "mm",                               # "box": fractions of the rest box
       "control_points": [[[[x, y, z], ...]]],      # (2, 2, 2, 3) indexed [i][j][k], or 8 points
       "free_weights": [w000, w100, w010, w001],    # optional, default all 1
+      "rest_box": [[x, y, z], [x, y, z]],          # optional: world (lo, hi) of the cube [0,1]^3
       "weights": [[[w000, w001], [w010, w011]], [[w100, w101], [w110, w111]]],  # optional
       "kind": "111",                               # optional: 111, 112, 121, 211
       "name": "...", "description": "...", "metadata": {...}   # optional
     }
 
-Numbers may be JSON numbers or exact rational strings such as "-208/157".
-Solved `weights` and `kind` present in a file are checked against a fresh solve.
+or a chain, `{"format": "birffd-lattice", "version": 1, "chain": [member, ...]}`, whose
+members (applied first to last) are such documents, bundled names or paths relative to the
+file. Numbers may be JSON numbers or exact rational strings such as "-208/157". Solved
+`weights` and `kind` present in a file are checked against a fresh solve.
+
+Without a `rest_box` a map rests on the box of the volume it is applied to. With
+`"units": "box"` the control points are fractions of the rest box (`[0, 0, 0]` its low
+corner, `[1, 1, 1]` its high corner): converted at load when the file has a `rest_box`,
+else loaded as a `BoxLattice` that `warp` and friends resolve against the input's box.
 """
 
 from __future__ import annotations
@@ -25,22 +33,29 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_text
-from .solver import BirationalFFD, solve
+from .chain import Chain, compose
+from .solver import BirationalFFD, NotBirationalError, as_box, solve
 
 FORMAT = "birffd-lattice"
 VERSION = 1
+BOX_UNITS = "box"
+META_FIELDS = ("units", "name", "description", "metadata")
 KNOWN_FIELDS = {
-    "format", "version", "units", "control_points", "free_weights", "weights", "kind",
-    "name", "description", "metadata",
+    "format", "version", "control_points", "free_weights", "weights", "kind", "rest_box",
+    "chain", *META_FIELDS,
 }
+CHAIN_FIELDS = {"format", "version", "chain", "name", "description", "metadata"}
+MAX_CHAIN_DEPTH = 32
 WEIGHT_RTOL = 1e-9
+UNRESOLVED = ("this net is in box units and has no rest box yet: call on_box((lo, hi)) or "
+              "with_rest_box((lo, hi)), or warp it (the input's box is used)")
 
 
 class LatticeFileError(ValueError):
     """A lattice file is missing, unreadable or invalid; the message names the file."""
 
 
-def _number(value, where: str, path: Path) -> float:
+def _number(value, where: str, path: str) -> float:
     if isinstance(value, bool):
         raise LatticeFileError(f"{path}: {where} must be a number, got {value!r}")
     if isinstance(value, int | float):
@@ -70,7 +85,7 @@ def _number(value, where: str, path: Path) -> float:
     return out
 
 
-def _array(value, shape_options, where: str, path: Path) -> np.ndarray:
+def _array(value, shape_options, where: str, path: str) -> np.ndarray:
     def convert(v, loc):
         if isinstance(v, list):
             return [convert(x, f"{loc}[{n}]") for n, x in enumerate(v)]
@@ -88,52 +103,171 @@ def _array(value, shape_options, where: str, path: Path) -> np.ndarray:
     raise LatticeFileError(f"{path}: {where} must have shape {want}, got {arr.shape}")
 
 
-def parse_lattice(doc, path: str | os.PathLike = "<lattice>") -> BirationalFFD:
-    """Validate a decoded lattice document and solve it."""
-    path = Path(path)
+class BoxLattice:
+    """A net in box units: control points are fractions of a rest box not known yet.
+
+    Solved on the unit box when built (birationality, kind and weights do not change
+    under the affine map from the unit box to a rest box), so an invalid net fails early.
+    `on_box(box)` is the map on a box; `warp` and friends resolve it on the input's
+    axis-aligned world box (`birffd_cl.warp.resolve`).
+    """
+
+    rest_box = None
+
+    def __init__(self, fractions, free_weights=None, *, details: dict | None = None):
+        self.unit = solve(fractions, free_weights)
+        self.details = dict(details or {})
+
+    @property
+    def fractions(self) -> np.ndarray:
+        """Control points `(2, 2, 2, 3)` as fractions of the rest box."""
+        return self.unit.control_points
+
+    @property
+    def free_weights(self) -> np.ndarray:
+        return self.unit.free_weights
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The solved weights (the same on every rest box)."""
+        return self.unit.weights
+
+    @property
+    def kind(self) -> str:
+        return self.unit.kind
+
+    @property
+    def maps(self) -> tuple[BoxLattice, ...]:
+        return (self,)
+
+    def on_box(self, box) -> BirationalFFD:
+        """The map on the rest box `(lo, hi)`: control points `lo + fraction (hi - lo)`."""
+        lo, hi = as_box(box)
+        ffd = solve(lo + self.fractions * (hi - lo), self.free_weights, rest_box=(lo, hi))
+        object.__setattr__(ffd, "details", {**ffd.details, **self.details})
+        return ffd
+
+    def with_rest_box(self, rest_box) -> BoxLattice | BirationalFFD:
+        """`on_box(rest_box)`; `None` keeps the net unresolved."""
+        return self if rest_box is None else self.on_box(rest_box)
+
+    def _resolved_box(self):
+        raise ValueError(UNRESOLVED)
+
+    def bounds(self, direction=None):
+        """Not known before the rest box is: raises `ValueError`."""
+        raise ValueError(UNRESOLVED)
+
+    def __repr__(self) -> str:
+        return f"BoxLattice(kind={self.kind!r}, weights={self.weights.round(6).tolist()})"
+
+
+Lattice = BirationalFFD | BoxLattice | Chain
+"""What a lattice file loads as."""
+
+
+def _rest_box(value, where: str) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = _array(value, [(2, 3)], "rest_box", where)
+    bad = [axis for axis, a, b in zip("xyz", lo, hi, strict=True) if not b > a]
+    if bad:
+        raise LatticeFileError(
+            f"{where}: rest_box [lo, hi] needs lo < hi on every axis, not so on "
+            f"{', '.join(bad)} (lo={lo.tolist()}, hi={hi.tolist()})")
+    return as_box((lo, hi))
+
+
+def _check_header(doc, where: str) -> dict:
+    """Checks shared by nets and chains; returns the metadata fields present."""
     if not isinstance(doc, dict):
-        raise LatticeFileError(f"{path}: the top level must be a JSON object")
+        raise LatticeFileError(f"{where}: the top level must be a JSON object")
     unknown = sorted(set(doc) - KNOWN_FIELDS)
     if unknown:
         raise LatticeFileError(
-            f"{path}: unknown field(s) {', '.join(unknown)}; allowed: "
+            f"{where}: unknown field(s) {', '.join(unknown)}; allowed: "
             + ", ".join(sorted(KNOWN_FIELDS)) + " (put anything else under 'metadata')"
         )
     if doc.get("format", FORMAT) != FORMAT:
-        raise LatticeFileError(f"{path}: 'format' must be {FORMAT!r}, got {doc['format']!r}")
+        raise LatticeFileError(f"{where}: 'format' must be {FORMAT!r}, got {doc['format']!r}")
     version = doc.get("version", VERSION)
     if version != VERSION:
-        raise LatticeFileError(f"{path}: unsupported version {version!r} (this reads {VERSION})")
-    if "control_points" not in doc:
-        raise LatticeFileError(f"{path}: missing field 'control_points'")
-    cp = _array(doc["control_points"], [(2, 2, 2, 3), (8, 3)], "control_points", path)
-    free = None
-    if doc.get("free_weights") is not None:
-        free = _array(doc["free_weights"], [(4,)], "free_weights", path)
+        raise LatticeFileError(f"{where}: unsupported version {version!r} (this reads {VERSION})")
     for key in ("units", "name", "description", "kind"):
         if key in doc and not isinstance(doc[key], str):
-            raise LatticeFileError(f"{path}: '{key}' must be a string")
+            raise LatticeFileError(f"{where}: '{key}' must be a string")
     if "metadata" in doc and not isinstance(doc["metadata"], dict):
-        raise LatticeFileError(f"{path}: 'metadata' must be an object")
-    from .solver import NotBirationalError
+        raise LatticeFileError(f"{where}: 'metadata' must be an object")
+    return {k: doc[k] for k in META_FIELDS if k in doc}
 
+
+def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> Lattice:
+    meta = _check_header(doc, where)
+    if "chain" in doc:
+        return _parse_chain(doc, where, base, stack, sources)
+    if "control_points" not in doc:
+        raise LatticeFileError(f"{where}: missing field 'control_points'")
+    cp = _array(doc["control_points"], [(2, 2, 2, 3), (8, 3)], "control_points", where)
+    cp = cp.reshape(2, 2, 2, 3)
+    free = None
+    if doc.get("free_weights") is not None:
+        free = _array(doc["free_weights"], [(4,)], "free_weights", where)
+    box = None if doc.get("rest_box") is None else _rest_box(doc["rest_box"], where)
+    box_units = doc.get("units") == BOX_UNITS
+    ffd: BirationalFFD | BoxLattice
     try:
-        ffd = solve(cp.reshape(2, 2, 2, 3), free)
+        if box_units and box is None:
+            ffd = BoxLattice(cp, free, details={"file": meta})
+        else:
+            if box_units:
+                cp = box[0] + cp * (box[1] - box[0])
+            ffd = solve(cp, free, rest_box=box)
     except NotBirationalError as exc:
-        raise NotBirationalError(f"{path}: {exc}") from None
+        units = " (control points in box units)" if box_units else ""
+        raise NotBirationalError(f"{where}{units}: {exc}") from None
     if "kind" in doc and doc["kind"] != ffd.kind:
-        raise LatticeFileError(f"{path}: 'kind' says {doc['kind']}, the net is of kind {ffd.kind}")
+        raise LatticeFileError(f"{where}: 'kind' says {doc['kind']}, the net is of kind {ffd.kind}")
     if doc.get("weights") is not None:
-        stored = _array(doc["weights"], [(2, 2, 2)], "weights", path)
+        stored = _array(doc["weights"], [(2, 2, 2)], "weights", where)
         if not np.allclose(stored, ffd.weights, rtol=WEIGHT_RTOL, atol=0):
             worst = np.unravel_index(np.argmax(np.abs(stored / ffd.weights - 1)), (2, 2, 2))
             raise LatticeFileError(
-                f"{path}: stored weight w{''.join(map(str, worst))} = {stored[worst]!r} "
+                f"{where}: stored weight w{''.join(map(str, worst))} = {stored[worst]!r} "
                 f"differs from the solved {ffd.weights[worst]!r}"
             )
-    meta = {k: doc[k] for k in ("units", "name", "description", "metadata") if k in doc}
-    object.__setattr__(ffd, "details", {**ffd.details, "file": meta})
+    if isinstance(ffd, BirationalFFD):
+        object.__setattr__(ffd, "details", {**ffd.details, "file": meta})
     return ffd
+
+
+def _parse_chain(doc: dict, where: str, base: Path, stack: tuple, sources) -> Chain:
+    extra = sorted(set(doc) - CHAIN_FIELDS)
+    if extra:
+        raise LatticeFileError(f"{where}: a chain document cannot have {', '.join(extra)} "
+                               "(give those to its members)")
+    members = doc["chain"]
+    if not isinstance(members, list) or not members:
+        raise LatticeFileError(f"{where}: 'chain' must be a non-empty list of lattice "
+                               "documents, bundled names or paths")
+    maps = []
+    for n, member in enumerate(members):
+        at = f"{where}: chain[{n}]"
+        if isinstance(member, dict):
+            maps.append(_parse(member, at, base, stack, sources))
+        elif isinstance(member, str):
+            try:
+                path = lattice_path(member, base)
+            except LatticeFileError as exc:
+                raise LatticeFileError(f"{at}: {exc}") from None
+            maps.append(_load(path, stack, sources))
+        else:
+            raise LatticeFileError(f"{at} must be a lattice document (an object) or a "
+                                   f"bundled name or path (a string), got {type(member).__name__}")
+    return compose(*maps)
+
+
+def parse_lattice(doc, path: str | os.PathLike = "<lattice>") -> Lattice:
+    """Validate a decoded lattice document and solve it (chain members named by path are
+    relative to `path`'s directory)."""
+    return _parse(doc, str(path), Path(path).parent, (), None)
 
 
 def _json_int(text: str):
@@ -142,12 +276,23 @@ def _json_int(text: str):
     return int(text) if len(text) <= 300 else float(text)
 
 
+
 MAX_LATTICE_BYTES = 16 << 20
 
 
-def load_lattice(path: str | os.PathLike) -> BirationalFFD:
-    """Read, validate and solve a lattice JSON file."""
-    path = Path(path)
+def lattice_path(name: str | os.PathLike, base: str | os.PathLike | None = None) -> Path:
+    """The file a lattice argument names: an existing path (relative to `base` when given)
+    wins; otherwise a bare word such as `figure3` names a bundled example."""
+    text = os.fspath(name)
+    path = Path(text) if base is None else Path(base) / text
+    if path.exists():
+        return path
+    if text and not Path(text).suffix and "/" not in text and os.sep not in text:
+        return example_path(text)
+    return path
+
+
+def _read(path: Path):
     try:
         if path.is_file() and path.stat().st_size > MAX_LATTICE_BYTES:
             raise LatticeFileError(
@@ -170,30 +315,81 @@ def load_lattice(path: str | os.PathLike) -> BirationalFFD:
         raise LatticeFileError(f"{path}: not valid JSON ({exc})") from None
     except RecursionError:
         raise LatticeFileError(f"{path}: JSON nested too deeply") from None
-    return parse_lattice(doc, path)
-
-
-def lattice_document(ffd: BirationalFFD, **meta) -> dict:
-    """The JSON document for `ffd` (solved weights and kind included)."""
-    doc = {
-        "format": FORMAT,
-        "version": VERSION,
-        "kind": ffd.kind,
-        "control_points": ffd.control_points.tolist(),
-        "free_weights": ffd.free_weights.tolist(),
-        "weights": ffd.weights.tolist(),
-    }
-    stored = ffd.details.get("file", {})
-    for key in ("units", "name", "description", "metadata"):
-        value = meta.get(key, stored.get(key))
-        if value is not None:
-            doc[key] = value
     return doc
 
 
-def save_lattice(path: str | os.PathLike, ffd: BirationalFFD, **meta) -> Path:
-    """Write `ffd` as a lattice file, atomically (temporary file + rename)."""
+def _load(path: Path, stack: tuple, sources: list | None) -> Lattice:
+    key = os.path.realpath(path)
+    if key in stack:
+        raise LatticeFileError(f"{path}: the chain includes itself")
+    if len(stack) >= MAX_CHAIN_DEPTH:
+        raise LatticeFileError(f"{path}: chains nested more than {MAX_CHAIN_DEPTH} deep")
+    doc = _read(path)
+    if sources is not None:
+        sources.append(path)
+    return _parse(doc, str(path), path.parent, (*stack, key), sources)
+
+
+def load_lattice(path: str | os.PathLike, *, sources: list[Path] | None = None) -> Lattice:
+    """Read, validate and solve a lattice file, or the bundled example a bare word names
+    (`"figure3"`; an existing path wins). A `BirationalFFD`, a `BoxLattice` (box units, no
+    rest box) or a `Chain`; `sources`, when given, collects every file read."""
+    return _load(lattice_path(path), (), sources)
+
+
+def _box_list(box) -> list:
+    return [box[0].tolist(), box[1].tolist()]
+
+
+def lattice_document(ffd: Lattice, **meta) -> dict:
+    """The JSON document for `ffd` (solved weights, kind and rest box included; a chain's
+    members in order). `units="box"` writes control points as fractions of the rest box."""
+    head = {"format": FORMAT, "version": VERSION}
+    if isinstance(ffd, Chain):
+        extra = {k: meta[k] for k in ("name", "description", "metadata") if meta.get(k)}
+        return {**head, "chain": [lattice_document(m) for m in ffd.maps], **extra}
+    stored = ffd.details.get("file", {})
+    info = {k: meta.get(k, stored.get(k)) for k in META_FIELDS}
+    box = ffd.rest_box
+    if isinstance(ffd, BoxLattice):
+        cp, info["units"] = ffd.fractions, BOX_UNITS
+    else:
+        cp = ffd.control_points
+        if info["units"] == BOX_UNITS and box is not None:
+            cp = (cp - box[0]) / (box[1] - box[0])
+        elif info["units"] == BOX_UNITS:
+            if meta.get("units") == BOX_UNITS:
+                raise ValueError("units='box' needs a map with a rest box")
+            info["units"] = None
+    doc = {**head, "kind": ffd.kind, "control_points": cp.tolist(),
+           "free_weights": ffd.free_weights.tolist(), "weights": ffd.weights.tolist()}
+    if box is not None:
+        doc["rest_box"] = _box_list(box)
+    return {**doc, **{k: v for k, v in info.items() if v is not None}}
+
+
+def save_lattice(path: str | os.PathLike, ffd: Lattice, **meta) -> Path:
+    """Write `ffd` (a map, a `BoxLattice` or a chain) as a lattice file, atomically."""
     return atomic_write_text(path, json.dumps(lattice_document(ffd, **meta), indent=2) + "\n")
+
+
+def fit_to_box(ffd: Lattice, box) -> BirationalFFD | Chain:
+    """`ffd`'s net scaled and shifted per axis so that its control points' bounding box is
+    `box` `(lo, hi)`, resting on `box` (`birffd warp --fit`); a chain's maps are each
+    fitted so. Birational nets stay birational (the map is affine)."""
+    lo, hi = as_box(box, "box")
+    if isinstance(ffd, Chain):
+        return compose(*(fit_to_box(m, (lo, hi)) for m in ffd.maps))
+    cp = ffd.fractions if isinstance(ffd, BoxLattice) else ffd.control_points
+    pts = cp.reshape(8, 3)
+    nlo, extent = pts.min(axis=0), np.ptp(pts, axis=0)
+    flat = [axis for axis, e in zip("xyz", extent, strict=True) if not e > 1e-12 * extent.max()]
+    if flat:
+        raise ValueError(f"cannot fit a net that is flat along {', '.join(flat)} to a box")
+    out = solve(lo + (cp - nlo) * ((hi - lo) / extent), ffd.free_weights, rest_box=(lo, hi))
+    meta = {k: v for k, v in ffd.details.get("file", {}).items() if k != "units"}
+    object.__setattr__(out, "details", {**out.details, "file": meta})
+    return out
 
 
 def example_path(name: str) -> Path:

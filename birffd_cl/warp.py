@@ -148,6 +148,11 @@ def resolve(deformation, in_grid: Grid):
         return deformation.with_rest_box(box)
     if isinstance(deformation, BirationalFFD):
         return deformation if deformation.rest_box is not None else deformation.with_rest_box(box)
+    if callable(getattr(deformation, "with_rest_box", None)) and getattr(
+            deformation, "rest_box", 0) is None:
+        resolved = deformation.with_rest_box(box)  # e.g. a lattice in box units
+        if isinstance(resolved, BirationalFFD | Chain):
+            return resolved
     raise TypeError(f"deformation must be a BirationalFFD or a Chain (birffd_cl.compose), "
                     f"got {type(deformation).__name__}")
 

@@ -67,7 +67,7 @@ def test_pyopencl_ctx_respected():
 
 def test_no_device_is_a_clear_error_naming_the_fix():
     code = ("import numpy as np, birffd_cl as bf\n"
-            "ffd = bf.BirationalFFD.identity(((0, 0, 0), (4, 4, 4)))\n"
+            "ffd = bf.BirationalFFD.identity(((-0.5,) * 3, (3.5,) * 3))\n"
             "try:\n"
             "    bf.warp(np.zeros((4, 4, 4), np.float32), ffd)\n"
             "except bf.opencl.OpenCLUnavailableError as e:\n"
@@ -89,7 +89,7 @@ def test_build_failure_is_reported():
 def test_warp_variants_agree():
     import birffd_cl as bf
 
-    ffd = bf.BirationalFFD.identity(((0, 0, 0), (16, 16, 16)))
+    ffd = bf.BirationalFFD.identity(((-0.5,) * 3, (15.5,) * 3))  # the volume's world box
     vol = np.random.default_rng(0).random((16, 16, 16)).astype(np.float32)
     for variant in ("row", "voxel"):
         np.testing.assert_array_equal(bf.warp(vol, ffd, variant=variant), vol)
