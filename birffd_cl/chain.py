@@ -126,29 +126,52 @@ class Chain:
         return self.maps[0].inverse_jacobian(x) @ jac
 
     def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
-        """Box `(lo, hi)` of the chain's image (world axes or `direction`'s columns), from
-        the images of `BOUNDS_FACE_SAMPLES²` points on each face of the first map's cube
-        (the image's boundary) and of a 33³ lattice inside it (for chains defined on part
-        of the cube only)."""
-        g = np.linspace(0.0, 1.0, BOUNDS_FACE_SAMPLES)
-        inner = np.linspace(0.0, 1.0, 33)
-        a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
-        faces = []
-        for axis in range(3):
-            for side in (0.0, 1.0):
-                p = np.empty((a.size, 3))
-                p[:, axis] = side
-                p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
-                faces.append(p)
-        faces.append(np.stack(np.meshgrid(inner, inner, inner, indexing="ij"), -1).reshape(-1, 3))
-        pts = self.forward(np.concatenate(faces))
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        """Box `(lo, hi)` of the chain's image (world axes or `direction`'s columns).
+
+        The image's boundary is made of the images of the maps' rest-box faces (where the
+        chain is defined there), so each map's faces are sampled at
+        `BOUNDS_FACE_SAMPLES²` points, kept where the earlier maps reach them, and carried
+        through the later maps. Curved images of faces can bulge between samples by
+        `(face size / BOUNDS_FACE_SAMPLES)²` times their curvature.
+        """
+        self._boxes()
+        faces = _cube_faces(BOUNDS_FACE_SAMPLES)
+        pts = []
+        for i, m in enumerate(self.maps):
+            lo, hi = m.rest_box
+            y = lo + faces * (hi - lo) if i else None
+            if i:
+                back = y
+                for earlier in self.maps[i - 1::-1]:
+                    back = earlier.deform_inverse(back)
+                y = y[np.all(np.isfinite(back), axis=1)]
+                x = m.deform(y)
+            else:
+                x = m.forward(faces)
+            for later in self.maps[i + 1:]:
+                x = later.deform(x)
+            pts.append(x[np.all(np.isfinite(x), axis=1)])
+        pts = np.concatenate(pts)
         if not len(pts):
-            raise ValueError("the chain maps no point of its first cube through every map: "
-                             "each map's image must overlap the next map's rest box")
+            raise ValueError("the chain maps no point through every map: each map's image "
+                             "must overlap the next map's rest box")
         if direction is not None:
             pts = pts @ np.asarray(direction, dtype=float)
         return pts.min(axis=0), pts.max(axis=0)
+
+
+def _cube_faces(m: int) -> np.ndarray:
+    """`m²` points on each of the 6 faces of the unit cube: `(6 m², 3)`."""
+    g = np.linspace(0.0, 1.0, m)
+    a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
+    faces = []
+    for axis in range(3):
+        for side in (0.0, 1.0):
+            p = np.empty((a.size, 3))
+            p[:, axis] = side
+            p[:, [k for k in range(3) if k != axis]] = np.stack([a, b], axis=-1)
+            faces.append(p)
+    return np.concatenate(faces)
 
 
 def compose(*maps) -> Chain:

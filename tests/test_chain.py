@@ -1,0 +1,162 @@
+"""Chains: several deformations, one interpolation.
+
+Truths: each map's closed form (forward and inverse, checked against the paper
+elsewhere) composed by hand in float64; finite differences for the chain rule; and, for
+the warp, an analytic volume `h(x)` whose exact warp is `h(D⁻¹(X))`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import birffd_cl as bf
+from birffd_cl.chain import compose
+from birffd_cl.grid import Grid
+from birffd_cl.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
+
+GRID = Grid((40, 44, 48), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+LO, HI = GRID.world_box()
+
+
+def bends():
+    """Two bends of the volume's box: a hexahedral one (tilted planes, uneven free weights:
+    a projective bend) and a type (1,1,2) one (lines through a far apex, quadric z faces),
+    the second on a smaller rest box."""
+    c = (LO + HI) / 2
+    planes = [(-LO[0] - 0.08 * (0 - c[1]), 1, -0.08, 0), (-HI[0], 1, 0, 0.06),
+              (-LO[1], 0, 1, 0), (-HI[1] + 0.05 * c[0], -0.05, 1, 0),
+              (-LO[2], 0.04, 0, 1), (-HI[2], 0, 0, 1)]
+    d1 = bf.from_planes(*planes, free_weights=(1.0, 1.4, 0.8, 1.25)).with_rest_box((LO, HI))
+    lo2, hi2 = LO + 2.0, HI - 2.0
+    apex = np.array([c[0], c[1], lo2[2] - 300.0])
+    shift = np.array([[[0.0, 1.5], [-1.0, 0.5]], [[1.0, -2.0], [0.0, 2.5]]])
+    cp = np.zeros((2, 2, 2, 3))
+    for i, j, k in np.ndindex(2, 2, 2):
+        q = np.array([(lo2, hi2)[i][0], (lo2, hi2)[j][1], c[2]])
+        z = (lo2, hi2)[k][2] + shift[i, j, k]
+        cp[i, j, k] = apex + (z - apex[2]) / (q[2] - apex[2]) * (q - apex)
+    d2 = bf.solve(cp, rest_box=(lo2, hi2))
+    assert (d1.kind, d2.kind) == ("111", "112")
+    return d1, d2
+
+
+def h(x):
+    """A smooth volume with detail at 6-10 voxels."""
+    return (np.sin(x[..., 0] / 1.7) * np.cos(x[..., 1] / 1.3) + np.sin(x[..., 2] / 1.1 + 0.5)
+            + 0.01 * x[..., 0])
+
+
+def test_chain_maps_compose_by_hand():
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    rng = np.random.default_rng(0)
+    p = rng.random((500, 3))
+    x1 = d1.forward(p)  # d1 = φ1 on its rest box: world point after the first map
+    lo, hi = d2.rest_box
+    want = d2.forward((x1 - lo) / (hi - lo))
+    ok = np.all((x1 >= lo) & (x1 <= hi), axis=1)
+    got = chain.forward(p)
+    np.testing.assert_allclose(got[ok], want[ok], atol=1e-10)
+    assert np.all(np.isnan(got[~ok]))
+    back = chain.inverse(got[ok])
+    np.testing.assert_allclose(back, p[ok], atol=1e-9)
+    # deform / deform_inverse are the world maps D and D⁻¹
+    y = d1.rest_box[0] + p[ok] * (d1.rest_box[1] - d1.rest_box[0])
+    np.testing.assert_allclose(chain.deform(y), got[ok], atol=1e-10)
+    np.testing.assert_allclose(chain.deform_inverse(got[ok]), y, atol=1e-9)
+
+
+def test_chain_jacobians_against_finite_differences():
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    p = np.random.default_rng(1).uniform(0.3, 0.7, (50, 3))
+    e = 1e-6
+    fd = np.stack([(chain.forward(p + e * np.eye(3)[a]) - chain.forward(p - e * np.eye(3)[a]))
+                   / (2 * e) for a in range(3)], axis=-1)
+    np.testing.assert_allclose(chain.jacobian(p), fd, rtol=1e-6, atol=1e-6)
+    x = chain.forward(p)
+    fd_inv = np.stack([(chain.inverse(x + e * np.eye(3)[a]) - chain.inverse(x - e * np.eye(3)[a]))
+                       / (2 * e) for a in range(3)], axis=-1)
+    np.testing.assert_allclose(chain.inverse_jacobian(x), fd_inv, rtol=1e-6, atol=1e-8)
+
+
+def test_chain_bounds_hold_the_image():
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    lo, hi = chain.bounds()
+    pts = chain.forward(np.random.default_rng(2).random((20000, 3)))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    assert np.all(pts >= lo - 1e-3) and np.all(pts <= hi + 1e-3)  # face sampling: see bounds
+    # and is tight: the faces' samples are the extremes, to a small fraction of a voxel
+    assert np.all(pts.min(axis=0) - lo < 0.5) and np.all(hi - pts.max(axis=0) < 0.5)
+
+
+@pytest.mark.parametrize("order", [0, 1, 3])
+@pytest.mark.parametrize("mode", ["constant", "nearest"])
+def test_chain_opencl_matches_reference(order, mode):
+    d1, d2 = bends()
+    vol = h(GRID.world_points()).astype(np.float32)
+    kw = dict(order=order, mode=mode, output_shape=(30, 31, 33))
+    ref = warp(vol, compose(d1, d2), backend="numpy", **kw)
+    for variant in ("row", "voxel"):
+        cl = warp(vol, compose(d1, d2), variant=variant, **kw)
+        diff = np.abs(cl - ref)
+        # Each stage's float32 parameters are within PARAM_ERROR_BOUND; two stages, and h
+        # changes by at most ~1.5 per voxel: a few 1e-4 where the rounding does not move a
+        # voxel across a face or (order 0) a rounding boundary.
+        tol = 2 * 2 * PARAM_ERROR_BOUND * 48 * 1.5 * (3 if order == 3 else 1)
+        if order == 0:
+            assert np.mean(diff > tol) < 0.002
+        else:
+            assert np.mean(diff > tol) < 0.001, np.sort(diff.ravel())[-20:]
+            assert np.quantile(diff, 0.99) <= tol
+
+
+def test_chain_mass_and_jacobian():
+    """The chain's Jacobian is the product of the maps' (chain rule), on the device too."""
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    stats = WarpStats()
+    jac = jacobian_map(GRID.shape, chain, output_shape=(20, 21, 22), stats=stats)
+    ref = jacobian_map(GRID.shape, chain, output_shape=(20, 21, 22), backend="numpy")
+    x = stats.grid.world_points().reshape(-1, 3)
+    p = chain.inverse(x)
+    with np.errstate(invalid="ignore"):
+        inside = np.all((p >= 0) & (p <= 1), axis=1)
+    box = np.prod(HI - LO)
+    want = 1.0 / (np.linalg.det(chain.inverse_jacobian(x[inside])) * box)
+    np.testing.assert_allclose(ref.reshape(-1)[inside], want, rtol=2 ** -24)  # float32 out
+    np.testing.assert_allclose(jac.reshape(-1)[inside], want, rtol=1e-4)
+
+
+@pytest.mark.parametrize("order", [1, 3])
+def test_chain_interpolates_once(order):
+    """A chain of two bends against two sequential warps, both against the float64 truth
+    h(D⁻¹(X)): the chain's one interpolation has the smaller error and keeps more detail."""
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    vol = h(GRID.world_points()).astype(np.float32)
+    stats = WarpStats()
+    once = warp(vol, chain, order=order, stats=stats)
+    grid = stats.grid
+    # sequential: the first bend onto the input's grid, then the second onto the chain's grid
+    mid = warp(vol, d1, order=order, like=GRID)
+    twice = warp(mid, d2, order=order, like=grid)
+    x = grid.world_points().reshape(-1, 3)
+    y = chain.deform_inverse(x)
+    idx = y - GRID.origin  # unit spacing, axis-aligned: index = world - origin
+    inner = np.all(np.isfinite(y), axis=1) & np.all((idx > 3) & (idx < GRID.size_xyz - 4),
+                                                    axis=1)
+    truth = h(y[inner])
+    err_once = once.reshape(-1)[inner] - truth
+    err_twice = twice.reshape(-1)[inner] - truth
+    rms_once, rms_twice = (float(np.sqrt(np.mean(e**2))) for e in (err_once, err_twice))
+    # detail kept: standard deviation of the result relative to the truth's
+    keep_once = float(np.std(once.reshape(-1)[inner]) / np.std(truth))
+    keep_twice = float(np.std(twice.reshape(-1)[inner]) / np.std(truth))
+    print(f"order {order}: rms error chain {rms_once:.4f}, sequential {rms_twice:.4f}; "
+          f"detail kept {keep_once:.3f} vs {keep_twice:.3f}")
+    assert inner.sum() > 10000
+    assert rms_once < 0.75 * rms_twice
+    assert keep_once > keep_twice
