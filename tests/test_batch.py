@@ -13,6 +13,7 @@ import pytest
 import birffd_cl as b
 from birffd_cl.batch import MANIFEST_NAME, BatchFileError, load_jobs, run_batch
 from birffd_cl.grid import Grid
+from tests.worldcheck import world_truth
 
 SHAPE = (10, 12, 14)  # (z, y, x)
 
@@ -118,6 +119,12 @@ def test_results_equal_direct_warp(project):
     got = b.read_volume(project / "out" / "labels.nii.gz")
     np.testing.assert_allclose(got.direction, labels.direction)  # scanner axes kept
     assert set(np.unique(got.data)) <= set(np.unique(labels.data))
+    # Independent world-space truth for the flipped labels: every voxel is the input label
+    # nearest to D⁻¹(X), found through the input's own affine (tests/worldcheck.py).
+    want, valid = world_truth(labels, b.load_lattice(project / "bend_nii.json"), got.affine,
+                              got.shape, order=0)
+    assert valid.sum() > 0.3 * valid.size
+    np.testing.assert_array_equal(got.data[valid], want[valid])
     jac = b.read_volume(project / "out" / "apex_jac.vti")
     want_jac = b.jacobian_volume(vol, apex, output_spacing=[0.75, 1.0, 1.5])
     np.testing.assert_array_equal(jac.data, want_jac.data)

@@ -8,15 +8,14 @@ import signal
 import threading
 import time
 
+import dask.array as da
+import distributed
 import numpy as np
 import pytest
+import zarr
 
-da = pytest.importorskip("dask.array")
-distributed = pytest.importorskip("distributed")
-zarr = pytest.importorskip("zarr")
-
-from birffd_cl import Volume, load_lattice, warp, warp_volume  # noqa: E402
-from birffd_cl.distributed import (  # noqa: E402
+from birffd_cl import Volume, load_lattice, warp, warp_volume
+from birffd_cl.distributed import (
     DONE_DIR,
     block_plans,
     done_blocks,
@@ -25,7 +24,9 @@ from birffd_cl.distributed import (  # noqa: E402
     warp_dask,
     warp_zarr,
 )
-from birffd_cl.lattice import example_path, parse_lattice  # noqa: E402
+from birffd_cl.lattice import example_path, parse_lattice
+from birffd_cl.warp import PARAM_ERROR_BOUND
+from tests.worldcheck import world_truth
 
 NETS = ("figure2", "figure3")
 EXACT_CHUNKS = [(16, -1, -1), (13, -1, -1)]  # whole x/y
@@ -159,6 +160,14 @@ def test_zarr_round_trip(client, tmp_path, rotated):
     ref = warp_volume(Volume(vol, sp, org, direction), ffd, order=1)
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")
     np.testing.assert_array_equal(out[...], ref.data)
+    # and both against an independent world-space truth (tests/worldcheck.py)
+    geom = read_geometry(out.attrs)
+    affine = Volume(np.zeros((1, 1, 1)), geom["spacing"], geom["origin"], geom["direction"]).affine
+    want, valid = world_truth(Volume(vol, sp, org, direction), ffd, affine, out.shape, order=1)
+    step = max(float(np.abs(np.diff(vol, axis=a)).max()) for a in range(3))
+    assert valid.sum() > 0.1 * valid.size  # figure 2 fills ~16% of its bounding box
+    assert np.abs(out[...][valid] - want[valid]).max() <= (
+        PARAM_ERROR_BOUND * max(vol.shape) * step + 1e-6)
     geom = read_geometry(out.attrs)
     np.testing.assert_allclose(geom["spacing"], ref.spacing)
     np.testing.assert_allclose(geom["origin"], ref.origin, atol=1e-12)

@@ -11,6 +11,8 @@ import numpy as np
 import OpenImageIO as oiio
 
 import birffd_cl as b
+from birffd_cl.warp import PARAM_ERROR_BOUND
+from tests.worldcheck import world_truth
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -65,6 +67,16 @@ def test_mri_nifti(tmp_path):
     assert data.dtype == np.int16 and data.max() > 0
     ffd = b.load_lattice(tmp_path / "anatomical_net.json")
     assert ffd.kind == "111"
+    # Independent world-space truth: each voxel is the input, trilinearly interpolated at
+    # D⁻¹(X) through the input's own affine, rounded to int16 (<= 1/2) up to the kernels'
+    # parameter error times the largest step between neighbours.
+    vol = b.read_volume(Path(nib.__file__).parent / "tests" / "data" / "anatomical.nii")
+    warped = b.read_volume(tmp_path / "anatomical_warped.nii.gz")
+    want, valid = world_truth(vol, ffd, warped.affine, warped.shape, order=1)
+    step = max(float(np.abs(np.diff(vol.data.astype(float), axis=a)).max()) for a in range(3))
+    tol = 0.5 + 3 * PARAM_ERROR_BOUND * max(vol.shape) * step
+    assert valid.sum() > 0.2 * valid.size
+    assert np.abs(warped.data[valid] - want[valid]).max() <= tol
     for name in ("before", "after"):
         assert read_png(tmp_path / f"anatomical_mip_{name}.png").max() > 0
 
