@@ -5,8 +5,10 @@ The host side solves the weights that make a rational trilinear map birational
 on PoCL apply it per voxel.
 """
 
-from .grid import Grid
-from .lattice import LatticeFileError, load_lattice, save_lattice
+from .chain import Chain, compose
+from .field import displacement_field, write_displacement_field
+from .grid import Grid, output_grid
+from .lattice import BoxLattice, LatticeFileError, fit_to_box, load_lattice, save_lattice
 from .solver import (
     DEFAULT_TOL,
     BirationalFFD,
@@ -31,6 +33,8 @@ __all__ = [
     "DEFAULT_TOL",
     "PARAM_ERROR_BOUND",
     "BirationalFFD",
+    "BoxLattice",
+    "Chain",
     "Grid",
     "LatticeFileError",
     "NotBirationalError",
@@ -43,8 +47,13 @@ __all__ = [
     "warp",
     "warp_volume",
     "write_volume",
+    "compose",
+    "displacement_field",
+    "fit_to_box",
     "from_apex",
     "from_planes",
+    "output_grid",
+    "write_displacement_field",
     "load_lattice",
     "save_lattice",
     "snap",

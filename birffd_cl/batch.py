@@ -829,9 +829,8 @@ class _Runner:
                 out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
                 write_volume(outputs[0], out)
                 if anim.render:
-                    from .render import render_volume
-
                     from .grid import Grid
+                    from .render import render_volume
                     from .solver import BirationalFFD
                     from .warp import resolve
 

@@ -70,23 +70,25 @@ class Chain:
             m._resolved_box()
         return [m.rest_box for m in self.maps]
 
-    def forward(self, stu) -> np.ndarray:
+    def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
         """`dN ∘ … ∘ d2 ∘ φ1` of parameters `(n, 3)` of the first map (NaN where a point
-        leaves the rest box of the next map)."""
+        leaves the rest box of the next map); `backend="opencl"` runs each map's φ on the
+        device (float32)."""
         self._boxes()
-        x = self.maps[0].forward(np.asarray(stu, dtype=float))
+        x = self.maps[0].forward(np.asarray(stu, dtype=float), backend=backend)
         for m in self.maps[1:]:
-            x = m.deform(x)
+            x = m.deform(x, backend=backend)
         return x
 
-    def inverse(self, xyz) -> np.ndarray:
+    def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
         """Parameters `(n, 3)` of the first map at world points: `φ1⁻¹ ∘ d2⁻¹ ∘ … ∘ dN⁻¹`
-        (NaN where an intermediate point leaves a deformed region)."""
+        (NaN where an intermediate point leaves a deformed region); `backend="opencl"`
+        runs each map's closed-form φ⁻¹ on the device (float32)."""
         self._boxes()
         x = np.asarray(xyz, dtype=float)
         for m in self.maps[:0:-1]:
-            x = m.deform_inverse(x)
-        return self.maps[0].inverse(x)
+            x = m.deform_inverse(x, backend=backend)
+        return self.maps[0].inverse(x, backend=backend)
 
     def deform(self, xyz) -> np.ndarray:
         """`D(x)` of world points (NaN outside the domain)."""

@@ -21,12 +21,14 @@ class UserError(Exception):
 
 
 def _resolve_lattice(name: str):
-    from .lattice import example_path, load_lattice
+    """`load_lattice(name)`: a file, or a bundled example named by a bare word."""
+    from .lattice import load_lattice
 
-    path = Path(name)
-    if not path.exists() and not path.suffix and "/" not in name:
-        path = example_path(name)
-    return load_lattice(path)
+    return load_lattice(name)
+
+
+def _box_text(box) -> str:
+    return f"{_fmt_vec(box[0])} .. {_fmt_vec(box[1])}"
 
 
 def _fmt_plane(plane: np.ndarray) -> str:
@@ -66,7 +68,16 @@ def inverse_formulas(ffd) -> list[str]:
 
 
 def solve_report(ffd) -> dict:
-    """Machine-readable summary of a solved map (`birffd solve --json`)."""
+    """Machine-readable summary of a solved map (`birffd solve --json`); a chain's maps
+    under `"chain"`; a net in box units is reported on the unit box."""
+    from .chain import Chain
+    from .lattice import BoxLattice
+
+    if isinstance(ffd, Chain):
+        return {"kind": ffd.kind, "chain": [solve_report(m) for m in ffd.maps]}
+    box_units = isinstance(ffd, BoxLattice)
+    rest_box = ffd.rest_box
+    ffd = ffd.unit if box_units else ffd
     report = {
         "kind": ffd.kind,
         "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
@@ -76,11 +87,13 @@ def solve_report(ffd) -> dict:
         "apex": None if ffd.apex is None else ffd.apex.tolist(),
         "constants": {k: float(v) for k, v in ffd.details.items()
                       if k in ("alpha", "beta", "gamma", "epsilon")},
-        "bounds": [b.tolist() for b in ffd.bounds()],
+        "bounds": None if box_units else [b.tolist() for b in ffd.bounds()],
         "inverse_coefficients": ffd.inverse_coefficients().tolist(),
         "inverse_layout": "3 axes (s,t,u) x planes (P,Q,A0,B0,A1,B1) x (c,x,y,z); "
                           "N=P*A0+Q*B0, M=P*A1+Q*B1, param=N/(N+M)",
         "inverse": inverse_formulas(ffd),
+        "rest_box": None if rest_box is None else [rest_box[0].tolist(), rest_box[1].tolist()],
+        "box_units": box_units,
     }
     return report
 
@@ -91,28 +104,47 @@ def cmd_solve(args) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
+    if "chain" not in report:
+        _print_solve(ffd, report, "")
+        return 0
+    print(f"chain of {len(ffd.maps)} maps, applied first to last")
+    for n, (m, sub) in enumerate(zip(ffd.maps, report["chain"], strict=True)):
+        print(f"map {n}:")
+        _print_solve(m, sub, "  ")
+    return 0
+
+
+def _print_solve(ffd, report: dict, pad: str) -> None:
+    def say(text: str) -> None:
+        print(pad + text)
+
+    if report["box_units"]:
+        ffd = ffd.unit
+        say("control points in box units: planes, V and inverse are on the unit box "
+            "[0,1]^3 (the rest box is the input's box)")
+    if report["rest_box"] is not None:
+        say(f"rest box (x, y, z): {_box_text(report['rest_box'])}")
     kinds = {"111": "hexahedral, type (1,1,1)", "112": "type (1,1,2): Υ faces are quadrics",
              "121": "type (1,2,1): T faces are quadrics",
              "211": "type (2,1,1): Σ faces are quadrics"}
-    print(f"kind: {ffd.kind} ({kinds[ffd.kind]})")
-    print("weights:")
+    say(f"kind: {ffd.kind} ({kinds[ffd.kind]})")
+    say("weights:")
     for name, w in report["weights"].items():
-        print(f"  {name} = {w:.12g}")
-    print("boundary planes (unit normals, world units):")
+        say(f"  {name} = {w:.12g}")
+    say("boundary planes (unit normals, world units):")
     for name, plane in ffd.planes.items():
-        print(f"  {name}: {_fmt_plane(np.asarray(plane))} = 0")
+        say(f"  {name}: {_fmt_plane(np.asarray(plane))} = 0")
     if ffd.apex is not None:
         v = ffd.apex
         if v[0] == 1:
-            print(f"V = ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
+            say(f"V = ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
         else:
-            print(f"V at infinity, direction ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
+            say(f"V at infinity, direction ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
     consts = ", ".join(f"{k} = {v:.9g}" for k, v in report["constants"].items())
-    print(f"constants: {consts}")
-    print("inverse (closed form):")
+    say(f"constants: {consts}")
+    say("inverse (closed form):")
     for line in report["inverse"]:
-        print(f"  {line}")
-    return 0
+        say(f"  {line}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -163,6 +195,18 @@ def parse_spacing(text: str) -> tuple[float, float, float]:
 def parse_point(text: str) -> tuple[float, float, float]:
     """`X,Y,Z` world coordinates."""
     return _numbers(text, float, (3,), "point X,Y,Z")
+
+
+def parse_direction(text: str) -> np.ndarray:
+    """9 numbers, row-major 3x3, whose columns are the world directions of the x, y and z
+    index axes (orthonormal)."""
+    from .grid import as_direction
+
+    values = _numbers(text, float, (9,), "direction (row-major 3x3)")
+    try:
+        return as_direction(np.reshape(values, (3, 3)), "direction")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def parse_window(text: str) -> tuple[int, int]:
@@ -244,16 +288,17 @@ def cmd_warp(args) -> int:
 
     if _is_zarr(args.input) or _is_zarr(args.output):
         return cmd_warp_zarr(args)
+    from .grid import Grid
     from .volume_io import read_volume, refuse_overwrite, same_file, write_volume
     from .warp import WarpStats, jacobian_volume, warp_volume
 
     t_start = time.perf_counter()
     _check_backend(args)
     grid_opts = {"output_shape": args.output_shape, "output_spacing": args.output_spacing,
-                 "output_origin": args.output_origin}
+                 "output_origin": args.output_origin, "output_direction": args.output_direction}
     if args.like and any(v is not None for v in grid_opts.values()):
         raise UserError("--like gives the whole output grid; drop --output-shape, "
-                        "--output-spacing and --output-origin")
+                        "--output-spacing, --output-origin and --output-direction")
     inputs = [args.input] + ([args.like] if args.like else []) + _lattice_inputs(args.lattice)
     _check_output_path(args.output)
     refuse_overwrite(args.output, *inputs)
@@ -265,6 +310,8 @@ def cmd_warp(args) -> int:
         refuse_overwrite(args.output, args.jacobian)
     ffd = _resolve_lattice(args.lattice)
     volume = read_volume(args.input)
+    if args.fit:
+        ffd = _fit(ffd, Grid.of(volume))
     like = read_volume(args.like) if args.like else None
     grid = {"like": like} if like is not None else grid_opts
     stats = WarpStats()
@@ -306,6 +353,16 @@ def cmd_warp(args) -> int:
     return 0
 
 
+def _fit(ffd, grid):
+    """`--fit`: the lattice's control-point box onto `grid`'s world box."""
+    from .lattice import fit_to_box
+
+    try:
+        return fit_to_box(ffd, grid.world_box())
+    except ValueError as exc:  # a flat net, or not birational on that box
+        raise UserError(f"--fit: {exc}") from None
+
+
 # --------------------------------------------------------------------------------------------
 # info
 
@@ -317,10 +374,23 @@ def _is_lattice_arg(name: str) -> bool:
     return not path.exists() and not path.suffix and "/" not in name and "%" not in name
 
 
-def lattice_info(ffd, source: str) -> dict:
-    """Summary of a lattice for `birffd info`."""
+def lattice_info(ffd, source: str | None) -> dict:
+    """Summary of a lattice for `birffd info` (a chain's maps under `"chain"`). `rest_box`
+    is None where the map rests on the input's box; `bounds` None where that is unknown."""
+    from .chain import Chain
+    from .lattice import BOX_UNITS, BoxLattice
+
+    def box_list(box):
+        return None if box is None else [box[0].tolist(), box[1].tolist()]
+
+    if isinstance(ffd, Chain):
+        maps = [lattice_info(m, None) for m in ffd.maps]
+        known = all(m["rest_box"] is not None for m in maps)
+        return {"file": source, "type": "lattice", "kind": ffd.kind, "chain": maps,
+                "rest_box": maps[0]["rest_box"], "bounds": box_list(ffd.bounds()) if known
+                else None}
     meta = ffd.details.get("file", {})
-    lo, hi = ffd.bounds()
+    box_units = isinstance(ffd, BoxLattice)
     return {
         "file": source,
         "type": "lattice",
@@ -328,11 +398,29 @@ def lattice_info(ffd, source: str) -> dict:
         "name": meta.get("name"),
         "description": meta.get("description"),
         "units": meta.get("units"),
+        "box_units": box_units or meta.get("units") == BOX_UNITS,
         "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
                     for i in range(2) for j in range(2) for k in range(2)},
         "free_weights": ffd.free_weights.tolist(),
-        "bounds": [lo.tolist(), hi.tolist()],
+        "rest_box": box_list(ffd.rest_box),
+        "bounds": None if box_units else box_list(ffd.bounds()),
     }
+
+
+def _print_lattice(info: dict, pad: str) -> None:
+    units = "" if info.get("box_units") or info.get("units") in (None, "", "1") else (
+        f" {info['units']}")
+    if info["description"]:
+        print(f"{pad}description: {info['description']}")
+    print(f"{pad}weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
+    print(f"{pad}free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
+    box_units = "; control points in box units (fractions of it)" if info["box_units"] else ""
+    if info["rest_box"] is None:
+        print(f"{pad}rest box: the input's box (its axis-aligned world bounding box){box_units}")
+    else:
+        print(f"{pad}rest box (x, y, z): {_box_text(info['rest_box'])}{units}{box_units}")
+    if info["bounds"] is not None:
+        print(f"{pad}bounds (x, y, z): {_box_text(info['bounds'])}{units}")
 
 
 def volume_info(volume, source: str) -> dict:
@@ -344,6 +432,11 @@ def volume_info(volume, source: str) -> dict:
     if volume.is_axis_aligned:
         lo, hi = Grid(volume.shape, volume.spacing, volume.origin).box()
         info["box"] = [lo.tolist(), hi.tolist()]
+    try:
+        lo, hi = Grid.of(volume).world_box()
+        info["rest_box"] = [lo.tolist(), hi.tolist()]
+    except ValueError:  # a direction that is not orthonormal
+        pass
     return info
 
 
@@ -358,15 +451,17 @@ def cmd_info(args) -> int:
         if args.json:
             print(json.dumps(info, indent=2))
             return 0
-        print(f"{args.file}: lattice, kind {info['kind']}"
-              + (f" ({info['name']})" if info["name"] else ""))
-        if info["description"]:
-            print(f"  description: {info['description']}")
-        print("  weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
-        print(f"  free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
-        lo, hi = info["bounds"]
-        print(f"  bounds (x, y, z): {_fmt_vec(lo)} .. {_fmt_vec(hi)}"
-              + (f" {info['units']}" if info["units"] not in (None, "", "1") else ""))
+        if "chain" not in info:
+            print(f"{args.file}: lattice, kind {info['kind']}"
+                  + (f" ({info['name']})" if info["name"] else ""))
+            _print_lattice(info, "  ")
+            return 0
+        print(f"{args.file}: lattice, chain of {len(info['chain'])} maps, applied first to last")
+        for n, sub in enumerate(info["chain"]):
+            print(f"  map {n}: kind {sub['kind']}" + (f" ({sub['name']})" if sub["name"] else ""))
+            _print_lattice(sub, "    ")
+        if info["bounds"] is not None:
+            print(f"  bounds (x, y, z): {_box_text(info['bounds'])}")
         return 0
     from .volume_io import read_volume
 
@@ -389,6 +484,9 @@ def cmd_info(args) -> int:
         print("  direction: " + ", ".join(_fmt_vec(row) for row in direction))
     if "box" in info:
         print(f"  box (x, y, z): {_fmt_vec(info['box'][0])} .. {_fmt_vec(info['box'][1])}")
+    if "rest_box" in info:
+        print(f"  rest box (x, y, z): {_box_text(info['rest_box'])}  (where a lattice without "
+              "one rests: the world bounding box, edge to edge)")
     if info["min"] is None:
         print("  value range: (no finite values)")
     else:
@@ -414,6 +512,15 @@ def cmd_render(args) -> int:
                                                  if args.lattice else []))
     ffd = _resolve_lattice(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
+    if ffd is not None:
+        from .chain import Chain
+        from .grid import Grid
+        from .warp import resolve
+
+        if isinstance(ffd, Chain):
+            raise UserError(f"--lattice {args.lattice} is a chain: no single control net to "
+                            "draw (draw one of its members)")
+        ffd = resolve(ffd, Grid.of(volume))
     from .render import RenderUnavailableError, render_volume
 
     try:
@@ -547,9 +654,11 @@ def _add_warp(sub) -> None:
         "warp", formatter_class=_RAW,
         help="warp a volume through a lattice",
         description="Warp INPUT through the birational FFD of LATTICE and write OUTPUT.\n\n"
-                    "The parameter cube [0,1]^3 is INPUT's box (edge to edge); the control "
-                    "points are\nin world units. The output grid defaults to the deformed "
-                    "region at the input\nspacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz, "
+                    "The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's "
+                    "world box\n(edge to edge); the control points are in world units (or "
+                    "fractions of the rest\nbox: \"units\": \"box\"; --fit maps any "
+                    "lattice onto INPUT's box). The output grid\ndefaults to the deformed "
+                    "region at the input spacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz, "
                     ".vti, .npy, slice patterns\n(DIR/%04d.png) and, for input, directories "
                     "of slices. Writes are atomic; OUTPUT\nmay not be INPUT (or any other "
                     "input).",
@@ -558,7 +667,8 @@ def _add_warp(sub) -> None:
                "  birffd warp stack.tif out.tif --lattice net.json --order 3 --dtype uint16\n"
                "  birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 "
                "--jacobian jac.nii.gz\n"
-               "  birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz",
+               "  birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz\n"
+               "  birffd warp frog.vti bent.vti --lattice figure3 --fit",
     )
     p.add_argument("input", metavar="INPUT", help="input volume file, slice pattern or folder")
     p.add_argument("output", metavar="OUTPUT", help="output volume (format from the extension)")
@@ -578,8 +688,17 @@ def _add_warp(sub) -> None:
     p.add_argument("--output-origin", type=parse_point, metavar="X,Y,Z",
                    help="world position of the centre of output voxel 0 (write negative "
                         "values as --output-origin=-1,0,0)")
+    p.add_argument("--output-direction", type=parse_direction, metavar="D11,D12,...,D33",
+                   help="output axes: 9 numbers, a row-major orthonormal 3x3 whose columns "
+                        "are the world directions of the x, y, z index axes; default the "
+                        "input's (negative first value: --output-direction=-1,0,0,...)")
     p.add_argument("--like", metavar="REF",
-                   help="use the grid (shape, spacing, origin) of volume REF for the output")
+                   help="use the whole grid (shape, spacing, origin, direction) of volume REF "
+                        "for the output")
+    p.add_argument("--fit", action="store_true",
+                   help="scale and shift the lattice per axis so its control points' box is "
+                        "INPUT's world box, which becomes its rest box: bends the whole "
+                        "volume whatever the lattice's units")
     p.add_argument("--jacobian", metavar="OUT",
                    help="also write the Jacobian determinant map (float32) on the output grid")
     p.add_argument("--mass-preserving", action="store_true",
@@ -633,6 +752,14 @@ def cmd_warp_zarr(args) -> int:
     if not os.path.isdir(args.input):
         raise UserError(f"{args.input}: no such Zarr array")
     ffd = _resolve_lattice(args.lattice)
+    if args.fit:
+        import zarr
+
+        from .distributed import read_geometry
+        from .grid import Grid
+
+        src = zarr.open_array(args.input, mode="r")
+        ffd = _fit(ffd, Grid(src.shape[:3], **read_geometry(src.attrs)))
     chunks = args.chunks[0] if len(args.chunks) == 1 else args.chunks
     bar = None
     if _show_progress(args):
@@ -650,6 +777,7 @@ def cmd_warp_zarr(args) -> int:
             args.input, args.output, ffd, chunks=chunks, scheduler=args.scheduler,
             order=args.order, mode=args.mode, cval=args.cval, output_shape=args.output_shape,
             output_spacing=args.output_spacing, output_origin=args.output_origin,
+            output_direction=args.output_direction,
             output_dtype=args.dtype, backend=args.backend, device=args.device,
             resume=args.resume, overwrite=args.force, n_workers=args.workers,
             memory_limit=args.memory_limit or "auto", progress=progress)
@@ -794,6 +922,65 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=cmd_bench)
 
 
+# --------------------------------------------------------------------------------------------
+# export-field
+
+
+def cmd_export_field(args) -> int:
+    from .field import displacement_field, write_displacement_field
+    from .volume_io import read_volume, refuse_overwrite
+
+    if not args.output.lower().endswith((".nii", ".nii.gz")):
+        raise UserError(f"{args.output}: a displacement field is written as NIfTI "
+                        "(.nii or .nii.gz)")
+    _check_output_path(args.output)
+    refuse_overwrite(args.output, args.like, *([args.input] if args.input else []),
+                     *_lattice_inputs(args.lattice))
+    ffd = _resolve_lattice(args.lattice)
+    ref = read_volume(args.like)
+    box = read_volume(args.input) if args.input else ref
+    try:
+        field = displacement_field(ffd, ref, input=box)
+    except (TypeError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    write_displacement_field(args.output, field, dtype=args.dtype)
+    if not _quiet(args):
+        print(f"{args.output}: displacement field {'x'.join(map(str, ref.shape))} (z,y,x) x 3 "
+              f"{args.dtype}, NIfTI intent 1006 (ITK reads it as LPS)")
+    return 0
+
+
+def _add_export_field(sub) -> None:
+    p = sub.add_parser(
+        "export-field", formatter_class=_RAW,
+        help="write the deformation as an ITK displacement field (NIfTI)",
+        description="Write, at every voxel centre X of REF's grid, the displacement "
+                    "D^-1(X) - X to the input\npoint `birffd warp IN OUT --lattice LATTICE "
+                    "--like REF` samples there, as NIfTI\n(intent 1006, 5D x,y,z,1,3, REF's "
+                    "affine). ITK/SimpleITK read it as a displacement\nfield in LPS; "
+                    "sitk.Resample(IN, REF, sitk.DisplacementFieldTransform(field), ...)\n"
+                    "then reproduces the warp. Outside the deformed region the field sends "
+                    "the point\nfar away, so ITK writes its default value there. The write "
+                    "is atomic; OUT may not\nbe an input.",
+        epilog="examples:\n"
+               "  birffd export-field figure2 --like head.nii.gz field.nii.gz\n"
+               "  birffd export-field net.json --like ref.nii.gz --input head.nii.gz "
+               "field.nii.gz",
+    )
+    p.add_argument("lattice", metavar="LATTICE",
+                   help="lattice JSON file or a bundled example (figure2, figure3)")
+    p.add_argument("output", metavar="OUT", help="the field, .nii or .nii.gz")
+    p.add_argument("--like", required=True, metavar="REF",
+                   help="volume whose grid (shape, spacing, origin, direction) the field is on")
+    p.add_argument("--input", metavar="IN",
+                   help="volume to be warped: a net without a rest box rests on its world "
+                        "box (default REF)")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                   help="stored component type (default float64)")
+    _add_quiet(p)
+    p.set_defaults(func=cmd_export_field)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="birffd",
@@ -823,7 +1010,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_solve)
     for add in (_add_warp, _add_info, _add_render, _add_devices, _add_demo, _add_batch,
-                _add_bench):
+                _add_bench, _add_export_field):
         add(sub)
     return parser
 

@@ -379,18 +379,18 @@ class BirationalFFD:
         """The maps applied in order: a single map is a chain of one."""
         return (self,)
 
-    def deform(self, xyz) -> np.ndarray:
+    def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
         """`D(x) = φ(B⁻¹(x))` of world points `(n, 3)` (NaN outside the rest box)."""
         lo, hi = self._resolved_box()
         p = (np.asarray(xyz, dtype=float) - lo) / (hi - lo)
-        out = self.forward(p)
+        out = self.forward(p, backend=backend)
         out[~_in_cube(p)] = np.nan
         return out
 
-    def deform_inverse(self, xyz) -> np.ndarray:
+    def deform_inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
         """`D⁻¹(x) = B(φ⁻¹(x))` of world points `(n, 3)` (NaN outside the deformed region)."""
         lo, hi = self._resolved_box()
-        p = self.inverse(xyz)
+        p = self.inverse(xyz, backend=backend)
         out = lo + p * (hi - lo)
         out[~_in_cube(p)] = np.nan
         return out

@@ -160,3 +160,15 @@ def test_chain_interpolates_once(order):
     assert inner.sum() > 10000
     assert rms_once < 0.75 * rms_twice
     assert keep_once > keep_twice
+
+
+def test_chain_points_on_the_device():
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    p = np.random.default_rng(4).uniform(0.05, 0.95, (2000, 3))
+    x = chain.forward(p)
+    ok = np.all(np.isfinite(x), axis=1)
+    np.testing.assert_allclose(chain.forward(p[ok], backend="opencl"), x[ok], atol=2e-4)
+    # each stage within PARAM_ERROR_BOUND in its parameters; two stages through a box of ~48
+    np.testing.assert_allclose(chain.inverse(x[ok], backend="opencl"), p[ok],
+                               atol=4 * PARAM_ERROR_BOUND)
