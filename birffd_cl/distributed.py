@@ -270,7 +270,7 @@ def _nearest_box(settings: Settings, start, shape, stencil):
             for s, k in zip(start, shape, strict=True)]
     iz, iy, ix = np.meshgrid(*axes, indexing="ij")
     pts = np.stack([ix, iy, iz], axis=-1).reshape(-1, 3).astype(float)
-    stu = settings.wmap.raw_params(pts).reshape(iz.shape + (3,))
+    stu = settings.wmap.raw_params(pts, "nearest").reshape(iz.shape + (3,))
     n = settings.in_grid.size_xyz.astype(int)
     nan = np.isnan(stu).any(axis=-1)
     if nan.all():

@@ -131,15 +131,18 @@ class WarpMap:
                     valid &= np.all((f >= -0.5) & (f <= n - 0.5), axis=1)
         return p, f, valid
 
-    def raw_params(self, x: np.ndarray) -> np.ndarray:
-        """The last map's unscaled parameters at output-index points, unclamped (NaN where
-        an earlier stage leaves its cube)."""
+    def raw_params(self, x: np.ndarray, mode: str = "constant") -> np.ndarray:
+        """The last map's unscaled parameters at output-index points, unclamped; earlier
+        stages as the kernels treat them (NaN where they leave their cube, or clamped to
+        it with `mode="nearest"`)."""
         p = x
         for k in range(self.stages):
             p = closed_form.inverse_map(self.blocks[k], p)
             if k < self.stages - 1:
-                with np.errstate(invalid="ignore"):
-                    p[~np.all((p >= 0.0) & (p <= 1.0), axis=1)] = np.nan
+                _, p = _stage_ok(p, np.ones(3), mode, np.ones(len(p), bool))
+                if mode != "nearest":
+                    with np.errstate(invalid="ignore"):
+                        p[~np.all((p >= 0.0) & (p <= 1.0), axis=1)] = np.nan
         return p
 
     def inverse_jacobian_det(self, x: np.ndarray, mode: str = "constant") -> np.ndarray:

@@ -79,6 +79,29 @@ def test_matches_warp(client, name, order):
         check_close(out, ref, order, chunks in EXACT_CHUNKS, vol)
 
 
+@pytest.mark.parametrize("mode", ["constant", "nearest"])
+def test_chain_and_oblique_match_warp(client, mode):
+    """A chain of two maps on an oblique, flipped input: blocks equal `warp` bitwise, and
+    each block reads only its own input box (the regions come from the chain's maps)."""
+    from birffd_cl.chain import compose
+    from tests.test_chain import GRID, bends, h
+    from tests.test_physical_space import stored
+
+    d1, d2 = bends()
+    grid = stored(GRID, "oblique")  # the same box's centre, rotated axes
+    vol = Volume(h(grid.world_points()).astype(np.float32), grid.spacing, grid.origin,
+                 grid.direction)
+    chain = compose(d1, d2)
+    kw = dict(spacing=vol.spacing, origin=vol.origin, direction=vol.direction, order=1,
+              mode=mode, output_shape=(30, 32, 34))
+    ref = warp(vol.data, chain, **kw)
+    x = da.from_array(vol.data, chunks=(20, 22, 24))
+    for chunks in ((10, -1, -1), 12):
+        out = warp_dask(x, chain, chunks=chunks, **kw).compute()
+        np.testing.assert_array_equal(out, ref)
+    assert np.count_nonzero(ref) > 0.2 * ref.size
+
+
 def test_options_match_warp(client, tmp_path):
     ffd, vol, sp, org = placed("figure3", (40, 44, 48), seed=1, channels=2)
     kw = dict(spacing=sp, origin=org, order=1, output_shape=(36, 40, 44), output_dtype=np.uint16)
