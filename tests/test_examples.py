@@ -103,3 +103,13 @@ def test_animation(tmp_path):
     assert not np.array_equal(pngs[1], pngs[0])
     # Running it again rewrites the same jobs and lattices: every frame is skipped.
     assert "0 ok, 4 skipped" in run_example("animation.py", tmp_path, "--quiet")
+
+
+def test_itk_check(tmp_path):
+    """The README's SimpleITK check: ITK resampling through the exported field equals
+    birffd's warp within a few 1e-6 of the value range on the input's and a rotated grid."""
+    out = run_example("itk_check.py", tmp_path)
+    ratios = [float(v) for v in
+              __import__("re").findall(r"\(([0-9.e+-]+) of the range\)", out)]
+    assert len(ratios) == 2 and max(ratios) < 1e-5, out
+    assert out.count("both 0 there: True") == 2, out
