@@ -31,7 +31,6 @@ import numpy as np
 from . import warpmap
 from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
-from .warpmap import WarpMap
 from .warp import (
     REGION_SAMPLES,
     RegionFinder,
@@ -42,6 +41,7 @@ from .warp import (
     resolve,
     to_dtype,
 )
+from .warpmap import WarpMap
 
 try:
     import dask
@@ -400,7 +400,7 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     shape = plan.shape + ((settings.channels,) if settings.channels > 1 else ())
     if region is None or plan.lo is None:
         return np.full(shape, to_dtype(np.asarray(float(settings.cval)), out_dtype), out_dtype)
-    in_grid, out_grid, order = settings.in_grid, settings.out_grid, settings.order
+    in_grid, order = settings.in_grid, settings.order
     if settings.backend == "opencl":
         runner = _OpenCLRunner(settings.device, "row")
     else:
