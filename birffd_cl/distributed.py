@@ -245,12 +245,12 @@ class BlockRegionFinder(RegionFinder):
             if shrink * self.n.max() < max(1.0, 0.05 * float(np.max((phi - plo) * self.n))):
                 break
             params, index, reaches, step = self._lattice(plo, phi)
-        return self.index_box(plo, phi)
+        return self.wmap.voxel_box(plo, phi, self.stencil)
 
     def _lattice(self, plo, phi, m=REFINE_SAMPLES, factor=REFINE_REACH):
         axes = [np.linspace(plo[a], phi[a], m) for a in range(3)]
         params = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-        world = self.wmap.chain.forward(params.reshape(-1, 3))
+        world = self.wmap.region_forward(params.reshape(-1, 3))
         idx = self.wmap.output_index(world).reshape(params.shape)
         # refinements: the nearest lattice point of a parameter is half a step away on
         # each axis (REFINE_REACH = 1/2); the whole-cube lattice keeps RegionFinder's rule
@@ -284,16 +284,7 @@ def _nearest_box(settings: Settings, start, shape, stencil):
         step = sum(float(np.nanmax(np.abs(np.diff(v, axis=d)), initial=0.0)) for d in range(3))
         step += 2.0 / n[a]
         plo[a], phi[a] = good.min() - step, good.max() + step
-    return RegionFinder.index_box(_BoxOnly(settings.wmap, n, stencil), plo, phi)
-
-
-@dataclass(frozen=True)
-class _BoxOnly:
-    """What `RegionFinder.index_box` needs, without sampling the deformation."""
-
-    wmap: WarpMap
-    n: np.ndarray
-    stencil: int
+    return settings.wmap.voxel_box(plo, phi, stencil)
 
 
 def _read_box(settings: Settings, lo, hi):

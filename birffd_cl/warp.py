@@ -76,7 +76,7 @@ class RegionFinder:
     """Input index box read by a set of output planes, from samples of the deformation.
 
     The last map's parameter cube is sampled on a `REGION_SAMPLES³` lattice and carried
-    forward through the chain to output indices; a sample belongs to a slab when its image
+    forward through the chain (`WarpMap.region_forward`) to output indices; a sample belongs to a slab when its image
     lies within the slab widened by the largest image of a lattice cell (plus one voxel),
     and the box is the input indices of the samples' parameter range widened by one
     lattice step and the interpolation stencil.
@@ -86,7 +86,7 @@ class RegionFinder:
         m = REGION_SAMPLES
         g = np.linspace(0.0, 1.0, m)
         params = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1)
-        world = wmap.chain.forward(params.reshape(-1, 3))
+        world = wmap.region_forward(params.reshape(-1, 3))
         zi = wmap.output_index(world)[:, 2].reshape(m, m, m)
         with np.errstate(invalid="ignore"):
             diffs = [np.abs(np.diff(zi, axis=a)) for a in range(3)]
@@ -105,15 +105,9 @@ class RegionFinder:
         if not sel.any():
             return Slab(z0, z1, (0, 0, 0), (0, 0, 0))
         p = self.params[sel]
-        lo, hi = self.index_box(p.min(axis=0) - self.step, p.max(axis=0) + self.step)
+        lo, hi = self.wmap.voxel_box(p.min(axis=0) - self.step, p.max(axis=0) + self.step,
+                                     self.stencil)
         return Slab(z0, z1, lo, hi)
-
-    def index_box(self, plo, phi) -> tuple[tuple[int, ...], tuple[int, ...]]:
-        """Input voxel box `[lo, hi)` `(x, y, z)` read from the parameter box."""
-        flo, fhi = self.wmap.index_range(np.clip(plo, 0.0, 1.0), np.clip(phi, 0.0, 1.0))
-        lo = np.clip(np.floor(flo).astype(int) - self.stencil, 0, self.n - 1)
-        hi = np.clip(np.ceil(fhi).astype(int) + self.stencil + 1, 1, self.n)
-        return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
 
 
 def _full_slab(z0, z1, n) -> Slab:

@@ -105,6 +105,28 @@ class WarpMap:
         c = self.index_map[:, 3]
         return c + np.minimum(a, b).sum(axis=1), c + np.maximum(a, b).sum(axis=1)
 
+    def region_forward(self, p: np.ndarray) -> np.ndarray:
+        """The chain's forward map of the last map's parameters `(n, 3)`, each later map
+        extrapolated beyond its rest box (a rational map: finite but at its poles). For
+        planning input regions only: a sample outside the chain's domain can only widen a
+        region, and a domain thinner than the samples' spacing is not lost."""
+        maps = self.chain.maps
+        x = maps[0].forward(np.asarray(p, dtype=float))
+        for m in maps[1:]:
+            lo, hi = m.rest_box
+            with np.errstate(all="ignore"):
+                x = m.forward((x - lo) / (hi - lo))
+        return x
+
+    def voxel_box(self, plo, phi, stencil: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Input voxel box `[lo, hi)` `(x, y, z)` read from the parameter box `[plo, phi]`
+        (clipped to the cube) by a stencil reaching `stencil` voxels."""
+        n = self.in_grid.size_xyz.astype(int)
+        flo, fhi = self.index_range(np.clip(plo, 0.0, 1.0), np.clip(phi, 0.0, 1.0))
+        lo = np.clip(np.floor(flo).astype(int) - stencil, 0, n - 1)
+        hi = np.clip(np.ceil(fhi).astype(int) + stencil + 1, 1, n)
+        return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
+
     def output_index(self, world: np.ndarray) -> np.ndarray:
         """Output-grid continuous indices `(n, 3)` of world points."""
         w = self.out_grid.world_to_index()

@@ -172,3 +172,24 @@ def test_chain_points_on_the_device():
     # each stage within PARAM_ERROR_BOUND in its parameters; two stages through a box of ~48
     np.testing.assert_allclose(chain.inverse(x[ok], backend="opencl"), p[ok],
                                atol=4 * PARAM_ERROR_BOUND)
+
+
+def test_chain_domain_thinner_than_the_region_samples():
+    """A chain defined on a sliver thinner than the slab planner's parameter lattice step
+    (the second map's rest box is 0.8 voxels thick): slabs still read the input there, so
+    the slabbed warp equals the one-pass warp and the world truth h(D⁻¹(X))."""
+    d1, _ = bends()
+    thin = bf.BirationalFFD.identity((LO + (10, 10, 20), LO + (30, 30, 20.8)))
+    chain = compose(d1, thin)
+    vol = h(GRID.world_points()).astype(np.float32)
+    stats = WarpStats()
+    one = warp(vol, chain, output_spacing=0.25, stats=stats)
+    slabbed = warp(vol, chain, output_spacing=0.25, slab_depth=1)
+    np.testing.assert_array_equal(slabbed, one)
+    x = stats.grid.world_points().reshape(-1, 3)
+    y = chain.deform_inverse(x)
+    inner = np.all(np.isfinite(y), axis=1)
+    assert inner.sum() > 1000
+    # trilinear error of h at unit spacing: sum over axes of max|h''|/8
+    bound = (1 / 1.7**2 + 1 / 1.3**2 + 1 / 1.1**2) / 8
+    assert np.abs(one.reshape(-1)[inner] - h(y[inner])).max() < bound
