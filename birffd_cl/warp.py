@@ -76,10 +76,10 @@ class RegionFinder:
     """Input index box read by a set of output planes, from samples of the deformation.
 
     The last map's parameter cube is sampled on a `REGION_SAMPLES³` lattice and carried
-    forward through the chain (`WarpMap.region_forward`) to output indices; a sample belongs to a slab when its image
-    lies within the slab widened by the largest image of a lattice cell (plus one voxel),
-    and the box is the input indices of the samples' parameter range widened by one
-    lattice step and the interpolation stencil.
+    forward through the chain (`WarpMap.region_forward`) to output indices; a sample
+    belongs to a slab when its image lies within the slab widened by the largest image of
+    a lattice cell (plus one voxel), and the box is the input indices of the samples'
+    parameter range widened by one lattice step and the interpolation stencil.
     """
 
     def __init__(self, wmap: warpmap.WarpMap, stencil: int):
