@@ -312,3 +312,28 @@ def test_axis_aligned_results_unchanged_by_the_model():
         wm = warpmap.build(resolve(ffd, grid), grid, grid)
         assert wm.identity_index and not wm.index_box
         np.testing.assert_array_equal(wm.scale, grid.size_xyz)
+
+
+def test_like_nifti_keeps_reference_codes_and_time_step(tmp_path):
+    """`--like REF.nii.gz`: REF's affine and qform/sform codes; the input's time step stays."""
+    from birffd_cl.cli import main
+
+    lo, hi = BASE.world_box()
+    data = np.stack([sampled(BASE)] * 2, axis=-1)  # 4D: two frames
+    img = nib.Nifti1Image(data.transpose(2, 1, 0, 3), Grid.of(BASE).affine())
+    img.header.set_xyzt_units("mm", "msec")
+    img.header["pixdim"][4] = 1500.0
+    nib.save(img, tmp_path / "in.nii.gz")
+    ref_grid = stored(BASE, "oblique")
+    ref = nib.Nifti1Image(np.zeros(ref_grid.shape[::-1], np.float32), ref_grid.affine())
+    ref.set_sform(ref_grid.affine(), code=4)
+    ref.set_qform(ref_grid.affine(), code=2)
+    nib.save(ref, tmp_path / "ref.nii.gz")
+    bf.save_lattice(tmp_path / "net.json", bf.solve(fitted(NETS["111"], (lo, hi))))
+    assert main(["warp", str(tmp_path / "in.nii.gz"), str(tmp_path / "out.nii.gz"), "--lattice",
+                 str(tmp_path / "net.json"), "--like", str(tmp_path / "ref.nii.gz")]) == 0
+    out = nib.load(tmp_path / "out.nii.gz")
+    assert out.shape[:3] == ref.shape and out.shape[3] == 2
+    np.testing.assert_allclose(out.affine, ref.affine, atol=1e-5)
+    assert (int(out.header["sform_code"]), int(out.header["qform_code"])) == (4, 2)
+    assert float(out.header["pixdim"][4]) == 1500.0
