@@ -30,9 +30,9 @@ import time
 
 import numpy as np
 
-from birffd_cl.distributed import geometry_attrs, warp_zarr
-from birffd_cl.lattice import example_path, load_lattice
-from birffd_cl.warp import PARAM_ERROR_BOUND, warp
+from birffd_cl.apps.distributed import geometry_attrs, warp_zarr
+from birffd_cl.core.lattice import example_path, load_lattice
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, warp
 
 
 def make_input(path: str, n: int, chunk: int, ffd, seed: int = 0) -> tuple:

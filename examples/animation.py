@@ -3,9 +3,9 @@
 The script makes a small phantom volume (a ball inside a 3D checkerboard), three
 hexahedral keyframe nets around its box (at rest, leaning one way with a bulging side,
 leaning the other way), saves them as lattice files, writes a TOML jobs file with an
-``[animation]`` table and runs it with `birffd_cl.batch.run_batch` (the same as
+``[animation]`` table and runs it with `birffd_cl.apps.batch.run_batch` (the same as
 ``birffd batch jobs.toml``). Frames between keyframes interpolate the nets' boundary planes
-(`birffd_cl.keyframes`), so every frame is birational; all frames share one output grid.
+(`birffd_cl.core.keyframes`), so every frame is birational; all frames share one output grid.
 Output: ``frames/frame_%04d.nii.gz`` and ``frames/frame_%04d.png``. Running it again skips
 the frames already done (the batch manifest).
 
@@ -44,7 +44,7 @@ def phantom(n: int):
 def net_from_parameter_planes(volume, planes):
     """The hexahedral net whose faces are `planes` (parameter space) on the volume's box."""
     from birffd_cl import from_planes
-    from birffd_cl.grid import Grid
+    from birffd_cl.core.grid import Grid
 
     lo, hi = Grid(volume.shape, volume.spacing, volume.origin).box()
     h = np.eye(4)  # (1, x, y, z) = h @ (1, s, t, u)
@@ -100,7 +100,7 @@ keyframes = [
 
 
 def main(argv=None) -> int:
-    from birffd_cl.batch import run_batch
+    from birffd_cl.apps.batch import run_batch
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("animation_out"),

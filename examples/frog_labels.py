@@ -33,7 +33,7 @@ def frog_path() -> str:
 def tapered_net(volume):
     """Type (1,1,2) net on the volume's box: side edges through an apex below the box."""
     from birffd_cl import from_apex
-    from birffd_cl.grid import Grid
+    from birffd_cl.core.grid import Grid
 
     lo, hi = Grid(volume.shape, volume.spacing, volume.origin).box()
     size = hi - lo

@@ -61,7 +61,7 @@ def check(ffd, lattice: Path, ref: str, out: Path, eps: float = 2e-6) -> dict:
     import SimpleITK as sitk
 
     import birffd_cl as b
-    from birffd_cl.cli import main as cli
+    from birffd_cl.apps.cli import main as cli
 
     warped, field = out / f"{Path(ref).stem.split('.')[0]}_warped.nii.gz", out / "field.nii.gz"
     assert cli(["-q", "warp", mri_path(), str(warped), "--lattice", str(lattice), "--like",
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     except ImportError:
         raise SystemExit("this check needs SimpleITK: pip install SimpleITK") from None
     import birffd_cl as b
-    from birffd_cl.warp import resolve
+    from birffd_cl.engine.warp import resolve
 
     args.out.mkdir(parents=True, exist_ok=True)
     volume = b.read_volume(mri_path())

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     import nibabel as nib
 
     import birffd_cl as b
-    from birffd_cl.render import render_volume
+    from birffd_cl.apps.render import render_volume
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("mri_out"), help="output directory")

@@ -59,7 +59,7 @@ def draw(ffd, path: Path, *, window_size, lines: int, title: str) -> Path:
     """
     import pyvista as pv
 
-    from birffd_cl.render import net_polydata
+    from birffd_cl.apps.render import net_polydata
 
     nets = [(UnitWeights(ffd.control_points), UNIT_COLOR, "unit weights (trilinear)"),
             (ffd, SOLVED_COLOR, "solved weights (birational)")]
@@ -93,7 +93,7 @@ def draw(ffd, path: Path, *, window_size, lines: int, title: str) -> Path:
 
 def main(argv=None) -> int:
     from birffd_cl import load_lattice
-    from birffd_cl.lattice import example_path
+    from birffd_cl.core.lattice import example_path
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("paper_figures_out"),

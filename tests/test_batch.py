@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import birffd_cl as b
-from birffd_cl.batch import MANIFEST_NAME, BatchFileError, load_jobs, run_batch
-from birffd_cl.grid import Grid
+from birffd_cl.apps.batch import MANIFEST_NAME, BatchFileError, load_jobs, run_batch
+from birffd_cl.core.grid import Grid
 from tests.worldcheck import world_truth
 
 SHAPE = (10, 12, 14)  # (z, y, x)

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from nets import PERMUTATIONS, fig2, fig3, parallelepiped, permute_net, random_apex_net
 
-from birffd_cl import bench, solve
-from birffd_cl.grid import Grid
-from birffd_cl.lattice import example_path, load_lattice
-from birffd_cl.newton import FusedEvaluator, affine_guess, newton_inverse, solve3
-from birffd_cl.warp import PARAM_ERROR_BOUND, warp
+from birffd_cl import solve
+from birffd_cl.bench import bench
+from birffd_cl.bench.newton import FusedEvaluator, affine_guess, newton_inverse, solve3
+from birffd_cl.core.grid import Grid
+from birffd_cl.core.lattice import example_path, load_lattice
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, warp
 
 
 @pytest.fixture(scope="module", params=["figure2", "figure3"])
@@ -203,7 +204,7 @@ def test_memory_probe_sees_rss():
 
 
 def test_kernel_launcher_matches_warp(small_case):
-    from birffd_cl.opencl import get_runtime
+    from birffd_cl.engine.opencl import get_runtime
 
     rt = get_runtime()
     for variant in ("row", "voxel"):
@@ -217,7 +218,7 @@ def test_kernel_launcher_matches_warp(small_case):
 
 
 def test_environment_fields():
-    from birffd_cl.opencl import get_runtime
+    from birffd_cl.engine.opencl import get_runtime
 
     env = bench.environment(get_runtime())
     for key in ("cpu", "pocl", "llvm", "compute_units", "env", "work_group", "vtk"):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import birffd_cl as bf
-from birffd_cl.chain import compose
-from birffd_cl.grid import Grid
-from birffd_cl.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
+from birffd_cl.core.chain import compose
+from birffd_cl.core.grid import Grid
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
 
 GRID = Grid((40, 44, 48), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
 LO, HI = GRID.world_box()

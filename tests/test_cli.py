@@ -13,10 +13,10 @@ import OpenImageIO as oiio
 import pytest
 
 from birffd_cl import Volume, jacobian_volume, load_lattice, read_volume, warp_volume
-from birffd_cl.cli import main, parse_bytes
-from birffd_cl.lattice import example_path
-from birffd_cl.phantom import phantom_volume, shepp_logan_3d, shepp_logan_labels
-from birffd_cl.volume_io import write_volume
+from birffd_cl.apps.cli import main, parse_bytes
+from birffd_cl.apps.phantom import phantom_volume, shepp_logan_3d, shepp_logan_labels
+from birffd_cl.core.lattice import example_path
+from birffd_cl.io.volume_io import write_volume
 
 SHAPE = (10, 12, 14)  # small input (z, y, x)
 SUBCOMMANDS = ("solve", "warp", "info", "render", "devices", "demo", "batch")
@@ -47,7 +47,7 @@ def cli(capsys, *args) -> tuple[int, str, str]:
 
 
 def cli_subprocess(*args, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "birffd_cl.cli", *map(str, args)], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=120)
 
 
@@ -431,15 +431,15 @@ def test_top_level_help_and_usage_error(capsys):
 
 
 def test_batch_without_batch_module(monkeypatch, capsys, tmp_path):
-    monkeypatch.setitem(sys.modules, "birffd_cl.batch", None)
+    monkeypatch.setitem(sys.modules, "birffd_cl.apps.batch", None)
     rc, _, err = cli(capsys, "batch", tmp_path / "jobs.json")
     assert_one_line_error(rc, err, "batch")
 
 
-HAVE_BATCH = importlib.util.find_spec("birffd_cl.batch") is not None
+HAVE_BATCH = importlib.util.find_spec("birffd_cl.apps.batch") is not None
 
 
-@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.batch (run_batch) is not written yet")
+@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.apps.batch (run_batch) is not written yet")
 def test_batch_exit_codes(monkeypatch, capsys, tmp_path):
     from birffd_cl import batch
 
@@ -470,7 +470,7 @@ def test_batch_exit_codes(monkeypatch, capsys, tmp_path):
     assert rc == 1 and calls[-1][2] is True
 
 
-@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.batch (run_batch) is not written yet")
+@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.apps.batch (run_batch) is not written yet")
 def test_batch_real_jobs(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
     good = {"input": "in.npy", "lattice": "figure2", "output": "out/a.nii.gz"}
@@ -498,7 +498,7 @@ def test_module_entry_point_help():
 
 def test_bench_command_quick(tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "birffd_cl.cli", "bench", "--quick",
+    proc = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", "bench", "--quick",
                            "--methods", "opencl,scipy,copy", "--json", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -517,7 +517,7 @@ def test_warp_zarr_to_zarr(tmp_path):
     src[...] = vol
     src.attrs["spacing"] = spacing.tolist()
     src.attrs["origin"] = (lo + spacing / 2).tolist()
-    cmd = [sys.executable, "-m", "birffd_cl.cli", "warp", str(tmp_path / "in.zarr"),
+    cmd = [sys.executable, "-m", "birffd_cl.apps.cli", "warp", str(tmp_path / "in.zarr"),
            str(tmp_path / "out.zarr"), "-l", "figure3", "--chunks", "10",
            "--scheduler", "synchronous"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

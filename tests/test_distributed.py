@@ -15,7 +15,7 @@ import pytest
 import zarr
 
 from birffd_cl import Volume, load_lattice, warp, warp_volume
-from birffd_cl.distributed import (
+from birffd_cl.apps.distributed import (
     DONE_DIR,
     block_plans,
     done_blocks,
@@ -24,8 +24,8 @@ from birffd_cl.distributed import (
     warp_dask,
     warp_zarr,
 )
-from birffd_cl.lattice import example_path, parse_lattice
-from birffd_cl.warp import PARAM_ERROR_BOUND
+from birffd_cl.core.lattice import example_path, parse_lattice
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND
 from tests.worldcheck import world_truth
 
 NETS = ("figure2", "figure3")
@@ -83,7 +83,7 @@ def test_matches_warp(client, name, order):
 def test_chain_and_oblique_match_warp(client, mode):
     """A chain of two maps on an oblique, flipped input: blocks equal `warp` bitwise, and
     each block reads only its own input box (the regions come from the chain's maps)."""
-    from birffd_cl.chain import compose
+    from birffd_cl.core.chain import compose
     from tests.test_chain import GRID, bends, h
     from tests.test_physical_space import stored
 

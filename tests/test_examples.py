@@ -11,7 +11,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 import birffd_cl as b
-from birffd_cl.warp import PARAM_ERROR_BOUND
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND
 from tests.worldcheck import world_truth
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -20,10 +20,10 @@ nib = pytest.importorskip("nibabel")
 
 import birffd_cl as b  # noqa: E402
 from birffd_cl import field as fieldmod  # noqa: E402
-from birffd_cl.chain import compose  # noqa: E402
-from birffd_cl.cli import main as cli  # noqa: E402
-from birffd_cl.field import displacement_field, write_displacement_field  # noqa: E402
-from birffd_cl.warp import PARAM_ERROR_BOUND, resolve  # noqa: E402
+from birffd_cl.apps.cli import main as cli  # noqa: E402
+from birffd_cl.core.chain import compose  # noqa: E402
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, resolve  # noqa: E402
+from birffd_cl.io.field import displacement_field, write_displacement_field  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(nib.__file__), "tests", "data")
 ANATOMICAL = os.path.join(DATA, "anatomical.nii")

@@ -9,8 +9,8 @@ import pytest
 from nets import permute_free, permute_net, random_hexahedral_planes, random_rotation
 
 from birffd_cl import NotBirationalError, from_apex, from_planes, solve
-from birffd_cl.geometry import fit_plane
-from birffd_cl.keyframes import KeyframeError, frame_at, interpolate, keyframe_sequence
+from birffd_cl.core.geometry import fit_plane
+from birffd_cl.core.keyframes import KeyframeError, frame_at, interpolate, keyframe_sequence
 
 TIMES = np.linspace(0.0, 1.0, 11)
 PLANE_NAMES = ("Σ0", "Σ1", "T0", "T1", "Υ0", "Υ1")

@@ -11,8 +11,8 @@ import pytest
 from nets import FIG2_WEIGHTS, FIG3_WEIGHTS, fig3, weight_array
 
 from birffd_cl import LatticeFileError, NotBirationalError, load_lattice, save_lattice, solve
-from birffd_cl.cli import main
-from birffd_cl.lattice import example_path
+from birffd_cl.apps.cli import main
+from birffd_cl.core.lattice import example_path
 
 
 @pytest.mark.parametrize("name,weights", [("figure2", FIG2_WEIGHTS), ("figure3", FIG3_WEIGHTS)])
@@ -120,7 +120,7 @@ def test_cli_errors_exit_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     for args in (["solve", str(bad)], ["solve", str(tmp_path / "none.json")]):
-        proc = subprocess.run([sys.executable, "-m", "birffd_cl.cli", *args],
+        proc = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", *args],
                               capture_output=True, text=True)
         assert proc.returncode == 2
         assert "Traceback" not in proc.stderr

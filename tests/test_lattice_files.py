@@ -14,11 +14,11 @@ import pytest
 from nets import FIG2_WEIGHTS, FIG3_WEIGHTS, fig2, fig3, weight_array
 
 import birffd_cl as b
-from birffd_cl.chain import Chain, compose
-from birffd_cl.cli import main
-from birffd_cl.grid import Grid
-from birffd_cl.keyframes import KeyframeError, interpolate
-from birffd_cl.lattice import (
+from birffd_cl.apps.cli import main
+from birffd_cl.core.chain import Chain, compose
+from birffd_cl.core.grid import Grid
+from birffd_cl.core.keyframes import KeyframeError, interpolate
+from birffd_cl.core.lattice import (
     BoxLattice,
     LatticeFileError,
     example_path,
@@ -27,7 +27,7 @@ from birffd_cl.lattice import (
     parse_lattice,
     save_lattice,
 )
-from birffd_cl.warp import resolve
+from birffd_cl.engine.warp import resolve
 
 UNIT_CORNERS = np.array([[[[i, j, k] for k in (0, 1)] for j in (0, 1)] for i in (0, 1)], float)
 
@@ -360,7 +360,7 @@ def test_cli_errors_exit_2_with_one_line(tmp_path, capsys, case):
         rc, _, err = cli(capsys, *args)
         assert_one_line_error(rc, err, args[0], words)
     assert not (tmp_path / "out.npy").exists()
-    r = subprocess.run([sys.executable, "-m", "birffd_cl.cli", "info", str(path)],
+    r = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", "info", str(path)],
                        capture_output=True, text=True, timeout=120)
     assert r.stdout == ""
     assert_one_line_error(r.returncode, r.stderr, "info", words)
@@ -396,7 +396,7 @@ def test_keyframes_keep_rest_boxes_and_interpolate_chains():
 
 
 def test_batch_chain_job_and_member_changes(tmp_path):
-    from birffd_cl.batch import run_batch
+    from birffd_cl.apps.batch import run_batch
 
     vol = volume((8, 9, 10), (1.0, 1.5, 2.0), (3.0, -2.0, 1.0))
     b.write_volume(tmp_path / "in.npy", vol)

@@ -9,7 +9,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from birffd_cl.volume_io import read_volume, write_volume
+from birffd_cl.io.volume_io import read_volume, write_volume
 
 NIB_DATA = Path(nib.__file__).parent / "tests" / "data"
 EXAMPLE4D = NIB_DATA / "example4d.nii.gz"

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from birffd_cl.opencl import (
+from birffd_cl.engine.opencl import (
     OpenCLUnavailableError,
     default_cache_dir,
     get_runtime,
@@ -34,7 +34,7 @@ def test_kernel_objects_are_kept():
 
 
 def test_pocl_cache_dir_chosen_and_respected(tmp_path):
-    code = ("import os; from birffd_cl.opencl import list_devices; list_devices(); "
+    code = ("import os; from birffd_cl.engine.opencl import list_devices; list_devices(); "
             "print(os.environ['POCL_CACHE_DIR'])")
     proc = run_python(code, XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert proc.returncode == 0, proc.stderr
@@ -58,7 +58,7 @@ def test_device_selection():
 
 
 def test_pyopencl_ctx_respected():
-    code = ("from birffd_cl.opencl import get_runtime; print(get_runtime().device.name)")
+    code = ("from birffd_cl.engine.opencl import get_runtime; print(get_runtime().device.name)")
     proc = run_python(code, PYOPENCL_CTX="0:0")
     assert proc.returncode == 0, proc.stderr
     proc_bad = run_python(code, PYOPENCL_CTX="7:3")
@@ -74,7 +74,7 @@ def test_no_device_is_a_clear_error_naming_the_fix():
             "    print('ERR', e)\n"
             "out = bf.warp(np.ones((4, 4, 4), np.float32), ffd, backend='numpy')\n"
             "print('NUMPY', float(out.sum()))\n")
-    proc = run_python("import birffd_cl.opencl\n" + code, POCL_DEVICES="nosuch")
+    proc = run_python("import birffd_cl.engine.opencl\n" + code, POCL_DEVICES="nosuch")
     assert "ERR no OpenCL device found" in proc.stdout, proc.stdout + proc.stderr
     assert "pip install" in proc.stdout and "backend='numpy'" in proc.stdout
     assert "NUMPY 64.0" in proc.stdout

@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 
 import birffd_cl as bf
-from birffd_cl.grid import Grid
-from birffd_cl.warp import PARAM_ERROR_BOUND, WarpStats, resolve, warp, warp_volume
+from birffd_cl.core.grid import Grid
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, resolve, warp, warp_volume
 from tests.nets import fig2, fig3
 
 EPS32 = float(np.finfo(np.float32).eps)
@@ -187,7 +187,7 @@ def test_identity_on_rest_box_reproduces_input(name, order):
         elif order == 3:
             # The spline reproduces its samples up to the rounding of its float32
             # coefficients and of the 64-tap sum (weights >= 0, sum 1): <= 33 eps max|c|.
-            from birffd_cl.warp import cubic_coefficients
+            from birffd_cl.engine.warp import cubic_coefficients
 
             big = float(np.abs(cubic_coefficients(data[..., None])).max())
             tol = 33 * EPS32 * big if name != "oblique" else 33 * EPS32 * big + 64 * EPS32 * 22
@@ -316,7 +316,7 @@ def test_axis_aligned_results_unchanged_by_the_model():
 
 def test_like_nifti_keeps_reference_codes_and_time_step(tmp_path):
     """`--like REF.nii.gz`: REF's affine and qform/sform codes; the input's time step stays."""
-    from birffd_cl.cli import main
+    from birffd_cl.apps.cli import main
 
     lo, hi = BASE.world_box()
     data = np.stack([sampled(BASE)] * 2, axis=-1)  # 4D: two frames

@@ -1,4 +1,4 @@
-"""Recycled host memory (birffd_cl.pool): reused only once nothing refers to it."""
+"""Recycled host memory (birffd_cl.engine.pool): reused only once nothing refers to it."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 import numpy as np
 
 from birffd_cl import BirationalFFD, pool, warp
-from birffd_cl.pool import ALIGN, HostPool
+from birffd_cl.engine.pool import ALIGN, HostPool
 
 
 def addr(a: np.ndarray) -> int:

@@ -17,7 +17,7 @@ import pytest
 
 import birffd_cl as bf
 from birffd_cl import atomic, launch, opencl
-from birffd_cl.cli import main
+from birffd_cl.apps.cli import main
 
 WRITER = """
 import sys, numpy as np, birffd_cl as bf

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 import birffd_cl as bf
-from birffd_cl.cli import main
-from birffd_cl.lattice import load_lattice
+from birffd_cl.apps.cli import main
+from birffd_cl.core.lattice import load_lattice
 
 FORMATS = ("npy", "nii", "nii.gz", "tif", "exr", "vti")
 VOLUME = bf.Volume(np.arange(3 * 5 * 6, dtype=np.float32).reshape(3, 5, 6), spacing=(1, 2, 3))
@@ -246,7 +246,7 @@ def test_symlinked_inputs(tmp_path, capsys):
 
 def _read_as_nobody(path, twin) -> subprocess.CompletedProcess:
     code = ("import contextlib, io, os, sys\n"
-            "from birffd_cl.cli import main\n"
+            "from birffd_cl.apps.cli import main\n"
             "with contextlib.redirect_stdout(io.StringIO()), \\\n"
             "        contextlib.redirect_stderr(io.StringIO()):\n"
             "    main(['info', sys.argv[2]]); main(['info', sys.argv[2] + '.missing.npy'])\n"
@@ -355,7 +355,7 @@ def test_binary_and_huge_lattice_files(tmp_path, capsys):
 def test_batch_jacobian_and_animation_outputs_cannot_escape(tmp_path):
     """Outputs, Jacobians, animation frames and renders must all stay in the jobs file's
     directory unless allowed."""
-    from birffd_cl.batch import run_batch
+    from birffd_cl.apps.batch import run_batch
 
     root = tmp_path / "project"
     root.mkdir()

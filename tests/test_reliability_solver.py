@@ -24,9 +24,9 @@ from nets import (
 )
 
 from birffd_cl import DEFAULT_TOL, NotBirationalError, closed_form, from_planes, solve
-from birffd_cl.solver import face_points
+from birffd_cl.core.solver import face_points
 
-ROUND_TRIP = 1e-6  # birffd_cl.solver.ROUND_TRIP_TOL at the default tol
+ROUND_TRIP = 1e-6  # birffd_cl.core.solver.ROUND_TRIP_TOL at the default tol
 _G = np.linspace(0.0, 1.0, 11)
 DENSE = np.stack(np.meshgrid(_G, _G, _G, indexing="ij"), axis=-1).reshape(-1, 3)
 INTERIOR = np.random.default_rng(5).random((500, 3))

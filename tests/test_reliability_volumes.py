@@ -19,7 +19,7 @@ from nets import fig3
 
 import birffd_cl as bf
 from birffd_cl import closed_form, memory
-from birffd_cl.grid import Grid, output_grid
+from birffd_cl.core.grid import Grid, output_grid
 
 BACKENDS = ("opencl", "numpy")
 SHAPE = (12, 13, 14)
@@ -165,7 +165,7 @@ def test_output_checked_against_available_memory(monkeypatch):
 
 
 def test_cli_huge_output_is_one_line_exit_2(tmp_path, capsys):
-    from birffd_cl.cli import main
+    from birffd_cl.apps.cli import main
 
     bf.write_volume(tmp_path / "in.npy", bf.Volume(np.zeros((4, 4, 4), np.float32)))
     rc = main(["warp", str(tmp_path / "in.npy"), str(tmp_path / "out.nii.gz"), "-l", "figure2",

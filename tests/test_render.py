@@ -10,9 +10,9 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from birffd_cl.render import mip, net_polydata, render_volume, volume_to_imagedata
-from birffd_cl.solver import BirationalFFD, solve
-from birffd_cl.volume import Volume
+from birffd_cl.apps.render import mip, net_polydata, render_volume, volume_to_imagedata
+from birffd_cl.core.solver import BirationalFFD, solve
+from birffd_cl.io.volume import Volume
 
 W, H = 320, 240
 N = 32
@@ -343,7 +343,7 @@ def test_missing_gl_is_a_clear_error_not_a_crash(tmp_path):
     """With no usable GL (EGL pointed at nothing), rendering raises instead of crashing."""
     code = (
         "import numpy as np, birffd_cl as bf\n"
-        "from birffd_cl.render import RenderUnavailableError, render_volume\n"
+        "from birffd_cl.apps.render import RenderUnavailableError, render_volume\n"
         "v = bf.Volume(np.zeros((4, 4, 4), np.float32))\n"
         "try:\n"
         f"    render_volume(v, {str(tmp_path / 'x.png')!r})\n"

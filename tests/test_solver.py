@@ -205,9 +205,9 @@ def test_immutable():
 def test_inverse_coefficients_block():
     ffd = solve(fig3())
     block = ffd.inverse_coefficients()
-    assert block.shape == (birffd_cl.closed_form.BLOCK_SIZE,) and block.dtype == np.float64
+    assert block.shape == (birffd_cl.core.closed_form.BLOCK_SIZE,) and block.dtype == np.float64
     x = ffd.forward(cube_points(100))
-    np.testing.assert_allclose(birffd_cl.closed_form.inverse_map(block, x), ffd.inverse(x))
+    np.testing.assert_allclose(birffd_cl.core.closed_form.inverse_map(block, x), ffd.inverse(x))
 
 
 # --- rejections (MATH.md section 4) -------------------------------------------------------

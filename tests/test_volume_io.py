@@ -1,4 +1,4 @@
-"""Round trips and error handling of birffd_cl.volume_io on real files."""
+"""Round trips and error handling of birffd_cl.io.volume_io on real files."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from birffd_cl.volume import Volume
-from birffd_cl.volume_io import (
+from birffd_cl.io.volume import Volume
+from birffd_cl.io.volume_io import (
     VolumeFileError,
     describe_volume,
     read_volume,

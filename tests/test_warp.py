@@ -24,9 +24,9 @@ from nets import PERMUTATIONS, fig2, fig3, parallelepiped, permute_net, random_a
 from scipy import ndimage
 
 from birffd_cl import BirationalFFD, solve
-from birffd_cl.closed_form import compose_affine, inverse_map
-from birffd_cl.grid import Grid, output_grid
-from birffd_cl.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
+from birffd_cl.core.closed_form import compose_affine, inverse_map
+from birffd_cl.core.grid import Grid, output_grid
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
 
 SHAPE = (18, 21, 24)  # input (z, y, x)
 

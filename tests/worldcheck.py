@@ -9,8 +9,8 @@ import numpy as np
 from scipy import ndimage
 
 import birffd_cl as bf
-from birffd_cl.grid import Grid
-from birffd_cl.warp import PARAM_ERROR_BOUND, resolve
+from birffd_cl.core.grid import Grid
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, resolve
 
 
 def world_truth(volume: bf.Volume, deformation, out_affine: np.ndarray, out_shape, order: int):

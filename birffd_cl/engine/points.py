@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import closed_form
-from .geometry import normalising_transform
+from ..core import closed_form
+from ..core.geometry import normalising_transform
 
 
 def _frame(ffd):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import closed_form
+from ..core import closed_form
 
 EXIT_USER_ERROR = 2
 
@@ -22,7 +22,7 @@ class UserError(Exception):
 
 def _resolve_lattice(name: str):
     """`load_lattice(name)`: a file, or a bundled example named by a bare word."""
-    from .lattice import load_lattice
+    from ..core.lattice import load_lattice
 
     return load_lattice(name)
 
@@ -70,8 +70,8 @@ def inverse_formulas(ffd) -> list[str]:
 def solve_report(ffd) -> dict:
     """Machine-readable summary of a solved map (`birffd solve --json`); a chain's maps
     under `"chain"`; a net in box units is reported on the unit box."""
-    from .chain import Chain
-    from .lattice import BoxLattice
+    from ..core.chain import Chain
+    from ..core.lattice import BoxLattice
 
     if isinstance(ffd, Chain):
         return {"kind": ffd.kind, "chain": [solve_report(m) for m in ffd.maps]}
@@ -200,7 +200,7 @@ def parse_point(text: str) -> tuple[float, float, float]:
 def parse_direction(text: str) -> np.ndarray:
     """9 numbers, row-major 3x3, whose columns are the world directions of the x, y and z
     index axes (orthonormal)."""
-    from .grid import as_direction
+    from ..core.grid import as_direction
 
     values = _numbers(text, float, (9,), "direction (row-major 3x3)")
     try:
@@ -261,7 +261,7 @@ def _quiet(args) -> bool:
 
 def _check_output_path(path: str, what: str = "output") -> None:
     """Fail early (before any work) on an output path write_volume would refuse."""
-    from .volume_io import _detect, _is_pattern
+    from ..io.volume_io import _detect, _is_pattern
 
     _detect(path, for_write=True)  # unknown or 2D-only extensions
     target = Path(path)
@@ -288,9 +288,9 @@ def cmd_warp(args) -> int:
 
     if _is_zarr(args.input) or _is_zarr(args.output):
         return cmd_warp_zarr(args)
-    from .grid import Grid
-    from .volume_io import read_volume, refuse_overwrite, same_file, write_volume
-    from .warp import WarpStats, jacobian_volume, warp_volume
+    from ..core.grid import Grid
+    from ..engine.warp import WarpStats, jacobian_volume, warp_volume
+    from ..io.volume_io import read_volume, refuse_overwrite, same_file, write_volume
 
     t_start = time.perf_counter()
     _check_backend(args)
@@ -355,7 +355,7 @@ def cmd_warp(args) -> int:
 
 def _fit(ffd, grid):
     """`--fit`: the lattice's control-point box onto `grid`'s world box."""
-    from .lattice import fit_to_box
+    from ..core.lattice import fit_to_box
 
     try:
         return fit_to_box(ffd, grid.world_box())
@@ -377,8 +377,8 @@ def _is_lattice_arg(name: str) -> bool:
 def lattice_info(ffd, source: str | None) -> dict:
     """Summary of a lattice for `birffd info` (a chain's maps under `"chain"`). `rest_box`
     is None where the map rests on the input's box; `bounds` None where that is unknown."""
-    from .chain import Chain
-    from .lattice import BOX_UNITS, BoxLattice
+    from ..core.chain import Chain
+    from ..core.lattice import BOX_UNITS, BoxLattice
 
     def box_list(box):
         return None if box is None else [box[0].tolist(), box[1].tolist()]
@@ -425,8 +425,8 @@ def _print_lattice(info: dict, pad: str) -> None:
 
 def volume_info(volume, source: str) -> dict:
     """`describe_volume` plus the file name and world box, for `birffd info`."""
-    from .grid import Grid
-    from .volume_io import describe_volume
+    from ..core.grid import Grid
+    from ..io.volume_io import describe_volume
 
     info = {"file": source, "type": "volume", **describe_volume(volume)}
     if volume.is_axis_aligned:
@@ -463,7 +463,7 @@ def cmd_info(args) -> int:
         if info["bounds"] is not None:
             print(f"  bounds (x, y, z): {_box_text(info['bounds'])}")
         return 0
-    from .volume_io import read_volume
+    from ..io.volume_io import read_volume
 
     volume = read_volume(args.file)
     info = volume_info(volume, args.file)
@@ -500,7 +500,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .volume_io import read_volume, refuse_overwrite
+    from ..io.volume_io import read_volume, refuse_overwrite
 
     style = "mip" if args.mip else "slices" if args.slices else "volume"
     if style == "mip" and args.lattice:
@@ -513,9 +513,9 @@ def cmd_render(args) -> int:
     ffd = _resolve_lattice(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
     if ffd is not None:
-        from .chain import Chain
-        from .grid import Grid
-        from .warp import resolve
+        from ..core.chain import Chain
+        from ..core.grid import Grid
+        from ..engine.warp import resolve
 
         if isinstance(ffd, Chain):
             raise UserError(f"--lattice {args.lattice} is a chain: no single control net to "
@@ -542,7 +542,7 @@ def cmd_render(args) -> int:
 
 def device_report() -> dict:
     """OpenCL platforms and devices, the default device and PoCL's cache dir."""
-    from .opencl import get_runtime, list_devices
+    from ..engine.opencl import get_runtime, list_devices
 
     devices = list_devices()
     import pyopencl as cl
@@ -617,7 +617,7 @@ def cmd_batch(args) -> int:
         if exc.name != f"{__package__}.batch":
             raise
         raise UserError("batch jobs are not available in this build "
-                        "(birffd_cl.batch is missing)") from None
+                        "(birffd_cl.apps.batch is missing)") from None
     try:
         summary = batch.run_batch(args.jobs, device=args.device, quiet=_quiet(args),
                                   allow_outside=args.allow_outside)
@@ -755,8 +755,8 @@ def cmd_warp_zarr(args) -> int:
     if args.fit:
         import zarr
 
+        from ..core.grid import Grid
         from .distributed import read_geometry
-        from .grid import Grid
 
         src = zarr.open_array(args.input, mode="r")
         ffd = _fit(ffd, Grid(src.shape[:3], **read_geometry(src.attrs)))
@@ -900,13 +900,13 @@ def _add_batch(sub) -> None:
 
 
 def cmd_bench(args) -> int:
-    from .bench import bench_main
+    from ..bench.bench import bench_main
 
     return bench_main(args)
 
 
 def _add_bench(sub) -> None:
-    from .bench import add_bench_arguments
+    from ..bench.bench import add_bench_arguments
 
     p = sub.add_parser(
         "bench", formatter_class=_RAW,
@@ -927,8 +927,8 @@ def _add_bench(sub) -> None:
 
 
 def cmd_export_field(args) -> int:
-    from .field import displacement_field, write_displacement_field
-    from .volume_io import read_volume, refuse_overwrite
+    from ..io.field import displacement_field, write_displacement_field
+    from ..io.volume_io import read_volume, refuse_overwrite
 
     if not args.output.lower().endswith((".nii", ".nii.gz")):
         raise UserError(f"{args.output}: a displacement field is written as NIfTI "
@@ -1016,17 +1016,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 
 
 def _error_message(exc: BaseException) -> str | None:
     """The one-line message for a user-fixable error, or None for an internal one."""
-    from .lattice import LatticeFileError
-    from .opencl import OpenCLUnavailableError
-    from .solver import NotBirationalError
-    from .volume_io import VolumeFileError
+    from ..core.lattice import LatticeFileError
+    from ..core.solver import NotBirationalError
+    from ..engine.opencl import OpenCLUnavailableError
+    from ..io.volume_io import VolumeFileError
 
     if isinstance(exc, UserError | LatticeFileError | NotBirationalError | VolumeFileError):
         return str(exc)

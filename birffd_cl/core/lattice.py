@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write_text
+from ..io.atomic import atomic_write_text
 from .chain import Chain, compose
 from .solver import BirationalFFD, NotBirationalError, as_box, solve
 
@@ -109,7 +109,7 @@ class BoxLattice:
     Solved on the unit box when built (birationality, kind and weights do not change
     under the affine map from the unit box to a rest box), so an invalid net fails early.
     `on_box(box)` is the map on a box; `warp` and friends resolve it on the input's
-    axis-aligned world box (`birffd_cl.warp.resolve`).
+    axis-aligned world box (`birffd_cl.engine.warp.resolve`).
     """
 
     rest_box = None

@@ -421,7 +421,7 @@ class BirationalFFD:
     def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
         """φ: parameters `(n, 3)` to world points `(n, 3)`."""
         if backend != "numpy":
-            from .points import forward_points
+            from ..engine.points import forward_points
 
             return forward_points(self, stu, backend=backend)
         stu = np.asarray(stu, dtype=float)
@@ -433,7 +433,7 @@ class BirationalFFD:
     def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
         """φ⁻¹ in closed form: world points `(n, 3)` to parameters `(n, 3)`."""
         if backend != "numpy":
-            from .points import inverse_points
+            from ..engine.points import inverse_points
 
             return inverse_points(self, xyz, backend=backend)
         return closed_form.inverse_map(self._block, np.asarray(xyz, dtype=float))
@@ -472,7 +472,7 @@ class BirationalFFD:
     def inverse_coefficients(self) -> np.ndarray:
         """The flat float64 block of `BLOCK_SIZE` inverse coefficients in world units.
 
-        Layout and formulas: `birffd_cl.closed_form` (the kernels' only input).
+        Layout and formulas: `birffd_cl.core.closed_form` (the kernels' only input).
         """
         return self._block.reshape(closed_form.BLOCK_SIZE).copy()
 

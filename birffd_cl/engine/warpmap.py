@@ -25,9 +25,9 @@ from functools import cached_property
 
 import numpy as np
 
-from . import closed_form
-from .chain import Chain, as_chain
-from .grid import Grid
+from ..core import closed_form
+from ..core.chain import Chain, as_chain
+from ..core.grid import Grid
 
 INDEX_MAP_FLOATS = 12
 

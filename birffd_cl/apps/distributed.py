@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import warpmap
-from .grid import Grid, output_grid
-from .launch import CUBIC_PAD
-from .warp import (
+from ..core.grid import Grid, output_grid
+from ..engine import warpmap
+from ..engine.launch import CUBIC_PAD
+from ..engine.warp import (
     REGION_SAMPLES,
     RegionFinder,
     WarpStats,
@@ -41,14 +41,14 @@ from .warp import (
     resolve,
     to_dtype,
 )
-from .warpmap import WarpMap
+from ..engine.warpmap import WarpMap
 
 try:
     import dask
     import dask.array as da
 except ImportError as exc:  # pragma: no cover - exercised only without dask
     raise ImportError(
-        "birffd_cl.distributed needs dask: pip install 'dask[array]' distributed zarr"
+        "birffd_cl.apps.distributed needs dask: pip install 'dask[array]' distributed zarr"
     ) from exc
 try:
     from distributed import WorkerPlugin as _WorkerPlugin
@@ -96,7 +96,7 @@ def ensure_process_cache_dir(tag: str | None = None, base: str | None = None) ->
         return path
     import fcntl
 
-    from .opencl import default_cache_dir
+    from ..engine.opencl import default_cache_dir
 
     base = (base or os.environ.get(CACHE_BASE_ENV) or os.environ.get("POCL_CACHE_DIR")
             or str(default_cache_dir()))
@@ -675,7 +675,7 @@ def _warp_store(settings: Settings, plan: BlockPlan, source, output_path: str) -
 
 
 def _run_config(settings: Settings, input_path, chunks) -> dict:
-    from .lattice import lattice_document
+    from ..core.lattice import lattice_document
 
     return {"version": 1, "lattice": lattice_document(settings.ffd), "order": settings.order,
             "mode": settings.mode, "cval": settings.cval, "input": str(input_path),

@@ -21,8 +21,8 @@ import numpy as np
 import OpenImageIO as oiio
 import pyvista as pv
 
-from birffd_cl.atomic import atomic_path
-from birffd_cl.volume import Volume
+from ..io.atomic import atomic_path
+from ..io.volume import Volume
 
 __all__ = [
     "STYLES",

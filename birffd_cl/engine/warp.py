@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.chain import Chain
+from ..core.grid import Grid, output_grid
+from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
-from .chain import Chain
-from .grid import Grid, output_grid
 from .launch import CUBIC_PAD
-from .volume import Volume
 
 ORDERS = (0, 1, 3)
 MODES = ("constant", "nearest")
@@ -135,7 +135,7 @@ def _as_data_and_grid(volume, spacing, origin, direction=None):
 
 def resolve(deformation, in_grid: Grid):
     """`deformation` with every missing rest box set to the input's axis-aligned world box."""
-    from .solver import BirationalFFD
+    from ..core.solver import BirationalFFD
 
     box = in_grid.world_box()
     if isinstance(deformation, Chain):

@@ -27,11 +27,11 @@ import os
 
 import numpy as np
 
-from . import memory
+from ..core.grid import Grid
+from ..engine import memory
+from ..engine.warp import resolve
 from .atomic import atomic_path
-from .grid import Grid
 from .volume import Volume
-from .warp import resolve
 
 NIFTI_INTENT_DISPVECT = 1006
 CHUNK_POINTS = 1 << 18

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .volume import Volume
+from ..io.volume import Volume
 
 __all__ = ["ELLIPSOIDS", "phantom_volume", "shepp_logan_3d", "shepp_logan_labels"]
 

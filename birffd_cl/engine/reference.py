@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import closed_form
+from ..core import closed_form
 
 
 def _index_grid(dst_shape, z_range, y0: int = 0, x0: int = 0) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .warp import PARAM_ERROR_BOUND
+from ..engine.warp import PARAM_ERROR_BOUND
 
 CHUNK_POINTS = 1 << 12
 """Points per vectorised batch: small batches stay in cache and keep BLAS single-threaded

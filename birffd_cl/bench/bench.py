@@ -8,7 +8,7 @@ One run measures, on the same input data and the same output grid per net and si
   voxel), plus a work-group-size sweep;
 - the numpy reference backend (float64; its output is the exact image);
 - numpy closed-form inverse + `scipy.ndimage.map_coordinates(order=1)`;
-- per-voxel Newton inversion of the same φ (`birffd_cl.newton`, tolerance
+- per-voxel Newton inversion of the same φ (`birffd_cl.bench.newton`, tolerance
   `PARAM_ERROR_BOUND` in parameter space) + the same `map_coordinates` sampling;
 - VTK: `vtkImageReslice` through the inverse of a `vtkGridTransform` sampled from φ;
 - a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor).
@@ -33,12 +33,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import closed_form, launch
-from .grid import Grid
-from .lattice import example_path, load_lattice
+from ..core import closed_form
+from ..core.grid import Grid
+from ..core.lattice import example_path, load_lattice
+from ..engine import launch
+from ..engine.pool import POOL
+from ..engine.warp import PARAM_ERROR_BOUND, WarpStats, env_summary, warp
 from .newton import newton_inverse
-from .pool import POOL
-from .warp import PARAM_ERROR_BOUND, WarpStats, env_summary, warp
 
 DEFAULT_SIZES = (128, 256, 384)
 DEFAULT_ORDERS = (0, 1, 3)
@@ -937,7 +938,7 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
         raise ValueError(f"unknown methods {bad}; choose from {','.join(METHODS)}")
     if repeats < 1 or slow_repeats < 1 or min(sizes) < 2:
         raise ValueError("need repeats >= 1, slow_repeats >= 1 and sizes >= 2")
-    from .opencl import get_runtime
+    from ..engine.opencl import get_runtime
 
     rt = get_runtime() if {"opencl", "copy"} & set(methods) else None
     env = environment(rt)

@@ -31,7 +31,7 @@ A jobs file holds a list of warp jobs, an animation, or both::
 
 Relative paths resolve against the jobs file's directory, and every output must stay in it
 (after resolving ``..`` and symlinks) unless ``allow_outside=True``. Animation frames are
-interpolated with `birffd_cl.keyframes` (every frame birational) and all share one output
+interpolated with `birffd_cl.core.keyframes` (every frame birational) and all share one output
 grid, covering the union of the frames' boxes, so they line up; renders use the input's
 value range for every frame.
 
@@ -293,7 +293,7 @@ class _Checker:
 
     def lattice(self, value, where: str) -> Path:
         """A lattice path, or the bundled example named by a bare word (`figure2`)."""
-        from .lattice import LatticeFileError, example_path
+        from ..core.lattice import LatticeFileError, example_path
 
         text = self.string(value, where)
         path = self.path_of(text, where)
@@ -560,14 +560,14 @@ class _Manifest:
 
 
 def _digest(doc: dict) -> str:
-    from . import __version__
+    from .. import __version__
 
     doc = {"hash_version": HASH_VERSION, "birffd_cl": __version__, **doc}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def _lattice_path(path: Path) -> Path:
-    from .lattice import LatticeFileError
+    from ..core.lattice import LatticeFileError
 
     if not path.is_file():
         raise LatticeFileError(f"{path}: no such lattice file")
@@ -580,7 +580,7 @@ def _file_digest(path: Path) -> str:
 
 def _lattice_digest(path: Path) -> str | list[str]:
     """Digest of a lattice file, or of every file a chain file reads (its members too)."""
-    from .lattice import load_lattice
+    from ..core.lattice import load_lattice
 
     sources: list[Path] = []
     load_lattice(_lattice_path(path), sources=sources)
@@ -630,9 +630,9 @@ class _Skip(Exception):
 
 
 def _message(exc: BaseException) -> str:
-    from .lattice import LatticeFileError
-    from .solver import NotBirationalError
-    from .volume_io import VolumeFileError
+    from ..core.lattice import LatticeFileError
+    from ..core.solver import NotBirationalError
+    from ..io.volume_io import VolumeFileError
 
     known = (VolumeFileError, LatticeFileError, NotBirationalError, BatchFileError,
              FileNotFoundError)
@@ -661,7 +661,7 @@ class _Runner:
 
     # -- helpers
     def check_outputs(self, outputs: list[Path], inputs: list[Path]) -> None:
-        from .volume_io import refuse_overwrite
+        from ..io.volume_io import refuse_overwrite
 
         root = os.path.realpath(self.jobs.root)
         for out in outputs:
@@ -681,7 +681,7 @@ class _Runner:
             os.makedirs(os.path.dirname(footprint) or ".", exist_ok=True)
 
     def read(self, path: Path):
-        from .volume_io import read_volume
+        from ..io.volume_io import read_volume
 
         key = (os.fspath(path), json.dumps(_input_signature(path), sort_keys=True))
         vol = self._volumes.get(key)
@@ -691,7 +691,7 @@ class _Runner:
         return vol
 
     def warp(self, volume, ffd, options: WarpOptions, **grid):
-        from .warp import WarpStats, warp_volume
+        from ..engine.warp import WarpStats, warp_volume
 
         stats = WarpStats()
         kwargs = dict(order=options.order, mode=options.mode, cval=options.cval,
@@ -740,9 +740,9 @@ class _Runner:
             })
 
         def work():
-            from .lattice import load_lattice
-            from .volume_io import read_volume, write_volume
-            from .warp import jacobian_volume
+            from ..core.lattice import load_lattice
+            from ..engine.warp import jacobian_volume
+            from ..io.volume_io import read_volume, write_volume
 
             ffd = load_lattice(_lattice_path(job.lattice))
             volume = self.read(job.input)
@@ -766,8 +766,8 @@ class _Runner:
 
     # -- animation
     def run_animation(self, anim: AnimationJob) -> None:
-        from .keyframes import KeyframeError, frame_at
-        from .lattice import load_lattice
+        from ..core.keyframes import KeyframeError, frame_at
+        from ..core.lattice import load_lattice
 
         times = anim.times()
         names = [f"{anim.name} frame {n} (t={t:g})" for n, t in enumerate(times)]
@@ -823,16 +823,16 @@ class _Runner:
                                 "outputs": [self.manifest.key(p) for p in outputs]})
 
             def work(n=n, ffd=ffd, outputs=outputs):
-                from .volume_io import write_volume
+                from ..io.volume_io import write_volume
 
                 s = shared()
                 out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
                 write_volume(outputs[0], out)
                 if anim.render:
-                    from .grid import Grid
+                    from ..core.grid import Grid
+                    from ..core.solver import BirationalFFD
+                    from ..engine.warp import resolve
                     from .render import render_volume
-                    from .solver import BirationalFFD
-                    from .warp import resolve
 
                     net = None  # a chain has no single net to draw
                     if anim.render_net and anim.render_style != "mip":
@@ -857,8 +857,8 @@ class _Union:
 
 def _union_grid(volume, ffds: list, options: WarpOptions):
     """One output grid covering every frame, along the volume's own axes."""
-    from .grid import Grid, output_grid
-    from .warp import resolve
+    from ..core.grid import Grid, output_grid
+    from ..engine.warp import resolve
 
     in_grid = Grid.of(volume)
     if not ffds:
@@ -875,7 +875,7 @@ def run_batch(jobs_path: str | os.PathLike, *, device=None, quiet: bool = False,
     Raises `BatchFileError` when the file itself is invalid; a failing job is reported in
     `BatchSummary.failed` and the others still run. Jobs whose outputs the manifest shows
     complete and up to date are skipped. `device` picks the OpenCL device (see
-    `birffd_cl.opencl.get_runtime`); one context serves the whole batch.
+    `birffd_cl.engine.opencl.get_runtime`); one context serves the whole batch.
     """
     t0 = time.perf_counter()
     jobs = load_jobs(jobs_path)

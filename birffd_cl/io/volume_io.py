@@ -1,4 +1,4 @@
-"""Read and write :class:`~birffd_cl.volume.Volume` files.
+"""Read and write :class:`~birffd_cl.io.volume.Volume` files.
 
 Formats (chosen by extension, see :data:`SUPPORTED_FORMATS`):
 
@@ -30,7 +30,7 @@ Writes are atomic: data goes to a hidden temporary file (or directory for slice
 sequences) next to the target, is fsynced, and is moved into place with
 :func:`os.replace`; on error the temporary is removed and the old target is untouched. A
 writer killed outright leaves its hidden temporary behind; the next successful write of the
-same target removes those older than an hour (:mod:`birffd_cl.atomic`).
+same target removes those older than an hour (:mod:`birffd_cl.io.atomic`).
 
 Reads check what a header claims (array shape, NIfTI dimensions, VTK extents and block
 headers, TIFF page sizes) against the file size and the available memory before allocating
@@ -54,9 +54,9 @@ from typing import Any
 
 import numpy as np
 
-from birffd_cl import memory
-from birffd_cl.atomic import atomic_path, fsync_path, remove_stale_temps, temp_sibling
-from birffd_cl.volume import Volume
+from ..engine import memory
+from .atomic import atomic_path, fsync_path, remove_stale_temps, temp_sibling
+from .volume import Volume
 
 __all__ = [
     "SUPPORTED_FORMATS",

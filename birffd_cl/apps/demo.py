@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write_text
-from .volume import Volume
+from ..io.atomic import atomic_write_text
+from ..io.volume import Volume
 
 __all__ = ["DEMO_NETS", "run_demo"]
 
@@ -57,11 +57,11 @@ class _Steps:
 
 def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
               backend: str, device, steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
-    from .lattice import example_path, load_lattice
+    from ..core.lattice import example_path, load_lattice
+    from ..core.solver import BirationalFFD
+    from ..engine.warp import jacobian_volume, warp_volume
+    from ..io.volume_io import write_volume
     from .render import RenderUnavailableError, render_volume, require_offscreen
-    from .solver import BirationalFFD
-    from .volume_io import write_volume
-    from .warp import jacobian_volume, warp_volume
 
     ffd = load_lattice(example_path(name))
     lo, hi = ffd.bounds()
