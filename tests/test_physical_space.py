@@ -187,7 +187,7 @@ def test_identity_on_rest_box_reproduces_input(name, order):
         elif order == 3:
             # The spline reproduces its samples up to the rounding of its float32
             # coefficients and of the 64-tap sum (weights >= 0, sum 1): <= 33 eps max|c|.
-            from birffd_cl.engine.warp import cubic_coefficients
+            from birffd_cl.engine.runners import cubic_coefficients
 
             big = float(np.abs(cubic_coefficients(data[..., None])).max())
             tol = 33 * EPS32 * big if name != "oblique" else 33 * EPS32 * big + 64 * EPS32 * 22

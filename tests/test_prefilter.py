@@ -18,7 +18,8 @@ from scipy import ndimage
 from birffd_cl import launch
 from birffd_cl.engine.launch import CUBIC_PAD
 from birffd_cl.engine.opencl import get_runtime
-from birffd_cl.engine.warp import CUBIC_GAIN, cubic_coefficients
+from birffd_cl.engine.runners import cubic_coefficients
+from birffd_cl.engine.warp import CUBIC_GAIN
 
 EPS32 = float(np.finfo(np.float32).eps)
 

@@ -28,19 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.grid import Grid, output_grid
-from ..engine import warpmap
+from ..core.grid import Grid
 from ..engine.launch import CUBIC_PAD
-from ..engine.warp import (
-    REGION_SAMPLES,
-    RegionFinder,
-    WarpStats,
-    _check_options,
-    _NumpyRunner,
-    _OpenCLRunner,
-    resolve,
-    to_dtype,
-)
+from ..engine.runners import make_runner, to_dtype
+from ..engine.spec import WarpSpec
+from ..engine.warp import REGION_SAMPLES, RegionFinder, WarpStats
 from ..engine.warpmap import WarpMap
 
 try:
@@ -158,20 +150,49 @@ class PoclCachePlugin(_WorkerPlugin):
 
 @dataclass(frozen=True)
 class Settings:
-    """What every block task of one warp shares (small and picklable: no OpenCL state)."""
+    """What every block task of one warp shares (small and picklable: no OpenCL state):
+    the `WarpSpec`, the input dtype, the backend and the device."""
 
-    ffd: object
-    in_grid: Grid
-    out_grid: Grid
-    wmap: WarpMap
-    order: int
-    mode: str
-    cval: float
+    spec: WarpSpec
     in_dtype: str
-    out_dtype: str
-    channels: int
     backend: str
     device: str | None
+
+    @property
+    def ffd(self):
+        return self.spec.deformation
+
+    @property
+    def wmap(self) -> WarpMap:
+        return self.spec.map
+
+    @property
+    def in_grid(self) -> Grid:
+        return self.spec.in_grid
+
+    @property
+    def out_grid(self) -> Grid:
+        return self.spec.out_grid
+
+    @property
+    def order(self) -> int:
+        return self.spec.order
+
+    @property
+    def mode(self) -> str:
+        return self.spec.mode
+
+    @property
+    def cval(self) -> float:
+        return self.spec.cval
+
+    @property
+    def out_dtype(self) -> str:
+        return self.spec.out_dtype.str
+
+    @property
+    def channels(self) -> int:
+        return self.spec.channels
 
 
 @dataclass(frozen=True)
@@ -392,10 +413,7 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     if region is None or plan.lo is None:
         return np.full(shape, to_dtype(np.asarray(float(settings.cval)), out_dtype), out_dtype)
     in_grid, order = settings.in_grid, settings.order
-    if settings.backend == "opencl":
-        runner = _OpenCLRunner(settings.device, "row")
-    else:
-        runner = _NumpyRunner()
+    runner = make_runner(settings.backend, settings.device)
     src = region if region.ndim == 4 else region[..., None]
     n = tuple(int(v) for v in in_grid.size_xyz)
     if order == 3:
@@ -407,9 +425,8 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     src = np.ascontiguousarray(src, dtype=runner.src_dtype(src.dtype, order))
     z0, y0, x0 = plan.start
     dst = np.empty(plan.shape + (settings.channels,), out_dtype)
-    runner.run(src, tuple(int(v) for v in offset), settings.wmap, dst, (x0, y0, z0),
-               stats=WarpStats(), order=order, mode=settings.mode, cval=float(settings.cval),
-               mass_preserving=False, channels=settings.channels, full=full)
+    runner.run(settings.spec, src, tuple(int(v) for v in offset), full, dst, (x0, y0, z0),
+               WarpStats())
     return dst if settings.channels > 1 else dst[..., 0]
 
 
@@ -493,7 +510,6 @@ def _open_source(source):
 def _make_settings(shape, dtype, ffd, *, order, mode, cval, spacing, origin, output_shape,
                    output_spacing, output_origin, like, output_dtype, backend, device,
                    direction=None, output_direction=None):
-    _check_options(order, mode, backend, cval)
     if device is not None and not isinstance(device, str):
         raise TypeError("device must be a device spec string such as '0:0' (a pyopencl "
                         "Device cannot travel to workers)")
@@ -501,16 +517,13 @@ def _make_settings(shape, dtype, ffd, *, order, mode, cval, spacing, origin, out
         raise ValueError(f"volume must be (z, y, x) or (z, y, x, c), got shape {shape}")
     in_grid = Grid(shape[:3], 1.0 if spacing is None else spacing,
                    0.0 if origin is None else origin, direction)
-    ffd = resolve(ffd, in_grid)
-    out_grid = output_grid(ffd, in_grid, output_shape=output_shape,
-                           output_spacing=output_spacing, output_origin=output_origin,
-                           output_direction=output_direction, like=like)
-    out_dtype = np.dtype(output_dtype if output_dtype is not None else dtype)
-    return Settings(ffd=ffd, in_grid=in_grid, out_grid=out_grid,
-                    wmap=warpmap.build(ffd, in_grid, out_grid), order=order, mode=mode,
-                    cval=float(cval), in_dtype=np.dtype(dtype).str, out_dtype=out_dtype.str,
-                    channels=1 if len(shape) == 3 else int(shape[3]), backend=backend,
-                    device=device)
+    spec = WarpSpec.build(
+        ffd, in_grid, order=order, mode=mode, cval=cval, backend=backend,
+        out_dtype=output_dtype if output_dtype is not None else dtype,
+        channels=None if len(shape) == 3 else int(shape[3]), output_shape=output_shape,
+        output_spacing=output_spacing, output_origin=output_origin,
+        output_direction=output_direction, like=like)
+    return Settings(spec=spec, in_dtype=np.dtype(dtype).str, backend=backend, device=device)
 
 
 def _normalize_chunks(chunks, shape, dtype):

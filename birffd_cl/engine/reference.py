@@ -12,6 +12,9 @@ import numpy as np
 
 from ..core import closed_form
 
+NUMPY_CHUNK_POINTS = 1 << 19
+"""Output voxels the numpy reference evaluates at a time (about 400 bytes each)."""
+
 
 def _index_grid(dst_shape, z_range, y0: int = 0, x0: int = 0) -> np.ndarray:
     """Output-index points `(ix, iy, iz)` of planes `z_range` as `(n, 3)`."""
