@@ -15,15 +15,8 @@ import sys
 from .core.chain import Chain, compose
 from .core.grid import Grid, output_grid
 from .core.lattice import BoxLattice, LatticeFileError, fit_to_box, load_lattice, save_lattice
-from .core.solver import (
-    DEFAULT_TOL,
-    BirationalFFD,
-    NotBirationalError,
-    from_apex,
-    from_planes,
-    snap,
-    solve,
-)
+from .core.nets import from_apex, from_planes, snap
+from .core.solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, solve
 from .engine.warp import (
     PARAM_ERROR_BOUND,
     WarpStats,

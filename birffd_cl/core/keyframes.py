@@ -32,7 +32,8 @@ import numpy as np
 from .chain import Chain, compose
 from .geometry import homogeneous, normalising_transform
 from .lattice import BoxLattice
-from .solver import BirationalFFD, NotBirationalError, from_apex, from_planes, solve
+from .nets import from_apex, from_planes
+from .solver import BirationalFFD, NotBirationalError, solve
 
 __all__ = ["KeyframeError", "frame_at", "interpolate", "keyframe_sequence"]
 
