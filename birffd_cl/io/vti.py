@@ -108,7 +108,7 @@ def _vti_header_ints(mm, pos: int, count: int, isz: int, order: str, base64: boo
     return list(np.frombuffer(raw, dtype=f"{order}u{isz}").astype(object))
 
 
-def _check_vti_layout(path: str) -> None:
+def _check_vti_layout(path: str) -> None:  # noqa: C901
     """Check the sizes a VTK XML image file declares before VTK reads it.
 
     VTK allocates what the extents and the compressed-block headers say; a corrupt or
