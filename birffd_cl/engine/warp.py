@@ -16,8 +16,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike, DTypeLike
 
+from ..core.chain import Chain
 from ..core.grid import Grid
+from ..core.solver import BirationalFFD
 from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
 from .launch import CUBIC_PAD
@@ -27,6 +30,13 @@ from .spec import BACKENDS, MODES, ORDERS, WarpSpec, check_options, resolve
 __all__ = ["BACKENDS", "MODES", "ORDERS", "PARAM_ERROR_BOUND", "WarpSpec", "WarpStats",
            "check_options", "jacobian_map", "jacobian_volume", "resolve", "to_dtype", "warp",
            "warp_volume"]
+
+Deformation = BirationalFFD | Chain
+"""What every warp function takes: one map, or a chain from `compose` (lattice files in box
+units resolve to one on the input's box)."""
+Vec3 = float | tuple[float, float, float] | ArrayLike
+Shape = tuple[int, int, int]
+Box = tuple[ArrayLike, ArrayLike]
 
 PARAM_ERROR_BOUND = 2e-6
 """Guaranteed error of the float32 kernels' parameters inside the deformed region (about
@@ -238,13 +248,17 @@ def _input_block(data, slab: Slab, needs_copy: bool, dtype) -> tuple[np.ndarray,
     return block, (x0, y0, z0)
 
 
-def warp(volume, ffd, *, order: int = 1, mode: str = "constant", cval: float = 0.0,
-         output_shape=None, spacing=None, origin=None, direction=None, output_spacing=None,
-         output_origin=None, output_direction=None, like=None, rest_box=None,
-         backend: str = "opencl", out: np.ndarray | None = None, output_dtype=None,
-         mass_preserving: bool = False, memory_limit: int | None = None,
-         slab_depth: int | None = None, progress=None, device=None, variant: str = "row",
-         stats: WarpStats | None = None) -> np.ndarray:
+def warp(volume: ArrayLike | Volume, ffd: Deformation, *, order: int = 1,
+         mode: str = "constant", cval: float = 0.0, output_shape: Shape | None = None,
+         spacing: Vec3 | None = None, origin: Vec3 | None = None,
+         direction: ArrayLike | None = None, output_spacing: Vec3 | None = None,
+         output_origin: Vec3 | None = None, output_direction: ArrayLike | None = None,
+         like: Grid | Volume | None = None, rest_box: Box | None = None,
+         backend: str = "opencl", out: np.ndarray | None = None,
+         output_dtype: DTypeLike | None = None, mass_preserving: bool = False,
+         memory_limit: int | None = None, slab_depth: int | None = None,
+         progress: bool | Callable[[int, int], object] | None = None, device=None,
+         variant: str = "row", stats: WarpStats | None = None) -> np.ndarray:
     """Warp `volume` `(z, y, x[, c])` through the deformation `ffd` (a `BirationalFFD` or
     a chain from `compose`), a map of world space; returns the output array.
 
@@ -331,11 +345,14 @@ def run_warp(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", devic
     return out
 
 
-def jacobian_map(volume, ffd, *, spacing=None, origin=None, direction=None,
-                 output_shape=None, output_spacing=None, output_origin=None,
-                 output_direction=None, like=None, rest_box=None, cval: float = 0.0,
-                 backend: str = "opencl", device=None, stats: WarpStats | None = None
-                 ) -> np.ndarray:
+def jacobian_map(volume: ArrayLike | Volume | Shape, ffd: Deformation, *,
+                 spacing: Vec3 | None = None, origin: Vec3 | None = None,
+                 direction: ArrayLike | None = None, output_shape: Shape | None = None,
+                 output_spacing: Vec3 | None = None, output_origin: Vec3 | None = None,
+                 output_direction: ArrayLike | None = None,
+                 like: Grid | Volume | None = None, rest_box: Box | None = None,
+                 cval: float = 0.0, backend: str = "opencl", device=None,
+                 stats: WarpStats | None = None) -> np.ndarray:
     """Jacobian determinant of the deformation on the output grid (float32).
 
     The deformation maps its rest box to the deformed region; each value is its local
@@ -395,14 +412,14 @@ def _result_volume(data, grid: Grid, volume: Volume, like=None) -> Volume:
     return Volume(data, grid.spacing, grid.origin, grid.direction, meta)
 
 
-def jacobian_volume(volume: Volume, ffd, **kwargs) -> Volume:
+def jacobian_volume(volume: Volume, ffd: Deformation, **kwargs) -> Volume:
     """`jacobian_map` of a `Volume` (any direction) as a `Volume` on its output grid."""
     stats = kwargs.pop("stats", None) or WarpStats()
     data = jacobian_map(volume, ffd, stats=stats, **kwargs)
     return _result_volume(data, stats.grid, volume, kwargs.get("like"))
 
 
-def warp_volume(volume: Volume, ffd, **kwargs) -> Volume:
+def warp_volume(volume: Volume, ffd: Deformation, **kwargs) -> Volume:
     """Warp a `Volume` (any direction matrix) to a `Volume` on the output grid.
 
     The deformation is a map of world space, so the voxel order, flips and direction of
