@@ -224,9 +224,12 @@ def test_reject_fewer_than_two_planar_pairs():
     assert "residual" in str(err.value) and "Σ0" in str(err.value)
 
 
-def test_reject_one_face_planar_other_not():
+def test_one_quadric_face_planar():
+    """Two planar pairs and a quadric pair with one face planar: still Theorem 3 (a plane is a
+    degenerate doubly ruled quadric; Property B.1 only excludes u-surfaces that are all
+    planes). Checked independently: the forward map against the closed-form inverse."""
     cp = fig2()
-    cp[1, 1, 1] += [0.0, 0.0, 0.3]  # Σ1, T1 and Υ1 stop being planar
+    cp[1, 1, 1] += [0.0, 0.0, 0.3]  # Σ1, T1 and Υ1 stop being planar: one pair only
     with pytest.raises(NotBirationalError, match="planar"):
         solve(cp)
     cp = fig3()
@@ -238,8 +241,14 @@ def test_reject_one_face_planar_other_not():
     d = target - v
     t = normal @ (y0[0] - v) / (normal @ d)
     cp[1, 1, 0] = v + t * d
-    with pytest.raises(NotBirationalError, match="Υ0 is planar but the opposite face Υ1 is not"):
-        solve(cp)
+    ffd = solve(cp)
+    assert ffd.kind == "112" and np.all(ffd.weights > 0)
+    p = np.random.default_rng(0).random((2000, 3))
+    np.testing.assert_allclose(ffd.inverse(ffd.forward(p)), p, atol=1e-12)
+    face = p.copy()
+    face[:, 2] = 0.0  # the planar face maps into its plane
+    x = ffd.forward(face)
+    assert np.abs((x - y0[0]) @ normal).max() < 1e-12 * np.abs(normal).max() * 10
 
 
 def test_reject_property_c():

@@ -141,17 +141,11 @@ def _classify(residuals: np.ndarray, tol: float) -> int | None:
     if len(pairs) == 3:
         return None
     if len(pairs) == 2:
-        quadric = ({0, 1, 2} - set(pairs)).pop()
-        if not planar[quadric].any():
-            return quadric
-        flat = [_face_label(quadric, s) for s in range(2) if planar[quadric, s]]
-        bent = [_face_label(quadric, s) for s in range(2) if not planar[quadric, s]]
-        raise NotBirationalError(
-            f"not covered: face {flat[0]} is planar but the opposite face {bent[0]} is not "
-            f"(residual {residuals[quadric].max():.3g} of the net's diameter); the "
-            f"{AXIS_NAMES[quadric]}-faces must be both planes (type 1,1,1) or both quadrics "
-            f"(type 1,1,2)"
-        )
+        # Theorem 3 with one face of the quadric pair planar: a plane is a degenerate doubly
+        # ruled quadric, and Property B.1 only serves to exclude a 0x0x1 syzygy (u-surfaces a
+        # pencil of planes), impossible while the other face is not planar. Such cells are
+        # what lattices with fixed outer faces are made of (MATH.md section 7).
+        return ({0, 1, 2} - set(pairs)).pop()
     bent = [
         f"{_face_label(a, s)} (residual {residuals[a, s]:.3g})"
         for a in range(3)

@@ -1,0 +1,424 @@
+"""Lattices of birational cells: many cells, glued continuously, each inverse in closed form.
+
+`shared/MATH.md` section 7. A lattice has `(L+1, M+1, N+1)` vertices and `L x M x N` cells;
+cell `(a, b, c)` is a `BirationalFFD` on the vertices `[a:a+2, b:b+2, c:c+2]` and spans the
+global parameters `[a/L, (a+1)/L] x [b/M, (b+1)/M] x [c/N, (c+1)/N]`.
+
+- **Plane lattice**: every cell face lies on one of three families of planes (`L+1` for
+  `s`, `M+1` for `t`, `N+1` for `u`); every cell is hexahedral and each parameter depends
+  only on its own family (the slab of a point is found per axis).
+- **Column lattice**: every `s`- and `t`-plane passes through one apex `V` (or is parallel
+  to one direction: `V` at infinity); the vertices `(a, b, ·)` lie on the line `σ^a ∩ τ^b`
+  through `V`; cells are type (1,1,2) with quadric `u` faces. `(a, b)` come from the plane
+  sides, then `c` along the column.
+
+Gluing rule: cell `(0, 0, 0)` takes the free weights; every other cell takes its free
+weights from the corner weights its solved neighbours give the shared corners (any common
+scale); a corner no neighbour fixes (a new slab) takes the ratio 1 to the cell's `w000`, or
+a user multiplier. Each cell is solved by `solve` (so its weights are the paper's), and the
+lattice checks that neighbouring cells' weights agree on every shared face.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .geometry import fit_plane
+from .solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, as_box, solve
+
+GLUE_TOL = 1e-9
+"""Largest relative spread of the ratio of two neighbours' weights over their shared face."""
+FACE_SAMPLES = 9
+"""Samples per edge of an outer face for the `outside="identity"` check."""
+
+
+def _as_vertices(control_points) -> np.ndarray:
+    cp = np.asarray(control_points, dtype=float)
+    if cp.ndim != 4 or cp.shape[-1] != 3 or min(cp.shape[:3]) < 2:
+        raise NotBirationalError(
+            f"lattice control points must have shape (L+1, M+1, N+1, 3) with L, M, N >= 1, "
+            f"got {cp.shape}")
+    if not np.all(np.isfinite(cp)):
+        raise NotBirationalError("lattice control points must be finite")
+    return cp
+
+
+def _cell_label(a: int, b: int, c: int) -> str:
+    return f"cell ({a}, {b}, {c})"
+
+
+def _regular_grid(box, shape) -> np.ndarray:
+    lo, hi = as_box(box)
+    axes = [np.linspace(lo[m], hi[m], shape[m]) for m in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def _kind_of(cp: np.ndarray, tol: float) -> str:
+    """'plane' when every slab boundary is one plane, else 'column'."""
+    diameter = float(np.ptp(cp.reshape(-1, 3), axis=0).max()) or 1.0
+    for axis in range(3):
+        for a in range(cp.shape[axis]):
+            pts = np.take(cp, a, axis=axis).reshape(-1, 3)
+            if fit_plane(pts)[1] > tol * diameter:
+                return "column"
+    return "plane"
+
+
+def _free_from_neighbours(cells: dict, a: int, b: int, c: int, free0, multipliers):
+    """The four free weights of cell `(a, b, c)` from its solved neighbours (gluing rule).
+
+    The neighbour one step back along an axis shares this cell's face on that axis, so it
+    gives the ratios of the shared corners' weights to corner `(0, 0, 0)`'s (its own scale
+    cancels): `w100` from the `t` or `u` neighbour, `w010` from `s` or `u`, `w001` from `s`
+    or `t`. A ratio no neighbour gives (a new slab) is 1, or the slab's multiplier."""
+    if (a, b, c) == (0, 0, 0):
+        return np.asarray(free0, dtype=float)
+    ratios: dict[int, float] = {}
+    for axis in range(3):
+        idx = [a, b, c]
+        idx[axis] -= 1
+        nb = cells.get(tuple(idx))
+        if nb is None:
+            continue
+        w = nb.weights
+
+        def shared(ijk, axis=axis, w=w):
+            src = list(ijk)
+            src[axis] = 1
+            return w[tuple(src)]
+
+        base = shared((0, 0, 0))
+        for m in range(3):
+            if m != axis:
+                corner = [0, 0, 0]
+                corner[m] = 1
+                ratios.setdefault(m, shared(tuple(corner)) / base)
+    free = [1.0]
+    for m in range(3):
+        if m in ratios:
+            free.append(ratios[m])
+        else:
+            free.append(1.0 if multipliers is None else float(multipliers[m][(a, b, c)[m]]))
+    return np.asarray(free)
+
+
+def _check_glue(cells: dict, shape, tol: float) -> None:
+    """Neighbouring cells' weights on each shared face are proportional."""
+    for (a, b, c), cell in cells.items():
+        for axis in range(3):
+            idx = [a, b, c]
+            idx[axis] += 1
+            nb = cells.get(tuple(idx))
+            if nb is None:
+                continue
+            mine = np.take(cell.weights, 1, axis=axis)
+            theirs = np.take(nb.weights, 0, axis=axis)
+            ratio = mine / theirs
+            spread = float(np.ptp(ratio) / np.abs(ratio).mean())
+            if spread > tol:
+                raise NotBirationalError(
+                    f"{_cell_label(a, b, c)} and {_cell_label(*idx)} do not glue: their "
+                    f"weights on the shared {'stu'[axis]} face are not proportional (spread "
+                    f"{spread:.3g} > {tol:g}); the lattice is neither a plane nor a column "
+                    "lattice")
+
+
+@dataclass(frozen=True, eq=False)
+class BirationalLattice:
+    """`L x M x N` glued birational cells; `forward`/`inverse` act on global parameters."""
+
+    control_points: np.ndarray
+    kind: str
+    cell_maps: tuple = field(repr=False)
+    free_weights: np.ndarray = field(repr=False)
+    rest: np.ndarray | None = field(default=None, repr=False)
+    rest_box: tuple[np.ndarray, np.ndarray] | None = None
+    outside: str = "none"
+
+    @property
+    def cells(self) -> tuple[int, int, int]:
+        return tuple(n - 1 for n in self.control_points.shape[:3])
+
+    def cell(self, a: int, b: int, c: int) -> BirationalFFD:
+        """Cell `(a, b, c)`'s map (its own parameters in `[0, 1]³`) with its weights."""
+        nl, nm, nn = self.cells
+        return self.cell_maps[(a * nm + b) * nn + c]
+
+    @property
+    def maps(self) -> tuple[BirationalLattice, ...]:
+        return (self,)
+
+    def __repr__(self) -> str:
+        return f"BirationalLattice(kind={self.kind!r}, cells={self.cells})"
+
+    def with_rest_box(self, rest_box) -> BirationalLattice:
+        """The same lattice on another rest box (`None`: the volume's box)."""
+        return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
+
+    # -- parameters <-> cells
+    def _split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = np.array(self.cells, float)
+        scaled = p * n
+        idx = np.clip(np.floor(np.nan_to_num(scaled)), 0, n - 1).astype(int)
+        return idx, scaled - idx
+
+    def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
+        """φ of global parameters `(n, 3)` (each in its cell)."""
+        p = np.asarray(stu, dtype=float)
+        idx, local = self._split(p)
+        out = np.empty_like(p)
+        for key in {tuple(r) for r in idx}:
+            sel = np.all(idx == key, axis=1)
+            out[sel] = self.cell(*key).forward(local[sel], backend=backend)
+        return out
+
+    def jacobian(self, stu) -> np.ndarray:
+        """`dφ/d(global parameters)` `(n, 3, 3)`."""
+        p = np.asarray(stu, dtype=float)
+        idx, local = self._split(p)
+        out = np.empty((len(p), 3, 3))
+        for key in {tuple(r) for r in idx}:
+            sel = np.all(idx == key, axis=1)
+            out[sel] = self.cell(*key).jacobian(local[sel]) * np.array(self.cells, float)
+        return out
+
+    def locate(self, xyz) -> tuple[np.ndarray, np.ndarray]:
+        """`(cell index (n, 3), local parameters (n, 3))` of world points: per axis the
+        slab whose planes have the point on their inner sides (plane lattice), or `(a, b)`
+        that way and `c` along the column (column lattice). Points outside keep the
+        nearest outer cell, so their parameters fall outside `[0, 1]`."""
+        x = np.asarray(xyz, dtype=float)
+        nl, nm, nn = self.cells
+        idx = np.zeros((len(x), 3), int)
+        local = np.empty((len(x), 3))
+        for axis, count in ((0, nl), (1, nm)):
+            best = np.full(len(x), -1)
+            for a in range(count):
+                key = [0, 0, 0]
+                key[axis] = a
+                v = self.cell(*key).inverse(x)[:, axis]
+                with np.errstate(invalid="ignore"):
+                    hit = (best < 0) & (v >= 0) & (v <= 1)
+                    if a == 0:
+                        hit |= (best < 0) & (v < 0)
+                    if a == count - 1:
+                        hit |= (best < 0) & (v > 1)
+                best[hit] = a
+            idx[:, axis] = np.maximum(best, 0)
+        if self.kind == "plane":
+            best = np.full(len(x), -1)
+            for c in range(nn):
+                v = self.cell(0, 0, c).inverse(x)[:, 2]
+                with np.errstate(invalid="ignore"):
+                    hit = (best < 0) & (((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0))
+                                        | ((c == nn - 1) & (v > 1)))
+                best[hit] = c
+            idx[:, 2] = np.maximum(best, 0)
+        else:
+            best = np.full(len(x), -1)
+            for c in range(nn):
+                for ab in {tuple(r) for r in idx[:, :2]}:
+                    sel = np.all(idx[:, :2] == ab, axis=1) & (best < 0)
+                    if not sel.any():
+                        continue
+                    v = self.cell(*ab, c).inverse(x[sel])[:, 2]
+                    with np.errstate(invalid="ignore"):
+                        hit = ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) \
+                            | ((c == nn - 1) & (v > 1))
+                    where = np.flatnonzero(sel)[hit]
+                    best[where] = c
+            idx[:, 2] = np.maximum(best, 0)
+        for key in {tuple(r) for r in idx}:
+            sel = np.all(idx == key, axis=1)
+            local[sel] = self.cell(*key).inverse(x[sel])
+        return idx, local
+
+    def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+        """Global parameters `(n, 3)` of world points, in closed form per cell."""
+        if backend != "numpy":
+            raise ValueError("lattice points are evaluated on the host (backend='numpy'); "
+                             "warps of lattices run in the OpenCL kernels")
+        idx, local = self.locate(xyz)
+        return (idx + local) / np.array(self.cells, float)
+
+    def inverse_jacobian(self, xyz) -> np.ndarray:
+        """`d(global parameters)/d(x, y, z)` `(n, 3, 3)`."""
+        x = np.asarray(xyz, dtype=float)
+        idx, _ = self.locate(x)
+        out = np.empty((len(x), 3, 3))
+        for key in {tuple(r) for r in idx}:
+            sel = np.all(idx == key, axis=1)
+            out[sel] = self.cell(*key).inverse_jacobian(x[sel]) \
+                / np.array(self.cells, float)[None, :, None]
+        return out
+
+    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+        """Box of φ([0,1]³): the box of all vertices (each cell's is exact, see
+        `BirationalFFD.bounds`)."""
+        pts = self.control_points.reshape(-1, 3)
+        if direction is not None:
+            pts = pts @ np.asarray(direction, dtype=float)
+        return pts.min(axis=0), pts.max(axis=0)
+
+    # -- world space (as BirationalFFD.deform / deform_inverse)
+    def _resolved_box(self):
+        if self.rest_box is None:
+            raise ValueError("this lattice has no rest box: give rest= or rest_box, or call "
+                             "with_rest_box((lo, hi)) (warp() uses the input volume's box)")
+        return self.rest_box
+
+    def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+        """`D(x) = φ(B⁻¹(x))` (NaN outside the rest box; the identity there with
+        `outside="identity"`)."""
+        lo, hi = self._resolved_box()
+        x = np.asarray(xyz, dtype=float)
+        p = (x - lo) / (hi - lo)
+        out = self.forward(p, backend=backend)
+        with np.errstate(invalid="ignore"):
+            off = ~np.all((p >= 0) & (p <= 1), axis=1)
+        out[off] = x[off] if self.outside == "identity" else np.nan
+        return out
+
+    def deform_inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+        """`D⁻¹(x) = B(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
+        `outside="identity"`)."""
+        lo, hi = self._resolved_box()
+        x = np.asarray(xyz, dtype=float)
+        p = self.inverse(x, backend=backend)
+        out = lo + p * (hi - lo)
+        with np.errstate(invalid="ignore"):
+            off = ~np.all((p >= 0) & (p <= 1), axis=1)
+        out[off] = x[off] if self.outside == "identity" else np.nan
+        return out
+
+
+def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
+    """The outer faces must stay at rest pointwise for `outside="identity"`."""
+    lo, hi = lat.rest_box
+    g = np.linspace(0.0, 1.0, FACE_SAMPLES)
+    a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
+    diameter = float(np.linalg.norm(hi - lo))
+    for axis in range(3):
+        for side in (0.0, 1.0):
+            p = np.empty((a.size, 3))
+            p[:, axis] = side
+            p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
+            moved = float(np.abs(lat.forward(p) - (lo + p * (hi - lo))).max())
+            if moved > tol * diameter:
+                face = f"{'stu'[axis]} = {int(side)}"
+                raise NotBirationalError(
+                    f'outside="identity" needs the outer faces at rest, but the face '
+                    f"{face} moves by up to {moved:.3g} (tolerance {tol * diameter:.3g}); "
+                    "move only interior vertices")
+
+
+def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEFAULT_TOL, *,
+                  rest_box=None, multipliers=None, outside: str = "none") -> BirationalLattice:
+    """Classify, glue and solve a lattice of `(L+1, M+1, N+1, 3)` vertices.
+
+    `free_weights` are cell `(0, 0, 0)`'s `(w000, w100, w010, w001)`; `multipliers` (three
+    lists of `L`, `M`, `N` numbers) the ratio a new slab's first free weight takes where
+    no neighbour fixes it (default 1). `rest` are the rest positions of the vertices
+    (default: the regular grid of `rest_box`); `outside="identity"` makes the deformation
+    the identity outside the lattice, and is refused unless the outer faces stay at rest.
+    Raises `NotBirationalError` naming the cell, the face and the property that fails.
+    """
+    cp = _as_vertices(control_points)
+    if outside not in ("none", "identity"):
+        raise ValueError(f'outside must be "none" or "identity", got {outside!r}')
+    shape = cp.shape[:3]
+    if rest_box is None and rest is not None:
+        r = np.asarray(rest, dtype=float).reshape(-1, 3)
+        rest_box = (r.min(axis=0), r.max(axis=0))
+    if rest is None and rest_box is not None:
+        rest = _regular_grid(rest_box, shape)
+    if rest is not None:
+        rest = _as_vertices(rest)
+        if rest.shape != cp.shape:
+            raise NotBirationalError(f"rest positions have shape {rest.shape}, the lattice "
+                                     f"{cp.shape}")
+        if not np.allclose(rest, _regular_grid(as_box(rest_box), shape),
+                           atol=tol * float(np.ptp(rest.reshape(-1, 3), axis=0).max())):
+            raise NotBirationalError(
+                "rest positions other than the regular grid of the rest box are not "
+                "supported yet: the warp samples the input at B(φ⁻¹(X)), B the rest box")
+    kind = _kind_of(cp, tol)
+    free0 = np.ones(4) if free_weights is None else np.asarray(free_weights, dtype=float)
+    cells: dict = {}
+    for a, b, c in itertools.product(*(range(n - 1) for n in shape)):
+        free = _free_from_neighbours(cells, a, b, c, free0, multipliers)
+        try:
+            cell = solve(cp[a:a + 2, b:b + 2, c:c + 2], free, tol=tol)
+        except NotBirationalError as exc:
+            raise NotBirationalError(f"{_cell_label(a, b, c)}: {exc}") from None
+        want = "111" if kind == "plane" else "112"
+        if shape != (2, 2, 2) and cell.kind != want:
+            raise NotBirationalError(
+                f"{_cell_label(a, b, c)} is of type {cell.kind}, but a {kind} lattice needs "
+                f"type {want} cells (u faces {'planar' if want == '111' else 'quadric'})")
+        cells[(a, b, c)] = cell
+    _check_glue(cells, shape, GLUE_TOL)
+    if shape == (2, 2, 2):
+        kind = "plane" if cells[(0, 0, 0)].kind == "111" else "column"
+    order = sorted(cells)
+    lat = BirationalLattice(cp, kind, tuple(cells[k] for k in order), free0, rest,
+                            None if rest_box is None else as_box(rest_box), outside)
+    if outside == "identity":
+        if lat.rest_box is None:
+            raise NotBirationalError('outside="identity" needs rest positions or a rest_box')
+        _check_identity_outside(lat, max(tol, 1e-9))
+    return lat
+
+
+def plane_lattice(s_planes, t_planes, u_planes, multipliers=None, *, free_weights=None,
+                  rest_box=None, outside: str = "none",
+                  tol: float = DEFAULT_TOL) -> BirationalLattice:
+    """A plane lattice from its three families of planes `(a0, a1, a2, a3)`:
+    `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`."""
+    fam = [np.asarray(f, dtype=float).reshape(-1, 4) for f in (s_planes, t_planes, u_planes)]
+    shape = tuple(len(f) for f in fam)
+    cp = np.zeros(shape + (3,))
+    for a, b, c in itertools.product(*(range(n) for n in shape)):
+        m = np.stack([fam[0][a], fam[1][b], fam[2][c]])
+        try:
+            cp[a, b, c] = np.linalg.solve(m[:, 1:], -m[:, 0])
+        except np.linalg.LinAlgError:
+            raise NotBirationalError(
+                f"planes σ{a}, τ{b}, υ{c} do not meet in one point") from None
+    return solve_lattice(cp, free_weights, tol=tol, rest_box=rest_box,
+                         multipliers=multipliers, outside=outside)
+
+
+def column_lattice(rest_box, cells, *, direction=None, offsets=None, free_weights=None,
+                   outside: str | None = None, tol: float = DEFAULT_TOL) -> BirationalLattice:
+    """A column lattice on `rest_box` with `cells` `(L, M, N)` (`V` at infinity).
+
+    The vertices start on the regular grid of the rest box and each slides along its
+    column, parallel to `direction` (±z, the `u` axis; default +z), by `offsets`
+    `(L+1, M+1, N+1)` world distances (default 0): a displacement along one direction,
+    e.g. to flatten a curved layer. With only interior vertices moved the outer faces stay
+    fixed, and `outside` defaults to "identity" (the deformation is the identity outside
+    the lattice: a local deformation).
+    """
+    lo, hi = as_box(rest_box)
+    shape = tuple(int(n) + 1 for n in np.broadcast_to(cells, (3,)))
+    grid = _regular_grid((lo, hi), shape)
+    off = np.zeros(shape) if offsets is None else np.asarray(offsets, dtype=float)
+    if off.shape != shape:
+        raise NotBirationalError(f"offsets must have shape {shape}, got {off.shape}")
+    d = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    if not np.allclose(d[:2], 0.0, atol=1e-12):
+        raise NotBirationalError(
+            "a column lattice on a rest box slides its vertices along its columns, the u (z) "
+            f"axis: direction must be ±z, got {d.tolist()}")
+    cp = grid + off[..., None] * d
+    interior_only = not (np.any(off[[0, -1]]) or np.any(off[:, [0, -1]])
+                         or np.any(off[:, :, [0, -1]]))
+    if outside is None:
+        outside = "identity" if interior_only else "none"
+    return solve_lattice(cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi),
+                         outside=outside)
