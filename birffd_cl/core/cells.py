@@ -126,6 +126,18 @@ def _check_glue(cells: dict, shape, tol: float) -> None:
                     "lattice")
 
 
+def _check_orientation(cells: dict) -> None:
+    """Every cell keeps the orientation of cell (0, 0, 0): a flipped cell folds the lattice."""
+    centre = np.full((1, 3), 0.5)
+    first = np.sign(np.linalg.det(cells[(0, 0, 0)].jacobian(centre))[0])
+    for key, cell in cells.items():
+        if np.sign(np.linalg.det(cell.jacobian(centre))[0]) != first:
+            raise NotBirationalError(
+                f"{_cell_label(*key)} is flipped: its orientation is opposite to cell "
+                "(0, 0, 0)'s, so the lattice folds over itself (vertices out of order along "
+                "an axis)")
+
+
 @dataclass(frozen=True, eq=False)
 class BirationalLattice:
     """`L x M x N` glued birational cells; `forward`/`inverse` act on global parameters."""
@@ -354,13 +366,15 @@ def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEF
             cell = solve(cp[a:a + 2, b:b + 2, c:c + 2], free, tol=tol)
         except NotBirationalError as exc:
             raise NotBirationalError(f"{_cell_label(a, b, c)}: {exc}") from None
-        want = "111" if kind == "plane" else "112"
-        if shape != (2, 2, 2) and cell.kind != want:
+        allowed = ("111",) if kind == "plane" else ("111", "112")
+        if shape != (2, 2, 2) and cell.kind not in allowed:
             raise NotBirationalError(
-                f"{_cell_label(a, b, c)} is of type {cell.kind}, but a {kind} lattice needs "
-                f"type {want} cells (u faces {'planar' if want == '111' else 'quadric'})")
+                f"{_cell_label(a, b, c)} is of type {cell.kind}, but the cells of a {kind} "
+                f"lattice are of type {' or '.join(allowed)} (its quadric faces must be the "
+                "u faces, along the columns)")
         cells[(a, b, c)] = cell
     _check_glue(cells, shape, GLUE_TOL)
+    _check_orientation(cells)
     if shape == (2, 2, 2):
         kind = "plane" if cells[(0, 0, 0)].kind == "111" else "column"
     order = sorted(cells)
