@@ -4,14 +4,14 @@
     python benchmarks/bench_all.py --sizes 128 --orders 1 --dtypes float32 --json out.json
     python benchmarks/bench_all.py --quick --plot quick.png  # smoke test, tiny sizes
 
-Options and method: `birffd_cl.bench.bench` (run with --help).
+Options and method: `birffd_cl.bench` (`suite.py`; run with --help).
 """
 
 from __future__ import annotations
 
 import sys
 
-from birffd_cl.bench.bench import main
+from birffd_cl.bench import main
 
 if __name__ == "__main__":
     sys.exit(main())

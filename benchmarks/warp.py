@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from birffd_cl.bench.bench import run_bench
+from birffd_cl.bench import run_bench
 
 
 def main(argv: list[str] | None = None) -> int:

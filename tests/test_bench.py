@@ -10,7 +10,7 @@ import pytest
 from nets import PERMUTATIONS, fig2, fig3, parallelepiped, permute_net, random_apex_net
 
 from birffd_cl import solve
-from birffd_cl.bench import bench
+from birffd_cl.bench import baselines, measure, runs, suite
 from birffd_cl.bench.newton import FusedEvaluator, affine_guess, newton_inverse, solve3
 from birffd_cl.core.grid import Grid
 from birffd_cl.core.lattice import example_path, load_lattice
@@ -116,29 +116,29 @@ def test_sample_at_params_index_convention():
     iz, iy, ix = np.meshgrid(*(np.arange(n) for n in vol.shape), indexing="ij")
     n = np.array(vol.shape[::-1], float)
     stu = (np.stack([ix, iy, iz], axis=-1) + 0.5) / n  # voxel centres
-    np.testing.assert_allclose(bench.sample_at_params(vol, stu), vol, atol=1e-6)
-    assert bench.sample_at_params(vol, np.full((2, 3), 1.5)).tolist() == [0.0, 0.0]
+    np.testing.assert_allclose(baselines.sample_at_params(vol, stu), vol, atol=1e-6)
+    assert baselines.sample_at_params(vol, np.full((2, 3), 1.5)).tolist() == [0.0, 0.0]
 
 
 @pytest.fixture(scope="module")
 def small_case():
-    return bench.Case("figure3", load_lattice(example_path("figure3")), 14, 14)
+    return runs.Case("figure3", load_lattice(example_path("figure3")), 14, 14)
 
 
 def test_scipy_baseline_and_newton_match_reference(small_case):
-    ref, _ = bench.run_numpy_reference(small_case)(False)
-    band = bench.face_band(small_case)
+    ref, _ = runs.run_numpy_reference(small_case)(False)
+    band = runs.face_band(small_case)
     assert band.mean() < 0.05
-    for run in (bench.run_scipy(small_case), bench.run_newton(small_case)):
+    for run in (baselines.run_scipy(small_case), baselines.run_newton(small_case)):
         out, secs = run(True)
         assert secs["e2e"] > 0
-        err = bench._error(out, ref.astype(np.float64), band)
+        err = runs.image_error(out, ref.astype(np.float64), band)
         assert err["max_abs_error"] < 1e-4 and err["fraction_off"] == 0
 
 
 def test_newton_run_reports(small_case):
     info = {}
-    out, _ = bench.run_newton(small_case, info=info, planes=3)(True)
+    out, _ = baselines.run_newton(small_case, info=info, planes=3)(True)
     assert out.shape == small_case.out_grid.shape
     assert info["inside_voxels"] > 0
     assert info["nonconverged_inside_fraction"] == 0
@@ -147,24 +147,24 @@ def test_newton_run_reports(small_case):
 
 
 def test_vtk_reslice_error_is_reported(small_case):
-    cfg = bench.VtkConfig(32, "cubic", 2.0, 1e-6, 50)
-    out, secs = bench.run_vtk(small_case, cfg)(False)
+    cfg = baselines.VtkConfig(32, "cubic", 2.0, 1e-6, 50)
+    out, secs = baselines.run_vtk(small_case, cfg)(False)
     assert out.shape == small_case.out_grid.shape and out.dtype == np.float32
     assert secs["e2e"] > secs["reslice"] > 0
-    ref, _ = bench.run_numpy_reference(small_case)(False)
-    err = bench._error(out, ref.astype(np.float64), bench.face_band(small_case))
+    ref, _ = runs.run_numpy_reference(small_case)(False)
+    err = runs.image_error(out, ref.astype(np.float64), runs.face_band(small_case))
     assert np.isfinite(err["max_abs_error"]) and 0 <= err["fraction_off"] < 0.05
     # VTK's inverse maps output points to input points: compare with the closed form.
     ffd = small_case.ffd
     stu = cube_points(300, seed=7) * 0.9 + 0.05
-    _, inverse = bench.vtk_grid_transform(small_case, cfg)
-    got = bench.vtk_map_points(inverse, ffd.forward(stu))
+    _, inverse = baselines.vtk_grid_transform(small_case, cfg)
+    got = baselines.vtk_map_points(inverse, ffd.forward(stu))
     ext = small_case.hi - small_case.lo
     assert np.median(np.abs((got - small_case.lo) / ext - stu)) < 1e-4
 
 
 def test_vtk_calibration_table(small_case):
-    cfg, table, reached = bench.vtk_calibrate(small_case, quick=True, n_points=300)
+    cfg, table, reached = baselines.vtk_calibrate(small_case, quick=True, n_points=300)
     assert sum(bool(r.get("chosen")) for r in table) == 1
     assert all(np.isfinite(r["param_error_median"]) and r["all_mpts_s"] > 0 for r in table)
     assert isinstance(reached, bool) and cfg.nodes in (16, 32)
@@ -181,21 +181,21 @@ def test_timed_slow_rule_and_memory():
         big = np.ones(6 << 20) if first else None  # 48 MiB
         return big, {"e2e": 11.0 if first else 0.1}
 
-    t = bench.timed(run, repeats=5, slow_repeats=2, warmup=lambda: None)
+    t = measure.timed(run, repeats=5, slow_repeats=2, warmup=lambda: None)
     assert t.slow and t.runs == 2 and calls == [True, False]
     assert t.traced_peak >= 6 << 23
-    fast = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1,
-                       min_seconds=0.0)
+    fast = measure.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1,
+                         min_seconds=0.0)
     assert not fast.slow and fast.runs == 5
-    more = bench.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
-    assert more.runs == bench.MAX_REPEATS  # 40 x 0.01 s < MIN_TIMED_SECONDS
-    enough = bench.timed(lambda first: (None, {"e2e": 0.2}), repeats=5, slow_repeats=1)
+    more = measure.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
+    assert more.runs == measure.MAX_REPEATS  # 40 x 0.01 s < MIN_TIMED_SECONDS
+    enough = measure.timed(lambda first: (None, {"e2e": 0.2}), repeats=5, slow_repeats=1)
     assert enough.runs == 5
     assert fast.figures("e2e", 10**6)["best_mvox_s"] == pytest.approx(100.0)
 
 
 def test_memory_probe_sees_rss():
-    with bench.MemoryProbe() as probe:
+    with measure.MemoryProbe() as probe:
         a = np.ones(8 << 20)  # 64 MiB, touched
         a[::512] = 2
         del a
@@ -203,24 +203,52 @@ def test_memory_probe_sees_rss():
     assert probe.rss_peak is not None and probe.rss_peak >= 32 << 20
 
 
-def test_kernel_launcher_matches_warp(small_case):
+@pytest.mark.parametrize(("order", "dtype"), [(1, "float32"), (0, "uint8"), (3, "float32")])
+def test_kernel_launcher_matches_warp(small_case, order, dtype):
     from birffd_cl.engine.opencl import get_runtime
 
     rt = get_runtime()
     for variant in ("row", "voxel"):
-        run, output = bench.kernel_launcher(rt, small_case, variant)
-        assert run(bench.DEFAULT_LOCAL[variant]) > 0
-        expected = warp(small_case.volume("float32"), small_case.ffd, variant=variant,
-                        **small_case.warp_kwargs())
+        run, output = runs.kernel_launcher(rt, small_case, variant, order, dtype)
+        assert run(measure.DEFAULT_LOCAL[variant]) > 0
+        expected = warp(small_case.volume(dtype), small_case.ffd, order=order,
+                        variant=variant, **small_case.warp_kwargs())
         np.testing.assert_array_equal(output(), expected)
         assert run(2) > 0  # another work-group size, same kernel
         np.testing.assert_array_equal(output(), expected)
 
 
+def test_case_spec_and_grid_params(small_case):
+    spec = small_case.spec(3, "uint8")
+    assert spec.in_grid == small_case.in_grid and spec.out_grid == small_case.out_grid
+    assert (spec.order, spec.out_dtype, spec.channels) == (3, np.uint8, 1)
+    # the stage blocks' parameters are the closed form's at the output voxel centres
+    grid = small_case.out_grid
+    got = runs.grid_params(spec.map, (2, 5))
+    want = small_case.ffd.inverse(grid.world_points((2, 5)).reshape(-1, 3))
+    np.testing.assert_allclose(got.reshape(-1, 3), want, atol=1e-9)
+    # a chain: the first map's parameters of D^-1 (NaN where a later map is left)
+    from birffd_cl import compose
+    from birffd_cl.engine.spec import WarpSpec
+
+    d1 = load_lattice(example_path("figure2"))
+    d1 = d1.with_rest_box(d1.bounds())
+    chain = compose(d1, load_lattice(example_path("figure3")).with_rest_box(d1.bounds()))
+    lo, hi = d1.bounds()
+    spec = WarpSpec.build(chain, Grid((8,) * 3, tuple((hi - lo) / 8), tuple(lo + (hi - lo) / 16)),
+                          output_shape=(6, 7, 8))
+    got = runs.grid_params(spec.map, (0, 6)).reshape(-1, 3)
+    want = chain.inverse(spec.out_grid.world_points((0, 6)).reshape(-1, 3))
+    with np.errstate(invalid="ignore"):
+        inside = np.all((want > 1e-6) & (want < 1 - 1e-6), axis=1)
+    assert inside.sum() > 20
+    np.testing.assert_allclose(got[inside], want[inside], atol=1e-8)
+
+
 def test_environment_fields():
     from birffd_cl.engine.opencl import get_runtime
 
-    env = bench.environment(get_runtime())
+    env = measure.environment(get_runtime())
     for key in ("cpu", "pocl", "llvm", "compute_units", "env", "work_group", "vtk"):
         assert key in env
     assert env["compute_units"] >= 1
@@ -232,7 +260,7 @@ def test_environment_fields():
 def test_run_bench_quick(tmp_path):
     lines = []
     json_path, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    res = bench.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, slow_repeats=1,
+    res = suite.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, slow_repeats=1,
                           quick=True, json_path=str(json_path), plot_path=str(png),
                           out=lines.append)
     methods = {r["method"] for r in res["rows"]}
@@ -245,7 +273,7 @@ def test_run_bench_quick(tmp_path):
         assert expected in methods
     assert all(r["best_mvox_s"] > 0 and r["median_mvox_s"] > 0 for r in res["rows"])
     assert all(r["runs"] == 2 for r in res["rows"])
-    assert {r["size"] for r in res["rows"]} == set(bench.QUICK_SIZES)
+    assert {r["size"] for r in res["rows"]} == set(suite.QUICK_SIZES)
     assert res["floors"] and all(f["copy_kernel"]["best_mvox_s"] > 0 for f in res["floors"])
     assert res["newton"] and res["vtk_calibration"] and res["workgroup_sweep"]
     assert res["scaling"] and res["targets"]
@@ -272,7 +300,7 @@ def test_run_bench_quick(tmp_path):
     targets = table.targets(loaded).splitlines()
     assert len(targets) == 2 + len(loaded["targets"]) and "met" in targets[2]
     scaling = table.scaling(loaded).splitlines()
-    cells = 6 + len(bench.QUICK_SIZES)
+    cells = 6 + len(suite.QUICK_SIZES)
     assert len(scaling) > 2 and all(ln.count("|") == cells for ln in scaling[2:])
 
 
@@ -288,21 +316,21 @@ def _readme_table():
 
 
 def test_cli_entry(tmp_path):
-    parser = bench.add_bench_arguments(argparse.ArgumentParser())
+    parser = suite.add_bench_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--quick", "--sizes", "10", "--methods", "opencl,copy",
                               "--orders", "1", "--dtypes", "float32", "--repeats", "1",
                               "--nets", "figure2", "--json", str(tmp_path / "b.json")])
-    assert bench.bench_main(args) == 0
+    assert suite.bench_main(args) == 0
     data = json.loads((tmp_path / "b.json").read_text())
     assert {r["method"] for r in data["rows"]} == {
         f"opencl {v} {c}" for v in ("row", "voxel") for c in ("kernel only", "end to end")}
     with pytest.raises(ValueError, match="unknown methods"):
-        bench.run_bench((10,), (1,), ("float32",), methods=("magic",), out=lambda s: None)
-    assert bench.bench_main(parser.parse_args(["--methods", "magic"])) == 2
+        suite.run_bench((10,), (1,), ("float32",), methods=("magic",), out=lambda s: None)
+    assert suite.bench_main(parser.parse_args(["--methods", "magic"])) == 2
 
 
 def test_grid_and_case_placement():
-    case = bench.Case("figure2", load_lattice(example_path("figure2")), 10, 12)
+    case = runs.Case("figure2", load_lattice(example_path("figure2")), 10, 12)
     lo, hi = case.ffd.bounds()
     in_box = Grid((10,) * 3, tuple(case.spacing), tuple(case.origin)).box()
     np.testing.assert_allclose(in_box[0], lo)
@@ -313,7 +341,7 @@ def test_grid_and_case_placement():
 
 
 def test_slow_methods_skipped_when_predicted_too_slow():
-    res = bench.run_bench((8, 10), (1,), ("float32",), repeats=1, methods=("numpy", "newton"),
+    res = suite.run_bench((8, 10), (1,), ("float32",), repeats=1, methods=("numpy", "newton"),
                           nets=("figure2",), slow_max_seconds=1e-9, out=lambda s: None)
     sizes = {r["size"] for r in res["rows"] if r["method"].startswith("newton")}
     assert sizes == {8} and len(res["skipped"]) == 1 and "predicted" in res["skipped"][0]
