@@ -5,6 +5,13 @@
 //     N_a = P(x) A0(x) + Q(x) B0(x),   M_a = P(x) A1(x) + Q(x) B1(x),   param_a = N_a / (N_a + M_a)
 // A planar axis has P = 1, Q = 0, so N_a = A0(x), M_a = A1(x). QUADRIC_AXIS (-1, 0, 1 or 2) names
 // the one axis that needs the full quadric form; every other axis compiles to the planar form.
+//
+// Defines: QUADRIC_AXIS (-1, 0, 1 or 2: the axis in the full quadric form), AFFINE_MASK (bit a:
+// axis a is affine, below). Shared with the host, which passes them to every build
+// (birffd_cl/engine/opencl.py, shared_defines: birffd_cl/core/closed_form.py's constants;
+// the fallbacks below carry the same values, tests/test_kernel_constants.py holds them
+// equal): PLANES_PER_AXIS (planes per axis), BLOCK_SIZE (floats per block), PLANE_P,
+// PLANE_Q, PLANE_A0, PLANE_B0, PLANE_A1, PLANE_B1 (each plane's index within its axis).
 
 #ifndef QUADRIC_AXIS
 #define QUADRIC_AXIS -1
@@ -17,34 +24,62 @@
 #endif
 #define IS_AFFINE(axis) ((AFFINE_MASK >> (axis)) & 1)
 
+#ifndef PLANES_PER_AXIS
 #define PLANES_PER_AXIS 6
+#endif
+#ifndef BLOCK_SIZE
 #define BLOCK_SIZE 72
+#endif
+#ifndef PLANE_P
 #define PLANE_P 0
+#endif
+#ifndef PLANE_Q
 #define PLANE_Q 1
+#endif
+#ifndef PLANE_A0
 #define PLANE_A0 2
+#endif
+#ifndef PLANE_B0
 #define PLANE_B0 3
+#endif
+#ifndef PLANE_A1
 #define PLANE_A1 4
+#endif
+#ifndef PLANE_B1
 #define PLANE_B1 5
+#endif
+#if BLOCK_SIZE != 3 * 4 * PLANES_PER_AXIS
+#error "a block is 3 axes of PLANES_PER_AXIS planes of 4 floats"
+#endif
+
+// Value of plane pl (4 floats) at (x, y, z): one point (float) or lanes (float8).
+#define PLANE_AT(pl, x, y, z) ((pl)[0] + (pl)[1] * (x) + (pl)[2] * (y) + (pl)[3] * (z))
+
+// The full form's (N_a, M_a) of the axis whose planes start at pl, at (x, y, z), for T float
+// (numerators_q) or float8 (the row kernel's later chain stages).
+#define FULL_FORM(T, pl, x, y, z, n, m) do { \
+        T p_ = PLANE_AT((pl) + 4 * PLANE_P, x, y, z); \
+        T q_ = PLANE_AT((pl) + 4 * PLANE_Q, x, y, z); \
+        (n) = p_ * PLANE_AT((pl) + 4 * PLANE_A0, x, y, z) \
+              + q_ * PLANE_AT((pl) + 4 * PLANE_B0, x, y, z); \
+        (m) = p_ * PLANE_AT((pl) + 4 * PLANE_A1, x, y, z) \
+              + q_ * PLANE_AT((pl) + 4 * PLANE_B1, x, y, z); \
+    } while (0)
 
 inline float plane_value(constant const float *blk, int axis, int plane, float3 x)
 {
-    constant const float *pl = blk + 4 * (PLANES_PER_AXIS * axis + plane);
-    return pl[0] + pl[1] * x.x + pl[2] * x.y + pl[3] * x.z;
+    return PLANE_AT(blk + 4 * (PLANES_PER_AXIS * axis + plane), x.x, x.y, x.z);
 }
 
 // (N_a, M_a) of one axis at point x; quadric: the full form (a planar axis gives the same
 // values in it, P = 1 and Q = B0 = B1 = 0, as later chain stages use it).
 inline float2 numerators_q(constant const float *blk, int axis, float3 x, int quadric)
 {
-    float a0 = plane_value(blk, axis, PLANE_A0, x);
-    float a1 = plane_value(blk, axis, PLANE_A1, x);
     if (!quadric)
-        return (float2)(a0, a1);
-    float p = plane_value(blk, axis, PLANE_P, x);
-    float q = plane_value(blk, axis, PLANE_Q, x);
-    float b0 = plane_value(blk, axis, PLANE_B0, x);
-    float b1 = plane_value(blk, axis, PLANE_B1, x);
-    return (float2)(p * a0 + q * b0, p * a1 + q * b1);
+        return (float2)(plane_value(blk, axis, PLANE_A0, x), plane_value(blk, axis, PLANE_A1, x));
+    float n, m;
+    FULL_FORM(float, blk + 4 * PLANES_PER_AXIS * axis, x.x, x.y, x.z, n, m);
+    return (float2)(n, m);
 }
 
 inline float2 numerators(constant const float *blk, int axis, float3 x)
@@ -121,10 +156,4 @@ inline float inverse_jacobian_det_q(constant const float *blk, float3 x, int qua
 inline float inverse_jacobian_det(constant const float *blk, float3 x)
 {
     return inverse_jacobian_det_q(blk, x, 0);
-}
-
-inline int inside_cube(float3 stu)
-{
-    return stu.x >= 0.0f && stu.x <= 1.0f && stu.y >= 0.0f && stu.y <= 1.0f
-        && stu.z >= 0.0f && stu.z <= 1.0f;
 }

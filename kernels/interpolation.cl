@@ -5,10 +5,29 @@
 // units (voxel centres at integers; the parameter cube spans [-0.5, n - 0.5]). Stencils are
 // clamped to the volume ("nearest" extension inside the box), then to the block for safety.
 //
-// Defines: SRC_T (storage type of src), LOAD(p, i) (read element i as float), CHANNELS.
+// Each sampler has a scalar form (one point, CHANNELS values) and, for one channel, an 8-lane
+// form beside it (the row kernel's float8 lanes, *_v), with the same rules and sums.
+//
+// Defines: SRC_T (storage type of src), LOAD(p, i) (read element i as float), SRC_FLOAT32
+// (1: src is float, so the lanes may use AVX2's gather), CHANNELS (values per voxel), ORDER
+// (0 nearest, 1 trilinear, 3 cubic B-spline: which samplers SAMPLE and SAMPLE_V are),
+// WIDE_INDEX (1: element offsets of the lanes in 64 bits, for blocks of 2^31 elements or
+// more), __AVX2__ (set by the compiler for x86 targets with AVX2).
 
 #ifndef CHANNELS
 #define CHANNELS 1
+#endif
+#ifndef ORDER
+#define ORDER 1
+#endif
+
+typedef float8 floatV;
+#if WIDE_INDEX
+typedef long8 indexV;
+#define CONVERT_INDEX convert_long8
+#else
+typedef int8 indexV;
+#define CONVERT_INDEX convert_int8
 #endif
 
 typedef struct {
@@ -29,6 +48,27 @@ inline size_t src_index(const src_geometry *g, int ix, int iy, int iz)
     return (((size_t)iz * g->shape.y + iy) * g->shape.x + ix) * CHANNELS;
 }
 
+// Lanes: block-local element offsets of full-volume indices i along one axis (clamped to the
+// block), and the 8 elements at offsets i: AVX2's 8-lane gather where the compiler targets it
+// (x86 CPUs under PoCL) and the input is float32 with 32-bit offsets; otherwise 8 loads.
+inline indexV local_v(int8 i, int offset, int size, int stride)
+{
+    return CONVERT_INDEX(clamp(i - offset, 0, size - 1)) * stride;
+}
+
+#if defined(__AVX2__) && SRC_FLOAT32 && !WIDE_INDEX
+inline floatV gather_v(global const SRC_T *src, indexV i)
+{
+    return __builtin_ia32_gatherd_ps256((floatV)(0.0f), src, i, (floatV)(-1.0f), 4);
+}
+#else
+inline floatV gather_v(global const SRC_T *src, indexV i)
+{
+    return (floatV)(LOAD(src, i.s0), LOAD(src, i.s1), LOAD(src, i.s2), LOAD(src, i.s3),
+                    LOAD(src, i.s4), LOAD(src, i.s5), LOAD(src, i.s6), LOAD(src, i.s7));
+}
+#endif
+
 inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float3 f,
                            float *out)
 {
@@ -38,6 +78,18 @@ inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float
     size_t i = src_index(g, ix, iy, iz);
     for (int c = 0; c < CHANNELS; ++c)
         out[c] = LOAD(src, i + c);
+}
+
+inline floatV sample_nearest_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                               floatV fy, floatV fz)
+{
+    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+    int8 ix = clamp(convert_int8(floor(fx + 0.5f)), 0, g->full.x - 1);
+    int8 iy = clamp(convert_int8(floor(fy + 0.5f)), 0, g->full.y - 1);
+    int8 iz = clamp(convert_int8(floor(fz + 0.5f)), 0, g->full.z - 1);
+    return gather_v(src, local_v(ix, g->offset.x, g->shape.x, 1)
+                         + local_v(iy, g->offset.y, g->shape.y, sy)
+                         + local_v(iz, g->offset.z, g->shape.z, sz));
 }
 
 // Lower stencil index and weight of a 2-tap linear stencil on [0, n-1].
@@ -68,6 +120,31 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
         float c11 = LERP(LOAD(src, i011 + c), LOAD(src, i111 + c), wx);
         out[c] = LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
     }
+}
+
+inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                              floatV fy, floatV fz)
+{
+    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+    fx = clamp(fx, 0.0f, (float)(g->full.x - 1));
+    fy = clamp(fy, 0.0f, (float)(g->full.y - 1));
+    fz = clamp(fz, 0.0f, (float)(g->full.z - 1));
+    int8 x0 = min(convert_int8(fx), max(g->full.x - 2, 0));
+    int8 y0 = min(convert_int8(fy), max(g->full.y - 2, 0));
+    int8 z0 = min(convert_int8(fz), max(g->full.z - 2, 0));
+    floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
+    floatV wz = fz - convert_float8(z0);
+    indexV lx0 = local_v(x0, g->offset.x, g->shape.x, 1);
+    indexV lx1 = local_v(min(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
+    indexV ly0 = local_v(y0, g->offset.y, g->shape.y, sy);
+    indexV ly1 = local_v(min(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
+    indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
+    indexV lz1 = local_v(min(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
+    floatV c00 = LERP(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
+    floatV c10 = LERP(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
+    floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
+    floatV c11 = LERP(gather_v(src, lz1 + ly1 + lx0), gather_v(src, lz1 + ly1 + lx1), wx);
+    return LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
 }
 
 // Cubic B-spline weights w[0..3] of the 4 taps floor(f)-1 .. floor(f)+2 at t = f - floor(f),
@@ -116,10 +193,43 @@ inline void sample_cubic(global const SRC_T *src, const src_geometry *g, float3 
     }
 }
 
+// The padded coefficient block holds every stencil inside the cube (sample_cubic), so the
+// 4x4x4 stencil is placed once per lane (clamped to the block for safety) and its taps are
+// fixed offsets from there; sums in sample_cubic's order.
+inline floatV sample_cubic_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                             floatV fy, floatV fz)
+{
+    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+    floatV flx = floor(fx), fly = floor(fy), flz = floor(fz);
+    floatV wx[4], wy[4], wz[4];
+    bspline_weights_v(fx - flx, wx);
+    bspline_weights_v(fy - fly, wy);
+    bspline_weights_v(fz - flz, wz);
+    int8 x0 = clamp(convert_int8(flx) - 1 - g->offset.x, 0, max(g->shape.x - 4, 0));
+    int8 y0 = clamp(convert_int8(fly) - 1 - g->offset.y, 0, max(g->shape.y - 4, 0));
+    int8 z0 = clamp(convert_int8(flz) - 1 - g->offset.z, 0, max(g->shape.z - 4, 0));
+    indexV base = CONVERT_INDEX(x0) + CONVERT_INDEX(y0) * sy + CONVERT_INDEX(z0) * sz;
+    floatV acc = (floatV)(0.0f);
+    for (int k = 0; k < 4; ++k) {
+        for (int j = 0; j < 4; ++j) {
+            floatV wjk = wy[j] * wz[k];
+            indexV r = base + (j * sy + k * sz);
+            for (int i = 0; i < 4; ++i)
+                acc += (wx[i] * wjk) * gather_v(src, r + i);
+        }
+    }
+    return acc;
+}
+
+// SAMPLE(src, g, f, out): one point, CHANNELS values; SAMPLE_V(src, g, fx, fy, fz): 8 lanes of
+// one channel. Both at full-volume continuous indices.
 #if ORDER == 0
 #define SAMPLE sample_nearest
+#define SAMPLE_V sample_nearest_v
 #elif ORDER == 1
 #define SAMPLE sample_linear
+#define SAMPLE_V sample_linear_v
 #else
 #define SAMPLE sample_cubic
+#define SAMPLE_V sample_cubic_v
 #endif

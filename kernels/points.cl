@@ -1,6 +1,8 @@
 // Point kernels: phi and phi^-1 on (n, 3) float arrays (meshes, landmarks).
 // Concatenated after closed_form.cl. Points are in a frame chosen by the host (the net's
 // normalised frame) so float32 keeps its relative precision.
+//
+// Defines: those of closed_form.cl (QUADRIC_AXIS; inverse_points).
 
 kernel void inverse_points(global const float *xyz, global float *stu,
                            constant const float *blk, int n)

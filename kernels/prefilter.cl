@@ -11,7 +11,10 @@
 // the device has it), so the output is rounded to float32 once, as the host's float64
 // coefficients are.
 //
-// Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic).
+// Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic). Shared with
+// the host, which passes it to every build (birffd_cl/engine/opencl.py, shared_defines; the
+// fallback below carries the same value, tests/test_kernel_constants.py holds them equal):
+// PREFILTER_LANES (lines per work-item, LANES here; launch.PREFILTER_LANES).
 
 #if USE_FP64
 typedef double ACC_T;
@@ -26,7 +29,13 @@ typedef float16 accV;
 // Terms of the causal initial sum: |z|^HORIZON < 2e-14.
 #define HORIZON 24
 // Lines per work-item: independent recursions side by side hide one chain's latency.
-#define LANES 16
+#ifndef PREFILTER_LANES
+#define PREFILTER_LANES 16
+#endif
+#if PREFILTER_LANES != 16
+#error "the prefilter's lanes are 16-wide vectors"
+#endif
+#define LANES PREFILTER_LANES
 
 // Lane l of a line element at p is p[l * lane]; only the first nl lanes are real (the
 // others repeat the last one and are not stored).

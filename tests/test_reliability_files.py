@@ -317,7 +317,8 @@ HOSTILE_LATTICES = {
     "zero denominator": '{"control_points": ' + CUBE % '"1/0"' + "}",
     "NaN": '{"control_points": ' + CUBE % "NaN" + "}",
     "Infinity": '{"control_points": ' + CUBE % "-Infinity" + "}",
-    "not birational": '{"control_points": ' + CUBE % "3" + "}",
+    # p100 off the T0 and Υ0 planes: only one planar face pair is left
+    "not birational": '{"control_points": ' + CUBE.replace("[%s,0,0]", "[3,0.5,0.5]") + "}",
     "top-level list": "[1, 2]",
     "truncated": CP[:40],
     "deep nesting": "[" * 100000 + "]" * 100000,

@@ -94,7 +94,7 @@ def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
     first) at the output voxels of the planes `z_range`, `(nz', ny, nx, 3)`, from the map's
     stage blocks; NaN where a later map of a chain is undone outside its cube."""
     nz, ny, nx = wmap.out_grid.shape
-    if wmap.stages == 1:
+    if wmap.stages == 1 and wmap.single_maps:
         return closed_form.inverse_map_grid(wmap.blocks[0], z_range, ny, nx)
     iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(ny), np.arange(nx), indexing="ij")
     points = np.stack([ix, iy, iz], axis=-1).reshape(-1, 3).astype(np.float64)

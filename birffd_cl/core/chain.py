@@ -12,7 +12,11 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from .cells import BirationalLattice
 from .solver import BirationalFFD, as_box
+
+MAP_TYPES = (BirationalFFD, BirationalLattice)
+"""What a chain holds: single maps and lattices of cells."""
 
 BOUNDS_FACE_SAMPLES = 129
 """Samples per edge of each cube face used for a chain's `bounds` (a single map's are exact)."""
@@ -36,11 +40,11 @@ class Chain:
         for m in maps:
             if isinstance(m, Chain):
                 flat.extend(m.maps)
-            elif isinstance(m, BirationalFFD) or _unresolved(m):
+            elif isinstance(m, MAP_TYPES) or _unresolved(m):
                 flat.append(m)
             else:
-                raise TypeError(f"a chain holds BirationalFFD maps, chains or nets waiting "
-                                f"for a rest box (BoxLattice), got {type(m).__name__}")
+                raise TypeError(f"a chain holds BirationalFFD maps, lattices, chains or nets "
+                                f"waiting for a rest box (BoxLattice), got {type(m).__name__}")
         if not flat:
             raise ValueError("a chain needs at least one map")
         self.maps: tuple[BirationalFFD, ...] = tuple(flat)

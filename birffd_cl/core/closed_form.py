@@ -29,6 +29,10 @@ import numpy as np
 PLANES_PER_AXIS = 6
 BLOCK_SIZE = 3 * PLANES_PER_AXIS * 4
 PLANE_NAMES = ("P", "Q", "A0", "B0", "A1", "B1")
+PLANE_P, PLANE_Q, PLANE_A0, PLANE_B0, PLANE_A1, PLANE_B1 = range(PLANES_PER_AXIS)
+"""Each plane's index within its axis, in `PLANE_NAMES` order. These constants and
+`PLANES_PER_AXIS`, `BLOCK_SIZE` reach every kernel build as `-D` defines
+(`opencl.shared_defines`); `kernels/closed_form.cl` holds the same values as fallbacks."""
 
 
 def planar_axis(plane0: np.ndarray, plane1_scaled: np.ndarray) -> np.ndarray:

@@ -183,8 +183,8 @@ def _apex(a, b, t, s, s_inv, free) -> BirationalFFD:
 def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Keyframe:
     why = _mismatch(a, b)
     if why:
-        raise KeyframeError(f"cannot interpolate {pair}: {why}; keyframes to be interpolated "
-                            "must belong to the same class")
+        raise KeyframeError(f"cannot interpolate {pair}: {why}",
+                            hint="keyframes to be interpolated must belong to the same class")
     if t == 0.0:
         return a
     if t == 1.0:

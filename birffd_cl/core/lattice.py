@@ -34,6 +34,7 @@ import numpy as np
 
 from ..io.atomic import atomic_write_text
 from .chain import Chain, compose
+from .errors import HintedError
 from .solver import BirationalFFD, NotBirationalError, as_box, solve
 
 FORMAT = "birffd-lattice"
@@ -51,8 +52,9 @@ UNRESOLVED = ("this net is in box units and has no rest box yet: call on_box((lo
               "with_rest_box((lo, hi)), or warp it (the input's box is used)")
 
 
-class LatticeFileError(ValueError):
-    """A lattice file is missing, unreadable or invalid; the message names the file."""
+class LatticeFileError(HintedError, ValueError):
+    """A lattice file is missing, unreadable or invalid; the message names the file (and a
+    `hint`, where there is one, what to give instead)."""
 
 
 def _number(value, where: str, path: str) -> float:
@@ -222,7 +224,8 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
             ffd = solve(cp, free, rest_box=box)
     except NotBirationalError as exc:
         units = " (control points in box units)" if box_units else ""
-        raise NotBirationalError(f"{where}{units}: {exc}") from None
+        raise NotBirationalError(f"{where}{units}: {exc.message}", hint=exc.hint,
+                                 cli_hint=exc.cli_hint) from None
     if "kind" in doc and doc["kind"] != ffd.kind:
         raise LatticeFileError(f"{where}: 'kind' says {doc['kind']}, the net is of kind {ffd.kind}")
     if doc.get("weights") is not None:
@@ -399,5 +402,6 @@ def example_path(name: str) -> Path:
     p = Path(str(files("birffd_cl.data.lattices") / f"{name}.json"))
     if not p.exists():
         available = sorted(q.stem for q in p.parent.glob("*.json"))
-        raise LatticeFileError(f"no bundled lattice {name!r}; available: {', '.join(available)}")
+        raise LatticeFileError(f"no bundled lattice {name!r}",
+                               hint=f"available: {', '.join(available)}")
     return p

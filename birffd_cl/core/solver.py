@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import closed_form
+from .errors import HintedError
 from .geometry import (
     fit_plane,
     homogeneous,
@@ -41,8 +42,9 @@ KIND_OF_QUADRIC_AXIS = {None: "111", 2: "112", 1: "121", 0: "211"}
 QUADRIC_AXIS_OF_KIND = {v: k for k, v in KIND_OF_QUADRIC_AXIS.items()}
 
 
-class NotBirationalError(ValueError):
-    """The net is outside the birational classes of MATH.md, with the reason."""
+class NotBirationalError(HintedError, ValueError):
+    """The net is outside the birational classes of MATH.md, with the reason (and, where
+    there is one, a `hint`)."""
 
 
 def _idx(i: int, j: int, k: int) -> str:
@@ -561,7 +563,8 @@ def solve(control_points, free_weights=None, *, tol: float | None = None,
         with np.errstate(all="ignore"):
             if not np.all(np.isfinite(np.ptp(cp.reshape(8, 3), axis=0))):
                 raise NotBirationalError(
-                    "control points span more than float64 can represent; rescale the net")
+                    "control points span more than float64 can represent",
+                    hint="rescale the net")
             ffd = _solve(cp, w_free, tol)
             _verify(ffd, tol)
     except (np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as exc:

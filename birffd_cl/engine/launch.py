@@ -15,8 +15,14 @@ CL_TYPES = {
     np.dtype(np.float64): "double",
 }
 CUBIC_PAD = 12
+"""Edge voxels padding order 3's B-spline coefficients on each side (`CUBIC_PAD` in warp.cl)."""
 VARIANTS = ("row", "voxel")
-PREFILTER_LANES = 16  # LANES in prefilter.cl
+ROW_LANES = 8
+"""Output voxels per step of the row kernel, its float8 lanes (`VW` in warp.cl)."""
+PREFILTER_LANES = 16
+"""Lines per prefilter work-item, its 16-wide vectors (`PREFILTER_LANES` in prefilter.cl).
+`CUBIC_PAD`, `ROW_LANES` and `PREFILTER_LANES` reach every kernel build as `-D` defines
+(`opencl.shared_defines`); the .cl files hold the same values as fallbacks."""
 PREFILTER_GROUP = 4
 """Prefilter work-items per work-group: PoCL's default puts a 128³ volume's 1,520 lines in
 one group, run by one core (37 ms; with 4: 19 ms)."""
@@ -98,7 +104,7 @@ def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preser
         "AFFINE_MASK": affine_mask, "WIDE_INDEX": int(wide_index),
         "ORDER": order, "MODE_NEAREST": int(mode == "nearest"),
         "MASS_PRESERVING": int(mass_preserving), "CHANNELS": channels,
-        "QUADRIC_AXIS": quadric_axis, "CUBIC_PAD": CUBIC_PAD if order == 3 else 0,
+        "QUADRIC_AXIS": quadric_axis,
         "CHAIN": int(chain), "INDEX_MAP": int(index_map), "INDEX_BOX": int(index_box),
         **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
     }

@@ -6,6 +6,13 @@ from __future__ import annotations
 
 import os
 
+from ..core.errors import HintedError
+
+
+class OutOfMemoryError(HintedError, MemoryError):
+    """An allocation refused before it is made (or a working set over its limit): what
+    needs how much, and the hint how to need less."""
+
 
 def available_memory() -> int | None:
     """Bytes of memory available now (Linux `MemAvailable`), or None if unknown."""
@@ -31,11 +38,12 @@ def format_bytes(n: float) -> str:
     raise AssertionError("unreachable")
 
 
-def check_allocation(nbytes: int, what: str, hint: str = "") -> None:
-    """Raise `MemoryError` naming `what` if `nbytes` exceed the memory available now."""
+def check_allocation(nbytes: int, what: str, hint: str | None = None,
+                     cli_hint: str | None = None) -> None:
+    """Raise `OutOfMemoryError` naming `what` (with the `HintedError` hints) if `nbytes`
+    exceed the memory available now."""
     avail = available_memory()
     if avail is not None and nbytes > avail:
-        raise MemoryError(
+        raise OutOfMemoryError(
             f"{what} needs {format_bytes(nbytes)}, more than the {format_bytes(avail)} of "
-            f"memory available{hint}"
-        )
+            "memory available", hint=hint, cli_hint=cli_hint)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
+
+from ..core.errors import HintedError
 
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
@@ -18,10 +21,15 @@ PROGRAM_FILES = {
     "prefilter": ("types.cl", "prefilter.cl"),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
+NUMPY_FALLBACK = "use backend='numpy' as a fallback"
+CLI_FALLBACK = "--backend numpy is the fallback"
 
 
-class OpenCLUnavailableError(RuntimeError):
-    """No usable OpenCL platform/device; the message says how to get one."""
+class OpenCLUnavailableError(HintedError, RuntimeError):
+    """No usable OpenCL platform/device; the message says how to get one. Its command-line
+    hint names the numpy backend, the fallback."""
+
+    cli_hint = CLI_FALLBACK
 
 
 class OpenCLRuntimeError(OpenCLUnavailableError):
@@ -42,13 +50,13 @@ def reported(rt, what: str) -> Iterator[None]:
         yield
     except cl.Error as exc:
         text = " ".join(str(exc).split())
-        hint = ("; a smaller memory limit (memory_limit, --memory-limit) makes smaller slabs"
-                if isinstance(exc, cl.MemoryError) or any(e in text for e in _RESOURCE_ERRORS)
-                else "")
+        smaller = ("a smaller memory limit (memory_limit, --memory-limit) makes smaller slabs; "
+                   if isinstance(exc, cl.MemoryError) or any(e in text for e in _RESOURCE_ERRORS)
+                   else "")
         raise OpenCLRuntimeError(
             f"OpenCL failed on {getattr(rt.device, 'name', 'the device')} while {what} "
-            f"({type(exc).__name__}: {text}){hint}; use backend='numpy' as a fallback"
-        ) from exc
+            f"({type(exc).__name__}: {text})", hint=smaller + NUMPY_FALLBACK,
+            cli_hint=smaller + CLI_FALLBACK) from exc
 
 
 def default_cache_dir() -> Path:
@@ -75,6 +83,41 @@ def ensure_pocl_cache_dir() -> str:
     return str(path)
 
 
+@functools.cache
+def shared_defines() -> dict[str, int]:
+    """The constants the host and the kernels share, from their one home in Python, as the
+    `-D` defines of every program build (`Runtime.kernel`). Each .cl file that uses one holds
+    the same value as an `#ifndef` fallback, so it still builds on its own;
+    `tests/test_kernel_constants.py` holds the two equal."""
+    from ..core import closed_form
+    from . import launch, warpmap
+
+    return {
+        "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
+        "BLOCK_SIZE": closed_form.BLOCK_SIZE,
+        **{f"PLANE_{name}": getattr(closed_form, f"PLANE_{name}")
+           for name in closed_form.PLANE_NAMES},
+        "INDEX_MAP_FLOATS": warpmap.INDEX_MAP_FLOATS,
+        "CUBIC_PAD": launch.CUBIC_PAD,
+        "VW": launch.ROW_LANES,
+        "PREFILTER_LANES": launch.PREFILTER_LANES,
+    }
+
+
+def build_options(defines: dict | None = None) -> tuple[str, ...]:
+    """The build options of a program with `defines`: the defaults, then every define,
+    `shared_defines()` included, as `-DNAME=value` in name order. A define that gives a
+    shared constant another value is refused."""
+    shared = shared_defines()
+    defines = dict(defines or {})
+    clash = sorted(k for k, v in defines.items() if k in shared and str(v) != str(shared[k]))
+    if clash:
+        raise ValueError(f"{', '.join(clash)} are shared with the host "
+                         "(opencl.shared_defines) and cannot be set per build")
+    merged = {**shared, **defines}
+    return tuple(DEFAULT_BUILD_OPTIONS) + tuple(f"-D{k}={v}" for k, v in sorted(merged.items()))
+
+
 def kernel_source(name: str) -> str:
     """Text of one `.cl` file shipped in `birffd_cl.kernels`."""
     return (files("birffd_cl.kernels") / name).read_text(encoding="utf-8")
@@ -92,12 +135,11 @@ class Runtime:
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def kernel(self, program: str, name: str, defines: dict | None = None):
-        """The `Kernel` object `name` of `program` built with `defines` (built once, kept)."""
+        """The `Kernel` object `name` of `program` built with `defines` and the shared
+        constants (`build_options`; built once, kept)."""
         import pyopencl as cl
 
-        options = tuple(DEFAULT_BUILD_OPTIONS) + tuple(
-            f"-D{k}={v}" for k, v in sorted((defines or {}).items())
-        )
+        options = build_options(defines)
         key = (program, options)
         with self._lock:
             prg = self._programs.get(key)
@@ -111,7 +153,7 @@ class Runtime:
                                   if "error:" in ln), log.splitlines()[0] if log else "")
                     err = OpenCLUnavailableError(
                         f"OpenCL build of {program} failed on {self.device.name} with "
-                        f"{' '.join(options)}: {first}; use backend='numpy' as a fallback"
+                        f"{' '.join(options)}: {first}", hint=NUMPY_FALLBACK
                     )
                     err.build_log = log
                     raise err from exc
@@ -153,9 +195,9 @@ def list_devices() -> list[tuple[int, int, object]]:
         platforms = cl.get_platforms()
     except cl.Error as exc:
         raise OpenCLUnavailableError(
-            f"no OpenCL platform found ({exc}); install one: {INSTALL_HINT}; "
-            "or use backend='numpy'"
-        ) from exc
+            f"no OpenCL platform found ({exc})",
+            hint=f"install one: {INSTALL_HINT}; or use backend='numpy'",
+            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}") from exc
     out = []
     for pi, platform in enumerate(platforms):
         try:
@@ -165,8 +207,8 @@ def list_devices() -> list[tuple[int, int, object]]:
         out.extend((pi, di, dev) for di, dev in enumerate(devices))
     if not out:
         raise OpenCLUnavailableError(
-            f"no OpenCL device found; install one: {INSTALL_HINT}; or use backend='numpy'"
-        )
+            "no OpenCL device found", hint=f"install one: {INSTALL_HINT}; or use backend='numpy'",
+            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}")
     return out
 
 
@@ -187,11 +229,14 @@ def _pick_device(device):
         for p, d, dev in devices:
             if p == pi and d == di:
                 return dev
-        raise OpenCLUnavailableError(f"no OpenCL device {spec!r}; see `birffd devices`")
+        raise OpenCLUnavailableError(f"no OpenCL device {spec!r}", hint="see `birffd devices`",
+                                     cli_hint=f"see `birffd devices`; {CLI_FALLBACK}")
     for _, _, dev in devices:
         if spec.lower() in dev.name.lower() or spec.lower() in dev.platform.name.lower():
             return dev
-    raise OpenCLUnavailableError(f"no OpenCL device matching {spec!r}; see `birffd devices`")
+    raise OpenCLUnavailableError(f"no OpenCL device matching {spec!r}",
+                                 hint="see `birffd devices`",
+                                 cli_hint=f"see `birffd devices`; {CLI_FALLBACK}")
 
 
 def get_runtime(device=None) -> Runtime:

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import closed_form
-
 NUMPY_CHUNK_POINTS = 1 << 19
 """Output voxels the numpy reference evaluates at a time (about 400 bytes each)."""
 
@@ -110,10 +108,10 @@ def jacobian_planes(wmap, z_range, *, cval) -> np.ndarray:
     x = _index_grid(wmap.out_grid.shape, z_range)
     inside = np.ones(len(x), bool)
     p = x
-    for k in range(wmap.stages):
-        p = closed_form.inverse_map(wmap.blocks[k], p)
+    for st in wmap.stage_list:
+        p, ident = st.inverse(p, with_identity=True)
         with np.errstate(invalid="ignore"):
-            inside &= np.all((p >= 0.0) & (p <= 1.0), axis=1)
+            inside &= ident | np.all((p >= 0.0) & (p <= 1.0), axis=1)
     out = np.full(len(x), float(cval))
     if inside.any():
         det = wmap.inverse_jacobian_det(x[inside])

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.chain import Chain
+from ..core.chain import MAP_TYPES, Chain
 from ..core.grid import Grid, output_grid
-from ..core.solver import BirationalFFD
 from . import warpmap
 
 ORDERS = (0, 1, 3)
@@ -38,15 +37,15 @@ def resolve(deformation, in_grid: Grid):
     box = in_grid.world_box()
     if isinstance(deformation, Chain):
         return deformation.with_rest_box(box)
-    if isinstance(deformation, BirationalFFD):
+    if isinstance(deformation, MAP_TYPES):
         return deformation if deformation.rest_box is not None else deformation.with_rest_box(box)
     if callable(getattr(deformation, "with_rest_box", None)) and getattr(
             deformation, "rest_box", 0) is None:
-        resolved = deformation.with_rest_box(box)  # e.g. a lattice in box units
-        if isinstance(resolved, BirationalFFD | Chain):
+        resolved = deformation.with_rest_box(box)  # e.g. a net in box units
+        if isinstance(resolved, MAP_TYPES + (Chain,)):
             return resolved
-    raise TypeError(f"deformation must be a BirationalFFD or a Chain (birffd_cl.compose), "
-                    f"got {type(deformation).__name__}")
+    raise TypeError(f"deformation must be a BirationalFFD, a BirationalLattice or a Chain "
+                    f"(birffd_cl.compose), got {type(deformation).__name__}")
 
 
 @dataclass(frozen=True, eq=False)

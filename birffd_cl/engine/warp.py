@@ -159,8 +159,10 @@ def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool,
         parts.append("the cubic B-spline coefficients")
     if need:
         memory.check_allocation(need, " and ".join(parts),
-                                "; use a smaller output grid (output_shape / output_spacing) "
-                                "or pass out= (e.g. a numpy.memmap)")
+                                hint="use a smaller output grid (output_shape / output_spacing) "
+                                     "or pass out= (e.g. a numpy.memmap)",
+                                cli_hint="use a smaller output grid "
+                                         "(--output-shape / --output-spacing)")
 
 
 def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
@@ -229,10 +231,10 @@ def plan_slabs(spec: WarpSpec, data: np.ndarray, *, memory_limit: int | None,
         depth = -(-depth // 2)
         slabs = slabs_for(depth)
     if working_set(slabs) > limit:
-        raise MemoryError(
+        raise memory.OutOfMemoryError(
             f"even one output plane needs {working_set(slabs) / 2**20:.0f} MiB, over the "
-            f"memory limit of {limit / 2**20:.0f} MiB; raise memory_limit or reduce the grid"
-        )
+            f"memory limit of {limit / 2**20:.0f} MiB", hint="raise memory_limit or reduce "
+            "the grid", cli_hint="raise --memory-limit or reduce the grid")
     return slabs
 
 

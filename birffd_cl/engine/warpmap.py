@@ -28,8 +28,14 @@ import numpy as np
 from ..core import closed_form
 from ..core.chain import Chain, as_chain
 from ..core.grid import Grid
+from .stages import SINGLE, Stage, make_stage
 
+STAGE_HEADER = 20
+"""Floats of each stage's header at the start of the kernels' constant buffer: kind, L, M,
+N, offset of its blocks, identity outside, 2 spare, and its scaled `to_rest` rows (3x4)."""
 INDEX_MAP_FLOATS = 12
+"""Floats of the index map `[M | c]` after the stage blocks (every kernel build's
+`INDEX_MAP_FLOATS`, `opencl.shared_defines`; warp.cl holds the same value as a fallback)."""
 
 
 def _rest_affine(box) -> np.ndarray:
@@ -55,10 +61,8 @@ class WarpMap:
     chain: Chain
     in_grid: Grid
     out_grid: Grid
-    blocks: np.ndarray
-    """`(S, BLOCK_SIZE)`: stage 0 in output-index coordinates, stage k in stage k-1's."""
-    quadric_axis: int
-    """Stage 0's quadric axis (later stages are evaluated in the full form)."""
+    stage_list: tuple[Stage, ...]
+    """Stage 0 in output-index coordinates, stage k in stage k-1's parameters."""
     scale: np.ndarray
     """`K` `(x, y, z)`: the last stage's parameters are scaled to `q = K p`."""
     index_map: np.ndarray
@@ -68,12 +72,39 @@ class WarpMap:
 
     @property
     def stages(self) -> int:
-        return len(self.blocks)
+        return len(self.stage_list)
+
+    @property
+    def quadric_axis(self) -> int:
+        """Stage 0's quadric axis (-1: hexahedral, or a lattice; later stages are evaluated
+        in the full form)."""
+        return self.stage_list[0].quadric_axis
+
+    @property
+    def single_maps(self) -> bool:
+        """Whether every stage is one map (no lattice)."""
+        return all(st.kind == SINGLE for st in self.stage_list)
+
+    @property
+    def blocks(self) -> np.ndarray:
+        """`(S, BLOCK_SIZE)`, one block a stage (single maps only)."""
+        if not self.single_maps:
+            raise ValueError("a lattice stage has one block per cell: use stage_list")
+        return np.stack([st.blocks[0] for st in self.stage_list])
+
+    def stage_scale(self, k: int) -> np.ndarray:
+        """Scale of stage k's parameters: `K` for the last, 1 for the others."""
+        return self.scale if k == self.stages - 1 else np.ones(3)
+
+    @property
+    def identity_outside(self) -> bool:
+        """Whether a stage is the identity outside its cube (a lattice with fixed faces)."""
+        return any(st.identity_outside for st in self.stage_list)
 
     @property
     def first_scale(self) -> np.ndarray:
         """Scale of stage 0's parameters: `K` for one map, 1 when more stages follow."""
-        return self.scale if self.stages == 1 else np.ones(3)
+        return self.stage_scale(0)
 
     @cached_property
     def identity_index(self) -> bool:
@@ -138,11 +169,13 @@ class WarpMap:
         points that sample the input (`mode="nearest"` clamps each stage instead)."""
         valid = np.ones(len(x), bool)
         p = x
-        for k in range(self.stages):
-            scale = self.first_scale if k == 0 else (self.scale if k == self.stages - 1
-                                                     else np.ones(3))
-            p = closed_form.inverse_map(self.blocks[k], p) * scale
-            valid, p = _stage_ok(p, scale, mode, valid)
+        for k, st in enumerate(self.stage_list):
+            scale = self.stage_scale(k)
+            p, ident = st.inverse(p, with_identity=True)
+            p = p * scale
+            ok, clamped = _stage_ok(p, scale, mode, valid)
+            p = np.where(ident[:, None], p, clamped)
+            valid = np.where(ident, valid, ok)
         f = self.input_index(p)
         if self.index_box:
             n = self.in_grid.size_xyz
@@ -158,41 +191,69 @@ class WarpMap:
         stages as the kernels treat them (NaN where they leave their cube, or clamped to
         it with `mode="nearest"`)."""
         p = x
-        for k in range(self.stages):
-            p = closed_form.inverse_map(self.blocks[k], p)
+        for k, st in enumerate(self.stage_list):
+            p, ident = st.inverse(p, with_identity=True)
             if k < self.stages - 1:
-                _, p = _stage_ok(p, np.ones(3), mode, np.ones(len(p), bool))
+                _, q = _stage_ok(p, np.ones(3), mode, np.ones(len(p), bool))
                 if mode != "nearest":
                     with np.errstate(invalid="ignore"):
-                        p[~np.all((p >= 0.0) & (p <= 1.0), axis=1)] = np.nan
+                        q[~np.all((q >= 0.0) & (q <= 1.0), axis=1)] = np.nan
+                p = np.where(ident[:, None], p, q)
         return p
 
     def inverse_jacobian_det(self, x: np.ndarray, mode: str = "constant") -> np.ndarray:
         """`det d p / d x` of the last map's (unscaled) parameters at output-index points."""
         det = np.ones(len(x))
         p = x
-        for k in range(self.stages):
-            det = det * np.linalg.det(closed_form.inverse_jacobian(self.blocks[k], p))
-            p = closed_form.inverse_map(self.blocks[k], p)
+        for st in self.stage_list:
+            det = det * st.inverse_jacobian_det(p)
+            p, ident = st.inverse(p, with_identity=True)
             if mode == "nearest":
-                p = np.clip(p, 0.0, 1.0)
+                p = np.where(ident[:, None], p, np.clip(p, 0.0, 1.0))
         return det
 
     def kernel_buffer(self, unit_scale: bool = False) -> tuple[np.ndarray, int]:
-        """The kernels' constant buffer (stage blocks, then `[M | c]`) and stage 0's
-        `AFFINE_MASK`; `unit_scale`: stage 0 normalised for unscaled parameters (the
-        Jacobian kernel)."""
-        scale = np.ones(3) if unit_scale else self.first_scale
-        first, mask = closed_form.kernel_block(self.blocks[0], scale,
-                                               max(self.out_grid.shape), self.quadric_axis)
-        rest = [closed_form.fit_float32(b) for b in self.blocks[1:]]
-        values = np.concatenate([first, *rest, self.index_map.reshape(INDEX_MAP_FLOATS)])
+        """The kernels' constant buffer and stage 0's `AFFINE_MASK`.
+
+        Layout: a header of `STAGE_HEADER` floats per stage, the index map `[M | c]`, then
+        each stage's cell blocks. Stage 0 of one map is normalised by `kernel_block` (its
+        affine axes exact); every other block only rescaled into float32's range.
+        `unit_scale`: the last stage's parameters unscaled (the Jacobian kernel)."""
+        if self.single_maps:  # the kernels' layout of single maps: blocks, then [M | c]
+            first, mask = closed_form.kernel_block(
+                self.stage_list[0].blocks[0], np.ones(3) if unit_scale else self.first_scale,
+                max(self.out_grid.shape), self.quadric_axis)
+            rest = [closed_form.fit_float32(st.blocks[0]) for st in self.stage_list[1:]]
+            return np.concatenate([first, *rest, self.index_map.reshape(INDEX_MAP_FLOATS)]), mask
+        header, blocks, offset, mask = [], [], 0, 0
+        start = STAGE_HEADER * self.stages + INDEX_MAP_FLOATS
+        for k, st in enumerate(self.stage_list):
+            scale = np.ones(3) if unit_scale else self.stage_scale(k)
+            if k == 0 and st.kind == SINGLE:
+                first, mask = closed_form.kernel_block(st.blocks[0], scale,
+                                                       max(self.out_grid.shape),
+                                                       st.quadric_axis)
+                cells = [first]
+            else:
+                cells = [closed_form.fit_float32(b) for b in st.blocks]
+            to_rest = st.to_rest[1:] * scale[:, None]  # rows (c, x, y, z) of scale * p
+            header.append(np.concatenate([[st.kind, *st.cells, start + offset,
+                                           float(st.identity_outside), 0.0, 0.0],
+                                          to_rest.reshape(12)]))
+            blocks.extend(cells)
+            offset += closed_form.BLOCK_SIZE * len(cells)
+        values = np.concatenate([*header, self.index_map.reshape(INDEX_MAP_FLOATS), *blocks])
         return values, mask
 
     def defines(self, mode: str) -> dict:
+        """The `-D` defines of this map (besides order, types and channels)."""
+        first = self.stage_list[0]
         return {"CHAIN": self.stages - 1, "INDEX_MAP": int(not self.identity_index),
                 "INDEX_BOX": int(self.index_box), "QUADRIC_AXIS": self.quadric_axis,
-                "MODE_NEAREST": int(mode == "nearest")}
+                "MODE_NEAREST": int(mode == "nearest"), "LATTICE0": first.kind,
+                "LAT0_L": first.cells[0], "LAT0_M": first.cells[1], "LAT0_N": first.cells[2],
+                "IDENTITY0": int(first.identity_outside),
+                "LATER_LATTICES": int(any(st.kind != SINGLE for st in self.stage_list[1:]))}
 
 
 def _stage_ok(p, scale, mode, valid):
@@ -204,15 +265,13 @@ def _stage_ok(p, scale, mode, valid):
 
 
 def build(deformation, in_grid: Grid, out_grid: Grid) -> WarpMap:
-    """Bind `deformation` (a map or a chain; maps without a rest box take the input's
-    axis-aligned world box) to the grids."""
+    """Bind `deformation` (a map, a lattice or a chain; maps without a rest box take the
+    input's axis-aligned world box) to the grids."""
     chain = as_chain(deformation).with_rest_box(in_grid.world_box())
     maps = chain.maps[::-1]
-    blocks = [closed_form.compose_affine(maps[0].inverse_coefficients(),
-                                         out_grid.index_to_world())]
+    stages = [make_stage(maps[0], out_grid.index_to_world())]
     for prev, m in zip(maps, maps[1:], strict=False):
-        blocks.append(closed_form.compose_affine(m.inverse_coefficients(),
-                                                 _rest_affine(prev.rest_box)))
+        stages.append(make_stage(m, _rest_affine(prev.rest_box)))
     first = chain.maps[0]
     to_index = in_grid.world_to_index() @ _rest_affine(first.rest_box)
     g, c = to_index[1:, 1:], to_index[1:, 0]
@@ -222,6 +281,6 @@ def build(deformation, in_grid: Grid, out_grid: Grid) -> WarpMap:
     c = np.where(np.abs(c - np.rint(2 * c) / 2) <= 1e-9 * (1 + np.abs(c)), np.rint(2 * c) / 2, c)
     lo, hi = first.rest_box
     det_scale = float(np.prod(hi - lo) / np.prod(out_grid.spacing))
-    return WarpMap(chain=chain, in_grid=in_grid, out_grid=out_grid, blocks=np.stack(blocks),
-                   quadric_axis=maps[0].quadric_axis, scale=k,
-                   index_map=np.concatenate([m, c[:, None]], axis=1), det_scale=det_scale)
+    return WarpMap(chain=chain, in_grid=in_grid, out_grid=out_grid, stage_list=tuple(stages),
+                   scale=k, index_map=np.concatenate([m, c[:, None]], axis=1),
+                   det_scale=det_scale)

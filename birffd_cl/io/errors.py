@@ -10,21 +10,24 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..core.errors import HintedError
 from ..engine import memory
 
 PathArg = str | os.PathLike
 
 
-class VolumeFileError(ValueError):
+class VolumeFileError(HintedError, ValueError):
     """A volume file is missing, unsupported, corrupt or cannot be written.
 
-    The message always starts with the offending path; ``.path`` holds it.
+    The message always starts with the offending path; ``.path`` holds it. `hint` and
+    `cli_hint` are `HintedError`'s.
     """
 
-    def __init__(self, path: PathArg, problem: str) -> None:
+    def __init__(self, path: PathArg, problem: str, *, hint: str | None = None,
+                 cli_hint: str | None = None) -> None:
         self.path = os.fspath(path)
         self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
+        super().__init__(f"{self.path}: {problem}", hint=hint, cli_hint=cli_hint)
 
 
 def _check_readable_file(path: Path) -> None:

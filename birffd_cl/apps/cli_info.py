@@ -1,0 +1,365 @@
+"""`birffd solve`, `birffd info` and `birffd devices`: commands that describe a lattice,
+a volume or the OpenCL devices, as text or as JSON."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..core import closed_form
+from .cli_common import RAW, load_lattice_arg
+
+# ------------------------------------------------------------------------------------ solve
+
+
+def _box_text(box) -> str:
+    return f"{_fmt_vec(box[0])} .. {_fmt_vec(box[1])}"
+
+
+def _fmt_plane(plane: np.ndarray) -> str:
+    scale = np.abs(plane).max()
+    terms = []
+    for coef, var in zip(plane, ("", "x", "y", "z"), strict=True):
+        if abs(coef) <= 1e-13 * scale:
+            continue
+        sign = "-" if coef < 0 else "+"
+        terms.append(f"{sign} {abs(coef):.6g}{var}" if terms else f"{coef:.6g}{var}")
+    return " ".join(terms) or "0"
+
+
+def _fmt_form(planes: np.ndarray, n_idx: tuple[int, int], pq: tuple[int, int]) -> str:
+    """Text of `P*A + Q*B` for one axis, dropping zero products."""
+    parts = []
+    for pi, ai in zip(pq, n_idx, strict=True):
+        p, a = planes[pi], planes[ai]
+        if not np.any(p) or not np.any(a):
+            continue
+        if np.allclose(p, [1, 0, 0, 0]):
+            parts.append(f"({_fmt_plane(a)})")
+        else:
+            parts.append(f"({_fmt_plane(p)})·({_fmt_plane(a)})")
+    return " + ".join(parts)
+
+
+def inverse_formulas(ffd) -> list[str]:
+    """Human-readable closed-form inverse, one line per parameter."""
+    planes = closed_form.as_planes(ffd.inverse_coefficients())
+    lines = []
+    for axis, name in enumerate("stu"):
+        n = _fmt_form(planes[axis], (2, 3), (0, 1))
+        m = _fmt_form(planes[axis], (4, 5), (0, 1))
+        lines.append(f"{name} = N/(N+M),  N = {n},  M = {m}")
+    return lines
+
+
+def solve_report(ffd) -> dict:
+    """Machine-readable summary of a solved map (`birffd solve --json`); a chain's maps
+    under `"chain"`; a net in box units is reported on the unit box."""
+    from ..core.chain import Chain
+    from ..core.lattice import BoxLattice
+
+    if isinstance(ffd, Chain):
+        return {"kind": ffd.kind, "chain": [solve_report(m) for m in ffd.maps]}
+    box_units = isinstance(ffd, BoxLattice)
+    rest_box = ffd.rest_box
+    ffd = ffd.unit if box_units else ffd
+    report = {
+        "kind": ffd.kind,
+        "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
+                    for i in range(2) for j in range(2) for k in range(2)},
+        "free_weights": ffd.free_weights.tolist(),
+        "planes": {name: plane.tolist() for name, plane in ffd.planes.items()},
+        "apex": None if ffd.apex is None else ffd.apex.tolist(),
+        "constants": {k: float(v) for k, v in ffd.details.items()
+                      if k in ("alpha", "beta", "gamma", "epsilon")},
+        "bounds": None if box_units else [b.tolist() for b in ffd.bounds()],
+        "inverse_coefficients": ffd.inverse_coefficients().tolist(),
+        "inverse_layout": "3 axes (s,t,u) x planes (P,Q,A0,B0,A1,B1) x (c,x,y,z); "
+                          "N=P*A0+Q*B0, M=P*A1+Q*B1, param=N/(N+M)",
+        "inverse": inverse_formulas(ffd),
+        "rest_box": None if rest_box is None else [rest_box[0].tolist(), rest_box[1].tolist()],
+        "box_units": box_units,
+    }
+    return report
+
+
+def cmd_solve(args) -> int:
+    ffd = load_lattice_arg(args.lattice)
+    report = solve_report(ffd)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    if "chain" not in report:
+        _print_solve(ffd, report, "")
+        return 0
+    print(f"chain of {len(ffd.maps)} maps, applied first to last")
+    for n, (m, sub) in enumerate(zip(ffd.maps, report["chain"], strict=True)):
+        print(f"map {n}:")
+        _print_solve(m, sub, "  ")
+    return 0
+
+
+def _print_solve(ffd, report: dict, pad: str) -> None:
+    def say(text: str) -> None:
+        print(pad + text)
+
+    if report["box_units"]:
+        ffd = ffd.unit
+        say("control points in box units: planes, V and inverse are on the unit box "
+            "[0,1]^3 (the rest box is the input's box)")
+    if report["rest_box"] is not None:
+        say(f"rest box (x, y, z): {_box_text(report['rest_box'])}")
+    kinds = {"111": "hexahedral, type (1,1,1)", "112": "type (1,1,2): Υ faces are quadrics",
+             "121": "type (1,2,1): T faces are quadrics",
+             "211": "type (2,1,1): Σ faces are quadrics"}
+    say(f"kind: {ffd.kind} ({kinds[ffd.kind]})")
+    say("weights:")
+    for name, w in report["weights"].items():
+        say(f"  {name} = {w:.12g}")
+    say("boundary planes (unit normals, world units):")
+    for name, plane in ffd.planes.items():
+        say(f"  {name}: {_fmt_plane(np.asarray(plane))} = 0")
+    if ffd.apex is not None:
+        v = ffd.apex
+        if v[0] == 1:
+            say(f"V = ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
+        else:
+            say(f"V at infinity, direction ({v[1]:.9g}, {v[2]:.9g}, {v[3]:.9g})")
+    consts = ", ".join(f"{k} = {v:.9g}" for k, v in report["constants"].items())
+    say(f"constants: {consts}")
+    say("inverse (closed form):")
+    for line in report["inverse"]:
+        say(f"  {line}")
+
+
+def add_solve(sub) -> None:
+    p = sub.add_parser(
+        "solve",
+        help="classify a control net, solve its weights, print the inverse",
+        description="Classify a lattice, compute the 8 weights that make it birational and "
+                    "print the closed-form inverse.",
+        epilog="example: birffd solve figure2   (a bundled example)   "
+               "birffd solve my_net.json --json",
+    )
+    p.add_argument("lattice", nargs="?", default="figure2",
+                   help="lattice JSON file, or the name of a bundled example "
+                        "(figure2, figure3); default figure2")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_solve)
+
+
+# ------------------------------------------------------------------------------------- info
+
+
+def _is_lattice_arg(name: str) -> bool:
+    path = Path(name)
+    if name.lower().endswith(".json"):
+        return True
+    return not path.exists() and not path.suffix and "/" not in name and "%" not in name
+
+
+def lattice_info(ffd, source: str | None) -> dict:
+    """Summary of a lattice for `birffd info` (a chain's maps under `"chain"`). `rest_box`
+    is None where the map rests on the input's box; `bounds` None where that is unknown."""
+    from ..core.chain import Chain
+    from ..core.lattice import BOX_UNITS, BoxLattice
+
+    def box_list(box):
+        return None if box is None else [box[0].tolist(), box[1].tolist()]
+
+    if isinstance(ffd, Chain):
+        maps = [lattice_info(m, None) for m in ffd.maps]
+        known = all(m["rest_box"] is not None for m in maps)
+        return {"file": source, "type": "lattice", "kind": ffd.kind, "chain": maps,
+                "rest_box": maps[0]["rest_box"], "bounds": box_list(ffd.bounds()) if known
+                else None}
+    meta = ffd.details.get("file", {})
+    box_units = isinstance(ffd, BoxLattice)
+    return {
+        "file": source,
+        "type": "lattice",
+        "kind": ffd.kind,
+        "name": meta.get("name"),
+        "description": meta.get("description"),
+        "units": meta.get("units"),
+        "box_units": box_units or meta.get("units") == BOX_UNITS,
+        "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
+                    for i in range(2) for j in range(2) for k in range(2)},
+        "free_weights": ffd.free_weights.tolist(),
+        "rest_box": box_list(ffd.rest_box),
+        "bounds": None if box_units else box_list(ffd.bounds()),
+    }
+
+
+def _print_lattice(info: dict, pad: str) -> None:
+    units = "" if info.get("box_units") or info.get("units") in (None, "", "1") else (
+        f" {info['units']}")
+    if info["description"]:
+        print(f"{pad}description: {info['description']}")
+    print(f"{pad}weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
+    print(f"{pad}free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
+    box_units = "; control points in box units (fractions of it)" if info["box_units"] else ""
+    if info["rest_box"] is None:
+        print(f"{pad}rest box: the input's box (its axis-aligned world bounding box){box_units}")
+    else:
+        print(f"{pad}rest box (x, y, z): {_box_text(info['rest_box'])}{units}{box_units}")
+    if info["bounds"] is not None:
+        print(f"{pad}bounds (x, y, z): {_box_text(info['bounds'])}{units}")
+
+
+def volume_info(volume, source: str) -> dict:
+    """`describe_volume` plus the file name and world box, for `birffd info`."""
+    from ..core.grid import Grid
+    from ..io.volume_io import describe_volume
+
+    info = {"file": source, "type": "volume", **describe_volume(volume)}
+    if volume.is_axis_aligned:
+        lo, hi = Grid(volume.shape, volume.spacing, volume.origin).box()
+        info["box"] = [lo.tolist(), hi.tolist()]
+    try:
+        lo, hi = Grid.of(volume).world_box()
+        info["rest_box"] = [lo.tolist(), hi.tolist()]
+    except ValueError:  # a direction that is not orthonormal
+        pass
+    return info
+
+
+def _fmt_vec(values) -> str:
+    return "(" + ", ".join(f"{float(v):.6g}" for v in values) + ")"
+
+
+def cmd_info(args) -> int:
+    if _is_lattice_arg(args.file):
+        ffd = load_lattice_arg(args.file)
+        info = lattice_info(ffd, args.file)
+        if args.json:
+            print(json.dumps(info, indent=2))
+            return 0
+        if "chain" not in info:
+            print(f"{args.file}: lattice, kind {info['kind']}"
+                  + (f" ({info['name']})" if info["name"] else ""))
+            _print_lattice(info, "  ")
+            return 0
+        print(f"{args.file}: lattice, chain of {len(info['chain'])} maps, applied first to last")
+        for n, sub in enumerate(info["chain"]):
+            print(f"  map {n}: kind {sub['kind']}" + (f" ({sub['name']})" if sub["name"] else ""))
+            _print_lattice(sub, "    ")
+        if info["bounds"] is not None:
+            print(f"  bounds (x, y, z): {_box_text(info['bounds'])}")
+        return 0
+    from ..io.volume_io import read_volume
+
+    volume = read_volume(args.file)
+    info = volume_info(volume, args.file)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    fmt = f" ({info['format']})" if info.get("format") else ""
+    print(f"{args.file}: volume{fmt}")
+    print(f"  shape (z, y, x): {' x '.join(str(n) for n in info['shape'])}")
+    print(f"  channels: {info['channels']}")
+    print(f"  dtype: {info['dtype']} ({info['nbytes'] / 2**20:.2f} MiB)")
+    print(f"  spacing (x, y, z): {_fmt_vec(info['spacing'])}")
+    print(f"  origin (x, y, z): {_fmt_vec(info['origin'])}  (centre of voxel 0)")
+    direction = np.asarray(info["direction"])
+    if np.allclose(direction, np.eye(3)):
+        print("  direction: identity")
+    else:
+        print("  direction: " + ", ".join(_fmt_vec(row) for row in direction))
+    if "box" in info:
+        print(f"  box (x, y, z): {_fmt_vec(info['box'][0])} .. {_fmt_vec(info['box'][1])}")
+    if "rest_box" in info:
+        print(f"  rest box (x, y, z): {_box_text(info['rest_box'])}  (where a lattice without "
+              "one rests: the world bounding box, edge to edge)")
+    if info["min"] is None:
+        print("  value range: (no finite values)")
+    else:
+        nan = f", {info['nan_count']} NaN" if info["nan_count"] else ""
+        print(f"  value range: {info['min']:.6g} .. {info['max']:.6g}{nan}")
+    return 0
+
+
+def add_info(sub) -> None:
+    p = sub.add_parser(
+        "info", formatter_class=RAW,
+        help="describe a volume or a lattice file",
+        description="Print a volume's shape, dtype, channels, spacing, origin, direction and "
+                    "value range,\nor a lattice's kind, weights and bounds.",
+        epilog="examples:\n  birffd info head.nii.gz\n  birffd info slices/%04d.png --json\n"
+               "  birffd info figure2        (a bundled lattice)",
+    )
+    p.add_argument("file", metavar="FILE", help="volume file / slice pattern / folder, or a "
+                                                "lattice .json (or bundled name)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_info)
+
+
+# ---------------------------------------------------------------------------------- devices
+
+
+def device_report() -> dict:
+    """OpenCL platforms and devices, the default device and PoCL's cache dir."""
+    from ..engine.opencl import get_runtime, list_devices
+
+    devices = list_devices()
+    import pyopencl as cl
+
+    default = get_runtime(None).device
+    rows = []
+    for pi, di, dev in devices:
+        rows.append({
+            "id": f"{pi}:{di}",
+            "default": dev.int_ptr == default.int_ptr,
+            "platform": dev.platform.name,
+            "platform_version": dev.platform.version,
+            "device": dev.name,
+            "type": cl.device_type.to_string(dev.type),
+            "compute_units": int(dev.max_compute_units),
+            "max_clock_mhz": int(dev.max_clock_frequency),
+            "global_mem_bytes": int(dev.global_mem_size),
+            "max_work_group_size": int(dev.max_work_group_size),
+            "version": dev.version,
+            "opencl_c_version": dev.opencl_c_version,
+            "driver_version": dev.driver_version,
+            "fp64": bool(dev.double_fp_config),
+        })
+    env = {k: os.environ[k] for k in ("BIRFFD_DEVICE", "PYOPENCL_CTX") if os.environ.get(k)}
+    return {"pocl_cache_dir": os.environ.get("POCL_CACHE_DIR"), "environment": env,
+            "devices": rows}
+
+
+def cmd_devices(args) -> int:
+    report = device_report()
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for row in report["devices"]:
+        mark = "  (default)" if row["default"] else ""
+        print(f"[{row['id']}] {row['device']}{mark}")
+        print(f"    platform: {row['platform']} ({row['platform_version']})")
+        print(f"    type {row['type']}, {row['compute_units']} compute units, "
+              f"{row['max_clock_mhz']} MHz, {row['global_mem_bytes'] / 2**30:.1f} GiB, "
+              f"fp64 {'yes' if row['fp64'] else 'no'}")
+        print(f"    {row['version']}; {row['opencl_c_version']}; driver {row['driver_version']}")
+    print(f"PoCL kernel cache: {report['pocl_cache_dir']}")
+    for key, value in report["environment"].items():
+        print(f"{key}={value}")
+    print("choose one with --device ID (e.g. --device 0:0) or a name substring; "
+          "BIRFFD_DEVICE sets the default")
+    return 0
+
+
+def add_devices(sub) -> None:
+    p = sub.add_parser(
+        "devices", formatter_class=RAW,
+        help="list OpenCL platforms and devices",
+        description="List OpenCL platforms and devices (compute units, versions), the default "
+                    "device\nand PoCL's kernel cache directory.",
+        epilog="examples:\n  birffd devices\n  birffd devices --json\n"
+               "  BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2",
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_devices)

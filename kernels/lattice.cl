@@ -1,0 +1,139 @@
+// Lattice stages: the closed-form inverse of a lattice of birational cells on 8 lanes.
+// Mirrored by birffd_cl/engine/stages.py (Stage.inverse). Concatenated after closed_form.cl.
+//
+// A lattice stage's cells are blocks of BLOCK_SIZE floats, cell (a, b, c) at
+// ((a * M + b) * N + c) * BLOCK_SIZE, each in the stage's input coordinates. A point's slab
+// along an axis is the number of inner slab boundaries it lies past (the sign of A0 of the
+// cell beyond each boundary); its parameter there is that slab's planar N / (N + M). A
+// column lattice's u cell is the first along the point's column whose quadric u parameter
+// is in [0, 1] (the two ends extrapolate). The global parameter is (slab + local) / count.
+//
+// Stage kinds: LATTICE_SINGLE 0 (one map), LATTICE_PLANE 1, LATTICE_COLUMN 2.
+
+#define LATTICE_SINGLE 0
+#define LATTICE_PLANE 1
+#define LATTICE_COLUMN 2
+
+inline float8 lat_plane(constant const float *pl, float8 x, float8 y, float8 z)
+{
+    return pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
+}
+
+inline constant const float *lat_cell(constant const float *cells, int a, int b, int c, int m,
+                                      int n)
+{
+    return cells + ((a * m + b) * n + c) * BLOCK_SIZE;
+}
+
+// Slab index (0 .. count - 1) of 8 points along `axis`.
+inline int8 lat_slab(constant const float *cells, int axis, int count, int m, int n, float8 x,
+                     float8 y, float8 z)
+{
+    int8 slab = (int8)(0);
+    for (int a = 1; a < count; ++a) {
+        int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
+        constant const float *pl = lat_cell(cells, ia, ib, ic, m, n)
+                                   + 4 * (PLANES_PER_AXIS * axis + PLANE_A0);
+        slab -= lat_plane(pl, x, y, z) >= 0.0f;  // true is -1 in vector comparisons
+    }
+    return slab;
+}
+
+// Planar parameter along `axis` of each point in its slab (only the slabs present are
+// evaluated).
+inline float8 lat_planar(constant const float *cells, int axis, int m, int n, int8 slab,
+                         float8 x, float8 y, float8 z)
+{
+    int lo = min(min(min(slab.s0, slab.s1), min(slab.s2, slab.s3)),
+                 min(min(slab.s4, slab.s5), min(slab.s6, slab.s7)));
+    int hi = max(max(max(slab.s0, slab.s1), max(slab.s2, slab.s3)),
+                 max(max(slab.s4, slab.s5), max(slab.s6, slab.s7)));
+    float8 out = (float8)(0.0f);
+    for (int a = lo; a <= hi; ++a) {
+        int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
+        constant const float *pl = lat_cell(cells, ia, ib, ic, m, n)
+                                   + 4 * PLANES_PER_AXIS * axis;
+        float8 a0 = lat_plane(pl + 4 * PLANE_A0, x, y, z);
+        float8 a1 = lat_plane(pl + 4 * PLANE_A1, x, y, z);
+        out = select(out, a0 / (a0 + a1), slab == a);
+    }
+    return out;
+}
+
+// Quadric u parameter of one cell at 8 points (the full form of axis 2).
+inline float8 lat_quadric_u(constant const float *blk, float8 x, float8 y, float8 z)
+{
+    constant const float *pl = blk + 4 * PLANES_PER_AXIS * 2;
+    float8 p = lat_plane(pl + 4 * PLANE_P, x, y, z), q = lat_plane(pl + 4 * PLANE_Q, x, y, z);
+    float8 nn = p * lat_plane(pl + 4 * PLANE_A0, x, y, z)
+                + q * lat_plane(pl + 4 * PLANE_B0, x, y, z);
+    float8 mm = p * lat_plane(pl + 4 * PLANE_A1, x, y, z)
+                + q * lat_plane(pl + 4 * PLANE_B1, x, y, z);
+    return nn / (nn + mm);
+}
+
+// (c, local u) along each point's column (a, b).
+inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 sa, int8 sb,
+                         float8 x, float8 y, float8 z, int8 *slab_c)
+{
+    int alo = min(min(min(sa.s0, sa.s1), min(sa.s2, sa.s3)), min(min(sa.s4, sa.s5),
+                                                                  min(sa.s6, sa.s7)));
+    int ahi = max(max(max(sa.s0, sa.s1), max(sa.s2, sa.s3)), max(max(sa.s4, sa.s5),
+                                                                  max(sa.s6, sa.s7)));
+    int blo = min(min(min(sb.s0, sb.s1), min(sb.s2, sb.s3)), min(min(sb.s4, sb.s5),
+                                                                  min(sb.s6, sb.s7)));
+    int bhi = max(max(max(sb.s0, sb.s1), max(sb.s2, sb.s3)), max(max(sb.s4, sb.s5),
+                                                                  max(sb.s6, sb.s7)));
+    float8 u = (float8)(0.0f);
+    int8 c_out = (int8)(0);
+    for (int a = alo; a <= ahi; ++a) {
+        for (int b = blo; b <= bhi; ++b) {
+            int8 mine = (sa == a) & (sb == b);
+            if (!any(mine))
+                continue;
+            int8 found = (int8)(0);
+            float8 u_first = (float8)(0.0f), u_last = (float8)(0.0f), u_hit = (float8)(0.0f);
+            int8 c_hit = (int8)(0);
+            for (int c = 0; c < n; ++c) {
+                float8 uc = lat_quadric_u(lat_cell(cells, a, b, c, m, n), x, y, z);
+                if (c == 0)
+                    u_first = uc;
+                u_last = uc;
+                int8 hit = ~found & (uc >= 0.0f) & (uc <= 1.0f);
+                u_hit = select(u_hit, uc, hit);
+                c_hit = select(c_hit, (int8)(c), hit);
+                found |= hit;
+            }
+            int8 low = ~found & (u_first < 0.0f);
+            int8 high = ~found & ~low;
+            u_hit = select(select(u_hit, u_first, low), u_last, high);
+            c_hit = select(select(c_hit, (int8)(0), low), (int8)(n - 1), high);
+            u = select(u, u_hit, mine);
+            c_out = select(c_out, c_hit, mine);
+        }
+    }
+    *slab_c = c_out;
+    return u;
+}
+
+// Global parameters (s, t, u) in [0, 1]^3 of a lattice stage at 8 points, times `scale`.
+inline void lattice_inverse_v(constant const float *cells, int kind, int l, int m, int n,
+                              float8 x, float8 y, float8 z, float3 scale, float8 *s,
+                              float8 *t, float8 *u)
+{
+    int8 sa = lat_slab(cells, 0, l, m, n, x, y, z);
+    int8 sb = lat_slab(cells, 1, m, m, n, x, y, z);
+    float8 ls = lat_planar(cells, 0, m, n, sa, x, y, z);
+    float8 lt = lat_planar(cells, 1, m, n, sb, x, y, z);
+    int8 sc;
+    float8 lu;
+    if (kind == LATTICE_COLUMN) {
+        lu = lat_column(cells, l, m, n, sa, sb, x, y, z, &sc);
+    } else {
+        sc = lat_slab(cells, 2, n, m, n, x, y, z);
+        lu = lat_planar(cells, 2, m, n, sc, x, y, z);
+    }
+    *s = (convert_float8(sa) + ls) * (scale.x / (float)l);
+    *t = (convert_float8(sb) + lt) * (scale.y / (float)m);
+    *u = (convert_float8(sc) + lu) * (scale.z / (float)n);
+}
