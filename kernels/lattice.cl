@@ -8,16 +8,21 @@
 // column lattice's u cell is the first along the point's column whose quadric u parameter
 // is in [0, 1] (the two ends extrapolate). The global parameter is (slab + local) / count.
 //
-// Stage kinds: LATTICE_SINGLE 0 (one map), LATTICE_PLANE 1, LATTICE_COLUMN 2.
+// Defines, shared with the host, which passes them to every build (birffd_cl/engine/
+// opencl.py, shared_defines; the fallbacks below carry the same values): the stage kinds
+// LATTICE_SINGLE (one map), LATTICE_PLANE, LATTICE_COLUMN (birffd_cl/engine/stages.py),
+// plus those of closed_form.cl (BLOCK_SIZE, PLANES_PER_AXIS, PLANE_*).
 
+#ifndef LATTICE_SINGLE
 #define LATTICE_SINGLE 0
+#endif
+#ifndef LATTICE_PLANE
 #define LATTICE_PLANE 1
+#endif
+#ifndef LATTICE_COLUMN
 #define LATTICE_COLUMN 2
+#endif
 
-inline float8 lat_plane(constant const float *pl, float8 x, float8 y, float8 z)
-{
-    return pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
-}
 
 inline constant const float *lat_cell(constant const float *cells, int a, int b, int c, int m,
                                       int n)
@@ -34,7 +39,7 @@ inline int8 lat_slab(constant const float *cells, int axis, int count, int m, in
         int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
         constant const float *pl = lat_cell(cells, ia, ib, ic, m, n)
                                    + 4 * (PLANES_PER_AXIS * axis + PLANE_A0);
-        slab -= lat_plane(pl, x, y, z) >= 0.0f;  // true is -1 in vector comparisons
+        slab -= PLANE_AT(pl, x, y, z) >= 0.0f;  // true is -1 in vector comparisons
     }
     return slab;
 }
@@ -53,8 +58,8 @@ inline float8 lat_planar(constant const float *cells, int axis, int m, int n, in
         int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
         constant const float *pl = lat_cell(cells, ia, ib, ic, m, n)
                                    + 4 * PLANES_PER_AXIS * axis;
-        float8 a0 = lat_plane(pl + 4 * PLANE_A0, x, y, z);
-        float8 a1 = lat_plane(pl + 4 * PLANE_A1, x, y, z);
+        float8 a0 = PLANE_AT(pl + 4 * PLANE_A0, x, y, z);
+        float8 a1 = PLANE_AT(pl + 4 * PLANE_A1, x, y, z);
         out = select(out, a0 / (a0 + a1), slab == a);
     }
     return out;
@@ -64,11 +69,11 @@ inline float8 lat_planar(constant const float *cells, int axis, int m, int n, in
 inline float8 lat_quadric_u(constant const float *blk, float8 x, float8 y, float8 z)
 {
     constant const float *pl = blk + 4 * PLANES_PER_AXIS * 2;
-    float8 p = lat_plane(pl + 4 * PLANE_P, x, y, z), q = lat_plane(pl + 4 * PLANE_Q, x, y, z);
-    float8 nn = p * lat_plane(pl + 4 * PLANE_A0, x, y, z)
-                + q * lat_plane(pl + 4 * PLANE_B0, x, y, z);
-    float8 mm = p * lat_plane(pl + 4 * PLANE_A1, x, y, z)
-                + q * lat_plane(pl + 4 * PLANE_B1, x, y, z);
+    float8 p = PLANE_AT(pl + 4 * PLANE_P, x, y, z), q = PLANE_AT(pl + 4 * PLANE_Q, x, y, z);
+    float8 nn = p * PLANE_AT(pl + 4 * PLANE_A0, x, y, z)
+                + q * PLANE_AT(pl + 4 * PLANE_B0, x, y, z);
+    float8 mm = p * PLANE_AT(pl + 4 * PLANE_A1, x, y, z)
+                + q * PLANE_AT(pl + 4 * PLANE_B1, x, y, z);
     return nn / (nn + mm);
 }
 

@@ -2,8 +2,12 @@
 // work-item, and the Jacobian-determinant map. Concatenated after closed_form.cl and
 // interpolation.cl. Mirrored by birffd_cl/reference.py and birffd_cl/warpmap.py.
 //
-// The constant buffer holds CHAIN + 1 stage blocks, then the index map [M | c]
-// (INDEX_MAP_FLOATS = 12 floats, row-major 3 x 4). Stage 0 is given in output-index
+// The constant buffer holds a header of STAGE_HEADER floats per stage (kind, L, M, N, offset
+// of the stage's cell blocks, identity outside its cube, 2 spare, the rows (c, x, y, z) of
+// its scaled rest-box parameters, and for stage 0 the rows of output index -> input
+// index, used where it is the identity), the index map [M | c] (INDEX_MAP_FLOATS = 12 floats,
+// row-major 3 x 4), then the blocks of stage 0 (at STAGE_BASE), stage 1, ...: one block
+// for a single map, L * M * N for a lattice (lattice.cl). Stage 0 is given in output-index
 // coordinates of the whole output (x = (ix, iy, iz)); a launch covers the box of dst_shape
 // voxels starting at dst_first in that frame, so slabbed, tiled and one-pass results are
 // bitwise identical. Stage k > 0 takes stage k-1's parameters. The last stage's parameters
@@ -17,14 +21,19 @@
 // INDEX_MAP (0/1), INDEX_BOX (1: f outside the input box [-0.5, n - 0.5] is cval, or clamped
 // with MODE_NEAREST), CHANNELS (values per voxel), DST_T and STORE(p, i, v) (output type and
 // store, types.cl), DST_FLOAT and USE_FP64 (the row kernel stores 8 float lanes at once when
-// DST_FLOAT && !USE_FP64), plus those of closed_form.cl and interpolation.cl. Shared with the
+// DST_FLOAT && !USE_FP64), LATTICE0 (stage 0's kind: LATTICE_SINGLE, LATTICE_PLANE or
+// LATTICE_COLUMN, lattice.cl) with LAT0_L, LAT0_M, LAT0_N (its cells), LATER_LATTICES (1: a
+// later stage may be a lattice or the identity outside, read from its header), plus those
+// of closed_form.cl, interpolation.cl and lattice.cl. Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines; the
 // fallbacks below carry the same values, tests/test_kernel_constants.py holds them equal):
 // CUBIC_PAD (voxels of edge padding per side of order 3's coefficients, launch.CUBIC_PAD),
 // VW (voxels per step of the row kernel, its float8 lanes, launch.ROW_LANES),
-// INDEX_MAP_FLOATS (floats of the index map, warpmap.INDEX_MAP_FLOATS). Defined here:
+// INDEX_MAP_FLOATS (floats of the index map, warpmap.INDEX_MAP_FLOATS), STAGE_HEADER (floats
+// of a stage's header, warpmap.STAGE_HEADER). Defined here:
 // INPUT_PAD (this build's pad: CUBIC_PAD with ORDER 3, else 0), VECTOR_SAMPLING (the row
-// kernel samples its 8 lanes at once: one channel, no MASS_PRESERVING).
+// kernel samples its 8 lanes at once: one channel, no MASS_PRESERVING), DIRECT_IDENTITY
+// (stage 0 alone: its identity voxels sample the input at their own point).
 
 #ifndef MODE_NEAREST
 #define MODE_NEAREST 0
@@ -50,6 +59,24 @@
 #ifndef INDEX_MAP_FLOATS
 #define INDEX_MAP_FLOATS 12
 #endif
+#ifndef STAGE_HEADER
+#define STAGE_HEADER 32
+#endif
+#ifndef LATTICE0
+#define LATTICE0 0
+#endif
+#ifndef LAT0_L
+#define LAT0_L 1
+#endif
+#ifndef LAT0_M
+#define LAT0_M 1
+#endif
+#ifndef LAT0_N
+#define LAT0_N 1
+#endif
+#ifndef LATER_LATTICES
+#define LATER_LATTICES 0
+#endif
 #if VW != 8
 #error "the row kernel's lanes are float8"
 #endif
@@ -64,7 +91,17 @@
 #if CHANNELS == 1 && !MASS_PRESERVING
 #define VECTOR_SAMPLING 1
 #endif
-#define INDEX_OFFSET (BLOCK_SIZE * (CHAIN + 1))
+#if STAGE_HEADER != 32
+#error "a stage header is kind, L, M, N, offset, identity, 2 spare and two 3 x 4 blocks"
+#endif
+// Stage 0 alone and the identity outside its cube: those voxels take the input index of
+// their own point (the header's output-index -> input-index rows), exactly.
+#define DIRECT_IDENTITY (LATTICE0 && CHAIN == 0)
+#define INDEX_OFFSET (STAGE_HEADER * (CHAIN + 1))
+#define STAGE_BASE (INDEX_OFFSET + INDEX_MAP_FLOATS)
+#define STAGE0(blk) ((blk) + STAGE_BASE)
+#define STAGE_HDR(blk, k) ((blk) + STAGE_HEADER * (k))
+#define STAGE_CELLS(blk, k) ((blk) + (int)STAGE_HDR(blk, k)[4])
 
 typedef struct {
     float3 n_in;   // scale of the last stage's parameters: pn = param * n_in
@@ -93,8 +130,8 @@ typedef struct {
 #define STAGE_RULE(ok, c0, c1, c2, n) BOX_RULE(ok, c0, c1, c2, (float3)(0.0f), n)
 
 // The continuous input index (fx, fy, fz) of the last stage's (s, t, u), one point or lanes:
-// f = M q + c (INDEX_MAP 1) or q - 0.5; with INDEX_BOX, the rule against the input box
-// [-0.5, n_box - 0.5].
+// f = M q + c (INDEX_MAP 1) or q - 0.5 (the callers apply, with INDEX_BOX, the rule against
+// the input box [-0.5, n_box - 0.5]).
 #define INDEX_ROW(m, r, s, t, u) \
     ((m)[4 * (r)] * (s) + (m)[4 * (r) + 1] * (t) + (m)[4 * (r) + 2] * (u) + (m)[4 * (r) + 3])
 #if INDEX_MAP
@@ -110,14 +147,6 @@ typedef struct {
         (fy) = (t) - 0.5f; \
         (fz) = (u) - 0.5f; \
     } while (0)
-#endif
-#if INDEX_BOX
-#define INPUT_INDEX(blk, ok, fx, fy, fz, s, t, u, n_box) do { \
-        TO_INDEX(blk, fx, fy, fz, s, t, u); \
-        BOX_RULE(ok, fx, fy, fz, (float3)(-0.5f), (n_box) - 0.5f); \
-    } while (0)
-#else
-#define INPUT_INDEX(blk, ok, fx, fy, fz, s, t, u, n_box) TO_INDEX(blk, fx, fy, fz, s, t, u)
 #endif
 
 // Stage 0's pn at output-index point x (scale n).
@@ -138,44 +167,60 @@ inline int stage_ok(float3 *p, float3 n)
 
 // The whole chain at output-index x: the last stage's pn, and with MASS_PRESERVING the
 // product of the stages' det d(param)/d(input). 0 where no input maps.
+#if !LATTICE0 && !LATER_LATTICES
 inline int map_point(constant const float *blk, float3 x, float3 n, float3 *pn, float *det)
 {
 #if CHAIN == 0
-    *pn = scaled_inverse(blk, x, n);
+    *pn = scaled_inverse(STAGE0(blk), x, n);
 #if MASS_PRESERVING
-    *det = inverse_jacobian_det(blk, x);
+    *det = inverse_jacobian_det(STAGE0(blk), x);
 #endif
     return stage_ok(pn, n);
 #else
     float3 one = (float3)(1.0f);
-    float3 p = scaled_inverse(blk, x, one);
+    float3 p = scaled_inverse(STAGE0(blk), x, one);
 #if MASS_PRESERVING
-    *det = inverse_jacobian_det(blk, x);
+    *det = inverse_jacobian_det(STAGE0(blk), x);
 #endif
     if (!stage_ok(&p, one))
         return 0;
     for (int k = 1; k < CHAIN; ++k) {
 #if MASS_PRESERVING
-        *det *= inverse_jacobian_det_q(blk + BLOCK_SIZE * k, p, 1);
+        *det *= inverse_jacobian_det_q(STAGE_CELLS(blk, k), p, 1);
 #endif
-        p = stage_inverse(blk + BLOCK_SIZE * k, p, one);
+        p = stage_inverse(STAGE_CELLS(blk, k), p, one);
         if (!stage_ok(&p, one))
             return 0;
     }
 #if MASS_PRESERVING
-    *det *= inverse_jacobian_det_q(blk + BLOCK_SIZE * CHAIN, p, 1);
+    *det *= inverse_jacobian_det_q(STAGE_CELLS(blk, CHAIN), p, 1);
 #endif
-    *pn = stage_inverse(blk + BLOCK_SIZE * CHAIN, p, n);
+    *pn = stage_inverse(STAGE_CELLS(blk, CHAIN), p, n);
     return stage_ok(pn, n);
 #endif
 }
+#endif
 
 // Continuous input index of pn; 0 where it leaves the input box (INDEX_BOX, constant mode).
-inline int input_index(constant const float *blk, float3 pn, float3 n_box, float3 *f)
+// Continuous input index of pn (of output-index x itself where `direct`, DIRECT_IDENTITY);
+// 0 where it leaves the input box (INDEX_BOX, constant mode).
+inline int input_index(constant const float *blk, float3 pn, float3 x, int direct, float3 n_box,
+                       float3 *f)
 {
     int ok = 1;
     float fx, fy, fz;
-    INPUT_INDEX(blk, ok, fx, fy, fz, pn.x, pn.y, pn.z, n_box);
+    TO_INDEX(blk, fx, fy, fz, pn.x, pn.y, pn.z);
+#if DIRECT_IDENTITY
+    if (direct) {
+        constant const float *id = STAGE_HDR(blk, 0) + 20;
+        fx = PLANE_AT(id, x.x, x.y, x.z);
+        fy = PLANE_AT(id + 4, x.x, x.y, x.z);
+        fz = PLANE_AT(id + 8, x.x, x.y, x.z);
+    }
+#endif
+#if INDEX_BOX
+    BOX_RULE(ok, fx, fy, fz, (float3)(-0.5f), n_box - 0.5f);
+#endif
     *f = (float3)(fx, fy, fz);
     return ok;
 }
@@ -205,37 +250,6 @@ inline void store_voxel(global const SRC_T *src, const src_geometry *g, const wa
 #endif
     for (int c = 0; c < CHANNELS; ++c)
         STORE(dst, o + c, v[c]);
-}
-
-// The output voxel at output-index x: map it through the chain, sample, store at dst[o ...].
-inline void warp_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
-                       constant const float *blk, float3 x, global DST_T *dst, size_t o)
-{
-    float3 pn, f = (float3)(0.0f);
-    float det = 1.0f;
-    int ok = map_point(blk, x, w->n_in, &pn, &det) && input_index(blk, pn, w->n_box, &f);
-    store_voxel(src, g, w, ok, f, det, dst, o);
-}
-
-inline float3 box_size(int4 full)
-{
-    return (float3)((float)(full.x - 2 * INPUT_PAD), (float)(full.y - 2 * INPUT_PAD),
-                    (float)(full.z - 2 * INPUT_PAD));
-}
-
-kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant const float *blk,
-                       int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
-                       int4 dst_first, float4 n_in, float cval, float det_scale)
-{
-    int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
-    if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
-        return;
-    src_geometry g = {src_shape, src_offset, src_full};
-    warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
-    float3 x = (float3)((float)(ix + dst_first.x), (float)(iy + dst_first.y),
-                        (float)(iz + dst_first.z));
-    size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
-    warp_store(src, &g, &w, blk, x, dst, o);
 }
 
 // Row variant: one work-item per output row, VW = 8 voxels at a time in float8 lanes. Plane
@@ -310,6 +324,138 @@ inline void stage_inverse_v(constant const float *blk, floatV *s, floatV *t, flo
     *u = n.z * p[2];
 }
 
+// The rule of a stage on 8 lanes at its input points (x, y, z): the stage rule, or, for a
+// stage that is the identity outside its cube (a lattice with fixed outer faces), lanes
+// whose parameters leave [0, n] take the stage's scaled rest-box parameters of the point
+// (its header's rows) and stay valid. Returns the lanes mapped by the identity.
+inline int8 stage_rule_v(constant const float *hdr, floatV x, floatV y, floatV z, floatV *s,
+                         floatV *t, floatV *u, float3 n, int8 *ok)
+{
+    if (hdr[5] != 0.0f) {
+        int8 inside = (*s >= 0.0f) & (*s <= n.x) & (*t >= 0.0f) & (*t <= n.y)
+                      & (*u >= 0.0f) & (*u <= n.z);
+        *s = select(PLANE_AT(hdr + 8, x, y, z), *s, inside);
+        *t = select(PLANE_AT(hdr + 12, x, y, z), *t, inside);
+        *u = select(PLANE_AT(hdr + 16, x, y, z), *u, inside);
+        return ~inside;
+    }
+    int8 k = *ok;
+    STAGE_RULE(k, *s, *t, *u, n);
+    *ok = k;
+    return (int8)(0);
+}
+
+// Stage k of the chain on 8 lanes at its input points (x, y, z), its kind read from its
+// header: the parameters scaled by n, and the rule.
+inline void stage_v(constant const float *blk, int k, floatV x, floatV y, floatV z, float3 n,
+                    floatV *s, floatV *t, floatV *u, int8 *ok)
+{
+    constant const float *hdr = STAGE_HDR(blk, k);
+    constant const float *cells = blk + (int)hdr[4];
+    int kind = (int)hdr[0];
+    if (kind == LATTICE_SINGLE) {
+        *s = x;
+        *t = y;
+        *u = z;
+        stage_inverse_v(cells, s, t, u, n);
+    } else {
+        lattice_inverse_v(cells, kind, (int)hdr[1], (int)hdr[2], (int)hdr[3], x, y, z, n, s,
+                          t, u);
+    }
+    stage_rule_v(hdr, x, y, z, s, t, u, n, ok);
+}
+
+// det d(param)/d(input) of stage k at its input point x, whose parameters (unscaled) are p:
+// the cell's closed form, over the cells' count; the rest-box map outside an identity stage.
+inline float stage_det(constant const float *blk, int k, float3 x, float3 p, float3 scale)
+{
+    constant const float *hdr = STAGE_HDR(blk, k);
+    constant const float *cells = blk + (int)hdr[4];
+    int kind = (int)hdr[0];
+    if (kind == LATTICE_SINGLE)
+        return k == 0 ? inverse_jacobian_det(cells, x) : inverse_jacobian_det_q(cells, x, 1);
+    int l = (int)hdr[1], m = (int)hdr[2], n = (int)hdr[3];
+    int off = p.x < 0.0f || p.x > 1.0f || p.y < 0.0f || p.y > 1.0f || p.z < 0.0f
+              || p.z > 1.0f;
+    if (off && hdr[5] != 0.0f) {
+        float3 r0 = vload3(0, hdr + 9), r1 = vload3(0, hdr + 13), r2 = vload3(0, hdr + 17);
+        return dot(r0, cross(r1, r2)) / (scale.x * scale.y * scale.z);
+    }
+    int a = clamp((int)floor(p.x * (float)l), 0, l - 1);
+    int b = clamp((int)floor(p.y * (float)m), 0, m - 1);
+    int c = clamp((int)floor(p.z * (float)n), 0, n - 1);
+    return inverse_jacobian_det_q(lat_cell(cells, a, b, c, m, n), x, 1) / (float)(l * m * n);
+}
+
+#if LATTICE0 || LATER_LATTICES
+// The whole chain at output-index x (one point, through the 8-lane stages): the last stage's
+// pn, and with MASS_PRESERVING the product of the stages' det d(param)/d(input). Returns 0
+// where no input maps, 2 where stage 0 alone is the identity (DIRECT_IDENTITY), else 1.
+inline int map_point(constant const float *blk, float3 x, float3 n, float3 *pn, float *det)
+{
+    float3 first_n = CHAIN ? (float3)(1.0f) : n;
+    floatV px = (floatV)(x.x), py = (floatV)(x.y), pz = (floatV)(x.z), s, t, u;
+    int8 ok = (int8)(-1);
+    int8 ident = (int8)(0);
+#if LATTICE0
+    lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, px, py, pz, first_n,
+                      &s, &t, &u);
+    ident = stage_rule_v(STAGE_HDR(blk, 0), px, py, pz, &s, &t, &u, first_n, &ok);
+#else
+    float3 p0 = scaled_inverse(STAGE0(blk), x, first_n);
+    s = (floatV)(p0.x);
+    t = (floatV)(p0.y);
+    u = (floatV)(p0.z);
+    STAGE_RULE(ok, s, t, u, first_n);
+#endif
+#if MASS_PRESERVING
+    *det = stage_det(blk, 0, x, (float3)(s.s0, t.s0, u.s0) / first_n, first_n);
+#endif
+    for (int k = 1; k <= CHAIN; ++k) {
+        float3 nk = k == CHAIN ? n : (float3)(1.0f);
+        float3 xk = (float3)(s.s0, t.s0, u.s0);
+        stage_v(blk, k, s, t, u, nk, &s, &t, &u, &ok);
+#if MASS_PRESERVING
+        *det *= stage_det(blk, k, xk, (float3)(s.s0, t.s0, u.s0) / nk, nk);
+#endif
+    }
+    *pn = (float3)(s.s0, t.s0, u.s0);
+    return ok.s0 == 0 ? 0 : (DIRECT_IDENTITY && ident.s0 ? 2 : 1);
+}
+#endif
+
+// The output voxel at output-index x: map it through the chain, sample, store at dst[o ...].
+inline void warp_store(global const SRC_T *src, const src_geometry *g, const warp_params *w,
+                       constant const float *blk, float3 x, global DST_T *dst, size_t o)
+{
+    float3 pn, f = (float3)(0.0f);
+    float det = 1.0f;
+    int code = map_point(blk, x, w->n_in, &pn, &det);
+    int ok = code && input_index(blk, pn, x, code == 2, w->n_box, &f);
+    store_voxel(src, g, w, ok, f, det, dst, o);
+}
+
+inline float3 box_size(int4 full)
+{
+    return (float3)((float)(full.x - 2 * INPUT_PAD), (float)(full.y - 2 * INPUT_PAD),
+                    (float)(full.z - 2 * INPUT_PAD));
+}
+
+kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant const float *blk,
+                       int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
+                       int4 dst_first, float4 n_in, float cval, float det_scale)
+{
+    int ix = get_global_id(0), iy = get_global_id(1), iz = get_global_id(2);
+    if (ix >= dst_shape.x || iy >= dst_shape.y || iz >= dst_shape.z)
+        return;
+    src_geometry g = {src_shape, src_offset, src_full};
+    warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
+    float3 x = (float3)((float)(ix + dst_first.x), (float)(iy + dst_first.y),
+                        (float)(iz + dst_first.z));
+    size_t o = (((size_t)iz * dst_shape.y + iy) * dst_shape.x + ix) * CHANNELS;
+    warp_store(src, &g, &w, blk, x, dst, o);
+}
+
 kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const float *blk,
                      int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
                      int4 dst_first, float4 n_in, float cval, float det_scale)
@@ -321,12 +467,14 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
     float3 first_n = CHAIN ? (float3)(1.0f) : w.n_in;
     float y = (float)(iy + dst_first.y), z = (float)(iz + dst_first.z);
-    axis_row rs = make_axis_row(blk, 0, y, z);
-    axis_row rt = make_axis_row(blk, 1, y, z);
-    axis_row ru = make_axis_row(blk, 2, y, z);
+#if !LATTICE0
+    axis_row rs = make_axis_row(STAGE0(blk), 0, y, z);
+    axis_row rt = make_axis_row(STAGE0(blk), 1, y, z);
+    axis_row ru = make_axis_row(STAGE0(blk), 2, y, z);
+#endif
     int nx = dst_shape.x, x_first = dst_first.x;
     int lo = 0, hi = nx - 1;
-#if !MODE_NEAREST
+#if !MODE_NEAREST && !LATTICE0
     // Clip in the full output frame, then move to this launch's columns.
     float flo = (float)(x_first - 1), fhi = (float)(x_first + nx);
     if (QUADRIC_AXIS != 0) { clip_form(rs.a0, &flo, &fhi); clip_form(rs.a1, &flo, &fhi); }
@@ -347,19 +495,42 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     for (int x0 = start; x0 < stop; x0 += VW) {
         int count = min(VW, stop - x0);
         floatV x = (float)(x0 + x_first) + LANE_INDEX;
+        int8 ok = convert_int8(LANE_INDEX) < count;
+#if LATTICE0
+        floatV s, t, u;
+        lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, (floatV)(y),
+                          (floatV)(z), first_n, &s, &t, &u);
+        int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), &s, &t, &u,
+                                  first_n, &ok);
+#else
         floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
         floatV u = row_param(&ru, 2, x, first_n.z);
-        int8 ok = convert_int8(LANE_INDEX) < count;
         STAGE_RULE(ok, s, t, u, first_n);
+#endif
 #if CHAIN
         for (int k = 1; k <= CHAIN; ++k) {
             float3 n = k == CHAIN ? w.n_in : (float3)(1.0f);
-            stage_inverse_v(blk + BLOCK_SIZE * k, &s, &t, &u, n);
+#if LATER_LATTICES
+            stage_v(blk, k, s, t, u, n, &s, &t, &u, &ok);
+#else
+            stage_inverse_v(STAGE_CELLS(blk, k), &s, &t, &u, n);
             STAGE_RULE(ok, s, t, u, n);
+#endif
         }
 #endif
         floatV fx, fy, fz;
-        INPUT_INDEX(blk, ok, fx, fy, fz, s, t, u, w.n_box);
+        TO_INDEX(blk, fx, fy, fz, s, t, u);
+#if DIRECT_IDENTITY
+        if (any(ident)) {
+            constant const float *id = STAGE_HDR(blk, 0) + 20;
+            fx = select(fx, PLANE_AT(id, x, y, z), ident);
+            fy = select(fy, PLANE_AT(id + 4, x, y, z), ident);
+            fz = select(fz, PLANE_AT(id + 8, x, y, z), ident);
+        }
+#endif
+#if INDEX_BOX
+        BOX_RULE(ok, fx, fy, fz, (float3)(-0.5f), w.n_box - 0.5f);
+#endif
         size_t o = (row + x0) * CHANNELS;
         if (!any(ok)) {
             store_cval(dst, o, count, cval);

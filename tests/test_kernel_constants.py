@@ -11,7 +11,7 @@ from importlib.resources import files
 import pytest
 
 from birffd_cl.core import closed_form
-from birffd_cl.engine import launch, opencl, warpmap
+from birffd_cl.engine import launch, opencl, stages, warpmap
 
 CL_FILES = sorted(p.name for p in files("birffd_cl.kernels").iterdir()
                   if p.name.endswith(".cl"))
@@ -61,6 +61,9 @@ def test_shared_defines_are_the_python_constants():
         "PLANE_A0": closed_form.PLANE_A0, "PLANE_B0": closed_form.PLANE_B0,
         "PLANE_A1": closed_form.PLANE_A1, "PLANE_B1": closed_form.PLANE_B1,
         "INDEX_MAP_FLOATS": warpmap.INDEX_MAP_FLOATS,
+        "STAGE_HEADER": warpmap.STAGE_HEADER,
+        "LATTICE_SINGLE": stages.SINGLE, "LATTICE_PLANE": stages.PLANE,
+        "LATTICE_COLUMN": stages.COLUMN,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,

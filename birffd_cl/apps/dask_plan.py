@@ -226,7 +226,10 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
         finder = BlockRegionFinder(settings.wmap, stencil)
 
     def plan_for(index, start, shape):
-        if finder is not None:
+        if settings.wmap.identity_outside:  # voxels off the lattice read their own point
+            n = settings.in_grid.size_xyz.astype(int)
+            box = ((0, 0, 0), tuple(int(v) for v in n))
+        elif finder is not None:
             box = finder.box(start, shape)
         else:
             box = _nearest_box(settings, start, shape, stencil)

@@ -97,16 +97,17 @@ def sync_to_host(rt: Runtime, buf, array: np.ndarray) -> None:
 def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preserving: bool,
                 channels: int, quadric_axis: int, affine_mask: int, wide_index: bool,
                 src_dtype, dst_dtype, chain: int = 0, index_map: bool = False,
-                index_box: bool = False):
-    """The warp kernel for these options; `chain`, `index_map`, `index_box` are
-    `WarpMap.defines()` (stages after the first, general index map, input-box test)."""
+                index_box: bool = False, stage_defines: dict | None = None):
+    """The warp kernel for these options; `chain`, `index_map`, `index_box` and
+    `stage_defines` come from the `WarpMap` (stages after the first, general index map,
+    input-box test, stage 0's kind and cells: `WarpMap.stage_defines()`)."""
     defines = {
         "AFFINE_MASK": affine_mask, "WIDE_INDEX": int(wide_index),
         "ORDER": order, "MODE_NEAREST": int(mode == "nearest"),
         "MASS_PRESERVING": int(mass_preserving), "CHANNELS": channels,
         "QUADRIC_AXIS": quadric_axis,
         "CHAIN": int(chain), "INDEX_MAP": int(index_map), "INDEX_BOX": int(index_box),
-        **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
+        **(stage_defines or {}), **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
     }
     return rt.kernel("warp", f"warp_{variant}", defines)
 
@@ -136,10 +137,11 @@ def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, 
 
 
 def launch_jacobian(rt: Runtime, quadric_axis: int, dst_buf, block_buf, *, dst_shape,
-                    cval: float, det_scale: float, chain: int = 0, affine_mask: int = 0):
+                    cval: float, det_scale: float, chain: int = 0, affine_mask: int = 0,
+                    stage_defines: dict | None = None):
     kernel = rt.kernel("warp", "jacobian_voxel", {
         "QUADRIC_AXIS": quadric_axis, "ORDER": 1, "DST_FLOAT": 1, "MASS_PRESERVING": 1,
-        "CHAIN": int(chain), "AFFINE_MASK": affine_mask})
+        "CHAIN": int(chain), "AFFINE_MASK": affine_mask, **(stage_defines or {})})
     nx, ny, nz = dst_shape
     return kernel(rt.queue, (nx, ny, nz), None, dst_buf, block_buf, _int4(*dst_shape),
                   np.float32(cval), np.float32(det_scale))

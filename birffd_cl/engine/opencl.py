@@ -15,7 +15,7 @@ from ..core.errors import HintedError
 
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
-    "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "warp.cl"),
+    "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
     "points": ("closed_form.cl", "points.cl"),
     "copy": ("copy.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
@@ -90,7 +90,7 @@ def shared_defines() -> dict[str, int]:
     the same value as an `#ifndef` fallback, so it still builds on its own;
     `tests/test_kernel_constants.py` holds the two equal."""
     from ..core import closed_form
-    from . import launch, warpmap
+    from . import launch, stages, warpmap
 
     return {
         "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
@@ -98,6 +98,9 @@ def shared_defines() -> dict[str, int]:
         **{f"PLANE_{name}": getattr(closed_form, f"PLANE_{name}")
            for name in closed_form.PLANE_NAMES},
         "INDEX_MAP_FLOATS": warpmap.INDEX_MAP_FLOATS,
+        "STAGE_HEADER": warpmap.STAGE_HEADER,
+        "LATTICE_SINGLE": stages.SINGLE, "LATTICE_PLANE": stages.PLANE,
+        "LATTICE_COLUMN": stages.COLUMN,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,

@@ -144,7 +144,8 @@ class OpenCLRunner:
             mass_preserving=spec.mass_preserving, channels=spec.channels,
             quadric_axis=wmap.quadric_axis, affine_mask=affine_mask, wide_index=wide,
             src_dtype=src_dtype, dst_dtype=dst_dtype, chain=wmap.stages - 1,
-            index_map=not wmap.identity_index, index_box=wmap.index_box)
+            index_map=not wmap.identity_index, index_box=wmap.index_box,
+            stage_defines=wmap.stage_defines())
         return kernel, kblock
 
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:

@@ -201,7 +201,8 @@ def plan_slabs(spec: WarpSpec, data: np.ndarray, *, memory_limit: int | None,
         nonlocal finder
         if depth >= nz:
             return [_full_slab(0, nz, in_grid.size_xyz)]
-        if finder is None and spec.mode == "constant":
+        # identity outside a lattice: voxels off its cube read the input at their own point
+        if finder is None and spec.mode == "constant" and not spec.map.identity_outside:
             finder = RegionFinder(spec.map, spec.stencil)
         out = []
         for z0 in range(0, nz, depth):
@@ -397,7 +398,7 @@ def run_jacobian(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl",
         launch.launch_jacobian(rt, wmap.quadric_axis, buf, launch.constant_buffer(rt, values),
                                dst_shape=out.shape[::-1], cval=spec.cval,
                                det_scale=wmap.det_scale, chain=wmap.stages - 1,
-                               affine_mask=mask).wait()
+                               affine_mask=mask, stage_defines=wmap.stage_defines()).wait()
         launch.sync_to_host(rt, buf, out)
     return out
 

@@ -30,9 +30,10 @@ from ..core.chain import Chain, as_chain
 from ..core.grid import Grid
 from .stages import SINGLE, Stage, make_stage
 
-STAGE_HEADER = 20
+STAGE_HEADER = 32
 """Floats of each stage's header at the start of the kernels' constant buffer: kind, L, M,
-N, offset of its blocks, identity outside, 2 spare, and its scaled `to_rest` rows (3x4)."""
+N, offset of its blocks, identity outside, 2 spare, its scaled `to_rest` rows (3x4), and
+for stage 0 the output-index -> input-index rows (3x4) its identity voxels use."""
 INDEX_MAP_FLOATS = 12
 """Floats of the index map `[M | c]` after the stage blocks (every kernel build's
 `INDEX_MAP_FLOATS`, `opencl.shared_defines`; warp.cl holds the same value as a fallback)."""
@@ -113,8 +114,22 @@ class WarpMap:
                     and np.all(self.index_map[:, 3] == -0.5))
 
     @cached_property
+    def direct_identity(self) -> bool:
+        """One stage, the identity outside its cube: those voxels sample the input at their
+        own point, through `to_index` (exact where the grids agree)."""
+        return self.stages == 1 and self.stage_list[0].identity_outside
+
+    @cached_property
+    def to_index(self) -> np.ndarray:
+        """`(3, 4)` rows `(c, x, y, z)`: output index -> input continuous index."""
+        return (self.in_grid.world_to_index() @ self.out_grid.index_to_world())[1:]
+
+    @cached_property
     def index_box(self) -> bool:
-        """Whether the cube maps onto more than the input box (`INDEX_BOX 1`)."""
+        """Whether the cube maps onto more than the input box, or points off the cube
+        sample the input (identity outside): `INDEX_BOX 1`."""
+        if self.identity_outside:
+            return True
         m = self.index_map[:, :3]
         perm = np.all(np.isin(m, (-1.0, 0.0, 1.0))) and np.all(np.abs(m).sum(axis=0) == 1)
         if not perm:
@@ -177,6 +192,9 @@ class WarpMap:
             p = np.where(ident[:, None], p, clamped)
             valid = np.where(ident, valid, ok)
         f = self.input_index(p)
+        if self.direct_identity:
+            direct = x @ self.to_index[:, 1:].T + self.to_index[:, 0]
+            f = np.where(ident[:, None], direct, f)
         if self.index_box:
             n = self.in_grid.size_xyz
             if mode == "nearest":
@@ -219,12 +237,6 @@ class WarpMap:
         each stage's cell blocks. Stage 0 of one map is normalised by `kernel_block` (its
         affine axes exact); every other block only rescaled into float32's range.
         `unit_scale`: the last stage's parameters unscaled (the Jacobian kernel)."""
-        if self.single_maps:  # the kernels' layout of single maps: blocks, then [M | c]
-            first, mask = closed_form.kernel_block(
-                self.stage_list[0].blocks[0], np.ones(3) if unit_scale else self.first_scale,
-                max(self.out_grid.shape), self.quadric_axis)
-            rest = [closed_form.fit_float32(st.blocks[0]) for st in self.stage_list[1:]]
-            return np.concatenate([first, *rest, self.index_map.reshape(INDEX_MAP_FLOATS)]), mask
         header, blocks, offset, mask = [], [], 0, 0
         start = STAGE_HEADER * self.stages + INDEX_MAP_FLOATS
         for k, st in enumerate(self.stage_list):
@@ -237,23 +249,22 @@ class WarpMap:
             else:
                 cells = [closed_form.fit_float32(b) for b in st.blocks]
             to_rest = st.to_rest[1:] * scale[:, None]  # rows (c, x, y, z) of scale * p
+            direct = self.to_index if k == 0 else np.zeros((3, 4))
             header.append(np.concatenate([[st.kind, *st.cells, start + offset,
                                            float(st.identity_outside), 0.0, 0.0],
-                                          to_rest.reshape(12)]))
+                                          to_rest.reshape(12), direct.reshape(12)]))
             blocks.extend(cells)
             offset += closed_form.BLOCK_SIZE * len(cells)
         values = np.concatenate([*header, self.index_map.reshape(INDEX_MAP_FLOATS), *blocks])
         return values, mask
 
-    def defines(self, mode: str) -> dict:
-        """The `-D` defines of this map (besides order, types and channels)."""
+    def stage_defines(self) -> dict:
+        """The `-D` defines of this map's stages (warp.cl): stage 0's kind and cells, and
+        whether a later stage needs the general (lattice or identity-outside) path."""
         first = self.stage_list[0]
-        return {"CHAIN": self.stages - 1, "INDEX_MAP": int(not self.identity_index),
-                "INDEX_BOX": int(self.index_box), "QUADRIC_AXIS": self.quadric_axis,
-                "MODE_NEAREST": int(mode == "nearest"), "LATTICE0": first.kind,
-                "LAT0_L": first.cells[0], "LAT0_M": first.cells[1], "LAT0_N": first.cells[2],
-                "IDENTITY0": int(first.identity_outside),
-                "LATER_LATTICES": int(any(st.kind != SINGLE for st in self.stage_list[1:]))}
+        later = any(st.kind != SINGLE or st.identity_outside for st in self.stage_list[1:])
+        return {"LATTICE0": first.kind, "LAT0_L": first.cells[0], "LAT0_M": first.cells[1],
+                "LAT0_N": first.cells[2], "LATER_LATTICES": int(later)}
 
 
 def _stage_ok(p, scale, mode, valid):

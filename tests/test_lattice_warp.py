@@ -1,0 +1,159 @@
+"""Warps through lattices of cells, in the OpenCL kernels and the numpy reference.
+
+Truths: the world map `D⁻¹ = B ∘ φ⁻¹` from `BirationalLattice.inverse` (cells located by
+`locate`, not the kernels' slab counting), the input's own affine, and an analytic volume
+`h` whose exact warp is `h(D⁻¹(X))`: trilinear interpolation of `h` at unit spacing errs by
+at most the sum over axes of max|h''|/8 (`TRILINEAR_H`).
+"""
+
+from __future__ import annotations
+
+import dask.array as da
+import numpy as np
+import pytest
+
+import birffd_cl as bf
+from birffd_cl.apps.distributed import warp_dask
+from birffd_cl.core.chain import compose
+from birffd_cl.core.grid import Grid
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
+from tests.test_chain import h
+from tests.test_lattice_cells import HI, LO, bumped_column, tilted_planes
+
+GRID = Grid((48, 44, 40), (1, 1, 1), (0.5, 0.5, 0.5))  # its world box is the lattices' (LO, HI)
+BIG = Grid((60, 56, 52), (1, 1, 1), (-5.5, -5.5, -5.5))  # 6 voxels around it
+TRILINEAR_H = (1 / 1.7**2 + 1 / 1.3**2 + 1 / 1.1**2) / 8
+LATTICES = {"plane": tilted_planes, "column": bumped_column}
+
+
+def volume(grid=GRID):
+    return bf.Volume(h(grid.world_points()).astype(np.float32), grid.spacing, grid.origin)
+
+
+def face_band(lat, grid, band):
+    """Output voxels within `band` (global parameters) of a cell face or the cube's faces:
+    float32 may put them in either cell, or either side of the region."""
+    p = lat.with_rest_box((LO, HI)).inverse(grid.world_points().reshape(-1, 3))
+    scaled = p * np.array(lat.cells)
+    near = np.any(np.abs(scaled - np.rint(scaled)) < band * np.array(lat.cells), axis=1)
+    return near.reshape(grid.shape)
+
+
+@pytest.mark.parametrize("kind", LATTICES)
+@pytest.mark.parametrize("order", [0, 1, 3])
+@pytest.mark.parametrize("mode", ["constant", "nearest"])
+def test_lattice_opencl_matches_reference(kind, order, mode):
+    lat = LATTICES[kind]()
+    vol = volume()
+    kw = dict(order=order, mode=mode, like=GRID)
+    ref = warp(vol, lat, backend="numpy", **kw)
+    band = face_band(lat, GRID, 4 * PARAM_ERROR_BOUND)
+    for variant in ("row", "voxel"):
+        cl = warp(vol, lat, variant=variant, **kw)
+        diff = np.abs(cl - ref)[~band]
+        if order == 0:  # a rounding flip moves a sample by one voxel: at most 0.2% of them
+            assert np.mean(diff > 1e-6) < 2e-3
+        else:
+            # the parameters' float32 error, PARAM_ERROR_BOUND * n voxels, times h's slope
+            # (at most 1.5 per voxel), on each axis; cubic stencils sum to 1.5x that
+            tol = 3 * PARAM_ERROR_BOUND * 48 * 1.5 * (1.5 if order == 3 else 1)
+            assert diff.max() <= tol, diff.max()
+
+
+@pytest.mark.parametrize("kind", LATTICES)
+def test_lattice_warp_is_the_world_map_without_seams(kind):
+    """Every voxel (cell faces included: no seam) is h(D⁻¹(X)) within trilinear error."""
+    lat = LATTICES[kind]()
+    out = warp(volume(), lat, like=GRID)
+    x = GRID.world_points().reshape(-1, 3)
+    y = lat.with_rest_box((LO, HI)).deform_inverse(x)
+    idx = y - np.asarray(GRID.origin)
+    inner = np.all(np.isfinite(y), axis=1) & np.all((idx >= 0) & (idx <= GRID.size_xyz - 1),
+                                                    axis=1)
+    assert inner.mean() > 0.8
+    err = np.abs(out.reshape(-1)[inner] - h(y[inner]))
+    assert err.max() < TRILINEAR_H + 1e-4, err.max()
+
+
+@pytest.mark.parametrize("order", [0, 1])
+def test_column_lattice_is_the_identity_outside(order):
+    """A column lattice with interior vertices moved, on a volume 6 voxels larger on every
+    side: outside the lattice every voxel is bitwise the input's (orders 0 and 1; order 3
+    reproduces its samples only to float32 coefficient rounding), and across the lattice's
+    faces there is no jump."""
+    lat = bumped_column()
+    vol = volume(BIG)
+    for variant in ("row", "voxel"):
+        out = warp(vol, lat, like=BIG, order=order, variant=variant)
+        x = BIG.world_points()
+        outside = ~np.all((x >= LO) & (x <= HI), axis=-1)
+        np.testing.assert_array_equal(out[outside], vol.data[outside])
+    if order == 1:
+        # No jump at the faces: neighbouring outputs differ by at most the input's largest
+        # step times the inverse map's largest stretch (row sums of d D⁻¹ / dx).
+        x_in = x[~outside].reshape(-1, 3)
+        jac = lat.with_rest_box((LO, HI)).inverse_jacobian(x_in) * (HI - LO)[None, :, None]
+        stretch = float(np.abs(jac).sum(axis=2).max())
+        step = max(float(np.abs(np.diff(vol.data, axis=a)).max()) for a in range(3))
+        jumps = max(float(np.abs(np.diff(out, axis=a)).max()) for a in range(3))
+        assert jumps <= step * stretch + 1e-5, (jumps, step, stretch)
+    ref = warp(vol, lat, like=BIG, order=order, backend="numpy")
+    assert np.abs(out - ref).max() <= (1e-5 if order else 1.5)
+
+
+def test_lattice_jacobian_map():
+    """The Jacobian map of a lattice, device and reference, against the determinant of the
+    located cells' inverse Jacobian (BirationalLattice.inverse_jacobian)."""
+    lat = tilted_planes()
+    stats = WarpStats()
+    jac = jacobian_map(GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID,
+                       stats=stats)
+    ref = jacobian_map(GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID,
+                       backend="numpy")
+    x = GRID.world_points().reshape(-1, 3)
+    p = lat.with_rest_box((LO, HI)).inverse(x)
+    band = face_band(lat, GRID, 1e-4).reshape(-1)
+    inside = np.all((p > 1e-4) & (p < 1 - 1e-4), axis=1) & ~band
+    want = 1.0 / (np.linalg.det(lat.inverse_jacobian(x[inside])) * np.prod(HI - LO))
+    np.testing.assert_allclose(ref.reshape(-1)[inside], want, rtol=2**-23)
+    np.testing.assert_allclose(jac.reshape(-1)[inside], want, rtol=1e-4)
+
+
+def test_chain_of_lattice_and_map_on_the_device():
+    """A lattice then a single bend, one interpolation: device against reference."""
+    from tests.test_chain import bends
+
+    d1, _ = bends()
+    chain = compose(bumped_column(), d1)
+    vol = volume()
+    ref = warp(vol, chain, backend="numpy", output_shape=(30, 31, 33))
+    for variant in ("row", "voxel"):
+        cl = warp(vol, chain, variant=variant, output_shape=(30, 31, 33))
+        diff = np.abs(cl - ref)
+        assert np.quantile(diff, 0.999) <= 6 * PARAM_ERROR_BOUND * 48 * 1.5
+    chain2 = compose(d1, tilted_planes())  # a lattice as a later stage
+    ref = warp(vol, chain2, backend="numpy", output_shape=(30, 31, 33))
+    cl = warp(vol, chain2, output_shape=(30, 31, 33))
+    assert np.quantile(np.abs(cl - ref), 0.999) <= 6 * PARAM_ERROR_BOUND * 48 * 1.5
+    assert np.count_nonzero(ref) > 0.3 * ref.size
+    # a bend, then a column lattice that is the identity outside: on a grid larger than the
+    # lattice, the bend's voxels off the lattice go through the lattice's identity
+    chain3 = compose(d1, bumped_column())
+    ref = warp(vol, chain3, backend="numpy", like=BIG)
+    cl = warp(vol, chain3, like=BIG)
+    x = BIG.world_points()
+    off_lattice = ~np.all((x >= LO) & (x <= HI), axis=-1)
+    assert np.count_nonzero(ref[off_lattice]) > 500
+    assert np.quantile(np.abs(cl - ref), 0.999) <= 6 * PARAM_ERROR_BOUND * 48 * 1.5
+
+
+def test_lattice_dask_blocks_equal_warp():
+    lat = bumped_column()
+    vol = volume(BIG)
+    kw = dict(spacing=BIG.spacing, origin=BIG.origin, order=1)
+    ref = warp(vol.data, lat, like=BIG, **kw)
+    out = warp_dask(da.from_array(vol.data, chunks=20), lat, chunks=(16, -1, 24), like=BIG,
+                    **kw).compute(scheduler="synchronous")
+    np.testing.assert_array_equal(out, ref)
+    slabbed = warp(vol.data, lat, like=BIG, slab_depth=7, **kw)
+    np.testing.assert_array_equal(slabbed, ref)
