@@ -12,6 +12,7 @@ import importlib.abc
 import importlib.util
 import sys
 
+from .core.cells import BirationalLattice, column_lattice, plane_lattice, solve_lattice
 from .core.chain import Chain, compose
 from .core.grid import Grid, output_grid
 from .core.lattice import BoxLattice, LatticeFileError, fit_to_box, load_lattice, save_lattice
@@ -33,6 +34,7 @@ __all__ = [
     "DEFAULT_TOL",
     "PARAM_ERROR_BOUND",
     "BirationalFFD",
+    "BirationalLattice",
     "BoxLattice",
     "Chain",
     "Grid",
@@ -47,17 +49,20 @@ __all__ = [
     "warp",
     "warp_volume",
     "write_volume",
+    "column_lattice",
     "compose",
     "displacement_field",
     "fit_to_box",
     "from_apex",
     "from_planes",
     "output_grid",
+    "plane_lattice",
     "write_displacement_field",
     "load_lattice",
     "save_lattice",
     "snap",
     "solve",
+    "solve_lattice",
 ]
 __version__ = "0.1.0"
 
