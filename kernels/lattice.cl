@@ -77,9 +77,11 @@ inline float8 lat_quadric_u(constant const float *blk, float8 x, float8 y, float
     return nn / (nn + mm);
 }
 
-// (c, local u) along each point's column (a, b).
+// (c, local u) along each point's column (a, b). The cells are tried from `start` (the
+// cell of the first lane's rest position, where it most likely is) outwards, alternately
+// up and down, until every lane has its cell.
 inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 sa, int8 sb,
-                         float8 x, float8 y, float8 z, int8 *slab_c)
+                         float8 x, float8 y, float8 z, int start, int8 *slab_c)
 {
     int alo = min(min(min(sa.s0, sa.s1), min(sa.s2, sa.s3)), min(min(sa.s4, sa.s5),
                                                                   min(sa.s6, sa.s7)));
@@ -99,15 +101,21 @@ inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 
             int8 found = (int8)(0);
             float8 u_first = (float8)(0.0f), u_last = (float8)(0.0f), u_hit = (float8)(0.0f);
             int8 c_hit = (int8)(0);
-            for (int c = 0; c < n; ++c) {
+            for (int i = 0; i < 2 * n; ++i) {
+                int c = start + ((i & 1) ? (i + 1) / 2 : -(i / 2));
+                if (c < 0 || c >= n)
+                    continue;
                 float8 uc = lat_quadric_u(lat_cell(cells, a, b, c, m, n), x, y, z);
                 if (c == 0)
                     u_first = uc;
-                u_last = uc;
+                if (c == n - 1)
+                    u_last = uc;
                 int8 hit = ~found & (uc >= 0.0f) & (uc <= 1.0f);
                 u_hit = select(u_hit, uc, hit);
                 c_hit = select(c_hit, (int8)(c), hit);
                 found |= hit;
+                if (all(found | ~mine))  // every lane of this column has its cell
+                    break;
             }
             int8 low = ~found & (u_first < 0.0f);
             int8 high = ~found & ~low;
@@ -121,10 +129,11 @@ inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 
     return u;
 }
 
-// Global parameters (s, t, u) in [0, 1]^3 of a lattice stage at 8 points, times `scale`.
+// Global parameters (s, t, u) in [0, 1]^3 of a lattice stage at 8 points, times `scale`;
+// `rest_u` (the first lane's rest-box u in [0, 1]) is where a column's search starts.
 inline void lattice_inverse_v(constant const float *cells, int kind, int l, int m, int n,
-                              float8 x, float8 y, float8 z, float3 scale, float8 *s,
-                              float8 *t, float8 *u)
+                              float8 x, float8 y, float8 z, float3 scale, float rest_u,
+                              float8 *s, float8 *t, float8 *u)
 {
     int8 sa = lat_slab(cells, 0, l, m, n, x, y, z);
     int8 sb = lat_slab(cells, 1, m, m, n, x, y, z);
@@ -133,7 +142,8 @@ inline void lattice_inverse_v(constant const float *cells, int kind, int l, int 
     int8 sc;
     float8 lu;
     if (kind == LATTICE_COLUMN) {
-        lu = lat_column(cells, l, m, n, sa, sb, x, y, z, &sc);
+        int start = clamp((int)floor(rest_u * (float)n), 0, n - 1);
+        lu = lat_column(cells, l, m, n, sa, sb, x, y, z, start, &sc);
     } else {
         sc = lat_slab(cells, 2, n, m, n, x, y, z);
         lu = lat_planar(cells, 2, m, n, sc, x, y, z);

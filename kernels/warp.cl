@@ -359,8 +359,9 @@ inline void stage_v(constant const float *blk, int k, floatV x, floatV y, floatV
         *u = z;
         stage_inverse_v(cells, s, t, u, n);
     } else {
-        lattice_inverse_v(cells, kind, (int)hdr[1], (int)hdr[2], (int)hdr[3], x, y, z, n, s,
-                          t, u);
+        float rest_u = PLANE_AT(hdr + 16, x.s0, y.s0, z.s0) / n.z;
+        lattice_inverse_v(cells, kind, (int)hdr[1], (int)hdr[2], (int)hdr[3], x, y, z, n,
+                          rest_u, s, t, u);
     }
     stage_rule_v(hdr, x, y, z, s, t, u, n, ok);
 }
@@ -399,7 +400,8 @@ inline int map_point(constant const float *blk, float3 x, float3 n, float3 *pn, 
     int8 ident = (int8)(0);
 #if LATTICE0
     lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, px, py, pz, first_n,
-                      &s, &t, &u);
+                      PLANE_AT(STAGE_HDR(blk, 0) + 16, x.x, x.y, x.z) / first_n.z, &s, &t,
+                      &u);
     ident = stage_rule_v(STAGE_HDR(blk, 0), px, py, pz, &s, &t, &u, first_n, &ok);
 #else
     float3 p0 = scaled_inverse(STAGE0(blk), x, first_n);
@@ -499,7 +501,9 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
 #if LATTICE0
         floatV s, t, u;
         lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, (floatV)(y),
-                          (floatV)(z), first_n, &s, &t, &u);
+                          (floatV)(z), first_n,
+                          PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y, z) / first_n.z, &s, &t,
+                          &u);
         int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), &s, &t, &u,
                                   first_n, &ok);
 #else
