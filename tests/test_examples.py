@@ -113,3 +113,42 @@ def test_itk_check(tmp_path):
               __import__("re").findall(r"\(([0-9.e+-]+) of the range\)", out)]
     assert len(ratios) == 2 and max(ratios) < 1e-5, out
     assert out.count("both 0 there: True") == 2, out
+
+
+def test_local_bump(tmp_path):
+    """A column lattice bump of anatomical.nii: every voxel outside its rest box is bitwise
+    the input's, some inside changed, and the pictures are real images."""
+    import re
+
+    out = run_example("local_bump.py", tmp_path)
+    assert "unchanged outside: True" in out, out
+    changed = float(re.search(r"voxels changed: ([0-9.]+) of", out).group(1))
+    assert 0.05 < changed < 0.5, out
+    moved = float(re.search(r"maximum displacement: ([0-9.]+) mm", out).group(1))
+    assert moved > 2.0, out  # 20% of the rest box's 36 mm height: 7.2 mm
+    vol = b.read_volume(Path(__import__("nibabel").__file__).parent / "tests" / "data"
+                        / "anatomical.nii")
+    warped = b.read_volume(tmp_path / "anatomical_bump.nii.gz")
+    assert warped.shape == vol.shape and warped.data.dtype == vol.data.dtype
+    np.testing.assert_allclose(warped.affine, vol.affine, atol=1e-5)
+    assert not np.array_equal(warped.data, vol.data)
+    for tag in ("before", "after", "difference"):
+        img = read_png(tmp_path / f"anatomical_bump_{tag}.png")
+        assert img.shape[0] > 50 and img.shape[1] > 100 and img.std() > 5, tag
+
+
+def test_flatten_layer(tmp_path):
+    """The column lattice flattens the curved layer: its height's standard deviation shrinks
+    by at least a factor 3 (measured 2.44 -> 0.21 voxels with --small)."""
+    import re
+
+    out = run_example("flatten_layer.py", tmp_path)
+    before, after = (float(v) for v in
+                     re.search(r"layer height std: ([0-9.]+) -> ([0-9.]+) voxels", out).groups())
+    assert before > 1.5 and after * 3 <= before, out
+    assert "0 voxels left at cval" in out, out
+    vol = b.read_volume(tmp_path / "oct_input.nii.gz")
+    flat = b.read_volume(tmp_path / "oct_flattened.nii.gz")
+    assert flat.shape == vol.shape == (32, 48, 48)
+    img = read_png(tmp_path / "flatten_layer_profiles.png")
+    assert img.shape[0] > 100 and img.shape[1] > 300 and img.std() > 5

@@ -157,3 +157,21 @@ def test_lattice_dask_blocks_equal_warp():
     np.testing.assert_array_equal(out, ref)
     slabbed = warp(vol.data, lat, like=BIG, slab_depth=7, **kw)
     np.testing.assert_array_equal(slabbed, ref)
+
+
+def test_identity_outside_bitwise_on_coarse_grids():
+    """Spacing 5 mm, origin 2.5 mm: the output-index -> input-index rows come out of float64
+    with 3e-17 offsets; they are snapped, so voxels outside stay bitwise the input's."""
+    g = Grid((20, 20, 20), (5, 5, 5), (2.5, 2.5, 2.5))
+    lo, hi = g.world_box()
+    off = np.zeros((5, 5, 5))
+    off[2, 2, 2] = -10.0
+    lat = bf.column_lattice((lo + 25, hi - 25), (4, 4, 4), offsets=off)
+    vol = bf.Volume(np.random.default_rng(0).random(g.shape).astype(np.float32), g.spacing,
+                    g.origin)
+    x = g.world_points()
+    rlo, rhi = lat.rest_box
+    outside = ~np.all((x >= rlo) & (x <= rhi), axis=-1)
+    for backend in ("opencl", "numpy"):
+        out = bf.warp_volume(vol, lat, like=vol, backend=backend)
+        np.testing.assert_array_equal(out.data[outside], vol.data[outside])

@@ -3,7 +3,10 @@
 For each bundled net (`figure2`, `figure3`) the phantom is placed so that its box is the
 net's bounding box (the parameter cube is the input box, so the net deforms exactly that
 box), then warped (trilinear intensities, nearest-neighbour labels), its Jacobian
-determinant mapped, and before/after pictures rendered. Everything lands in one output
+determinant mapped, and before/after pictures rendered. Then one local deformation: a
+4x4x4 column lattice on the middle of the phantom's box pushes its interior down along z
+(a smooth bump, the centre vertex by 20% of the box height) and leaves everything outside
+the lattice untouched (`outside="identity"`). Everything lands in one output
 directory with an `index.md` listing it; re-running overwrites the demo's own files
 atomically and leaves anything else there alone.
 """
@@ -25,8 +28,12 @@ from ..io.volume import Volume
 __all__ = ["DEMO_NETS", "run_demo"]
 
 DEMO_NETS = ("figure2", "figure3")
+LOCAL = "local_bump"
+LOCAL_REST = ((0.25, 0.25, 0.3), (0.75, 0.75, 0.8))  # the lattice's rest box, box fractions
+LOCAL_BUMP = 0.20  # the centre vertex moves down by this fraction of the rest box height
 WINDOW_SIZE = (640, 480)
 _STEPS_PER_NET = 15  # 3 computations, 5 volume files, 7 renders (see _demo_net)
+_STEPS_LOCAL = 3  # warp, volume file, picture (see _demo_local)
 
 
 class _Steps:
@@ -127,8 +134,69 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
     return files, info
 
 
+def local_rest_box(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bump lattice's rest box (mm) in the phantom's box `[0, size]^3` mm."""
+    return tuple(np.asarray(v, dtype=float) * size for v in LOCAL_REST)
+
+
+def local_bump_lattice(size: int):
+    """The demo's column lattice: 4x4x4 cells on `local_rest_box(size)`, interior vertices
+    moved down along z by a separable smooth bump (outer faces at rest: the identity
+    outside)."""
+    from ..core.cells import column_lattice
+
+    lo, hi = local_rest_box(size)
+    profile = np.array([0.0, 0.5, 1.0, 0.5, 0.0])
+    offsets = -LOCAL_BUMP * (hi[2] - lo[2]) * np.einsum("i,j,k->ijk", profile, profile,
+                                                         profile)
+    return column_lattice((lo, hi), (4, 4, 4), offsets=offsets)
+
+
+def _demo_local(out: Path, phantom: np.ndarray, *, backend: str, device,
+                steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
+    """The phantom in 1 mm voxels (the box `[0, n]^3` mm), warped onto its own grid through
+    `local_bump_lattice`; the picture is the central x-z slice before and after, side by
+    side (z up; no GL)."""
+    from ..engine.warp import warp_volume
+    from ..io.volume_io import write_volume
+    from .render import render_volume
+
+    size = phantom.shape[0]
+    before = Volume(phantom, spacing=(1.0, 1.0, 1.0), origin=(0.5, 0.5, 0.5),
+                    metadata={"description": "3D Shepp-Logan phantom"})
+    lat = local_bump_lattice(size)
+    with steps(f"{LOCAL}: warp (order 1)"):
+        after = warp_volume(before, lat, order=1, like=before, backend=backend,
+                            device=device)
+    warped = f"{LOCAL}_warped.nii.gz"
+    with steps(f"{LOCAL}: write {warped}"):
+        write_volume(out / warped, after)
+    j = phantom.shape[1] // 2
+    gap = np.zeros((phantom.shape[0], 1, max(phantom.shape[2] // 16, 1)), np.float32)
+    side = np.concatenate([before.data[::-1, j:j + 1], gap, after.data[::-1, j:j + 1]],
+                          axis=2)
+    picture = f"{LOCAL}_slices.png"
+    with steps(f"{LOCAL}: render {picture}"):
+        render_volume(Volume(np.ascontiguousarray(side)), out / picture, style="mip",
+                      axis="y", clim=(0.0, 0.35))  # soft tissue visible, skull saturated
+    files = [(warped, "phantom pushed down inside a 4x4x4 column lattice (trilinear), on "
+              "the input's grid: bitwise unchanged outside the lattice's rest box"),
+             (picture, "central x-z slice before (left) and after (right), z up")]
+    # voxel centres per axis (x, y, z); the rest box is axis-aligned, so "inside" separates
+    rlo, rhi = local_rest_box(size)
+    centres = [0.5 + np.arange(phantom.shape[2 - m]) for m in range(3)]
+    ix, iy, iz = ((c >= rlo[m]) & (c <= rhi[m]) for m, c in enumerate(centres))
+    inside = iz[:, None, None] & iy[None, :, None] & ix[None, None, :]
+    info = {"kind": lat.kind, "cells": list(lat.cells),
+            "rest_box": [np.round(v, 6).tolist() for v in (rlo, rhi)], "shape": list(after.shape),
+            "changed_fraction": float(np.mean(after.data != before.data)),
+            "unchanged_outside": bool(np.array_equal(after.data[~inside],
+                                                     before.data[~inside]))}
+    return files, info
+
+
 def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float,
-                backend: str) -> str:
+                backend: str, local: tuple[list, dict] | None = None) -> str:
     lines = [
         "# birffd demo",
         "",
@@ -156,16 +224,35 @@ def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float
                   "", "Re-run the warp yourself:", "",
                   f"    birffd warp {name}_input.nii.gz my_{name}.nii.gz --lattice {name} "
                   f"--jacobian my_{name}_jacobian.nii.gz", ""]
+    if local is not None:
+        entries, meta = local
+        (rlo, rhi), cells = meta["rest_box"], "x".join(map(str, meta["cells"]))
+        lines += [
+            f"## {LOCAL} (a local deformation: {cells} column lattice)",
+            "",
+            f"The phantom in 1 mm voxels, on the box [0, {size}]³ mm; the "
+            f"lattice rests on {rlo} .. {rhi} mm and moves only its interior vertices, down "
+            f"along z (the centre one by {LOCAL_BUMP:.0%} of the box height), so the warp "
+            f"is the identity outside it. Onto the input's own grid: "
+            f"{meta['changed_fraction']:.1%} of the voxels changed; every voxel outside the "
+            f"rest box bitwise unchanged: {meta['unchanged_outside']}.",
+            "",
+            "| file | contents |",
+            "| --- | --- |",
+        ]
+        lines += [f"| [{f}]({f}) | {what} |" for f, what in entries]
+        lines += ["", f"![before and after]({LOCAL}_slices.png)", ""]
     lines += [f"Written to `{outdir}`.", ""]
     return "\n".join(lines)
 
 
 def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quiet: bool = False,
              backend: str = "opencl", device=None, progress: bool | None = None) -> dict:
-    """Build the phantom, warp it through `figure2` and `figure3`, write volumes, Jacobian
-    maps, renders and `index.md` to `outdir`; return `{"outdir", "files", "seconds",
-    "timings", "nets"}`. Prints where things are unless `quiet`; `progress` (default: not
-    quiet and stderr is a terminal) shows a tqdm bar over the steps.
+    """Build the phantom, warp it through `figure2` and `figure3` and one local column-lattice
+    bump, write volumes, Jacobian maps, renders and `index.md` to `outdir`; return
+    `{"outdir", "files", "seconds", "timings", "nets", "local"}`. Prints where things are
+    unless `quiet`; `progress` (default: not quiet and stderr is a terminal) shows a tqdm
+    bar over the steps.
     """
     from .phantom import shepp_logan_3d, shepp_logan_labels
 
@@ -179,7 +266,7 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
     if progress is None:
         progress = not quiet and sys.stderr.isatty()
     t0 = time.perf_counter()
-    steps = _Steps(1 + _STEPS_PER_NET * len(DEMO_NETS) + 1, bool(progress))
+    steps = _Steps(1 + _STEPS_PER_NET * len(DEMO_NETS) + _STEPS_LOCAL + 1, bool(progress))
     files: dict[str, list[tuple[str, str]]] = {}
     info: dict[str, dict] = {}
     try:
@@ -190,20 +277,23 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
         for name in DEMO_NETS:
             files[name], info[name] = _demo_net(name, out, phantom, labels, backend=backend,
                                                 device=device, steps=steps)
+        local = _demo_local(out, phantom, backend=backend, device=device, steps=steps)
         seconds = time.perf_counter() - t0
         with steps("index.md"):
-            text = _index_text(out, size, files, info, seconds, backend)
+            text = _index_text(out, size, files, info, seconds, backend, local)
             atomic_write_text(out / "index.md", text)
     finally:
         steps.close()
     seconds = time.perf_counter() - t0
-    listed = ["index.md"] + [f for entries in files.values() for f, _ in entries]
+    listed = ["index.md"] + [f for entries in files.values() for f, _ in entries] \
+        + [f for f, _ in local[0]]
     result = {
         "outdir": str(out),
         "files": [str(out / f) for f in listed],
         "seconds": seconds,
         "timings": dict(steps.timings),
         "nets": info,
+        "local": local[1],
     }
     if not quiet:
         warp_s = sum(v for k, v in steps.timings.items()
@@ -215,6 +305,10 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
             print(f"  {name} (kind {meta['kind']}): {name}_warped.nii.gz/.vti "
                   f"{'x'.join(map(str, meta['output_shape']))}, {name}_jacobian.nii.gz, "
                   f"{name}_*.png")
+        meta = local[1]
+        print(f"  {LOCAL} ({'x'.join(map(str, meta['cells']))} column lattice): "
+              f"{LOCAL}_warped.nii.gz, {LOCAL}_slices.png; {meta['changed_fraction']:.1%} "
+              f"of the voxels changed, unchanged outside: {meta['unchanged_outside']}")
         print(f"  time {seconds:.1f} s: warps + Jacobians {warp_s:.1f} s, renders "
               f"{render_s:.1f} s, size {size}^3, backend {backend}")
     return result

@@ -122,7 +122,10 @@ class WarpMap:
     @cached_property
     def to_index(self) -> np.ndarray:
         """`(3, 4)` rows `(c, x, y, z)`: output index -> input continuous index."""
-        return (self.in_grid.world_to_index() @ self.out_grid.index_to_world())[1:]
+        rows = (self.in_grid.world_to_index() @ self.out_grid.index_to_world())[1:]
+        # float64 rounding of equal or voxel-shifted grids: snap to the exact half-integers
+        half = np.rint(2 * rows) / 2
+        return np.where(np.abs(rows - half) <= 1e-9 * (1 + np.abs(rows)), half, rows)
 
     @cached_property
     def index_box(self) -> bool:
