@@ -7,6 +7,7 @@ import numpy as np
 
 from ..engine.warp import PARAM_ERROR_BOUND
 from .baselines import NEWTON_MAX_ITER
+from .lattices import LATTICE_NOTE, print_lattice_targets
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, Timing
 from .runs import OFF_THRESHOLD, WARMUP_EDGE, Case
 
@@ -76,6 +77,7 @@ def settings_record(sizes, orders, dtypes, nets, output_size, repeats, slow_repe
                    f"off by > {OFF_THRESHOLD:g}) leave out the voxels within "
                    f"{PARAM_ERROR_BOUND:g} (parameter space) of a face of the deformed region, "
                    "which any method may put either side"),
+        "lattices": LATTICE_NOTE,
     }
 
 
@@ -93,8 +95,9 @@ def print_header(env: dict, settings: dict, out) -> None:
         f"{settings['repeats']}, slow repeats {settings['slow_repeats']} (runs over "
         f"{settings['slow_seconds']:g} s), Newton/VTK sizes {settings['slow_sizes']}, skipped "
         f"where one run is predicted over {settings['slow_max_seconds']:g} s (0: never)")
-    for key in ("timing", "memory", "newton", "vtk", "errors"):
-        out(f"# {key}: {settings[key]}")
+    for key in ("timing", "memory", "newton", "vtk", "errors", "lattices"):
+        if key != "lattices" or "lattices" in settings["methods"]:
+            out(f"# {key}: {settings[key]}")
 
 
 def json_default(o):
@@ -127,13 +130,15 @@ def local_label(ls) -> str:
 
 def print_tail(results: dict, sizes, out) -> None:
     """The tables after the per-case rows: Newton, VTK calibration, work-group sweep,
-    scaling and targets (`results["scaling"]` and `results["targets"]` are filled here)."""
+    scaling, targets and the lattices' targets (`results["scaling"]`, `results["targets"]`
+    and `results["lattice_targets"]` are filled here)."""
     print_newton(results["newton"], out)
     for cal in results["vtk_calibration"]:
         print_vtk_calibration(cal, out)
     print_sweep(results["workgroup_sweep"], out)
     results["scaling"] = scaling(results["rows"], sizes, out)
     results["targets"] = targets(results["rows"], out)
+    results["lattice_targets"] = print_lattice_targets(results.get("lattices", []), out)
 
 
 def print_newton(newton: list[dict], out) -> None:

@@ -104,12 +104,14 @@ def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
 # --- methods ---------------------------------------------------------------------------------
 
 
-def run_opencl(case: Case, order: int, dtype: str, variant: str,
-               warm: bool = False) -> Callable[[bool], tuple]:
+def run_opencl(case: Case, order: int, dtype: str, variant: str, warm: bool = False,
+               deformation=None) -> Callable[[bool], tuple]:
     """birffd_cl's `warp` (OpenCL); clocks "e2e" (the call) and "kernel" (profiling events).
 
     `warm`: a `WARMUP_EDGE`³ input and output instead, which builds the same kernel.
+    `deformation`: warp through it instead of the case's net (a lattice on the case's box).
     """
+    deformation = case.ffd if deformation is None else deformation
     vol = case.volume(dtype)
     kwargs = case.warp_kwargs()
     if warm:
@@ -121,7 +123,8 @@ def run_opencl(case: Case, order: int, dtype: str, variant: str,
     def run(first=False):
         stats = WarpStats()
         t = time.perf_counter()
-        out = warp(vol, case.ffd, order=order, variant=variant, stats=stats, **kwargs)
+        out = warp(vol, deformation, order=order, variant=variant, stats=stats,
+                   **kwargs)
         total = time.perf_counter() - t
         return out, {"e2e": total, "kernel": stats.kernel_seconds}
 

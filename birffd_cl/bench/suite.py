@@ -11,7 +11,10 @@ One run measures, on the same input data and the same output grid per net and si
 - per-voxel Newton inversion of the same φ (`birffd_cl.bench.newton`, tolerance
   `PARAM_ERROR_BOUND` in parameter space) + the same `map_coordinates` sampling;
 - VTK: `vtkImageReslice` through the inverse of a `vtkGridTransform` sampled from φ;
-- a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor).
+- a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor);
+- 4x4x4 lattices of birational cells (a plane and a column lattice) on each case's box,
+  against the single-cell map on the same grid and numpy + scipy on the same lattice
+  (`birffd_cl.bench.lattices`; `--methods lattices` runs only them).
 
 Figures are Mvoxel/s of output: best and median of the timed runs after a warm-up.
 
@@ -35,6 +38,15 @@ import numpy as np
 from ..core.lattice import example_path, load_lattice
 from ..engine import launch
 from .baselines import run_newton, run_scipy, run_vtk, vtk_calibrate
+from .lattices import (
+    SCIPY_METHOD,
+    add_lattice_ratios,
+    build_lattices,
+    inside_fraction,
+    lattice_label,
+    print_lattice_rows,
+    run_lattice_scipy,
+)
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, SLOW_SECONDS, Timing, environment, timed
 from .plot import plot_results
 from .report import (
@@ -63,7 +75,7 @@ DEFAULT_ORDERS = (0, 1, 3)
 DEFAULT_DTYPES = ("uint8", "float32")
 NETS = ("figure2", "figure3")
 QUICK_SIZES = (12, 20)
-METHODS = ("opencl", "numpy", "scipy", "newton", "vtk", "copy")
+METHODS = ("opencl", "numpy", "scipy", "newton", "vtk", "copy", "lattices")
 F32 = {"order": 1, "dtype": "float32"}
 """The row fields of the methods that all run at order 1 on the float32 input."""
 SLOW_MAX_SECONDS = 300.0
@@ -100,10 +112,13 @@ class _Run:
     out: Callable[[str], object]
     vtk: dict = field(default_factory=dict)
 
-    def too_slow(self, case: Case, method: str) -> bool:
+    def too_slow(self, case: Case, method: str, prev: list[dict] | None = None) -> bool:
         """Skip `method` at this size when one run, predicted from its seconds per voxel at
-        the previous size of the same net, would exceed `slow_max_seconds` (0: never)."""
-        prev = [r for r in self.results["rows"] if r["net"] == case.net and r["method"] == method]
+        the previous size of the same net, would exceed `slow_max_seconds` (0: never).
+        `prev`: its earlier rows (default: the result rows of this net and method)."""
+        if prev is None:
+            prev = [r for r in self.results["rows"]
+                    if r["net"] == case.net and r["method"] == method]
         if not prev or self.slow_max_seconds <= 0:
             return False
         predicted = case.n_out / (prev[-1]["best_mvox_s"] * 1e6)
@@ -152,6 +167,46 @@ class _Run:
         if "opencl" in self.methods:
             self.opencl(case, rows, exact, band)
         return rows
+
+    def lattices(self, case: Case) -> list[dict]:
+        """The lattice part on one case: the single-cell map (timed here, next to the
+        lattices), each lattice by OpenCL (both variants, both clocks) and by numpy + scipy
+        (a slow baseline: `slow_sizes` and `slow_max_seconds` apply), with their ratios."""
+        rows = []
+        self.opencl_f32(case, case.ffd, "single", rows)
+        for kind, lattice in build_lattices(case).items():
+            label = lattice_label(kind)
+            ref = None
+            prev = [r for r in self.results["lattices"] if r["net"] == case.net
+                    and r["lattice"] == kind and r["method"] == SCIPY_METHOD]
+            slow_ok = not self.slow_sizes or case.size in self.slow_sizes
+            if slow_ok and not self.too_slow(case, f"{label} {SCIPY_METHOD}", prev):
+                tm = self.timed(run_lattice_scipy(case, lattice),
+                                run_lattice_scipy(case, lattice, case.warm_grid))
+                ref = tm.output.astype(np.float64)
+                rows.append(result_row(case, SCIPY_METHOD, tm, "e2e", **F32, variant=None,
+                                       lattice=kind, label=label,
+                                       inside_fraction=inside_fraction(tm.output)))
+                tm.output = None
+            self.opencl_f32(case, lattice, kind, rows, ref)
+            del ref
+        add_lattice_ratios(rows)
+        return rows
+
+    def opencl_f32(self, case: Case, deformation, kind: str, rows: list, ref=None) -> None:
+        """OpenCL `warp` of `deformation` on the case, order 1 float32, both variants; the
+        errors against `ref` (numpy + scipy on the same deformation), if given."""
+        label = "single cell" if kind == "single" else lattice_label(kind)
+        for variant in launch.VARIANTS:
+            tm = self.timed(run_opencl(case, 1, "float32", variant, deformation=deformation),
+                            run_opencl(case, 1, "float32", variant, warm=True,
+                                       deformation=deformation))
+            extra = dict(**F32, variant=variant, lattice=kind, label=label,
+                         inside_fraction=inside_fraction(tm.output),
+                         **image_error(tm.output, ref))
+            tm.output = None
+            for clock, name in (("kernel", "kernel only"), ("e2e", "end to end")):
+                rows.append(result_row(case, f"opencl {variant} {name}", tm, clock, **extra))
 
     def numpy(self, case: Case, rows: list) -> tuple[np.ndarray, np.ndarray]:
         """The numpy reference: its row, and the exact image and face band."""
@@ -231,9 +286,12 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
     the net's bounding box, warped onto an `output_size`³ grid (default N³) over the same
     bounds, mode constant. `quick` swaps the default sizes for `QUICK_SIZES` and tries fewer
     VTK settings (for tests). A method whose timed run takes over `slow_seconds` gets
-    `slow_repeats` timed runs instead of `repeats`. `slow_sizes` limits the sizes Newton
-    and VTK run at (default: all); either is skipped, with a note, at a size where one run
-    is predicted (from the previous size) to take over `slow_max_seconds` (0: never).
+    `slow_repeats` timed runs instead of `repeats`. `slow_sizes` limits the sizes Newton,
+    VTK and the lattices' numpy + scipy baseline run at (default: all); each is skipped,
+    with a note, at a size where one run is predicted (from the previous size) to take over
+    `slow_max_seconds` (0: never). Method "lattices" adds, per case, the 4x4x4 plane and
+    column lattices on the case's box (`birffd_cl.bench.lattices`; `results["lattices"]`
+    and `results["lattice_targets"]`).
     """
     t_start = time.perf_counter()
     sizes = _parse_list(sizes or DEFAULT_SIZES, int)
@@ -251,7 +309,7 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
         raise ValueError("need repeats >= 1, slow_repeats >= 1 and sizes >= 2")
     from ..engine.opencl import get_runtime
 
-    rt = get_runtime() if {"opencl", "copy"} & set(methods) else None
+    rt = get_runtime() if {"opencl", "copy", "lattices"} & set(methods) else None
     env = environment(rt)
     settings = settings_record(sizes, orders, dtypes, nets, output_size, repeats, slow_repeats,
                          slow_seconds, slow_sizes, quick, methods)
@@ -259,7 +317,7 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
     print_header(env, settings, out)
     results = {"environment": env, "settings": settings, "rows": [], "floors": [],
                "face_band": [], "newton": [], "vtk_calibration": [], "workgroup_sweep": [],
-               "skipped": []}
+               "lattices": [], "skipped": []}
     run = _Run(rt, methods, orders, dtypes, repeats, slow_repeats, slow_seconds, quick,
                _sweep_size(sizes), slow_sizes, slow_max_seconds, results, out)
     for size in sizes:
@@ -269,10 +327,15 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
             case = Case(net, load_lattice(example_path(net)), size, edge)
             rows = run.case(case)
             add_ratios(rows, floor)
-            out("\n" + HEADER)
-            for row in rows:
-                out(format_row(row))
+            if rows:
+                out("\n" + HEADER)
+                for row in rows:
+                    out(format_row(row))
             results["rows"].extend(rows)
+            if "lattices" in methods:
+                lattice_rows = run.lattices(case)
+                print_lattice_rows(lattice_rows, out)
+                results["lattices"].extend(lattice_rows)
             del case, rows
     print_tail(results, sizes, out)
     for note in results["skipped"]:
@@ -304,11 +367,15 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--output-size", type=int, metavar="M",
                         help="fixed M^3 output grid (default: N^3, the input size)")
     parser.add_argument("--methods", default=",".join(METHODS),
-                        help=f"subset of {','.join(METHODS)}")
+                        help=f"subset of {','.join(METHODS)} (lattices: the 4x4x4 plane and "
+                             "column lattices against the single-cell map and numpy + "
+                             "scipy; --methods lattices runs only them)")
     parser.add_argument("--slow-sizes", metavar="N,...",
-                        help="sizes Newton and VTK run at (default: all of --sizes)")
+                        help="sizes Newton, VTK and the lattices' numpy + scipy baseline run "
+                             "at (default: all of --sizes)")
     parser.add_argument("--slow-max-seconds", type=float, default=SLOW_MAX_SECONDS,
-                        help="skip Newton/VTK at a size where one run is predicted to take "
+                        help="skip Newton/VTK/lattice numpy + scipy at a size where one run "
+                             "is predicted to take "
                              f"longer (default {SLOW_MAX_SECONDS:g}; 0: never skip)")
     parser.add_argument("--repeats", type=int, default=5,
                         help="timed runs per figure, at least (5; fast methods run until "
