@@ -277,6 +277,7 @@ def test_run_bench_quick(tmp_path):
     assert res["floors"] and all(f["copy_kernel"]["best_mvox_s"] > 0 for f in res["floors"])
     assert res["newton"] and res["vtk_calibration"] and res["workgroup_sweep"]
     assert res["scaling"] and res["targets"]
+    assert res["lattices"] and len(res["lattice_targets"]) == 2 * 2 * len(suite.QUICK_SIZES)
     e2e = [r for r in res["rows"] if r["clock"] == "e2e"]
     assert all(r["rss_mib"] is not None for r in e2e)
     f32 = [r for r in res["rows"] if r["method"].startswith("opencl row")
@@ -345,3 +346,61 @@ def test_slow_methods_skipped_when_predicted_too_slow():
                           nets=("figure2",), slow_max_seconds=1e-9, out=lambda s: None)
     sizes = {r["size"] for r in res["rows"] if r["method"].startswith("newton")}
     assert sizes == {8} and len(res["skipped"]) == 1 and "predicted" in res["skipped"][0]
+
+
+# --- lattices ---------------------------------------------------------------------------------
+
+
+def test_bench_lattices_on_the_case_box(small_case):
+    """The bench's lattices lie on the case's box (outer faces at rest for the column
+    lattice), and numpy + scipy on them is the numpy reference's warp."""
+    from birffd_cl.bench import lattices
+
+    lats = lattices.build_lattices(small_case)
+    assert [lats[k].kind for k in ("plane", "column")] == ["plane", "column"]
+    assert all(lat.cells == lattices.CELLS for lat in lats.values())
+    assert lats["column"].outside == "identity"
+    for lat in lats.values():
+        lo, hi = lat.bounds()
+        np.testing.assert_allclose(lo, small_case.lo, atol=1e-12)
+        np.testing.assert_allclose(hi, small_case.hi, atol=1e-12)
+    dz = np.abs(lats["column"].control_points - lats["plane"].control_points)
+    assert 0.05 < dz[..., 2].max() / (small_case.hi - small_case.lo)[2] <= lattices.COLUMN_BUMP
+    vol = small_case.volume("float32")
+    for lat in lats.values():
+        out, secs = lattices.run_lattice_scipy(small_case, lat)(True)
+        ref = warp(vol, lat, order=1, backend="numpy", **small_case.warp_kwargs())
+        assert secs["e2e"] > 0 and np.count_nonzero(ref) == ref.size
+        np.testing.assert_allclose(out, ref, atol=1e-5)
+
+
+def test_run_bench_lattices_only(tmp_path):
+    lines = []
+    res = suite.run_bench((10,), None, None, repeats=1, slow_repeats=1, quick=True,
+                          nets=("figure2",), methods=("lattices",), out=lines.append,
+                          json_path=str(tmp_path / "lat.json"))
+    assert res["rows"] == []
+    rows = res["lattices"]
+    assert {r["lattice"] for r in rows} == {"single", "plane", "column"}
+    timed_rows = [r for r in rows if r["lattice"] != "single"
+                  and r["method"].startswith("opencl")]
+    assert {(r["lattice"], r["method"]) for r in timed_rows} == {
+        (k, f"opencl {v} {c}") for k in ("plane", "column") for v in ("row", "voxel")
+        for c in ("kernel only", "end to end")}
+    for r in timed_rows:
+        assert np.isfinite(r["x_single"]) and r["x_single"] > 0
+        assert np.isfinite(r["x_numpy_scipy"]) and r["x_numpy_scipy"] > 0
+        assert isinstance(r["single_ok"], bool) and isinstance(r["scipy_ok"], bool)
+        assert r["inside_fraction"] == 1.0 and r["max_abs_error"] < 1e-4
+    targets = res["lattice_targets"]
+    assert [t["lattice"] for t in targets] == ["plane", "column"]
+    assert all(np.isfinite(t["x_single"]) and np.isfinite(t["x_numpy_scipy"]) for t in targets)
+    text = "\n".join(lines)
+    assert "x single" in text and "lattice targets" in text and "numpy+scipy" in text
+    loaded = json.loads((tmp_path / "lat.json").read_text())
+    assert len(loaded["lattices"]) == len(rows) and len(loaded["lattice_targets"]) == 2
+    args = suite.add_bench_arguments(argparse.ArgumentParser()).parse_args(
+        ["--methods", "lattices", "--sizes", "8", "--nets", "figure3", "--repeats", "1",
+         "--quick", "--json", str(tmp_path / "cli.json")])
+    assert suite.bench_main(args) == 0
+    assert json.loads((tmp_path / "cli.json").read_text())["lattice_targets"]
