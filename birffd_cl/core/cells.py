@@ -177,25 +177,28 @@ class BirationalLattice:
         idx = np.clip(np.floor(np.nan_to_num(scaled)), 0, n - 1).astype(int)
         return idx, scaled - idx
 
+    def _by_cell(self, idx: np.ndarray, shape, value) -> np.ndarray:
+        """`value(cell, mask)` for the points of each cell in `idx` `(n, 3)`, gathered."""
+        out = np.empty(shape)
+        for key in {tuple(r) for r in idx}:
+            sel = np.all(idx == key, axis=1)
+            out[sel] = value(self.cell(*key), sel)
+        return out
+
     def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
         """φ of global parameters `(n, 3)` (each in its cell)."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
-        out = np.empty_like(p)
-        for key in {tuple(r) for r in idx}:
-            sel = np.all(idx == key, axis=1)
-            out[sel] = self.cell(*key).forward(local[sel], backend=backend)
-        return out
+        return self._by_cell(idx, p.shape,
+                             lambda cell, sel: cell.forward(local[sel], backend=backend))
 
     def jacobian(self, stu) -> np.ndarray:
         """`dφ/d(global parameters)` `(n, 3, 3)`."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
-        out = np.empty((len(p), 3, 3))
-        for key in {tuple(r) for r in idx}:
-            sel = np.all(idx == key, axis=1)
-            out[sel] = self.cell(*key).jacobian(local[sel]) * np.array(self.cells, float)
-        return out
+        n = np.array(self.cells, float)
+        return self._by_cell(idx, (len(p), 3, 3),
+                             lambda cell, sel: cell.jacobian(local[sel]) * n)
 
     def locate(self, xyz) -> tuple[np.ndarray, np.ndarray]:
         """`(cell index (n, 3), local parameters (n, 3))` of world points: per axis the
@@ -205,7 +208,6 @@ class BirationalLattice:
         x = np.asarray(xyz, dtype=float)
         nl, nm, nn = self.cells
         idx = np.zeros((len(x), 3), int)
-        local = np.empty((len(x), 3))
         for axis, count in ((0, nl), (1, nm)):
             best = np.full(len(x), -1)
             for a in range(count):
@@ -243,9 +245,7 @@ class BirationalLattice:
                     where = np.flatnonzero(sel)[hit]
                     best[where] = c
             idx[:, 2] = np.maximum(best, 0)
-        for key in {tuple(r) for r in idx}:
-            sel = np.all(idx == key, axis=1)
-            local[sel] = self.cell(*key).inverse(x[sel])
+        local = self._by_cell(idx, (len(x), 3), lambda cell, sel: cell.inverse(x[sel]))
         return idx, local
 
     def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
@@ -260,12 +260,9 @@ class BirationalLattice:
         """`d(global parameters)/d(x, y, z)` `(n, 3, 3)`."""
         x = np.asarray(xyz, dtype=float)
         idx, _ = self.locate(x)
-        out = np.empty((len(x), 3, 3))
-        for key in {tuple(r) for r in idx}:
-            sel = np.all(idx == key, axis=1)
-            out[sel] = self.cell(*key).inverse_jacobian(x[sel]) \
-                / np.array(self.cells, float)[None, :, None]
-        return out
+        n = np.array(self.cells, float)[None, :, None]
+        return self._by_cell(idx, (len(x), 3, 3),
+                             lambda cell, sel: cell.inverse_jacobian(x[sel]) / n)
 
     def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
         """Box of φ([0,1]³): the box of all vertices (each cell's is exact, see
