@@ -413,15 +413,15 @@ class _Runner:
                 out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
                 write_volume(outputs[0], out)
                 if anim.render:
+                    from ..core.chain import MAP_TYPES
                     from ..core.grid import Grid
-                    from ..core.solver import BirationalFFD
                     from ..engine.warp import resolve
                     from .render import render_volume
 
-                    net = None  # a chain has no single net to draw
+                    net = None  # a chain has no single net (or lattice) to draw
                     if anim.render_net and anim.render_style != "mip":
                         net = resolve(ffd, Grid.of(s["volume"]))
-                        net = net if isinstance(net, BirationalFFD) else None
+                        net = net if isinstance(net, MAP_TYPES) else None
                     render_volume(out, outputs[1], ffd=net, style=anim.render_style,
                                   window_size=anim.render_size, clim=s["clim"])
 

@@ -55,9 +55,48 @@ def inverse_formulas(ffd) -> list[str]:
     return lines
 
 
+def _weights_dict(weights: np.ndarray) -> dict:
+    return {f"w{i}{j}{k}": float(weights[i, j, k])
+            for i in range(2) for j in range(2) for k in range(2)}
+
+
+def _box_list(box):
+    return None if box is None else [box[0].tolist(), box[1].tolist()]
+
+
+def lattice_solve_report(lat, rest_box, box_units: bool) -> dict:
+    """`birffd solve --json` of a lattice of cells: kind, cells, outside, rest box, free
+    weights, multipliers and every cell's kind and weights."""
+    from ..core.lattice import lattice_multipliers
+
+    nl, nm, nn = lat.cells
+    cells = []
+    for a in range(nl):
+        for b in range(nm):
+            for c in range(nn):
+                cell = lat.cell(a, b, c)
+                cells.append({"cell": [a, b, c], "kind": cell.kind,
+                              "weights": _weights_dict(cell.weights),
+                              "free_weights": cell.free_weights.tolist()})
+    return {
+        "kind": lat.kind,
+        "cells": list(lat.cells),
+        "vertices": list(lat.control_points.shape[:3]),
+        "outside": lat.outside,
+        "free_weights": lat.free_weights.tolist(),
+        "multipliers": lattice_multipliers(lat),
+        "rest_box": _box_list(rest_box),
+        "bounds": None if box_units else _box_list(lat.bounds()),
+        "box_units": box_units,
+        "cell_maps": cells,
+    }
+
+
 def solve_report(ffd) -> dict:
     """Machine-readable summary of a solved map (`birffd solve --json`); a chain's maps
-    under `"chain"`; a net in box units is reported on the unit box."""
+    under `"chain"`; a net in box units is reported on the unit box; a lattice of cells
+    per cell (`lattice_solve_report`)."""
+    from ..core.cells import BirationalLattice
     from ..core.chain import Chain
     from ..core.lattice import BoxLattice
 
@@ -66,6 +105,8 @@ def solve_report(ffd) -> dict:
     box_units = isinstance(ffd, BoxLattice)
     rest_box = ffd.rest_box
     ffd = ffd.unit if box_units else ffd
+    if isinstance(ffd, BirationalLattice):
+        return lattice_solve_report(ffd, rest_box, box_units)
     report = {
         "kind": ffd.kind,
         "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
@@ -102,10 +143,46 @@ def cmd_solve(args) -> int:
     return 0
 
 
+LATTICE_KINDS = {"plane": "plane lattice: every cell face on one of three families of planes",
+                 "column": "column lattice: cells of type (1,1,2) along columns through V"}
+
+
+def _print_lattice_solve(report: dict, pad: str) -> None:
+    def say(text: str) -> None:
+        print(pad + text)
+
+    cells = " x ".join(map(str, report["cells"]))
+    verts = " x ".join(map(str, report["vertices"]))
+    say(f"kind: {report['kind']} ({LATTICE_KINDS[report['kind']]})")
+    say(f"cells: {cells} (vertices {verts})")
+    say("outside: " + ("identity (the deformation is the identity outside the lattice)"
+                       if report["outside"] == "identity" else
+                       "none (nothing outside the lattice is deformed onto)"))
+    if report["box_units"]:
+        say("rest box: the input's box; control points in box units (cells reported on the "
+            "unit box)")
+    elif report["rest_box"] is None:
+        say("rest box: the input's box (its axis-aligned world bounding box)")
+    else:
+        say(f"rest box (x, y, z): {_box_text(report['rest_box'])}")
+    say(f"free weights of cell (0, 0, 0) (w000, w100, w010, w001): "
+        f"{_fmt_vec(report['free_weights'])}")
+    if any(v != 1.0 for row in report["multipliers"] for v in row):
+        say("multipliers (s, t, u): " + ", ".join(_fmt_vec(r) for r in report["multipliers"]))
+    say("cells (a, b, c): kind, weights min .. max:")
+    for cell in report["cell_maps"]:
+        w = list(cell["weights"].values())
+        say(f"  ({', '.join(map(str, cell['cell']))}): {cell['kind']}, "
+            f"{min(w):.6g} .. {max(w):.6g}")
+
+
 def _print_solve(ffd, report: dict, pad: str) -> None:
     def say(text: str) -> None:
         print(pad + text)
 
+    if "cells" in report:
+        _print_lattice_solve(report, pad)
+        return
     if report["box_units"]:
         ffd = ffd.unit
         say("control points in box units: planes, V and inverse are on the unit box "
@@ -140,13 +217,14 @@ def add_solve(sub) -> None:
         "solve",
         help="classify a control net, solve its weights, print the inverse",
         description="Classify a lattice, compute the 8 weights that make it birational and "
-                    "print the closed-form inverse.",
+                    "print the closed-form inverse; for a lattice of cells its kind, cells, "
+                    "outside, rest box and every cell's kind and weights.",
         epilog="example: birffd solve figure2   (a bundled example)   "
-               "birffd solve my_net.json --json",
+               "birffd solve my_net.json --json   birffd solve bump   (a lattice of cells)",
     )
     p.add_argument("lattice", nargs="?", default="figure2",
                    help="lattice JSON file, or the name of a bundled example "
-                        "(figure2, figure3); default figure2")
+                        "(figure2, figure3, bump); default figure2")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_solve)
 
@@ -163,7 +241,9 @@ def _is_lattice_arg(name: str) -> bool:
 
 def lattice_info(ffd, source: str | None) -> dict:
     """Summary of a lattice for `birffd info` (a chain's maps under `"chain"`). `rest_box`
-    is None where the map rests on the input's box; `bounds` None where that is unknown."""
+    is None where the map rests on the input's box; `bounds` None where that is unknown; a
+    lattice of cells gives its cells, `outside` and cell kinds instead of weights."""
+    from ..core.cells import BirationalLattice
     from ..core.chain import Chain
     from ..core.lattice import BOX_UNITS, BoxLattice
 
@@ -176,8 +256,20 @@ def lattice_info(ffd, source: str | None) -> dict:
         return {"file": source, "type": "lattice", "kind": ffd.kind, "chain": maps,
                 "rest_box": maps[0]["rest_box"], "bounds": box_list(ffd.bounds()) if known
                 else None}
-    meta = ffd.details.get("file", {})
+    meta = getattr(ffd, "details", {}).get("file", {})
     box_units = isinstance(ffd, BoxLattice)
+    lat = ffd.unit if box_units else ffd
+    if isinstance(lat, BirationalLattice):
+        return {
+            "file": source, "type": "lattice", "kind": lat.kind, "cells": list(lat.cells),
+            "outside": lat.outside, "name": meta.get("name"),
+            "description": meta.get("description"), "units": meta.get("units"),
+            "box_units": box_units or meta.get("units") == BOX_UNITS,
+            "free_weights": lat.free_weights.tolist(),
+            "cell_kinds": sorted({lat.cell(*k).kind for k in np.ndindex(*lat.cells)}),
+            "rest_box": box_list(ffd.rest_box),
+            "bounds": None if box_units else box_list(ffd.bounds()),
+        }
     return {
         "file": source,
         "type": "lattice",
@@ -199,7 +291,12 @@ def _print_lattice(info: dict, pad: str) -> None:
         f" {info['units']}")
     if info["description"]:
         print(f"{pad}description: {info['description']}")
-    print(f"{pad}weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
+    if "cells" in info:
+        print(f"{pad}cells: {' x '.join(map(str, info['cells']))} (of kind "
+              f"{', '.join(info['cell_kinds'])}); outside: {info['outside']}")
+    else:
+        print(f"{pad}weights: "
+              + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
     print(f"{pad}free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
     box_units = "; control points in box units (fractions of it)" if info["box_units"] else ""
     if info["rest_box"] is None:
@@ -239,7 +336,8 @@ def cmd_info(args) -> int:
             print(json.dumps(info, indent=2))
             return 0
         if "chain" not in info:
-            print(f"{args.file}: lattice, kind {info['kind']}"
+            what = "lattice of cells" if "cells" in info else "lattice"
+            print(f"{args.file}: {what}, kind {info['kind']}"
                   + (f" ({info['name']})" if info["name"] else ""))
             _print_lattice(info, "  ")
             return 0

@@ -76,7 +76,8 @@ def add_render(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.png",
                    help="image to write (.png; also .jpg/.tif, or .exr for --mip)")
     p.add_argument("-l", "--lattice", metavar="L",
-                   help="lattice JSON file or bundled example to draw as a wireframe")
+                   help="lattice JSON file or bundled example to draw as a wireframe (a "
+                        "lattice of cells: all its cell edges)")
     style = p.add_mutually_exclusive_group()
     style.add_argument("--slices", action="store_true", help="three orthogonal slices")
     style.add_argument("--mip", action="store_true", help="maximum intensity projection")

@@ -161,7 +161,7 @@ def add_warp(sub) -> None:
     p.add_argument("input", metavar="INPUT", help="input volume file, slice pattern or folder")
     p.add_argument("output", metavar="OUTPUT", help="output volume (format from the extension)")
     p.add_argument("-l", "--lattice", required=True, metavar="LATTICE",
-                   help="lattice JSON file or a bundled example (figure2, figure3)")
+                   help="lattice JSON file or a bundled example (figure2, figure3, bump)")
     p.add_argument("--order", type=int, choices=(0, 1, 3), default=1,
                    help="interpolation: 0 nearest, 1 trilinear (default), 3 cubic B-spline")
     p.add_argument("--mode", choices=("constant", "nearest"), default="constant",
@@ -184,9 +184,10 @@ def add_warp(sub) -> None:
                    help="use the whole grid (shape, spacing, origin, direction) of volume REF "
                         "for the output")
     p.add_argument("--fit", action="store_true",
-                   help="scale and shift the lattice per axis so its control points' box is "
-                        "INPUT's world box, which becomes its rest box: bends the whole "
-                        "volume whatever the lattice's units")
+                   help="scale and shift the lattice per axis so its control points' (a "
+                        "lattice of cells: its vertices') box is INPUT's world box, which "
+                        "becomes its rest box: bends the whole volume whatever the lattice's "
+                        "units")
     p.add_argument("--jacobian", metavar="OUT",
                    help="also write the Jacobian determinant map (float32) on the output grid")
     p.add_argument("--mass-preserving", action="store_true",
@@ -319,7 +320,7 @@ def add_export_field(sub) -> None:
                "field.nii.gz",
     )
     p.add_argument("lattice", metavar="LATTICE",
-                   help="lattice JSON file or a bundled example (figure2, figure3)")
+                   help="lattice JSON file or a bundled example (figure2, figure3, bump)")
     p.add_argument("output", metavar="OUT", help="the field, .nii or .nii.gz")
     p.add_argument("--like", required=True, metavar="REF",
                    help="volume whose grid (shape, spacing, origin, direction) the field is on")

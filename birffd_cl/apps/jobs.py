@@ -7,7 +7,8 @@ animation, or both::
     # jobs.toml
     [[jobs]]
     input = "brain.nii.gz"          # required: a volume (any format read_volume knows)
-    lattice = "bend.json"           # required: a lattice file, or a bundled name ("figure2")
+    lattice = "bend.json"           # required: a lattice file (a net, a lattice of cells or
+                                    # a chain), or a bundled name ("figure2", "bump")
     output = "out/brain_bent.nii.gz"  # required
     order = 1                       # 0, 1 or 3
     mode = "constant"               # or "nearest"

@@ -26,6 +26,7 @@ from ..io.volume import Volume
 
 __all__ = [
     "STYLES",
+    "lattice_polydata",
     "mip",
     "net_polydata",
     "render_volume",
@@ -132,8 +133,46 @@ def net_polydata(ffd: NetLike, n: int = 9, *, samples: int = 32) -> pv.PolyData:
     return poly
 
 
+def is_lattice(ffd) -> bool:
+    """Whether `ffd` is a lattice of cells (a `BirationalLattice`: it has `cells`)."""
+    return isinstance(getattr(ffd, "cells", None), tuple)
+
+
+def lattice_polydata(lat) -> pv.PolyData:
+    """Wireframe of a lattice of cells: every grid line of its vertices `(L+1, M+1, N+1, 3)`,
+    one polyline per line along s, t and u (cell edges are straight: a rational linear map
+    of one parameter moves along the segment between its two vertices).
+
+    Cell array ``"kind"`` is 0 for the lines on the lattice's outer edges and 1 for the
+    others; there are ``(M+1)(N+1) + (L+1)(N+1) + (L+1)(M+1)`` lines.
+    """
+    cp = np.asarray(lat.control_points, dtype=float)
+    if cp.ndim != 4 or cp.shape[-1] != 3 or min(cp.shape[:3]) < 2:
+        raise ValueError(f"lattice vertices must have shape (L+1, M+1, N+1, 3), got {cp.shape}")
+    if not np.all(np.isfinite(cp)):
+        raise ValueError("lattice vertices must be finite")
+    shape = cp.shape[:3]
+    index = np.arange(int(np.prod(shape))).reshape(shape)
+    cells: list[np.ndarray] = []
+    kinds: list[int] = []
+    for axis in range(3):
+        b, c = (ax for ax in range(3) if ax != axis)
+        lines = np.moveaxis(index, axis, -1)  # (n_b, n_c, n_axis)
+        for i in range(shape[b]):
+            for j in range(shape[c]):
+                ids = lines[i, j]
+                cells.append(np.concatenate([[len(ids)], ids]))
+                edge = i in (0, shape[b] - 1) and j in (0, shape[c] - 1)
+                kinds.append(0 if edge else 1)
+    poly = pv.PolyData(cp.reshape(-1, 3), lines=np.concatenate(cells))
+    poly.cell_data["kind"] = np.asarray(kinds, dtype=np.uint8)
+    return poly
+
+
 def _control_points(ffd: NetLike) -> np.ndarray:
     cp = np.asarray(ffd.control_points, dtype=float)
+    if is_lattice(ffd):
+        return cp.reshape(-1, 3)
     if cp.shape != (2, 2, 2, 3):
         raise ValueError(f"control_points must have shape (2, 2, 2, 3), got {cp.shape}")
     return cp.reshape(-1, 3)
@@ -329,7 +368,7 @@ def _render_plotter(
             )
         bounds = [grid.bounds]
         if ffd is not None:
-            net = net_polydata(ffd)
+            net = lattice_polydata(ffd) if is_lattice(ffd) else net_polydata(ffd)
             cps = pv.PolyData(_control_points(ffd))
             diag = float(np.linalg.norm(np.ptp(np.vstack([net.points, cps.points]), axis=0)))
             radius = max(diag, 1e-9) * 0.012
@@ -340,14 +379,16 @@ def _render_plotter(
                 lighting=False,
                 reset_camera=False,
             )
-            plotter.add_mesh(
-                net.extract_cells(net.cell_data["kind"] == 1),
-                color=net_color,
-                line_width=1,
-                opacity=0.8,
-                lighting=False,
-                reset_camera=False,
-            )
+            inner = net.extract_cells(net.cell_data["kind"] == 1)
+            if inner.n_cells:  # a one-cell lattice has only outer edges
+                plotter.add_mesh(
+                    inner,
+                    color=net_color,
+                    line_width=1,
+                    opacity=0.8,
+                    lighting=False,
+                    reset_camera=False,
+                )
             plotter.add_mesh(
                 cps.glyph(geom=pv.Sphere(radius=radius), scale=False, orient=False),
                 color="red",
@@ -383,7 +424,8 @@ def render_volume(
 
     ``style="volume"`` (volume rendering) and ``"slices"`` (three orthogonal slices through the
     centre) write a screenshot of ``window_size`` from a fixed isometric camera framing the
-    volume and, if ``ffd`` is given, its control net (edges, face iso-lines, control points).
+    volume and, if ``ffd`` is given, its control net (edges, face iso-lines, control points;
+    a lattice of cells: every grid line of its vertices).
     ``style="mip"`` writes the maximum intensity projection along ``axis`` (see :func:`mip`) at
     voxel resolution: ``.png`` normalised over ``clim`` (uint8 for 8-bit data, else uint16) or
     ``.exr`` with raw float32 values; ``window_size``, ``cmap`` and ``ffd`` do not apply (an

@@ -16,6 +16,13 @@ each class is interpolated through what it is made of (`shared/MATH.md`):
   pair's midpoint). Each line is rebuilt through `V(t)` and the interpolated midpoint, and
   its two points sit at the interpolated half-length on either side (`from_apex`).
 
+Lattices of cells (same cells and `outside`): two plane lattices through their slab
+boundaries (each fitted from its vertices, oriented towards the next slab, taken with a unit
+normal in the common frame as above, rebuilt with `plane_lattice`); any other pair (a column
+lattice, or a column lattice at rest, which is also a plane lattice) through its vertices,
+linearly: vertices that slide along common columns stay on them. Multipliers interpolate
+geometrically like free weights.
+
 Free weights interpolate geometrically (log-linear) and rest boxes linearly (both keyframes
 have one, or neither). Chains interpolate map by map (same length, same kinds), and nets in
 box units without a rest box (`BoxLattice`) in box units. Every frame is solved again: a
@@ -29,9 +36,10 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from .cells import BirationalLattice, plane_lattice, solve_lattice
 from .chain import Chain, compose
-from .geometry import homogeneous, normalising_transform
-from .lattice import BoxLattice
+from .geometry import fit_plane, homogeneous, normalising_transform
+from .lattice import BoxLattice, lattice_multipliers
 from .nets import from_apex, from_planes
 from .solver import BirationalFFD, NotBirationalError, solve
 
@@ -46,13 +54,13 @@ class KeyframeError(NotBirationalError):
     """Two keyframes cannot be interpolated, or an interpolated frame is not birational."""
 
 
-Keyframe = BirationalFFD | BoxLattice | Chain
+Keyframe = BirationalFFD | BirationalLattice | BoxLattice | Chain
 
 
 def _check_ffd(ffd, name: str) -> Keyframe:
-    if not isinstance(ffd, BirationalFFD | BoxLattice | Chain):
-        raise TypeError(f"{name} must be a BirationalFFD, a BoxLattice or a Chain, got "
-                        f"{type(ffd).__name__}")
+    if not isinstance(ffd, BirationalFFD | BirationalLattice | BoxLattice | Chain):
+        raise TypeError(f"{name} must be a BirationalFFD, a BirationalLattice, a BoxLattice or "
+                        f"a Chain, got {type(ffd).__name__}")
     return ffd
 
 
@@ -70,7 +78,16 @@ def _mismatch(a: Keyframe, b: Keyframe) -> str | None:
         return None
     if isinstance(a, BoxLattice) != isinstance(b, BoxLattice):
         return "one is in box units with no rest box yet, the other is not"
-    if a.kind != b.kind:
+    if isinstance(a, BoxLattice):
+        return _mismatch(a.unit, b.unit)
+    if isinstance(a, BirationalLattice) != isinstance(b, BirationalLattice):
+        return "one is a lattice of cells and the other a single net"
+    if isinstance(a, BirationalLattice):
+        if a.cells != b.cells:
+            return f"they are lattices of different sizes ({a.cells} and {b.cells} cells)"
+        if a.outside != b.outside:
+            return f'one is outside="{a.outside}" and the other outside="{b.outside}"'
+    elif a.kind != b.kind:
         return f"they are of different kinds ({a.kind} and {b.kind})"
     if (a.rest_box is None) != (b.rest_box is None):
         return "one has a rest box and the other has none"
@@ -79,7 +96,7 @@ def _mismatch(a: Keyframe, b: Keyframe) -> str | None:
 
 def _frame(*ffds: BirationalFFD) -> tuple[np.ndarray, np.ndarray]:
     """`S` (world -> centred unit-diameter frame of all nets) and its inverse, 4x4."""
-    pts = np.concatenate([f.control_points.reshape(8, 3) for f in ffds])
+    pts = np.concatenate([f.control_points.reshape(-1, 3) for f in ffds])
     s, s_inv, _ = normalising_transform(pts)
     return s, s_inv
 
@@ -180,6 +197,52 @@ def _apex(a, b, t, s, s_inv, free) -> BirationalFFD:
     return solve(cp, free)
 
 
+def _slab_planes(lat: BirationalLattice, s_inv: np.ndarray) -> list[list[np.ndarray]]:
+    """Per axis, each slab boundary's plane fitted from its vertices, oriented towards the
+    next boundary, with a unit normal in the frame `s`."""
+    cp = lat.control_points
+    out = []
+    for axis in range(3):
+        count = cp.shape[axis]
+        centres = [np.take(cp, n, axis=axis).reshape(-1, 3).mean(axis=0) for n in range(count)]
+        fam = []
+        for n in range(count):
+            plane = fit_plane(np.take(cp, n, axis=axis).reshape(-1, 3))[0]
+            lo, hi = (n, n + 1) if n + 1 < count else (n - 1, n)
+            step = centres[hi] - centres[lo]
+            plane = plane if plane[1:] @ step >= 0 else -plane
+            p = s_inv.T @ plane
+            fam.append(p / np.linalg.norm(p[1:]))
+        out.append(fam)
+    return out
+
+
+def _lattice(a: BirationalLattice, b: BirationalLattice, t: float, s, s_inv,
+             free) -> BirationalLattice:
+    ma, mb = (np.log(np.concatenate(lattice_multipliers(m))) for m in (a, b))
+    flat = np.exp((1.0 - t) * ma + t * mb)
+    cuts = np.cumsum(a.cells)[:-1]
+    mult = [row.tolist() for row in np.split(flat, cuts)]
+    box = None if a.rest_box is None else tuple(
+        (1.0 - t) * pa + t * pb for pa, pb in zip(a.rest_box, b.rest_box, strict=True))
+    if a.kind == b.kind == "plane":
+        fams = []
+        for axis, (fa, fb) in enumerate(zip(_slab_planes(a, s_inv), _slab_planes(b, s_inv),
+                                            strict=True)):
+            fam = []
+            for n, (pa, pb) in enumerate(zip(fa, fb, strict=True)):
+                p = (1.0 - t) * pa + t * pb
+                norm = np.linalg.norm(p[1:])
+                if norm <= 1e-9:
+                    raise NotBirationalError(f"slab boundary {n} of {'stu'[axis]} turns by 180 "
+                                             "degrees between the keyframes")
+                fam.append(s.T @ (p / norm))
+            fams.append(fam)
+        return plane_lattice(*fams, mult, free_weights=free, rest_box=box, outside=a.outside)
+    cp = (1.0 - t) * a.control_points + t * b.control_points
+    return solve_lattice(cp, free, rest_box=box, multipliers=mult, outside=a.outside)
+
+
 def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Keyframe:
     why = _mismatch(a, b)
     if why:
@@ -194,10 +257,15 @@ def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Ke
                          for n, (ma, mb) in enumerate(zip(a.maps, b.maps, strict=True))))
     if isinstance(a, BoxLattice):
         unit = _interpolate(a.unit, b.unit, t, pair, when)
+        if isinstance(unit, BirationalLattice):
+            return BoxLattice(unit.control_points, unit.free_weights, lattice=True,
+                              multipliers=lattice_multipliers(unit), outside=unit.outside)
         return BoxLattice(unit.control_points, unit.free_weights)
     s, s_inv = _frame(a, b)
     free = _free_weights(a, b, t)
     try:
+        if isinstance(a, BirationalLattice):
+            return _lattice(a, b, t, s, s_inv, free)
         out = (_hexahedral if a.kind == "111" else _apex)(a, b, t, s, s_inv, free)
     except NotBirationalError as exc:
         raise KeyframeError(f"{when} is not birational: {exc}") from None
@@ -209,7 +277,7 @@ def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Ke
 
 def interpolate(ffd_a: Keyframe, ffd_b: Keyframe, t: float) -> Keyframe:
     """The birational net at fraction `t` in [0, 1] from `ffd_a` (t = 0) to `ffd_b` (t = 1)
-    (maps, `BoxLattice` nets or chains of the same length).
+    (maps, lattices of cells, `BoxLattice` nets or chains of the same length).
 
     Raises `KeyframeError` (a `NotBirationalError`) when the kinds (or chain lengths, or
     rest boxes being set) differ or the frame is not birational.

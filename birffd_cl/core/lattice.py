@@ -1,4 +1,4 @@
-"""Lattice files: a small JSON format for control nets.
+"""Lattice files: a small JSON format for control nets and lattices of cells.
 
     {
       "format": "birffd-lattice", "version": 1,
@@ -10,6 +10,11 @@
       "kind": "111",                               # optional: 111, 112, 121, 211
       "name": "...", "description": "...", "metadata": {...}   # optional
     }
+
+Control points `(L+1, M+1, N+1, 3)` larger than `(2, 2, 2)` (or `"kind"` "plane" or
+"column") are a lattice of `L x M x N` glued cells (`solve_lattice`): `free_weights` are
+cell (0, 0, 0)'s, and it may have `"multipliers"` (three lists of L, M, N numbers),
+`"outside": "identity" | "none"` and `"weights"` per cell `(L, M, N, 2, 2, 2)`.
 
 or a chain, `{"format": "birffd-lattice", "version": 1, "chain": [member, ...]}`, whose
 members (applied first to last) are such documents, bundled names or paths relative to the
@@ -33,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.atomic import atomic_write_text
+from .cells import BirationalLattice, solve_lattice
 from .chain import Chain, compose
 from .errors import HintedError
 from .solver import BirationalFFD, NotBirationalError, as_box, solve
@@ -43,8 +49,11 @@ BOX_UNITS = "box"
 META_FIELDS = ("units", "name", "description", "metadata")
 KNOWN_FIELDS = {
     "format", "version", "control_points", "free_weights", "weights", "kind", "rest_box",
-    "chain", *META_FIELDS,
+    "chain", "multipliers", "outside", *META_FIELDS,
 }
+LATTICE_KINDS = ("plane", "column")
+OUTSIDE = ("none", "identity")
+UNIT_BOX = (np.zeros(3), np.ones(3))
 CHAIN_FIELDS = {"format", "version", "chain", "name", "description", "metadata"}
 MAX_CHAIN_DEPTH = 32
 WEIGHT_RTOL = 1e-9
@@ -87,7 +96,7 @@ def _number(value, where: str, path: str) -> float:
     return out
 
 
-def _array(value, shape_options, where: str, path: str) -> np.ndarray:
+def _nested(value, where: str, path: str) -> np.ndarray:
     def convert(v, loc):
         if isinstance(v, list):
             return [convert(x, f"{loc}[{n}]") for n, x in enumerate(v)]
@@ -95,9 +104,13 @@ def _array(value, shape_options, where: str, path: str) -> np.ndarray:
 
     nested = convert(value, where)
     try:
-        arr = np.asarray(nested, dtype=float)
+        return np.asarray(nested, dtype=float)
     except ValueError:
         raise LatticeFileError(f"{path}: {where} is a ragged list") from None
+
+
+def _array(value, shape_options, where: str, path: str) -> np.ndarray:
+    arr = _nested(value, where, path)
     for shape in shape_options:
         if arr.shape == shape:
             return arr
@@ -105,24 +118,71 @@ def _array(value, shape_options, where: str, path: str) -> np.ndarray:
     raise LatticeFileError(f"{path}: {where} must have shape {want}, got {arr.shape}")
 
 
+def cell_weights(lat: BirationalLattice) -> np.ndarray:
+    """The solved weights of every cell, `(L, M, N, 2, 2, 2)`."""
+    nl, nm, nn = lat.cells
+    return np.array([[[lat.cell(a, b, c).weights for c in range(nn)] for b in range(nm)]
+                     for a in range(nl)])
+
+
+def lattice_multipliers(lat: BirationalLattice) -> list[list[float]]:
+    """The `multipliers` that rebuild `lat`'s slabs (`solve_lattice`): slab `a` of axis `m`
+    is the ratio of cell `a e_m`'s free weight `m` to its `w000` (slab 0 unused: 1)."""
+    out = []
+    for m, count in enumerate(lat.cells):
+        row = [1.0]
+        for a in range(1, count):
+            key = [0, 0, 0]
+            key[m] = a
+            free = lat.cell(*key).free_weights
+            row.append(float(free[m + 1] / free[0]))
+        out.append(row)
+    return out
+
+
+def relattice(lat: BirationalLattice, control_points, rest_box) -> BirationalLattice:
+    """`lat`'s free weights, multipliers and `outside` on other vertices and rest box."""
+    return solve_lattice(control_points, lat.free_weights, rest_box=rest_box,
+                         multipliers=lattice_multipliers(lat), outside=lat.outside)
+
+
+def _with_details(ffd, details: dict):
+    object.__setattr__(ffd, "details", details)
+    return ffd
+
+
 class BoxLattice:
-    """A net in box units: control points are fractions of a rest box not known yet.
+    """A net or lattice in box units: control points are fractions of a rest box not known
+    yet.
 
     Solved on the unit box when built (birationality, kind and weights do not change
     under the affine map from the unit box to a rest box), so an invalid net fails early.
     `on_box(box)` is the map on a box; `warp` and friends resolve it on the input's
-    axis-aligned world box (`birffd_cl.engine.warp.resolve`).
+    axis-aligned world box (`birffd_cl.engine.warp.resolve`). Fractions larger than
+    `(2, 2, 2, 3)`, or `lattice=True`, make a `BirationalLattice` (`solve_lattice`).
     """
 
     rest_box = None
 
-    def __init__(self, fractions, free_weights=None, *, details: dict | None = None):
-        self.unit = solve(fractions, free_weights)
+    def __init__(self, fractions, free_weights=None, *, details: dict | None = None,
+                 multipliers=None, outside: str = "none", lattice: bool = False):
+        cp = np.asarray(fractions, dtype=float)
+        self.unit: BirationalFFD | BirationalLattice
+        if lattice or cp.shape != (2, 2, 2, 3):
+            self.unit = solve_lattice(cp, free_weights, rest_box=UNIT_BOX,
+                                      multipliers=multipliers, outside=outside)
+        else:
+            self.unit = solve(cp, free_weights)
         self.details = dict(details or {})
 
     @property
+    def is_lattice(self) -> bool:
+        return isinstance(self.unit, BirationalLattice)
+
+    @property
     def fractions(self) -> np.ndarray:
-        """Control points `(2, 2, 2, 3)` as fractions of the rest box."""
+        """Control points (`(2, 2, 2, 3)`, or a lattice's vertices) as fractions of the rest
+        box."""
         return self.unit.control_points
 
     @property
@@ -131,8 +191,8 @@ class BoxLattice:
 
     @property
     def weights(self) -> np.ndarray:
-        """The solved weights (the same on every rest box)."""
-        return self.unit.weights
+        """The solved weights (the same on every rest box); a lattice's per cell."""
+        return cell_weights(self.unit) if self.is_lattice else self.unit.weights
 
     @property
     def kind(self) -> str:
@@ -142,14 +202,17 @@ class BoxLattice:
     def maps(self) -> tuple[BoxLattice, ...]:
         return (self,)
 
-    def on_box(self, box) -> BirationalFFD:
+    def on_box(self, box) -> BirationalFFD | BirationalLattice:
         """The map on the rest box `(lo, hi)`: control points `lo + fraction (hi - lo)`."""
         lo, hi = as_box(box)
-        ffd = solve(lo + self.fractions * (hi - lo), self.free_weights, rest_box=(lo, hi))
-        object.__setattr__(ffd, "details", {**ffd.details, **self.details})
-        return ffd
+        cp = lo + self.fractions * (hi - lo)
+        if isinstance(self.unit, BirationalLattice):
+            out = relattice(self.unit, cp, (lo, hi))
+        else:
+            out = solve(cp, self.free_weights, rest_box=(lo, hi))
+        return _with_details(out, {**getattr(out, "details", {}), **self.details})
 
-    def with_rest_box(self, rest_box) -> BoxLattice | BirationalFFD:
+    def with_rest_box(self, rest_box) -> BoxLattice | BirationalFFD | BirationalLattice:
         """`on_box(rest_box)`; `None` keeps the net unresolved."""
         return self if rest_box is None else self.on_box(rest_box)
 
@@ -161,10 +224,12 @@ class BoxLattice:
         raise ValueError(UNRESOLVED)
 
     def __repr__(self) -> str:
+        if self.is_lattice:
+            return f"BoxLattice(kind={self.kind!r}, cells={self.unit.cells})"
         return f"BoxLattice(kind={self.kind!r}, weights={self.weights.round(6).tolist()})"
 
 
-Lattice = BirationalFFD | BoxLattice | Chain
+Lattice = BirationalFFD | BirationalLattice | BoxLattice | Chain
 """What a lattice file loads as."""
 
 
@@ -201,43 +266,96 @@ def _check_header(doc, where: str) -> dict:
     return {k: doc[k] for k in META_FIELDS if k in doc}
 
 
+def _control_points(value, where: str) -> np.ndarray:
+    """`(2, 2, 2, 3)` (or 8 points) for a net, `(L+1, M+1, N+1, 3)` for a lattice."""
+    cp = _nested(value, "control_points", where)
+    if cp.shape == (8, 3):
+        return cp.reshape(2, 2, 2, 3)
+    if cp.ndim != 4 or cp.shape[-1] != 3 or min(cp.shape[:3]) < 2:
+        raise LatticeFileError(
+            f"{where}: control_points must have shape (2, 2, 2, 3), (8, 3) or, for a lattice "
+            f"of cells, (L+1, M+1, N+1, 3) with every size >= 2, got {cp.shape}")
+    return cp
+
+
+def _multipliers(value, cells, where: str) -> list[np.ndarray]:
+    if not isinstance(value, list) or len(value) != 3:
+        raise LatticeFileError(f"{where}: 'multipliers' must be three lists (of {cells[0]}, "
+                               f"{cells[1]} and {cells[2]} numbers: one per slab of s, t, u)")
+    out = []
+    for m, (row, count) in enumerate(zip(value, cells, strict=True)):
+        arr = _array(row, [(count,)], f"multipliers[{m}]", where)
+        if not np.all(arr > 0):
+            raise LatticeFileError(f"{where}: multipliers[{m}] must be positive, got "
+                                   f"{arr.tolist()}")
+        out.append(arr)
+    return out
+
+
+def _check_weights(doc: dict, ffd, where: str) -> None:
+    """Stored `weights` against the fresh solve (a lattice's per cell)."""
+    if doc.get("weights") is None:
+        return
+    solved = ffd.weights if isinstance(ffd, BirationalFFD | BoxLattice) else cell_weights(ffd)
+    stored = _array(doc["weights"], [solved.shape], "weights", where)
+    if np.allclose(stored, solved, rtol=WEIGHT_RTOL, atol=0):
+        return
+    worst = np.unravel_index(np.argmax(np.abs(stored / solved - 1)), solved.shape)
+    cell = f"cell {tuple(int(v) for v in worst[:3])} " if len(worst) > 3 else ""
+    raise LatticeFileError(
+        f"{where}: stored weight {cell}w{''.join(map(str, worst[-3:]))} = {stored[worst]!r} "
+        f"differs from the solved {solved[worst]!r}")
+
+
 def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> Lattice:
     meta = _check_header(doc, where)
     if "chain" in doc:
         return _parse_chain(doc, where, base, stack, sources)
     if "control_points" not in doc:
         raise LatticeFileError(f"{where}: missing field 'control_points'")
-    cp = _array(doc["control_points"], [(2, 2, 2, 3), (8, 3)], "control_points", where)
-    cp = cp.reshape(2, 2, 2, 3)
+    cp = _control_points(doc["control_points"], where)
+    is_lattice = cp.shape != (2, 2, 2, 3) or doc.get("kind") in LATTICE_KINDS
+    cells = tuple(n - 1 for n in cp.shape[:3])
+    if not is_lattice:
+        extra = [k for k in ("multipliers", "outside") if k in doc]
+        if extra:
+            raise LatticeFileError(
+                f"{where}: {', '.join(map(repr, extra))} belong to lattices of cells "
+                "((L+1, M+1, N+1, 3) control points, or 'kind' plane or column)")
+    mult = None if doc.get("multipliers") is None else _multipliers(doc["multipliers"], cells,
+                                                                    where)
+    outside = doc.get("outside", "none")
+    if outside not in OUTSIDE:
+        raise LatticeFileError(f"{where}: 'outside' must be \"none\" or \"identity\", got "
+                               f"{outside!r}")
     free = None
     if doc.get("free_weights") is not None:
         free = _array(doc["free_weights"], [(4,)], "free_weights", where)
     box = None if doc.get("rest_box") is None else _rest_box(doc["rest_box"], where)
     box_units = doc.get("units") == BOX_UNITS
-    ffd: BirationalFFD | BoxLattice
+    ffd: BirationalFFD | BirationalLattice | BoxLattice
     try:
         if box_units and box is None:
-            ffd = BoxLattice(cp, free, details={"file": meta})
+            ffd = BoxLattice(cp, free, details={"file": meta}, multipliers=mult,
+                             outside=outside, lattice=is_lattice)
         else:
             if box_units:
                 cp = box[0] + cp * (box[1] - box[0])
-            ffd = solve(cp, free, rest_box=box)
+            if is_lattice:
+                ffd = solve_lattice(cp, free, rest_box=box, multipliers=mult, outside=outside)
+            else:
+                ffd = solve(cp, free, rest_box=box)
     except NotBirationalError as exc:
         units = " (control points in box units)" if box_units else ""
         raise NotBirationalError(f"{where}{units}: {exc.message}", hint=exc.hint,
                                  cli_hint=exc.cli_hint) from None
     if "kind" in doc and doc["kind"] != ffd.kind:
-        raise LatticeFileError(f"{where}: 'kind' says {doc['kind']}, the net is of kind {ffd.kind}")
-    if doc.get("weights") is not None:
-        stored = _array(doc["weights"], [(2, 2, 2)], "weights", where)
-        if not np.allclose(stored, ffd.weights, rtol=WEIGHT_RTOL, atol=0):
-            worst = np.unravel_index(np.argmax(np.abs(stored / ffd.weights - 1)), (2, 2, 2))
-            raise LatticeFileError(
-                f"{where}: stored weight w{''.join(map(str, worst))} = {stored[worst]!r} "
-                f"differs from the solved {ffd.weights[worst]!r}"
-            )
-    if isinstance(ffd, BirationalFFD):
-        object.__setattr__(ffd, "details", {**ffd.details, "file": meta})
+        what = "lattice" if is_lattice else "net"
+        raise LatticeFileError(f"{where}: 'kind' says {doc['kind']}, the {what} is of kind "
+                               f"{ffd.kind}")
+    _check_weights(doc, ffd, where)
+    if not isinstance(ffd, BoxLattice):
+        _with_details(ffd, {**getattr(ffd, "details", {}), "file": meta})
     return ffd
 
 
@@ -335,8 +453,9 @@ def _load(path: Path, stack: tuple, sources: list | None) -> Lattice:
 
 def load_lattice(path: str | os.PathLike, *, sources: list[Path] | None = None) -> Lattice:
     """Read, validate and solve a lattice file, or the bundled example a bare word names
-    (`"figure3"`; an existing path wins). A `BirationalFFD`, a `BoxLattice` (box units, no
-    rest box) or a `Chain`; `sources`, when given, collects every file read."""
+    (`"figure3"`; an existing path wins). A `BirationalFFD`, a `BirationalLattice`, a
+    `BoxLattice` (box units, no rest box) or a `Chain`; `sources`, when given, collects
+    every file read."""
     return _load(lattice_path(path), (), sources)
 
 
@@ -346,12 +465,13 @@ def _box_list(box) -> list:
 
 def lattice_document(ffd: Lattice, **meta) -> dict:
     """The JSON document for `ffd` (solved weights, kind and rest box included; a chain's
-    members in order). `units="box"` writes control points as fractions of the rest box."""
+    members in order; a lattice's multipliers and `outside` where not the defaults).
+    `units="box"` writes control points as fractions of the rest box."""
     head = {"format": FORMAT, "version": VERSION}
     if isinstance(ffd, Chain):
         extra = {k: meta[k] for k in ("name", "description", "metadata") if meta.get(k)}
         return {**head, "chain": [lattice_document(m) for m in ffd.maps], **extra}
-    stored = ffd.details.get("file", {})
+    stored = getattr(ffd, "details", {}).get("file", {})
     info = {k: meta.get(k, stored.get(k)) for k in META_FIELDS}
     box = ffd.rest_box
     if isinstance(ffd, BoxLattice):
@@ -365,34 +485,50 @@ def lattice_document(ffd: Lattice, **meta) -> dict:
                 raise ValueError("units='box' needs a map with a rest box")
             info["units"] = None
     doc = {**head, "kind": ffd.kind, "control_points": cp.tolist(),
-           "free_weights": ffd.free_weights.tolist(), "weights": ffd.weights.tolist()}
+           "free_weights": ffd.free_weights.tolist(), "weights": ffd.weights.tolist()
+           if not isinstance(ffd, BirationalLattice) else cell_weights(ffd).tolist()}
+    lat = ffd.unit if isinstance(ffd, BoxLattice) else ffd
+    if isinstance(lat, BirationalLattice):
+        mult = lattice_multipliers(lat)
+        if any(v != 1.0 for row in mult for v in row):
+            doc["multipliers"] = mult
+        if lat.outside != "none":
+            doc["outside"] = lat.outside
     if box is not None:
         doc["rest_box"] = _box_list(box)
     return {**doc, **{k: v for k, v in info.items() if v is not None}}
 
 
 def save_lattice(path: str | os.PathLike, ffd: Lattice, **meta) -> Path:
-    """Write `ffd` (a map, a `BoxLattice` or a chain) as a lattice file, atomically."""
+    """Write `ffd` (a map, a lattice of cells, a `BoxLattice` or a chain) as a lattice file,
+    atomically."""
     return atomic_write_text(path, json.dumps(lattice_document(ffd, **meta), indent=2) + "\n")
 
 
-def fit_to_box(ffd: Lattice, box) -> BirationalFFD | Chain:
-    """`ffd`'s net scaled and shifted per axis so that its control points' bounding box is
-    `box` `(lo, hi)`, resting on `box` (`birffd warp --fit`); a chain's maps are each
-    fitted so. Birational nets stay birational (the map is affine)."""
+def fit_to_box(ffd: Lattice, box) -> BirationalFFD | BirationalLattice | Chain:
+    """`ffd`'s net scaled and shifted per axis so that its control points' (a lattice's
+    vertices') bounding box is `box` `(lo, hi)`, resting on `box` (`birffd warp --fit`); a
+    chain's maps are each fitted so. Birational nets stay birational (the map is affine);
+    a lattice keeps its free weights, multipliers and `outside`."""
     lo, hi = as_box(box, "box")
     if isinstance(ffd, Chain):
         return compose(*(fit_to_box(m, (lo, hi)) for m in ffd.maps))
-    cp = ffd.fractions if isinstance(ffd, BoxLattice) else ffd.control_points
-    pts = cp.reshape(8, 3)
+    unit = ffd.unit if isinstance(ffd, BoxLattice) else ffd
+    cp = unit.control_points
+    pts = cp.reshape(-1, 3)
     nlo, extent = pts.min(axis=0), np.ptp(pts, axis=0)
     flat = [axis for axis, e in zip("xyz", extent, strict=True) if not e > 1e-12 * extent.max()]
     if flat:
         raise ValueError(f"cannot fit a net that is flat along {', '.join(flat)} to a box")
-    out = solve(lo + (cp - nlo) * ((hi - lo) / extent), ffd.free_weights, rest_box=(lo, hi))
-    meta = {k: v for k, v in ffd.details.get("file", {}).items() if k != "units"}
-    object.__setattr__(out, "details", {**out.details, "file": meta})
-    return out
+    fitted = lo + (cp - nlo) * ((hi - lo) / extent)
+    out: BirationalFFD | BirationalLattice
+    if isinstance(unit, BirationalLattice):
+        out = relattice(unit, fitted, (lo, hi))
+    else:
+        out = solve(fitted, ffd.free_weights, rest_box=(lo, hi))
+    details = getattr(ffd, "details", {})
+    meta = {k: v for k, v in details.get("file", {}).items() if k != "units"}
+    return _with_details(out, {**getattr(out, "details", {}), "file": meta})
 
 
 def example_path(name: str) -> Path:
