@@ -193,3 +193,100 @@ def test_chain_domain_thinner_than_the_region_samples():
     # trilinear error of h at unit spacing: sum over axes of max|h''|/8
     bound = (1 / 1.7**2 + 1 / 1.3**2 + 1 / 1.1**2) / 8
     assert np.abs(one.reshape(-1)[inner] - h(y[inner])).max() < bound
+
+
+@pytest.mark.parametrize("order", [1, 3])
+def test_chain_slabs_equal_one_pass(order):
+    """Slabs of a two-bend chain read the input regions the chain's maps carry them to
+    (`WarpMap.region_forward`): thin slabs give the one-pass warp bitwise, each from a part
+    of the input."""
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    vol = h(GRID.world_points()).astype(np.float32)
+    kw = dict(order=order, output_shape=(24, 26, 28))
+    one = warp(vol, chain, **kw)
+    stats = WarpStats()
+    slabbed = warp(vol, chain, slab_depth=3, stats=stats, **kw)
+    np.testing.assert_array_equal(slabbed, one)
+    assert stats.slabs == 8 and stats.copied_input_bytes < 0.6 * stats.slabs * vol.nbytes
+
+
+def test_transformed_is_the_map_then_the_affine_map():
+    """`transformed(h)`: the control points through the affine map h, the same weights; a
+    rational trilinear map commutes with affine maps, so φ' = h ∘ φ exactly, up to float64
+    rounding of coordinates of size ~100: 64 eps64 max|x|."""
+    d1, _ = bends()
+    rng = np.random.default_rng(7)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    h = np.eye(4)
+    h[:3, :3] = q * np.array([1.5, 0.7, 1.2])
+    h[:3, 3] = (10.0, -20.0, 5.0)
+    moved = d1.transformed(h)
+    p = rng.uniform(0, 1, (500, 3))
+    want = d1.forward(p) @ h[:3, :3].T + h[:3, 3]
+    np.testing.assert_allclose(moved.forward(p), want, rtol=0,
+                               atol=64 * np.finfo(float).eps * np.abs(want).max())
+    # the weights are solved again from the same free weights: affine-invariant, so equal
+    # up to the solve's float64 rounding
+    np.testing.assert_allclose(moved.weights, d1.weights, rtol=64 * np.finfo(float).eps)
+
+
+@pytest.mark.parametrize("order", [0, 1])
+def test_identity_on_a_rest_box_off_the_voxel_grid(order):
+    """The identity on a rest box that is no whole number of voxels (the index map's scale K
+    is not an integer) reproduces the input inside the box, against the world truth
+    (tests/worldcheck.py), and gives cval outside it."""
+    from tests.worldcheck import world_truth
+
+    grid = Grid((14, 15, 16), (0.5, 0.8, 1.1), (1.0, -2.0, 3.0))
+    vol = bf.Volume(h(grid.world_points()).astype(np.float32), grid.spacing, grid.origin)
+    lo, hi = grid.world_box()
+    box = (lo + np.array([0.37, 0.55, 0.8]), hi - np.array([0.61, 0.25, 0.9]))
+    ident = bf.BirationalFFD.identity(box)
+    out = warp(vol.data, ident, order=order, spacing=grid.spacing, origin=grid.origin,
+               like=grid)
+    want, valid = world_truth(vol, ident, vol.affine, grid.shape, order)
+    assert valid.mean() > 0.4
+    # order 0: the same voxel (ties excluded by the truth); order 1: the module's bound
+    # (tests/test_warp.py), L the largest neighbour steps, index error PARAM_ERROR_BOUND n
+    data = vol.data.astype(float)
+    lip = sum(np.abs(np.diff(data, axis=a)).max() for a in range(3))
+    eps32 = np.finfo(np.float32).eps
+    tol = 0.0 if order == 0 else (lip * PARAM_ERROR_BOUND * max(grid.shape)
+                                  + 16 * eps32 * np.abs(data).max())
+    assert np.abs(out[valid] - want[valid]).max() <= tol
+    x = grid.world_points()
+    outside = np.any((x < box[0] - 1e-6) | (x > box[1] + 1e-6), axis=-1)
+    assert outside.any() and np.all(out[outside] == 0)
+
+
+def test_chain_slab_regions_hold_what_the_voxels_read():
+    """Each slab's planned input box (`RegionFinder`, from the chain's maps carried
+    forward) holds the input voxels its output voxels read (their D⁻¹ from the closed forms,
+    to input indices, plus the linear stencil), and thin slabs read well under the whole
+    input."""
+    from birffd_cl.core.grid import output_grid
+    from birffd_cl.engine import warpmap
+    from birffd_cl.engine.warp import RegionFinder
+
+    d1, d2 = bends()
+    chain = compose(d1, d2)
+    out_grid = output_grid(chain, GRID, output_shape=(24, 26, 28))
+    finder = RegionFinder(warpmap.build(chain, GRID, out_grid), stencil=1)
+    n = GRID.size_xyz
+    to_index = GRID.world_to_index()
+    checked, read = 0, 0
+    for z0 in range(0, 24, 3):
+        slab = finder.slab(z0, z0 + 3)
+        lo, hi = np.array(slab.lo), np.array(slab.hi)
+        read += np.prod(hi - lo)
+        y = chain.deform_inverse(out_grid.world_points((z0, z0 + 3)).reshape(-1, 3))
+        y = y[np.all(np.isfinite(y), axis=1)]
+        if not len(y):
+            continue
+        f = y @ to_index[1:, 1:].T + to_index[1:, 0]
+        need_lo = np.clip(np.floor(f.min(axis=0)) - 1, 0, n - 1)
+        need_hi = np.clip(np.ceil(f.max(axis=0)) + 2, 1, n)
+        assert np.all(lo <= need_lo) and np.all(hi >= need_hi), (z0, lo, hi, need_lo, need_hi)
+        checked += 1
+    assert checked >= 6 and read < 0.6 * 8 * np.prod(n)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+import zarr
 
 from birffd_cl import Volume, jacobian_volume, load_lattice, read_volume, warp_volume
 from birffd_cl.apps.cli import main, parse_bytes
@@ -383,7 +383,12 @@ def test_demo_writes_its_files_and_reruns_safely(tmp_path, capsys):
             "input.nii.gz", "warped.nii.gz", "warped.vti", "labels_warped.nii.gz",
             "jacobian.nii.gz", "before_volume.png", "after_volume.png", "before_slices.png",
             "after_slices.png", "before_mip.png", "after_mip.png", "jacobian_slices.png")]
+    expected += ["local_bump_warped.nii.gz", "local_bump_slices.png"]  # a local deformation
     assert sorted(p.name for p in outdir.iterdir()) == sorted(expected)
+    assert "local_bump" in out and "unchanged outside: True" in out
+    bumped = read_volume(outdir / "local_bump_warped.nii.gz")
+    assert bumped.shape == (20, 20, 20) and bumped.data.max() > 0.5
+    assert _read_image(outdir / "local_bump_slices.png").std() > 0.01
     index = (outdir / "index.md").read_text()
     assert all(name in index for name in expected[1:])
     for net in ("figure2", "figure3"):
@@ -436,10 +441,6 @@ def test_batch_without_batch_module(monkeypatch, capsys, tmp_path):
     assert_one_line_error(rc, err, "batch")
 
 
-HAVE_BATCH = importlib.util.find_spec("birffd_cl.apps.batch") is not None
-
-
-@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.apps.batch (run_batch) is not written yet")
 def test_batch_exit_codes(monkeypatch, capsys, tmp_path):
     from birffd_cl import batch
 
@@ -470,7 +471,6 @@ def test_batch_exit_codes(monkeypatch, capsys, tmp_path):
     assert rc == 1 and calls[-1][2] is True
 
 
-@pytest.mark.skipif(not HAVE_BATCH, reason="birffd_cl.apps.batch (run_batch) is not written yet")
 def test_batch_real_jobs(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
     good = {"input": "in.npy", "lattice": "figure2", "output": "out/a.nii.gz"}
@@ -507,7 +507,6 @@ def test_bench_command_quick(tmp_path):
 
 
 def test_warp_zarr_to_zarr(tmp_path):
-    zarr = pytest.importorskip("zarr")
     ffd = load_lattice(example_path("figure3"))
     lo, hi = ffd.bounds()
     vol = np.random.default_rng(3).random((24, 26, 28), dtype=np.float32)

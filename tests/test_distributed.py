@@ -52,20 +52,15 @@ def placed(name, shape, seed=0, channels=None):
     return ffd, vol, tuple(spacing), tuple(origin)
 
 
-def tolerance(vol):
-    """Order 3 with blocks: float32 rounding of the locally prefiltered coefficients."""
-    return 1e-5 * float(np.abs(vol).max())
-
-
-def check_close(out, ref, order, exact, vol, cval=0.0):
-    """Orders 0 and 1: bitwise for every chunking (blocks are evaluated in the full output
-    frame); order 3: bitwise for whole-x/y blocks, else within float32 rounding of the
-    locally prefiltered coefficients."""
+def check_bitwise(out, ref):
+    """Bitwise, every order and chunking: blocks are evaluated in the full output frame,
+    and order 3's local prefilter (CUBIC_MARGIN = 32 voxels of context beyond the stencil)
+    differs from the whole volume's by |pole|^32 = 0.268^32 = 5e-19 of the coefficients,
+    below half an ulp of float64, so both round to the same float64 and float32 values.
+    Measured: 0 differences for figures 2 and 3, orders 0, 1, 3, all chunkings here (with
+    CUBIC_MARGIN = 0, a few voxels 1 ulp off: the old 1e-5 max|v| tolerance hid that)."""
     assert out.shape == ref.shape and out.dtype == ref.dtype
-    if exact or order < 3:
-        np.testing.assert_array_equal(out, ref)
-        return
-    assert np.abs(out.astype(float) - ref.astype(float)).max() <= tolerance(vol)
+    np.testing.assert_array_equal(out, ref)
 
 
 @pytest.mark.parametrize("order", [0, 1, 3])
@@ -76,7 +71,7 @@ def test_matches_warp(client, name, order):
     x = da.from_array(vol, chunks=(20, 24, 28))
     for chunks in EXACT_CHUNKS + BLOCK_CHUNKS:
         out = warp_dask(x, ffd, chunks=chunks, order=order, spacing=sp, origin=org).compute()
-        check_close(out, ref, order, chunks in EXACT_CHUNKS, vol)
+        check_bitwise(out, ref)
 
 
 @pytest.mark.parametrize("mode", ["constant", "nearest"])
@@ -117,7 +112,7 @@ def test_options_match_warp(client, tmp_path):
         for chunks in ((10, -1, -1), 15):
             out = warp_dask(z, ffd, chunks=chunks, mode=mode, cval=cval, spacing=sp,
                             origin=org).compute()
-            check_close(out, ref, 1, chunks == (10, -1, -1), vol1, cval)
+            check_bitwise(out, ref)
 
 
 def test_blocks_read_only_their_region(client, tmp_path):
@@ -137,7 +132,7 @@ def test_blocks_read_only_their_region(client, tmp_path):
     boxes = [np.prod(np.subtract(p.read_hi, p.read_lo)) for p in plans]
     assert max(boxes) < vol.size / 2 and np.mean(boxes) < vol.size / 5
     assert b"pyopencl" not in cloudpickle.dumps(dict(graph))
-    check_close(out.compute(), warp(vol, ffd, spacing=sp, origin=org), 1, False, vol)
+    check_bitwise(out.compute(), warp(vol, ffd, spacing=sp, origin=org))
     # a Zarr source with a small region budget: blocks computed in z slabs, same result
     z = write_input(tmp_path / "in.zarr", vol, sp, org)
     slabbed = [p for p in block_plans(z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org,
@@ -213,7 +208,7 @@ def test_zarr_default_local_cluster(tmp_path):
                         order=0, memory_limit="1GiB")
     assert len(summary["workers"]) == 2
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")[...]
-    assert np.mean(out != warp(vol, ffd, order=0, spacing=sp, origin=org)) <= 1e-4
+    check_bitwise(out, warp(vol, ffd, order=0, spacing=sp, origin=org))
 
 
 def test_worker_killed_then_resume(client, tmp_path):
@@ -246,7 +241,7 @@ def test_worker_killed_then_resume(client, tmp_path):
     assert summary["computed"] >= total - summary["skipped"]
     assert victim not in client.run(os.getpid).values()
     out = zarr.open_array(str(out_path), mode="r+")
-    check_close(out[...], ref, 1, False, vol)
+    check_bitwise(out[...], ref)
     assert len(done_blocks(out_path)) == total
 
     # lose some blocks (no marker, garbage data): resume redoes exactly those
@@ -257,7 +252,7 @@ def test_worker_killed_then_resume(client, tmp_path):
     summary = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
                         resume=True)
     assert summary["computed"] == len(lost) and summary["skipped"] == total - len(lost)
-    check_close(out[...], ref, 1, False, vol)
+    check_bitwise(out[...], ref)
     with pytest.raises(ValueError, match="cannot resume"):
         warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
                   resume=True, order=0)

@@ -11,19 +11,18 @@ from __future__ import annotations
 
 import os
 
+import nibabel as nib
 import numpy as np
 import pytest
+import SimpleITK as sitk
 from scipy.ndimage import map_coordinates
 
-sitk = pytest.importorskip("SimpleITK")
-nib = pytest.importorskip("nibabel")
-
-import birffd_cl as b  # noqa: E402
-from birffd_cl import field as fieldmod  # noqa: E402
-from birffd_cl.apps.cli import main as cli  # noqa: E402
-from birffd_cl.core.chain import compose  # noqa: E402
-from birffd_cl.engine.warp import PARAM_ERROR_BOUND, resolve  # noqa: E402
-from birffd_cl.io.field import displacement_field, write_displacement_field  # noqa: E402
+import birffd_cl as b
+from birffd_cl import field as fieldmod
+from birffd_cl.apps.cli import main as cli
+from birffd_cl.core.chain import compose
+from birffd_cl.engine.warp import PARAM_ERROR_BOUND, resolve
+from birffd_cl.io.field import displacement_field, write_displacement_field
 
 DATA = os.path.join(os.path.dirname(nib.__file__), "tests", "data")
 ANATOMICAL = os.path.join(DATA, "anatomical.nii")

@@ -11,6 +11,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
+import zarr
 from nets import FIG2_WEIGHTS, FIG3_WEIGHTS, fig2, fig3, weight_array
 
 import birffd_cl as b
@@ -243,7 +244,6 @@ def test_cli_warp_fit_bends_the_whole_volume(tmp_path, capsys):
 
 
 def test_zarr_warp_fit_and_output_direction(tmp_path, capsys):
-    zarr = pytest.importorskip("zarr")
     data = np.random.default_rng(3).random((12, 13, 14), dtype=np.float32)
     src = zarr.create_array(store=str(tmp_path / "in.zarr"), shape=data.shape,
                             chunks=(8, 8, 8), dtype=data.dtype)

@@ -337,3 +337,14 @@ def test_like_nifti_keeps_reference_codes_and_time_step(tmp_path):
     np.testing.assert_allclose(out.affine, ref.affine, atol=1e-5)
     assert (int(out.header["sform_code"]), int(out.header["qform_code"])) == (4, 2)
     assert float(out.header["pixdim"][4]) == 1500.0
+
+
+@pytest.mark.parametrize("name", ["canonical", "flip_z", "oblique"])
+def test_grid_slab_is_the_grid_s_planes(name):
+    """`Grid.slab(z0, z1)` is the sub-grid of planes z0:z1: the same world points."""
+    grid = stored(Grid((9, 10, 11), (0.5, 1.25, 2.0), (3.0, -4.0, 1.5)), name)
+    for z0, z1 in ((0, 1), (3, 5), (2, 8), (8, grid.shape[0])):  # z1 - z0 != z1 ^ z0
+        sub = grid.slab(z0, z1)
+        assert sub.shape == (z1 - z0,) + grid.shape[1:]
+        np.testing.assert_allclose(sub.world_points(), grid.world_points((z0, z1)),
+                                   rtol=0, atol=1e-12)

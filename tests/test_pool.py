@@ -60,25 +60,35 @@ def test_idle_limit_and_disabled():
 
 
 def test_threads_never_share_live_buffers():
+    """Each round every thread takes a buffer from the same idle list and writes it, all
+    hold theirs until all have written (a barrier), then each checks its own: two threads
+    handed the same live memory would see each other's writes."""
     p = HostPool(1 << 26)
+    threads_n, rounds = 4, 200
+    barrier = threading.Barrier(threads_n, timeout=30)
     seen, errors = [], []
 
     def work(seed):
-        for _ in range(200):
-            a = p.empty((256,), np.int64)
-            a[:] = seed
-            seen.append(addr(a))
-            if np.any(a != seed):
-                errors.append(seed)
-            del a
+        try:
+            for _ in range(rounds):
+                a = p.empty((256,), np.int64)
+                a[:] = seed
+                seen.append(addr(a))
+                barrier.wait()  # every thread's buffer is alive and written now
+                if np.any(a != seed):
+                    errors.append(seed)
+                del a
+                barrier.wait()  # all freed: the next round's buffers share one idle list
+        except threading.BrokenBarrierError:
+            errors.append(f"thread {seed}: barrier broken")
 
-    threads = [threading.Thread(target=work, args=(s,)) for s in range(4)]
+    threads = [threading.Thread(target=work, args=(s,)) for s in range(threads_n)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert not errors and len(seen) == 800
-    assert len(set(seen)) < 800  # recycled
+    assert not errors and len(seen) == threads_n * rounds
+    assert len(set(seen)) < threads_n * rounds  # recycled
 
 
 def test_warp_outputs_come_from_the_pool_and_stay_correct():

@@ -80,11 +80,27 @@ def test_non_finite_voxels_reach_only_the_voxels_that_sample_them(backend, order
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_non_finite_input_to_integer_output(backend):
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16])
+def test_non_finite_input_to_integer_output(backend, dtype):
+    """NaN -> 0, +inf -> the type's max, -inf -> its min (int16 tells -inf from NaN), finite
+    values rounded half to even and saturated: against the float result of the same warp,
+    converted here by that rule."""
     data, _, _ = poisoned(np.random.default_rng(2))
     data *= 100
-    out = bf.warp(data, box_net(), order=1, backend=backend, output_dtype=np.uint8)
-    assert out.dtype == np.uint8  # NaN -> 0, +inf -> 255, -inf -> 0: no crash, no garbage
+    data[3, 4, 8] = -np.inf  # a -inf tap next to no NaN, so some output voxel reads only it
+    data[5:7, 5:7, 5:7], data[8:10, 8:10, 8:10] = 1e6, -1e6  # finite, saturating both ways
+    kw = dict(order=1, backend=backend, output_shape=(15, 14, 13))
+    out = bf.warp(data, box_net(), output_dtype=dtype, **kw)
+    assert out.dtype == dtype
+    values = bf.warp(data, box_net(), output_dtype=np.float64, **kw)
+    info = np.iinfo(dtype)
+    nan, pos, neg = np.isnan(values), values == np.inf, values == -np.inf
+    assert nan.any() and pos.any() and neg.any(), "the test must reach every case"
+    assert np.all(out[nan] == 0) and np.all(out[pos] == info.max) and np.all(out[neg] == info.min)
+    finite = np.isfinite(values)
+    want = np.clip(np.rint(values[finite]), info.min, info.max)
+    np.testing.assert_array_equal(out[finite], want.astype(dtype))
+    assert (out[finite] == info.max).any() and (out[finite] == info.min).any()
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
