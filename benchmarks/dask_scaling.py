@@ -42,17 +42,24 @@ def make_input(path: str, n: int, chunk: int, ffd, seed: int = 0) -> tuple:
     lo, hi = ffd.bounds()
     spacing = (hi - lo) / n
     origin = lo + spacing / 2
-    z = zarr.create_array(store=path, shape=(n,) * 3, chunks=(chunk,) * 3, dtype="float32",
-                          overwrite=True, attributes=geometry_attrs(spacing, origin))
+    z = zarr.create_array(
+        store=path,
+        shape=(n,) * 3,
+        chunks=(chunk,) * 3,
+        dtype="float32",
+        overwrite=True,
+        attributes=geometry_attrs(spacing, origin),
+    )
     rng = np.random.default_rng(seed)
     for k0 in range(0, n, chunk):
         for j0 in range(0, n, chunk):
             for i0 in range(0, n, chunk):
-                kk, jj, ii = np.ogrid[k0:min(n, k0 + chunk), j0:min(n, j0 + chunk),
-                                      i0:min(n, i0 + chunk)]
+                kk, jj, ii = np.ogrid[
+                    k0 : min(n, k0 + chunk), j0 : min(n, j0 + chunk), i0 : min(n, i0 + chunk)
+                ]
                 block = (np.sin(ii / 9.0) * np.cos(jj / 13.0) + np.sin(kk / 17.0)) * 100 + 200
                 block = block + rng.normal(0, 5, block.shape)
-                z[k0:k0 + chunk, j0:j0 + chunk, i0:i0 + chunk] = block.astype(np.float32)
+                z[k0 : k0 + chunk, j0 : j0 + chunk, i0 : i0 + chunk] = block.astype(np.float32)
     return tuple(spacing), tuple(origin)
 
 
@@ -81,8 +88,9 @@ class MemorySampler:
             if tick % 10 == 0:
                 try:
                     info = self.client.scheduler_info(n_workers=-1)["workers"].values()
-                    self.scheduler_peak = max([self.scheduler_peak]
-                                              + [w["metrics"]["memory"] for w in info])
+                    self.scheduler_peak = max(
+                        [self.scheduler_peak] + [w["metrics"]["memory"] for w in info]
+                    )
                 except Exception:  # noqa: BLE001
                     pass
             tick += 1
@@ -102,8 +110,13 @@ def cluster(workers: int, memory_limit, pocl_threads: int):
 
     os.environ["POCL_MAX_PTHREAD_COUNT"] = str(pocl_threads)
     os.environ["POCL_CPU_MAX_CU_COUNT"] = str(pocl_threads)
-    lc = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      memory_limit=memory_limit, dashboard_address=":0")
+    lc = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        memory_limit=memory_limit,
+        dashboard_address=":0",
+    )
     return lc, Client(lc)
 
 
@@ -123,19 +136,27 @@ def scaling(args, ffd, tmp: str) -> dict:
             try:
                 runs = []
                 for _ in range(1 + args.repeats):
-                    s = warp_zarr(src, dst, ffd, chunks=args.chunks, scheduler=client,
-                                  overwrite=True)
+                    s = warp_zarr(
+                        src, dst, ffd, chunks=args.chunks, scheduler=client, overwrite=True
+                    )
                     runs.append(s["mvoxel_per_s"])
                     phases = {k: round(s[k], 3) for k in ("read", "warp", "write")}
             finally:
                 client.close()
                 lc.close()
-            table[f"{setup}/{workers}"] = {"pocl_threads": threads, "warmup": runs[0],
-                                           "best": max(runs[1:]), "runs": runs[1:],
-                                           "task_seconds": phases}
-            print(f"{setup:10s} workers={workers} pocl_threads={threads}: "
-                  f"{max(runs[1:]):7.1f} Mvoxel/s (warm-up {runs[0]:.1f}); task seconds "
-                  f"read/warp/write {phases}", flush=True)
+            table[f"{setup}/{workers}"] = {
+                "pocl_threads": threads,
+                "warmup": runs[0],
+                "best": max(runs[1:]),
+                "runs": runs[1:],
+                "task_seconds": phases,
+            }
+            print(
+                f"{setup:10s} workers={workers} pocl_threads={threads}: "
+                f"{max(runs[1:]):7.1f} Mvoxel/s (warm-up {runs[0]:.1f}); task seconds "
+                f"read/warp/write {phases}",
+                flush=True,
+            )
     # check the last output against warp() in memory (after the clusters: an idle PoCL
     # runtime in this process would compete with the workers)
     vol = zarr.open_array(src, mode="r")
@@ -153,12 +174,22 @@ def scaling(args, ffd, tmp: str) -> dict:
     flips = diff > bound  # voxels on the deformed region's boundary: cval vs value
     edge_only = bool(np.all((out[flips] == 0) | (ref[flips] == 0)))
     err = float(diff[~flips].max())
-    print(f"vs warp(): max |diff| {err:.3g} (bound {bound:.3g}) except {int(flips.sum())} "
-          f"boundary voxels ({flips.mean():.1e}; cval on one side: {edge_only})", flush=True)
-    result = {"size": args.size, "chunks": args.chunks, "generate_s": gen,
-              "in_memory_warp_mvoxel_s": in_memory, "tolerance": bound,
-              "max_abs_diff": err, "boundary_flips": int(flips.sum()),
-              "boundary_flips_cval_side": edge_only, "runs": table}
+    print(
+        f"vs warp(): max |diff| {err:.3g} (bound {bound:.3g}) except {int(flips.sum())} "
+        f"boundary voxels ({flips.mean():.1e}; cval on one side: {edge_only})",
+        flush=True,
+    )
+    result = {
+        "size": args.size,
+        "chunks": args.chunks,
+        "generate_s": gen,
+        "in_memory_warp_mvoxel_s": in_memory,
+        "tolerance": bound,
+        "max_abs_diff": err,
+        "boundary_flips": int(flips.sum()),
+        "boundary_flips_cval_side": edge_only,
+        "runs": table,
+    }
     for setup in ("split", "one-thread"):
         ratio = table[f"{setup}/2"]["best"] / table[f"{setup}/1"]["best"]
         result[f"ratio_{setup}"] = ratio
@@ -174,8 +205,7 @@ def big(args, ffd, tmp: str) -> dict:
 
     src, dst = os.path.join(tmp, "big-in.zarr"), os.path.join(tmp, "big-out.zarr")
     n = args.big_size
-    print(f"generating {n}^3 float32 ({n**3 * 4 / 2**30:.1f} GiB) chunk by chunk ...",
-          flush=True)
+    print(f"generating {n}^3 float32 ({n**3 * 4 / 2**30:.1f} GiB) chunk by chunk ...", flush=True)
     t0 = time.perf_counter()
     make_input(src, n, args.big_chunks, ffd)
     gen = time.perf_counter() - t0
@@ -185,25 +215,50 @@ def big(args, ffd, tmp: str) -> dict:
     try:
         pids = set(client.run(os.getpid).values())
         with MemorySampler(client) as mem:
-            s = warp_zarr(src, dst, ffd, chunks=args.big_chunks, scheduler=client,
-                          overwrite=True, memory_limit=args.memory_limit)
+            s = warp_zarr(
+                src,
+                dst,
+                ffd,
+                chunks=args.big_chunks,
+                scheduler=client,
+                overwrite=True,
+                memory_limit=args.memory_limit,
+            )
         restarted = pids != set(client.run(os.getpid).values())
     finally:
         client.close()
         lc.close()
     peak = max(mem.rss.values())
-    result = {"size": n, "input_bytes": n**3 * 4, "chunks": args.big_chunks,
-              "memory_limit": limit, "peak_worker_rss": peak,
-              "peak_rss_per_worker": list(mem.rss.values()),
-              "scheduler_peak_worker_memory": mem.scheduler_peak,
-              "workers_restarted": restarted, "generate_s": gen, **{
-                  k: s[k] for k in ("blocks", "computed", "split_blocks", "max_region_bytes",
-                                    "seconds", "mvoxel_per_s")}}
-    print(f"big: {n}^3 in {s['seconds']:.1f} s ({s['mvoxel_per_s']:.1f} Mvoxel/s), "
-          f"peak worker RSS {peak / 2**20:.0f} MiB (scheduler: "
-          f"{mem.scheduler_peak / 2**20:.0f} MiB) vs limit {limit / 2**20:.0f} MiB, "
-          f"{s['split_blocks']} of {s['blocks']} blocks in slabs, "
-          f"restarted={restarted}", flush=True)
+    result = {
+        "size": n,
+        "input_bytes": n**3 * 4,
+        "chunks": args.big_chunks,
+        "memory_limit": limit,
+        "peak_worker_rss": peak,
+        "peak_rss_per_worker": list(mem.rss.values()),
+        "scheduler_peak_worker_memory": mem.scheduler_peak,
+        "workers_restarted": restarted,
+        "generate_s": gen,
+        **{
+            k: s[k]
+            for k in (
+                "blocks",
+                "computed",
+                "split_blocks",
+                "max_region_bytes",
+                "seconds",
+                "mvoxel_per_s",
+            )
+        },
+    }
+    print(
+        f"big: {n}^3 in {s['seconds']:.1f} s ({s['mvoxel_per_s']:.1f} Mvoxel/s), "
+        f"peak worker RSS {peak / 2**20:.0f} MiB (scheduler: "
+        f"{mem.scheduler_peak / 2**20:.0f} MiB) vs limit {limit / 2**20:.0f} MiB, "
+        f"{s['split_blocks']} of {s['blocks']} blocks in slabs, "
+        f"restarted={restarted}",
+        flush=True,
+    )
     shutil.rmtree(src)
     shutil.rmtree(dst, ignore_errors=True)
     return result
@@ -224,8 +279,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     ffd = load_lattice(example_path(args.net))
-    record = {"machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
-                          "platform": platform.platform()}, "net": args.net}
+    record = {
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+        },
+        "net": args.net,
+    }
     tmp = tempfile.mkdtemp(prefix="birffd-dask-", dir=args.tmp)
     try:
         if not args.skip_scaling:

@@ -1,7 +1,7 @@
 """Markdown tables for the README from a `birffd bench` / `benchmarks/warp.py` JSON file.
 
-    python benchmarks/readme_table.py bench.json [--orders 1] [--dtypes float32]
-    python benchmarks/readme_table.py bench.json --targets   # or --scaling
+python benchmarks/readme_table.py bench.json [--orders 1] [--dtypes float32]
+python benchmarks/readme_table.py bench.json --targets   # or --scaling
 """
 
 from __future__ import annotations
@@ -31,11 +31,14 @@ def tables(doc: dict, orders=None, dtypes=None) -> str:
         f"{env.get('work_group', {}).get('voxel', '?')}; best and median of "
         f"at least {doc.get('settings', {}).get('repeats', '?')} runs after a warm-up "
         "(`runs` column). "
-        "Mvoxel/s of output voxels.")
+        "Mvoxel/s of output voxels."
+    )
     lines.append("")
     floors = {f["size"]: f for f in doc.get("floors", [])}
-    header = ("| net | input | output | method | order | dtype | runs | best | median | "
-              "× numpy ref | × Newton | × VTK | % copy | peak MiB (rss) |")
+    header = (
+        "| net | input | output | method | order | dtype | runs | best | median | "
+        "× numpy ref | × Newton | × VTK | % copy | peak MiB (rss) |"
+    )
     lines += [header, "|" + "---|" * 14]
     for r in doc["rows"]:
         if orders and r.get("order") not in orders and r["method"].startswith("opencl"):
@@ -48,44 +51,57 @@ def tables(doc: dict, orders=None, dtypes=None) -> str:
             f"{r.get('dtype', '')} | {r.get('runs', '')} | {_fmt(r['best_mvox_s'])} | "
             f"{_fmt(r['median_mvox_s'])} | {_fmt(r.get('x_numpy'))} | "
             f"{_fmt(r.get('x_newton'))} | {_fmt(r.get('x_vtk'))} | "
-            f"{_fmt(r.get('percent_of_copy'))} | {_fmt(r.get('rss_mib'), 0)} |")
+            f"{_fmt(r.get('percent_of_copy'))} | {_fmt(r.get('rss_mib'), 0)} |"
+        )
     if floors:
         lines.append("")
         lines.append("| size | copy kernel best (floor) | median | numpy memcpy best |")
         lines.append("|---|---|---|---|")
         for size, f in sorted(floors.items()):
-            lines.append(f"| {size}³ | {_fmt(f['copy_kernel']['best_mvox_s'], 0)} | "
-                         f"{_fmt(f['copy_kernel']['median_mvox_s'], 0)} | "
-                         f"{_fmt(f['numpy_memcpy']['best_mvox_s'], 0)} |")
+            lines.append(
+                f"| {size}³ | {_fmt(f['copy_kernel']['best_mvox_s'], 0)} | "
+                f"{_fmt(f['copy_kernel']['median_mvox_s'], 0)} | "
+                f"{_fmt(f['numpy_memcpy']['best_mvox_s'], 0)} |"
+            )
     return "\n".join(lines)
 
 
 def targets(doc: dict) -> str:
     """The issue's end-to-end targets (order 1, float32, best OpenCL variant) per net/size."""
-    lines = ["| net | N (N³ in and out) | OpenCL end to end, Mvoxel/s | × Newton (≥ 300) | "
-             "× VTK at equal accuracy (≥ 100) |", "|---|---|---|---|---|"]
+    lines = [
+        "| net | N (N³ in and out) | OpenCL end to end, Mvoxel/s | × Newton (≥ 300) | "
+        "× VTK at equal accuracy (≥ 100) |",
+        "|---|---|---|---|---|",
+    ]
 
     def ratio(v, ok):
         return "not run" if v is None else f"{v:,.0f}× ({'met' if ok else 'NOT met'})"
 
     for t in doc.get("targets", []):
-        lines.append(f"| {t['net']} | {t['size']} | {t['mvox_s']:,.0f} | "
-                     f"{ratio(t.get('x_newton'), t.get('newton_ok'))} | "
-                     f"{ratio(t.get('x_vtk'), t.get('vtk_ok'))} |")
+        lines.append(
+            f"| {t['net']} | {t['size']} | {t['mvox_s']:,.0f} | "
+            f"{ratio(t.get('x_newton'), t.get('newton_ok'))} | "
+            f"{ratio(t.get('x_vtk'), t.get('vtk_ok'))} |"
+        )
     return "\n".join(lines)
 
 
 def scaling(doc: dict, methods=("opencl row end to end", "opencl row kernel only")) -> str:
     """ns per output voxel by size and the max/min ratio, for the chosen methods."""
     sizes = sorted({int(k) for s in doc.get("scaling", []) for k in s["ns_per_voxel"]})
-    lines = ["| net | method | order | dtype | " + " | ".join(f"{n}³" for n in sizes)
-             + " | max/min |", "|---|---|---|---|" + "---|" * (len(sizes) + 1)]
+    lines = [
+        "| net | method | order | dtype | " + " | ".join(f"{n}³" for n in sizes) + " | max/min |",
+        "|---|---|---|---|" + "---|" * (len(sizes) + 1),
+    ]
     for s in doc.get("scaling", []):
         if s["method"] not in methods:
             continue
         per = [s["ns_per_voxel"].get(str(n)) for n in sizes]
-        lines.append(f"| {s['net']} | {s['method']} | {s['order']} | {s['dtype']} | "
-                     + " | ".join(_fmt(v, 2) for v in per) + f" | {s['ratio']:.2f} |")
+        lines.append(
+            f"| {s['net']} | {s['method']} | {s['order']} | {s['dtype']} | "
+            + " | ".join(_fmt(v, 2) for v in per)
+            + f" | {s['ratio']:.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -94,10 +110,12 @@ def main(argv=None) -> int:
     parser.add_argument("json")
     parser.add_argument("--orders", default="", help="only these OpenCL orders")
     parser.add_argument("--dtypes", default="", help="only these OpenCL dtypes")
-    parser.add_argument("--targets", action="store_true",
-                        help="the targets table (Newton, VTK) instead")
-    parser.add_argument("--scaling", action="store_true",
-                        help="the cost-per-voxel table of the row kernel instead")
+    parser.add_argument(
+        "--targets", action="store_true", help="the targets table (Newton, VTK) instead"
+    )
+    parser.add_argument(
+        "--scaling", action="store_true", help="the cost-per-voxel table of the row kernel instead"
+    )
     args = parser.parse_args(argv)
     with open(args.json) as fh:
         doc = json.load(fh)

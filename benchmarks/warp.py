@@ -24,9 +24,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--plot", help="write a throughput plot (PNG) here")
     args = parser.parse_args(argv)
-    run_bench(args.sizes, orders=[1], dtypes=["float32"], repeats=args.repeats,
-              output_size=256, methods="opencl,numpy,scipy,copy", json_path=args.json,
-              plot_path=args.plot)
+    run_bench(
+        args.sizes,
+        orders=[1],
+        dtypes=["float32"],
+        repeats=args.repeats,
+        output_size=256,
+        methods="opencl,numpy,scipy,copy",
+        json_path=args.json,
+        plot_path=args.plot,
+    )
     return 0
 
 

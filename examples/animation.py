@@ -22,12 +22,23 @@ import numpy as np
 # Keyframes as parameter-space planes (c, a, b, d): c + a s + b t + d u = 0, per face
 # Σ0, Σ1, T0, T1, Υ0, Υ1 (each near its face of the unit cube).
 REST = ((0, 1, 0, 0), (-1, 1, 0, 0), (0, 0, 1, 0), (-1, 0, 1, 0), (0, 0, 0, 1), (-1, 0, 0, 1))
-LEAN_RIGHT = ((0, 1, 0, -0.25), (-1.15, 1, -0.1, -0.25), (0, 0, 1, 0), (-1, 0, 1, 0.1),
-              (0, 0, 0, 1), (-1.1, -0.15, 0, 1))
-LEAN_LEFT = ((0.15, 1, 0, 0.2), (-0.95, 1, 0.08, 0.2), (0.05, 0, 1, -0.05), (-1, 0, 1, -0.1),
-             (0, 0.05, 0, 1), (-0.9, 0.1, 0, 1))
-KEYFRAMES = ((0.0, "rest", REST), (1.0, "lean_right", LEAN_RIGHT),
-             (2.0, "lean_left", LEAN_LEFT))
+LEAN_RIGHT = (
+    (0, 1, 0, -0.25),
+    (-1.15, 1, -0.1, -0.25),
+    (0, 0, 1, 0),
+    (-1, 0, 1, 0.1),
+    (0, 0, 0, 1),
+    (-1.1, -0.15, 0, 1),
+)
+LEAN_LEFT = (
+    (0.15, 1, 0, 0.2),
+    (-0.95, 1, 0.08, 0.2),
+    (0.05, 0, 1, -0.05),
+    (-1, 0, 1, -0.1),
+    (0, 0.05, 0, 1),
+    (-0.9, 0.1, 0, 1),
+)
+KEYFRAMES = ((0.0, "rest", REST), (1.0, "lean_right", LEAN_RIGHT), (2.0, "lean_left", LEAN_LEFT))
 
 
 def phantom(n: int):
@@ -65,13 +76,17 @@ def write_if_changed(path: Path, volume=None, ffd=None, text=None, **meta) -> No
                 return
             if volume is not None:
                 old = b.read_volume(path)
-                if (np.array_equal(old.data, volume.data) and old.spacing == volume.spacing
-                        and old.origin == volume.origin):
+                if (
+                    np.array_equal(old.data, volume.data)
+                    and old.spacing == volume.spacing
+                    and old.origin == volume.origin
+                ):
                     return
             if ffd is not None:
                 old = b.load_lattice(path)
-                if (np.array_equal(old.control_points, ffd.control_points)
-                        and np.array_equal(old.free_weights, ffd.free_weights)):
+                if np.array_equal(old.control_points, ffd.control_points) and np.array_equal(
+                    old.free_weights, ffd.free_weights
+                ):
                     return
         except (b.VolumeFileError, b.LatticeFileError, b.NotBirationalError):
             pass
@@ -103,10 +118,15 @@ def main(argv=None) -> int:
     from birffd_cl.apps.batch import run_batch
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("animation_out"),
-                        help="directory for the jobs file, lattices and frames")
-    parser.add_argument("--small", action="store_true",
-                        help="16^3 phantom, 4 frames, small renders (for tests)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("animation_out"),
+        help="directory for the jobs file, lattices and frames",
+    )
+    parser.add_argument(
+        "--small", action="store_true", help="16^3 phantom, 4 frames, small renders (for tests)"
+    )
     parser.add_argument("--frames", type=int, help="number of frames (default 4 / 24)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -123,8 +143,9 @@ def main(argv=None) -> int:
         keys.append(f'  {{time = {time}, lattice = "key_{name}.json"}},')
         print(f"keyframe t={time}: {name}, kind {ffd.kind}")
     jobs = args.out / "jobs.toml"
-    write_if_changed(jobs, text=JOBS.format(frames=frames, width=size[0], height=size[1],
-                                            keys="\n".join(keys)))
+    write_if_changed(
+        jobs, text=JOBS.format(frames=frames, width=size[0], height=size[1], keys="\n".join(keys))
+    )
     print(f"wrote {jobs}")
 
     summary = run_batch(jobs, quiet=args.quiet)

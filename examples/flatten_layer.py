@@ -31,8 +31,11 @@ THICKNESS = 1.5  # the layer's Gaussian half-width, voxels (about 4 voxels brigh
 def layer_height(x, y, shape) -> np.ndarray:
     """The layer's height z0(x, y) (world units = voxels) for a volume of `shape`."""
     nz, ny, nx = shape
-    return (0.5 * nz + 0.09 * nz * np.sin(2 * np.pi * x / nx + 0.3)
-            + 0.06 * nz * np.cos(2 * np.pi * y / ny - 0.5))
+    return (
+        0.5 * nz
+        + 0.09 * nz * np.sin(2 * np.pi * x / nx + 0.3)
+        + 0.06 * nz * np.cos(2 * np.pi * y / ny - 0.5)
+    )
 
 
 def oct_volume(shape, seed: int = 0) -> np.ndarray:
@@ -78,8 +81,15 @@ def plot(path: Path, before, after, h0, h1, target: float, dpi: int) -> None:
     vmax = float(np.percentile(before, 99.5))
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), dpi=dpi, layout="constrained")
     for ax, data, h, name in ((axes[0], before, h0, "before"), (axes[1], after, h1, "after")):
-        ax.imshow(data[:, j, :], origin="lower", cmap="gray", vmin=0, vmax=vmax,
-                  aspect="equal", interpolation="nearest")
+        ax.imshow(
+            data[:, j, :],
+            origin="lower",
+            cmap="gray",
+            vmin=0,
+            vmax=vmax,
+            aspect="equal",
+            interpolation="nearest",
+        )
         ax.plot(x, h[j], color="orange", linewidth=1, label="measured height")
         ax.set_title(f"B-scan y = {j}, {name} (std {h.std():.2f} voxels)", fontsize=9)
         ax.set_xlabel("x")
@@ -99,22 +109,28 @@ def main(argv=None) -> int:
     import birffd_cl as b
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("flatten_out"),
-                        help="output directory")
-    parser.add_argument("--small", action="store_true",
-                        help="a 32x48x48 volume and 6x6x4 cells (for tests)")
+    parser.add_argument("--out", type=Path, default=Path("flatten_out"), help="output directory")
+    parser.add_argument(
+        "--small", action="store_true", help="a 32x48x48 volume and 6x6x4 cells (for tests)"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
     shape = (32, 48, 48) if args.small else (64, 96, 96)
     cells = (6, 6, 4) if args.small else (8, 8, 4)
-    vol = b.Volume(oct_volume(shape), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0),
-                   metadata={"description": "synthetic OCT-like volume, curved layer"})
+    vol = b.Volume(
+        oct_volume(shape),
+        (1.0, 1.0, 1.0),
+        (0.0, 0.0, 0.0),
+        metadata={"description": "synthetic OCT-like volume, curved layer"},
+    )
     target = float(shape[0] // 2)
     lat, offsets = flattening_lattice(shape, cells, target)
-    print(f"volume (z, y, x) {shape}; lattice {cells[0]}x{cells[1]}x{cells[2]} cells, kind "
-          f"{lat.kind}, outside={lat.outside!r}; middle z-planes moved by target - z0 "
-          f"({offsets.min():.2f} .. {offsets.max():.2f} voxels), bottom and top faces fixed")
+    print(
+        f"volume (z, y, x) {shape}; lattice {cells[0]}x{cells[1]}x{cells[2]} cells, kind "
+        f"{lat.kind}, outside={lat.outside!r}; middle z-planes moved by target - z0 "
+        f"({offsets.min():.2f} .. {offsets.max():.2f} voxels), bottom and top faces fixed"
+    )
 
     flat = b.warp_volume(vol, lat, order=1, like=vol)
     b.write_volume(args.out / "oct_input.nii.gz", vol)
@@ -124,13 +140,23 @@ def main(argv=None) -> int:
 
     h0 = measured_height(vol.data)
     h1 = measured_height(flat.data)
-    print(f"layer height std: {h0.std():.2f} -> {h1.std():.2f} voxels (mean {h0.mean():.2f} "
-          f"-> {h1.mean():.2f}, target {target:g}; max |height - target| "
-          f"{np.abs(h0 - target).max():.0f} -> {np.abs(h1 - target).max():.0f})")
-    plot(args.out / "flatten_layer_profiles.png", vol.data, flat.data, h0, h1, target,
-         dpi=60 if args.small else 110)
-    print(f"wrote {args.out / 'oct_input.nii.gz'}, {out} and flatten_layer_profiles.png "
-          f"in {args.out}")
+    print(
+        f"layer height std: {h0.std():.2f} -> {h1.std():.2f} voxels (mean {h0.mean():.2f} "
+        f"-> {h1.mean():.2f}, target {target:g}; max |height - target| "
+        f"{np.abs(h0 - target).max():.0f} -> {np.abs(h1 - target).max():.0f})"
+    )
+    plot(
+        args.out / "flatten_layer_profiles.png",
+        vol.data,
+        flat.data,
+        h0,
+        h1,
+        target,
+        dpi=60 if args.small else 110,
+    )
+    print(
+        f"wrote {args.out / 'oct_input.nii.gz'}, {out} and flatten_layer_profiles.png in {args.out}"
+    )
     return 0
 
 

@@ -39,8 +39,12 @@ def tapered_net(volume):
     size = hi - lo
     centre = (lo + hi) / 2
     apex = np.array([centre[0] + 0.1 * size[0], centre[1], lo[2] - 4.0 * size[2]])
-    bottom = np.array([[[lo[0], lo[1], lo[2]], [lo[0], hi[1], lo[2]]],
-                       [[hi[0], lo[1], lo[2]], [hi[0], hi[1], lo[2]]]])
+    bottom = np.array(
+        [
+            [[lo[0], lo[1], lo[2]], [lo[0], hi[1], lo[2]]],
+            [[hi[0], lo[1], lo[2]], [hi[0], hi[1], lo[2]]],
+        ]
+    )
     directions = bottom - apex
     start = np.linalg.norm(directions, axis=-1)
     length = start * size[2] / (bottom[..., 2] - apex[2])  # reach the top face z = hi
@@ -60,21 +64,30 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("frog_out"), help="output directory")
-    parser.add_argument("--small", action="store_true",
-                        help="use every 4th voxel of the frog (for tests)")
+    parser.add_argument(
+        "--small", action="store_true", help="use every 4th voxel of the frog (for tests)"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
     volume = b.read_volume(frog_path())
     if args.small:
-        volume = b.Volume(np.ascontiguousarray(volume.data[::4, ::4, ::4]),
-                          tuple(4 * s for s in volume.spacing), volume.origin,
-                          volume.direction, volume.metadata)
-    print(f"input {frog_path()}: shape (z, y, x) {volume.shape}, {volume.data.dtype}, "
-          f"spacing {volume.spacing}")
+        volume = b.Volume(
+            np.ascontiguousarray(volume.data[::4, ::4, ::4]),
+            tuple(4 * s for s in volume.spacing),
+            volume.origin,
+            volume.direction,
+            volume.metadata,
+        )
+    print(
+        f"input {frog_path()}: shape (z, y, x) {volume.shape}, {volume.data.dtype}, "
+        f"spacing {volume.spacing}"
+    )
     ffd = tapered_net(volume)
-    print(f"net: kind {ffd.kind}, apex {ffd.apex[1:].round(1).tolist()}, "
-          f"weights {ffd.weights.ravel().round(4).tolist()}")
+    print(
+        f"net: kind {ffd.kind}, apex {ffd.apex[1:].round(1).tolist()}, "
+        f"weights {ffd.weights.ravel().round(4).tolist()}"
+    )
 
     warped = b.warp_volume(volume, ffd, order=0, cval=0)
     out = b.write_volume(args.out / "frog_warped.vti", warped)
@@ -82,10 +95,13 @@ def main(argv=None) -> int:
     before, after = label_counts(volume.data), label_counts(warped.data)
     print(f"labels before ({len(before)}): {sorted(before)}")
     print(f"labels after  ({len(after)}): {sorted(after)}")
-    print("voxels per label (before -> after): "
-          + ", ".join(f"{k}: {before[k]} -> {after.get(k, 0)}" for k in sorted(before)))
-    (args.out / "frog_labels.json").write_text(json.dumps(
-        {"before": before, "after": after}, indent=1) + "\n")
+    print(
+        "voxels per label (before -> after): "
+        + ", ".join(f"{k}: {before[k]} -> {after.get(k, 0)}" for k in sorted(before))
+    )
+    (args.out / "frog_labels.json").write_text(
+        json.dumps({"before": before, "after": after}, indent=1) + "\n"
+    )
     new = set(after) - set(before)
     assert not new, f"order=0 invented labels {sorted(new)}"
     lost = set(before) - set(after)

@@ -24,8 +24,14 @@ from pathlib import Path
 import numpy as np
 
 # Parameter-space planes (c, a, b, d): c + a s + b t + d u = 0, tilted off the cube's faces.
-BENT_PLANES = ((0.0, 1.0, 0.0, -0.061), (-1.0, 1.0, -0.083, 0.0), (0.031, 0.0, 1.0, 0.0),
-               (-1.0, 0.052, 1.0, 0.0), (0.0, 0.0, -0.043, 1.0), (-1.053, -0.1, 0.0, 1.0))
+BENT_PLANES = (
+    (0.0, 1.0, 0.0, -0.061),
+    (-1.0, 1.0, -0.083, 0.0),
+    (0.031, 0.0, 1.0, 0.0),
+    (-1.0, 0.052, 1.0, 0.0),
+    (0.0, 0.0, -0.043, 1.0),
+    (-1.053, -0.1, 0.0, 1.0),
+)
 
 
 def mri_path() -> str:
@@ -64,31 +70,57 @@ def check(ffd, lattice: Path, ref: str, out: Path, eps: float = 2e-6) -> dict:
     from birffd_cl.apps.cli import main as cli
 
     warped, field = out / f"{Path(ref).stem.split('.')[0]}_warped.nii.gz", out / "field.nii.gz"
-    assert cli(["-q", "warp", mri_path(), str(warped), "--lattice", str(lattice), "--like",
-                ref, "--order", "1", "--dtype", "float32"]) == 0
-    assert cli(["-q", "export-field", str(lattice), str(field), "--like", ref,
-                "--input", mri_path()]) == 0
+    assert (
+        cli(
+            [
+                "-q",
+                "warp",
+                mri_path(),
+                str(warped),
+                "--lattice",
+                str(lattice),
+                "--like",
+                ref,
+                "--order",
+                "1",
+                "--dtype",
+                "float32",
+            ]
+        )
+        == 0
+    )
+    assert (
+        cli(["-q", "export-field", str(lattice), str(field), "--like", ref, "--input", mri_path()])
+        == 0
+    )
     image = sitk.ReadImage(mri_path(), sitk.sitkFloat64)
     tx = sitk.DisplacementFieldTransform(sitk.ReadImage(str(field), sitk.sitkVectorFloat64))
-    itk = sitk.GetArrayFromImage(sitk.Resample(image, sitk.ReadImage(ref), tx,
-                                               sitk.sitkLinear, 0.0))
+    itk = sitk.GetArrayFromImage(
+        sitk.Resample(image, sitk.ReadImage(ref), tx, sitk.sitkLinear, 0.0)
+    )
     ours = sitk.GetArrayFromImage(sitk.ReadImage(str(warped))).astype(float)
     grid = b.Grid.of(b.read_volume(ref))
     p = ffd.inverse(grid.world_points().reshape(-1, 3)).reshape(grid.shape + (3,))
     with np.errstate(invalid="ignore"):
         inside = np.all((p >= eps) & (p <= 1 - eps), axis=-1)
         outside = np.any((p < -eps) | (p > 1 + eps), axis=-1)
-    return {"shape": grid.shape, "inside": int(inside.sum()),
-            "max_diff": float(np.abs(itk - ours)[inside].max()),
-            "outside": int(outside.sum()),
-            "outside_zero": bool(np.all(itk[outside] == 0) and np.all(ours[outside] == 0))}
+    return {
+        "shape": grid.shape,
+        "inside": int(inside.sum()),
+        "max_diff": float(np.abs(itk - ours)[inside].max()),
+        "outside": int(outside.sum()),
+        "outside_zero": bool(np.all(itk[outside] == 0) and np.all(ours[outside] == 0)),
+    }
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("itk-check"), help="output directory")
-    parser.add_argument("--small", action="store_true", help="accepted for the example "
-                        "tests (the check is small already)")
+    parser.add_argument(
+        "--small",
+        action="store_true",
+        help="accepted for the example tests (the check is small already)",
+    )
     args = parser.parse_args(argv)
     try:
         import SimpleITK as sitk
@@ -103,20 +135,26 @@ def main(argv=None) -> int:
     ffd = resolve(bent_net(lo, hi), b.Grid.of(volume))
     lattice = b.save_lattice(args.out / "net.json", bent_net(lo, hi), name="bent box")
     grid = rotated_grid(ffd)
-    ref = b.write_volume(args.out / "rotated_ref.nii.gz", b.Volume(
-        np.zeros(grid.shape, np.uint8), grid.spacing, grid.origin, grid.direction))
+    ref = b.write_volume(
+        args.out / "rotated_ref.nii.gz",
+        b.Volume(np.zeros(grid.shape, np.uint8), grid.spacing, grid.origin, grid.direction),
+    )
     value_range = float(np.ptp(volume.data))
-    print(f"{sitk.Version.VersionString()} (ITK {sitk.Version.ITKVersionString()}); "
-          f"input {mri_path()} {volume.shape} (z, y, x), values spanning {value_range:g}; "
-          f"net kind {ffd.kind}")
+    print(
+        f"{sitk.Version.VersionString()} (ITK {sitk.Version.ITKVersionString()}); "
+        f"input {mri_path()} {volume.shape} (z, y, x), values spanning {value_range:g}; "
+        f"net kind {ffd.kind}"
+    )
     worst = 0.0
     for name, ref_path in (("the input's grid", mri_path()), ("a rotated grid", str(ref))):
         r = check(ffd, lattice, ref_path, args.out)
         worst = max(worst, r["max_diff"])
-        print(f"REF = {name} {r['shape']}: {r['inside']} voxels inside the deformed region, "
-              f"max |SimpleITK - birffd| = {r['max_diff']:.3g} "
-              f"({r['max_diff'] / value_range:.1e} of the range); {r['outside']} outside, "
-              f"both 0 there: {r['outside_zero']}")
+        print(
+            f"REF = {name} {r['shape']}: {r['inside']} voxels inside the deformed region, "
+            f"max |SimpleITK - birffd| = {r['max_diff']:.3g} "
+            f"({r['max_diff'] / value_range:.1e} of the range); {r['outside']} outside, "
+            f"both 0 there: {r['outside_zero']}"
+        )
         if not r["outside_zero"]:
             raise SystemExit("SimpleITK and birffd disagree outside the deformed region")
     print(f"max difference {worst:.3g}; files in {args.out}")

@@ -48,8 +48,9 @@ def bump_offsets(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return -BUMP * height * np.einsum("i,j,k->ijk", PROFILE, PROFILE, PROFILE)
 
 
-def save_slices(path: Path, images: dict, title: str, *, cmap: str, clim, dpi: int,
-                box: dict) -> None:
+def save_slices(
+    path: Path, images: dict, title: str, *, cmap: str, clim, dpi: int, box: dict
+) -> None:
     """Two panels (x-z and y-z planes through the bump centre), z up, the rest box drawn."""
     import matplotlib
 
@@ -59,11 +60,26 @@ def save_slices(path: Path, images: dict, title: str, *, cmap: str, clim, dpi: i
 
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.2), dpi=dpi, layout="constrained")
     for ax, (name, img) in zip(axes, images.items(), strict=True):
-        shown = ax.imshow(img, origin="lower", cmap=cmap, vmin=clim[0], vmax=clim[1],
-                          interpolation="nearest", aspect="equal")
+        shown = ax.imshow(
+            img,
+            origin="lower",
+            cmap=cmap,
+            vmin=clim[0],
+            vmax=clim[1],
+            interpolation="nearest",
+            aspect="equal",
+        )
         (c0, c1), (r0, r1) = box[name]
-        ax.add_patch(Rectangle((c0 - 0.5, r0 - 0.5), c1 - c0 + 1, r1 - r0 + 1, fill=False,
-                               edgecolor="orange", linewidth=1))
+        ax.add_patch(
+            Rectangle(
+                (c0 - 0.5, r0 - 0.5),
+                c1 - c0 + 1,
+                r1 - r0 + 1,
+                fill=False,
+                edgecolor="orange",
+                linewidth=1,
+            )
+        )
         ax.set_title(name, fontsize=9)
         ax.set_xlabel(f"{name[0]} index")
     axes[0].set_ylabel("z index")
@@ -78,8 +94,9 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bump_out"), help="output directory")
-    parser.add_argument("--small", action="store_true",
-                        help="smaller pictures (for tests); the warp is the same")
+    parser.add_argument(
+        "--small", action="store_true", help="smaller pictures (for tests); the warp is the same"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
@@ -87,14 +104,18 @@ def main(argv=None) -> int:
     grid = b.Grid.of(vol)
     world_lo, world_hi = grid.world_box()
     lo, hi = rest_box(np.asarray(world_lo), np.asarray(world_hi), vol.spacing)
-    print(f"input {mri_path()}: shape (z, y, x) {vol.shape}, {vol.data.dtype}, "
-          f"world box {np.round(world_lo, 2).tolist()} .. {np.round(world_hi, 2).tolist()}")
+    print(
+        f"input {mri_path()}: shape (z, y, x) {vol.shape}, {vol.data.dtype}, "
+        f"world box {np.round(world_lo, 2).tolist()} .. {np.round(world_hi, 2).tolist()}"
+    )
     print(f"rest box {lo.tolist()} .. {hi.tolist()} mm, {CELLS[0]}x{CELLS[1]}x{CELLS[2]} cells")
 
     offsets = bump_offsets(lo, hi)
     lat = b.column_lattice((lo, hi), CELLS, offsets=offsets)
-    print(f"lattice: kind {lat.kind}, outside={lat.outside!r}, centre vertex moved by "
-          f"{offsets.min():.2f} mm along z ({BUMP:.0%} of the box height {hi[2] - lo[2]:g} mm)")
+    print(
+        f"lattice: kind {lat.kind}, outside={lat.outside!r}, centre vertex moved by "
+        f"{offsets.min():.2f} mm along z ({BUMP:.0%} of the box height {hi[2] - lo[2]:g} mm)"
+    )
 
     warped = b.warp_volume(vol, lat, order=1, like=vol)
     out = b.write_volume(args.out / "anatomical_bump.nii.gz", warped)
@@ -104,10 +125,14 @@ def main(argv=None) -> int:
     inside = np.all((x >= lo) & (x <= hi), axis=-1)
     changed = warped.data != vol.data
     unchanged_outside = bool(np.array_equal(warped.data[~inside], vol.data[~inside]))
-    print(f"voxels changed: {changed.mean():.4f} of {changed.size} "
-          f"({changed.sum()} voxels; {inside.mean():.4f} of the voxels lie in the rest box)")
-    print(f"unchanged outside: {unchanged_outside} (every voxel outside the rest box is "
-          "bitwise the input's)")
+    print(
+        f"voxels changed: {changed.mean():.4f} of {changed.size} "
+        f"({changed.sum()} voxels; {inside.mean():.4f} of the voxels lie in the rest box)"
+    )
+    print(
+        f"unchanged outside: {unchanged_outside} (every voxel outside the rest box is "
+        "bitwise the input's)"
+    )
     if not unchanged_outside:
         raise SystemExit("the lattice changed voxels outside its rest box")
 
@@ -117,17 +142,22 @@ def main(argv=None) -> int:
     disp = lat.deform(pts) - pts
     mags = np.linalg.norm(disp, axis=1)
     worst = pts[np.argmax(mags)]
-    print(f"maximum displacement: {mags.max():.2f} mm (at {np.round(worst, 1).tolist()}; "
-          f"{mags.max() / vol.spacing[2]:.2f} voxels), in-plane part "
-          f"{np.abs(disp[:, :2]).max():.2g} mm")
+    print(
+        f"maximum displacement: {mags.max():.2f} mm (at {np.round(worst, 1).tolist()}; "
+        f"{mags.max() / vol.spacing[2]:.2f} voxels), in-plane part "
+        f"{np.abs(disp[:, :2]).max():.2g} mm"
+    )
 
     # Slices through the voxel nearest the bump's centre.
     centre = (lo + hi) / 2
     k, j, i = np.unravel_index(np.argmin(np.linalg.norm(x - centre, axis=-1)), vol.shape)
-    zs, ys, xs = (np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != ax)))
-                  for ax in range(3))
-    box = {"x-z plane": ((xs[0], xs[-1]), (zs[0], zs[-1])),
-           "y-z plane": ((ys[0], ys[-1]), (zs[0], zs[-1]))}
+    zs, ys, xs = (
+        np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)
+    )
+    box = {
+        "x-z plane": ((xs[0], xs[-1]), (zs[0], zs[-1])),
+        "y-z plane": ((ys[0], ys[-1]), (zs[0], zs[-1])),
+    }
 
     def planes(data):
         return {"x-z plane": data[:, j, :], "y-z plane": data[:, :, i]}
@@ -138,13 +168,21 @@ def main(argv=None) -> int:
     dpi = 60 if args.small else 120
     vmax = float(np.percentile(before, 99.5))
     lim = float(np.abs(diff).max()) or 1.0
-    pictures = [("before", planes(before), "gray", (0.0, vmax)),
-                ("after", planes(after), "gray", (0.0, vmax)),
-                ("difference", planes(diff), "coolwarm", (-lim, lim))]
+    pictures = [
+        ("before", planes(before), "gray", (0.0, vmax)),
+        ("after", planes(after), "gray", (0.0, vmax)),
+        ("difference", planes(diff), "coolwarm", (-lim, lim)),
+    ]
     for tag, images, cmap, clim in pictures:
-        save_slices(args.out / f"anatomical_bump_{tag}.png", images,
-                    f"anatomical.nii, {tag} (rest box in orange; y index {j}, x index {i})",
-                    cmap=cmap, clim=clim, dpi=dpi, box=box)
+        save_slices(
+            args.out / f"anatomical_bump_{tag}.png",
+            images,
+            f"anatomical.nii, {tag} (rest box in orange; y index {j}, x index {i})",
+            cmap=cmap,
+            clim=clim,
+            dpi=dpi,
+            box=box,
+        )
     print(f"wrote {out} and anatomical_bump_{{before,after,difference}}.png in {args.out}")
     return 0
 

@@ -22,12 +22,12 @@ import numpy as np
 
 # Parameter-space planes (c, a, b, d): c + a s + b t + d u = 0; near the faces of [0, 1]^3.
 BENT_PLANES = (
-    (0.0, 1.0, 0.0, -0.06),    # Σ0: s = 0.06 u
-    (-1.0, 1.0, -0.08, 0.0),   # Σ1: s = 1 + 0.08 t
-    (0.03, 0.0, 1.0, 0.0),     # T0: t = -0.03
-    (-1.0, 0.05, 1.0, 0.0),    # T1: t = 1 - 0.05 s
-    (0.0, 0.0, -0.04, 1.0),    # Υ0: u = 0.04 t
-    (-1.05, -0.1, 0.0, 1.0),   # Υ1: u = 1.05 + 0.1 s
+    (0.0, 1.0, 0.0, -0.06),  # Σ0: s = 0.06 u
+    (-1.0, 1.0, -0.08, 0.0),  # Σ1: s = 1 + 0.08 t
+    (0.03, 0.0, 1.0, 0.0),  # T0: t = -0.03
+    (-1.0, 0.05, 1.0, 0.0),  # T1: t = 1 - 0.05 s
+    (0.0, 0.0, -0.04, 1.0),  # Υ0: u = 0.04 t
+    (-1.05, -0.1, 0.0, 1.0),  # Υ1: u = 1.05 + 0.1 s
 )
 
 
@@ -68,21 +68,26 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("mri_out"), help="output directory")
-    parser.add_argument("--small", action="store_true",
-                        help="coarse 4 mm output grid (for tests)")
+    parser.add_argument("--small", action="store_true", help="coarse 4 mm output grid (for tests)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
     volume = b.read_volume(mri_path())
     np.set_printoptions(precision=4, suppress=True)
-    print(f"input  {mri_path()}: shape (z, y, x) {volume.shape}, {volume.data.dtype}, "
-          f"spacing {volume.spacing}")
+    print(
+        f"input  {mri_path()}: shape (z, y, x) {volume.shape}, {volume.data.dtype}, "
+        f"spacing {volume.spacing}"
+    )
     print("input affine (scanner space):\n", volume.affine)
 
     ffd = bent_net(volume)
-    lattice = b.save_lattice(args.out / "anatomical_net.json", ffd,
-                             name="bent box", units="mm",
-                             description="gently bent hexahedron around anatomical.nii")
+    lattice = b.save_lattice(
+        args.out / "anatomical_net.json",
+        ffd,
+        name="bent box",
+        units="mm",
+        description="gently bent hexahedron around anatomical.nii",
+    )
     print(f"net: kind {ffd.kind}, weights {ffd.weights.ravel().round(4).tolist()}")
     corners = ffd.control_points.reshape(8, 3)
     print(f"net corners (scanner mm) from {corners.min(axis=0)} to {corners.max(axis=0)}")
@@ -90,20 +95,29 @@ def main(argv=None) -> int:
     spacing = 4.0 if args.small else 1.0
     warped = b.warp_volume(volume, ffd, order=1, output_spacing=spacing)
     out = b.write_volume(args.out / "anatomical_warped.nii.gz", warped)
-    print(f"output {out}: shape (z, y, x) {warped.shape}, {warped.data.dtype}, "
-          f"spacing {warped.spacing}")
+    print(
+        f"output {out}: shape (z, y, x) {warped.shape}, {warped.data.dtype}, "
+        f"spacing {warped.spacing}"
+    )
     print("output affine:\n", warped.affine)
 
     saved = nib.load(str(out))
     original = nib.load(mri_path())
-    same_axes = np.allclose(saved.affine[:3, :3] / np.asarray(warped.spacing),
-                            original.affine[:3, :3] / np.asarray(volume.spacing), atol=1e-6)
+    same_axes = np.allclose(
+        saved.affine[:3, :3] / np.asarray(warped.spacing),
+        original.affine[:3, :3] / np.asarray(volume.spacing),
+        atol=1e-6,
+    )
     codes = (int(saved.header["sform_code"]), int(saved.header["qform_code"]))
     codes_in = (int(original.header["sform_code"]), int(original.header["qform_code"]))
-    print(f"written file's affine matches the output volume: "
-          f"{np.allclose(saved.affine, warped.affine, atol=1e-4)}")
-    print(f"scanner axes (direction matrix) kept: {same_axes}; sform/qform codes "
-          f"{codes} (input {codes_in})")
+    print(
+        f"written file's affine matches the output volume: "
+        f"{np.allclose(saved.affine, warped.affine, atol=1e-4)}"
+    )
+    print(
+        f"scanner axes (direction matrix) kept: {same_axes}; sform/qform codes "
+        f"{codes} (input {codes_in})"
+    )
     if not same_axes or codes != codes_in:
         raise SystemExit("the output lost the scanner-space orientation")
 

@@ -35,21 +35,29 @@ class UnitWeights:
         stu = np.asarray(stu, dtype=float)
         out = np.zeros((len(stu), 3))
         for i, j, k in itertools.product(range(2), repeat=3):
-            basis = ((stu[:, 0] if i else 1 - stu[:, 0]) * (stu[:, 1] if j else 1 - stu[:, 1])
-                     * (stu[:, 2] if k else 1 - stu[:, 2]))
+            basis = (
+                (stu[:, 0] if i else 1 - stu[:, 0])
+                * (stu[:, 1] if j else 1 - stu[:, 1])
+                * (stu[:, 2] if k else 1 - stu[:, 2])
+            )
             out += basis[:, None] * self.control_points[i, j, k]
         return out
 
 
 def print_weights(name: str, ffd) -> None:
-    print(f"{name}: kind {ffd.kind}, free weights (w000, w100, w010, w001) = "
-          + ", ".join(str(Fraction(w).limit_denominator(1000)) for w in ffd.free_weights))
+    print(
+        f"{name}: kind {ffd.kind}, free weights (w000, w100, w010, w001) = "
+        + ", ".join(str(Fraction(w).limit_denominator(1000)) for w in ffd.free_weights)
+    )
     for i, j, k in itertools.product(range(2), repeat=3):
         w = float(ffd.weights[i, j, k])
         print(f"  w{i}{j}{k} = {w:.12f}  ~ {Fraction(w).limit_denominator(10**6)}")
     if ffd.apex is not None:
-        print(f"  apex V = {ffd.apex[1:] / ffd.apex[0]}" if ffd.apex[0] else
-              f"  apex V at infinity, direction {ffd.apex[1:]}")
+        print(
+            f"  apex V = {ffd.apex[1:] / ffd.apex[0]}"
+            if ffd.apex[0]
+            else f"  apex V at infinity, direction {ffd.apex[1:]}"
+        )
 
 
 def draw(ffd, path: Path, *, window_size, lines: int, title: str) -> Path:
@@ -61,8 +69,10 @@ def draw(ffd, path: Path, *, window_size, lines: int, title: str) -> Path:
 
     from birffd_cl.apps.render import net_polydata
 
-    nets = [(UnitWeights(ffd.control_points), UNIT_COLOR, "unit weights (trilinear)"),
-            (ffd, SOLVED_COLOR, "solved weights (birational)")]
+    nets = [
+        (UnitWeights(ffd.control_points), UNIT_COLOR, "unit weights (trilinear)"),
+        (ffd, SOLVED_COLOR, "solved weights (birational)"),
+    ]
     polys = [net_polydata(net, n=lines) for net, _, _ in nets]
     points = pv.PolyData(ffd.control_points.reshape(8, 3))
     size = float(np.ptp(points.points, axis=0).max())
@@ -73,12 +83,25 @@ def draw(ffd, path: Path, *, window_size, lines: int, title: str) -> Path:
         for col, ((_, color, label), poly) in enumerate(zip(nets, polys, strict=True)):
             plotter.subplot(0, col)
             other_color, other = nets[1 - col][1], polys[1 - col]
-            plotter.add_mesh(other.extract_cells(other.cell_data["kind"] == 0),
-                             color=other_color, line_width=1, opacity=0.5, lighting=False)
-            plotter.add_mesh(poly.extract_cells(poly.cell_data["kind"] == 0), color=color,
-                             line_width=3, lighting=False)
-            plotter.add_mesh(poly.extract_cells(poly.cell_data["kind"] == 1), color=color,
-                             line_width=1, lighting=False)
+            plotter.add_mesh(
+                other.extract_cells(other.cell_data["kind"] == 0),
+                color=other_color,
+                line_width=1,
+                opacity=0.5,
+                lighting=False,
+            )
+            plotter.add_mesh(
+                poly.extract_cells(poly.cell_data["kind"] == 0),
+                color=color,
+                line_width=3,
+                lighting=False,
+            )
+            plotter.add_mesh(
+                poly.extract_cells(poly.cell_data["kind"] == 1),
+                color=color,
+                line_width=1,
+                lighting=False,
+            )
             plotter.add_mesh(spheres, color="black")
             plotter.add_text(f"{title}: {label}", font_size=10, color="black")
             plotter.view_isometric()
@@ -96,8 +119,12 @@ def main(argv=None) -> int:
     from birffd_cl.core.lattice import example_path
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("paper_figures_out"),
-                        help="directory for the PNGs (created)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("paper_figures_out"),
+        help="directory for the PNGs (created)",
+    )
     parser.add_argument("--small", action="store_true", help="small images (for tests)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -105,8 +132,13 @@ def main(argv=None) -> int:
     for name in ("figure2", "figure3"):
         ffd = load_lattice(example_path(name))
         print_weights(name, ffd)
-        path = draw(ffd, args.out / f"{name}.png", window_size=size, lines=lines,
-                    title=name.replace("figure", "Figure "))
+        path = draw(
+            ffd,
+            args.out / f"{name}.png",
+            window_size=size,
+            lines=lines,
+            title=name.replace("figure", "Figure "),
+        )
         print(f"  wrote {path}")
     return 0
 

@@ -63,17 +63,24 @@ def project(tmp_path):
     b.write_volume(root / "in.npy", vol_npy)
     labels = (rng.random(SHAPE) * 5).astype(np.int16)
     direction = np.diag([-1.0, 1.0, 1.0])
-    vol_nii = b.Volume(labels, spacing=(2.0, 2.0, 2.0), origin=(30.0, -10.0, 5.0),
-                       direction=direction)
+    vol_nii = b.Volume(
+        labels, spacing=(2.0, 2.0, 2.0), origin=(30.0, -10.0, 5.0), direction=direction
+    )
     b.write_volume(root / "labels.nii.gz", vol_nii)
     lo, hi = box_of(vol_npy)
     b.save_lattice(root / "bend.json", bent_box(lo, hi))
     b.save_lattice(root / "apex.json", apex_box(lo, hi))
     # The labels' scanner-space box (x flipped): build the net on its world corners.
-    corners = np.array([vol_nii.affine @ [i, j, k, 1] for i, j, k in
-                        itertools.product(*[(-0.5, n - 0.5) for n in SHAPE[::-1]])])[:, :3]
-    b.save_lattice(root / "bend_nii.json",
-                   bent_box(corners.min(axis=0), corners.max(axis=0), tilt=0.1, shift=0.05))
+    corners = np.array(
+        [
+            vol_nii.affine @ [i, j, k, 1]
+            for i, j, k in itertools.product(*[(-0.5, n - 0.5) for n in SHAPE[::-1]])
+        ]
+    )[:, :3]
+    b.save_lattice(
+        root / "bend_nii.json",
+        bent_box(corners.min(axis=0), corners.max(axis=0), tilt=0.1, shift=0.05),
+    )
     return root
 
 
@@ -84,15 +91,36 @@ def write_jobs(root, doc, name="jobs.json"):
 
 
 def standard_jobs():
-    return {"jobs": [
-        {"input": "in.npy", "lattice": "bend.json", "output": "out/bend.nii.gz"},
-        {"input": "in.npy", "lattice": "apex.json", "output": "out/apex.npy", "order": 3,
-         "mode": "nearest", "output_spacing": [0.75, 1.0, 1.5], "jacobian": "out/apex_jac.vti"},
-        {"input": "labels.nii.gz", "lattice": "bend_nii.json", "output": "out/labels.nii.gz",
-         "order": 0, "name": "labels"},
-        {"input": "in.npy", "lattice": "bend.json", "output": "out/bend_f64.npy",
-         "backend": "numpy", "dtype": "float64", "output_shape": [8, 9, 10], "cval": -1.0},
-    ]}
+    return {
+        "jobs": [
+            {"input": "in.npy", "lattice": "bend.json", "output": "out/bend.nii.gz"},
+            {
+                "input": "in.npy",
+                "lattice": "apex.json",
+                "output": "out/apex.npy",
+                "order": 3,
+                "mode": "nearest",
+                "output_spacing": [0.75, 1.0, 1.5],
+                "jacobian": "out/apex_jac.vti",
+            },
+            {
+                "input": "labels.nii.gz",
+                "lattice": "bend_nii.json",
+                "output": "out/labels.nii.gz",
+                "order": 0,
+                "name": "labels",
+            },
+            {
+                "input": "in.npy",
+                "lattice": "bend.json",
+                "output": "out/bend_f64.npy",
+                "backend": "numpy",
+                "dtype": "float64",
+                "output_shape": [8, 9, 10],
+                "cval": -1.0,
+            },
+        ]
+    }
 
 
 def test_results_equal_direct_warp(project):
@@ -104,12 +132,13 @@ def test_results_equal_direct_warp(project):
     apex = b.load_lattice(project / "apex.json")
     expect = {
         "bend.nii.gz": b.warp_volume(vol, bend),
-        "apex.npy": b.warp_volume(vol, apex, order=3, mode="nearest",
-                                  output_spacing=[0.75, 1.0, 1.5]),
-        "labels.nii.gz": b.warp_volume(labels, b.load_lattice(project / "bend_nii.json"),
-                                       order=0),
-        "bend_f64.npy": b.warp_volume(vol, bend, backend="numpy", output_dtype="float64",
-                                      output_shape=(8, 9, 10), cval=-1.0),
+        "apex.npy": b.warp_volume(
+            vol, apex, order=3, mode="nearest", output_spacing=[0.75, 1.0, 1.5]
+        ),
+        "labels.nii.gz": b.warp_volume(labels, b.load_lattice(project / "bend_nii.json"), order=0),
+        "bend_f64.npy": b.warp_volume(
+            vol, bend, backend="numpy", output_dtype="float64", output_shape=(8, 9, 10), cval=-1.0
+        ),
     }
     for name, want in expect.items():
         got = b.read_volume(project / "out" / name)
@@ -121,8 +150,9 @@ def test_results_equal_direct_warp(project):
     assert set(np.unique(got.data)) <= set(np.unique(labels.data))
     # Independent world-space truth for the flipped labels: every voxel is the input label
     # nearest to D⁻¹(X), found through the input's own affine (tests/worldcheck.py).
-    want, valid = world_truth(labels, b.load_lattice(project / "bend_nii.json"), got.affine,
-                              got.shape, order=0)
+    want, valid = world_truth(
+        labels, b.load_lattice(project / "bend_nii.json"), got.affine, got.shape, order=0
+    )
     assert valid.sum() > 0.3 * valid.size
     np.testing.assert_array_equal(got.data[valid], want[valid])
     jac = b.read_volume(project / "out" / "apex_jac.vti")
@@ -138,15 +168,18 @@ def test_like_grid_and_toml(project):
     like = b.Volume(np.zeros((5, 6, 7), np.uint8), spacing=(2.0, 2.0, 2.0), origin=(4, 0, 2))
     b.write_volume(project / "like.npy", like)
     path = project / "jobs.toml"
-    path.write_text('[[jobs]]\ninput = "in.npy"\nlattice = "bend.json"\n'
-                    'output = "out/like.nii.gz"\nlike = "like.npy"\n')
+    path.write_text(
+        '[[jobs]]\ninput = "in.npy"\nlattice = "bend.json"\n'
+        'output = "out/like.nii.gz"\nlike = "like.npy"\n'
+    )
     summary = run_batch(path, quiet=True)
     assert summary.failed == []
     got = b.read_volume(project / "out" / "like.nii.gz")
     assert got.shape == like.shape and got.spacing == like.spacing
     np.testing.assert_allclose(got.origin, like.origin)
-    want = b.warp_volume(b.read_volume(project / "in.npy"),
-                         b.load_lattice(project / "bend.json"), like=like)
+    want = b.warp_volume(
+        b.read_volume(project / "in.npy"), b.load_lattice(project / "bend.json"), like=like
+    )
     np.testing.assert_array_equal(got.data, want.data)
 
 
@@ -155,8 +188,13 @@ def test_resumable(project):
     first = run_batch(jobs, quiet=True)
     assert len(first.ok) == 4
     manifest = json.loads((project / MANIFEST_NAME).read_text())
-    assert set(manifest["outputs"]) == {"out/bend.nii.gz", "out/apex.npy", "out/apex_jac.vti",
-                                        "out/labels.nii.gz", "out/bend_f64.npy"}
+    assert set(manifest["outputs"]) == {
+        "out/bend.nii.gz",
+        "out/apex.npy",
+        "out/apex_jac.vti",
+        "out/labels.nii.gz",
+        "out/bend_f64.npy",
+    }
 
     second = run_batch(jobs, quiet=True)
     assert second.ok == [] and len(second.skipped) == 4 and second.voxels == 0
@@ -166,8 +204,9 @@ def test_resumable(project):
     jobs = write_jobs(project, doc)
     third = run_batch(jobs, quiet=True)
     assert third.ok == ["jobs[0] out/bend.nii.gz"] and len(third.skipped) == 3
-    want = b.warp_volume(b.read_volume(project / "in.npy"), b.load_lattice(project / "bend.json"),
-                         order=0)
+    want = b.warp_volume(
+        b.read_volume(project / "in.npy"), b.load_lattice(project / "bend.json"), order=0
+    )
     np.testing.assert_array_equal(b.read_volume(project / "out/bend.nii.gz").data, want.data)
 
     (project / "out/apex_jac.vti").unlink()  # a missing output reruns its job
@@ -181,12 +220,14 @@ def test_resumable(project):
 
     # A changed lattice file reruns the jobs that use it; a changed input too.
     time.sleep(0.01)
-    b.save_lattice(project / "apex.json", apex_box(*box_of(b.read_volume(project / "in.npy"))),
-                   name="renamed")
+    b.save_lattice(
+        project / "apex.json", apex_box(*box_of(b.read_volume(project / "in.npy"))), name="renamed"
+    )
     assert run_batch(jobs, quiet=True).ok == ["jobs[1] out/apex.npy"]
     vol = b.read_volume(project / "labels.nii.gz")
-    b.write_volume(project / "labels.nii.gz", b.Volume(vol.data + 1, vol.spacing, vol.origin,
-                                                       vol.direction))
+    b.write_volume(
+        project / "labels.nii.gz", b.Volume(vol.data + 1, vol.spacing, vol.origin, vol.direction)
+    )
     assert run_batch(jobs, quiet=True).ok == ["labels"]
     assert len(run_batch(jobs, quiet=True).skipped) == 4
 
@@ -197,16 +238,21 @@ def test_resumable(project):
 
 
 def test_failures_do_not_stop_the_others(project):
-    bad = {"format": "birffd-lattice", "version": 1,
-           "control_points": np.random.default_rng(0).uniform(0, 10, (2, 2, 2, 3)).tolist()}
+    bad = {
+        "format": "birffd-lattice",
+        "version": 1,
+        "control_points": np.random.default_rng(0).uniform(0, 10, (2, 2, 2, 3)).tolist(),
+    }
     (project / "bad.json").write_text(json.dumps(bad))
-    doc = {"jobs": [
-        {"input": "missing.npy", "lattice": "bend.json", "output": "out/a.nii.gz"},
-        {"input": "in.npy", "lattice": "bad.json", "output": "out/b.nii.gz"},
-        {"input": "in.npy", "lattice": "bend.json", "output": "out/c.nii.gz"},
-        {"input": "in.npy", "lattice": "nowhere.json", "output": "out/d.nii.gz"},
-        {"input": "in.npy", "lattice": "bend.json", "output": "in.npy"},
-    ]}
+    doc = {
+        "jobs": [
+            {"input": "missing.npy", "lattice": "bend.json", "output": "out/a.nii.gz"},
+            {"input": "in.npy", "lattice": "bad.json", "output": "out/b.nii.gz"},
+            {"input": "in.npy", "lattice": "bend.json", "output": "out/c.nii.gz"},
+            {"input": "in.npy", "lattice": "nowhere.json", "output": "out/d.nii.gz"},
+            {"input": "in.npy", "lattice": "bend.json", "output": "in.npy"},
+        ]
+    }
     summary = run_batch(write_jobs(project, doc), quiet=True)
     assert summary.ok == ["jobs[2] out/c.nii.gz"]
     assert (project / "out/c.nii.gz").exists()
@@ -230,12 +276,14 @@ def test_outputs_must_stay_inside(project, tmp_path):
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     (project / "link").symlink_to(outside, target_is_directory=True)
-    doc = {"jobs": [
-        {"input": "in.npy", "lattice": "bend.json", "output": "../elsewhere/up.nii.gz"},
-        {"input": "in.npy", "lattice": "bend.json", "output": "link/linked.nii.gz"},
-        {"input": "in.npy", "lattice": "bend.json", "output": str(outside / "abs.nii.gz")},
-        {"input": "in.npy", "lattice": "bend.json", "output": "sub/../inside.nii.gz"},
-    ]}
+    doc = {
+        "jobs": [
+            {"input": "in.npy", "lattice": "bend.json", "output": "../elsewhere/up.nii.gz"},
+            {"input": "in.npy", "lattice": "bend.json", "output": "link/linked.nii.gz"},
+            {"input": "in.npy", "lattice": "bend.json", "output": str(outside / "abs.nii.gz")},
+            {"input": "in.npy", "lattice": "bend.json", "output": "sub/../inside.nii.gz"},
+        ]
+    }
     jobs = write_jobs(project, doc)
     summary = run_batch(jobs, quiet=True)
     assert summary.ok == ["jobs[3] sub/../inside.nii.gz"]
@@ -245,46 +293,65 @@ def test_outputs_must_stay_inside(project, tmp_path):
     assert list(outside.iterdir()) == []
     summary = run_batch(jobs, quiet=True, allow_outside=True)
     assert len(summary.ok) == 3 and summary.skipped == ["jobs[3] sub/../inside.nii.gz"]
-    assert sorted(p.name for p in outside.iterdir()) == ["abs.nii.gz", "linked.nii.gz",
-                                                         "up.nii.gz"]
+    assert sorted(p.name for p in outside.iterdir()) == ["abs.nii.gz", "linked.nii.gz", "up.nii.gz"]
     assert len(run_batch(jobs, quiet=True, allow_outside=True).skipped) == 4
 
 
 GOOD = {"input": "in.npy", "lattice": "bend.json", "output": "out/x.nii.gz"}
-ANIM = {"input": "in.npy", "frames": 3, "output": "f/%03d.nii.gz",
-        "keyframes": [{"time": 0, "lattice": "bend.json"}, {"time": 1, "lattice": "apex.json"}]}
+ANIM = {
+    "input": "in.npy",
+    "frames": 3,
+    "output": "f/%03d.nii.gz",
+    "keyframes": [{"time": 0, "lattice": "bend.json"}, {"time": 1, "lattice": "apex.json"}],
+}
 
 
-@pytest.mark.parametrize("doc, match", [
-    ({"jobs": [{**GOOD, "ordr": 1}]}, r"jobs\[0\]: unknown field\(s\) 'ordr'"),
-    ({"jobs": [GOOD, {"input": "in.npy", "output": "o.nii"}]},
-     r"jobs\[1\]: missing required field\(s\) 'lattice'"),
-    ({"jobs": [{**GOOD, "order": "1"}]}, r"jobs\[0\]\.order: must be one of 0, 1, 3"),
-    ({"jobs": [{**GOOD, "order": 2}]}, r"jobs\[0\]\.order: must be one of"),
-    ({"jobs": [{**GOOD, "cval": True}]}, r"jobs\[0\]\.cval: must be a number"),
-    ({"jobs": [{**GOOD, "output_shape": [4, 4]}]}, r"jobs\[0\]\.output_shape: must be a list"),
-    ({"jobs": [{**GOOD, "output_shape": [4, 0, 4]}]}, r"jobs\[0\]\.output_shape\[1\]: must be"),
-    ({"jobs": [{**GOOD, "output_spacing": -1}]}, r"jobs\[0\]\.output_spacing: must be > 0"),
-    ({"jobs": [{**GOOD, "dtype": "object"}]}, r"jobs\[0\]\.dtype: must name a numeric dtype"),
-    ({"jobs": [{**GOOD, "like": "in.npy", "output_shape": [2, 2, 2]}]}, r"either 'like'"),
-    ({"jobs": [{**GOOD, "output": "out/x.png"}]}, r"jobs\[0\]\.output: 'out/x.png' is not a"),
-    ({"jobs": [{**GOOD, "input": 3}]}, r"jobs\[0\]\.input: must be a non-empty string"),
-    ({"jobs": [GOOD, GOOD]}, r"jobs\[1\]\.output writes the same file as jobs\[0\]\.output"),
-    ({"jobs": {"input": "in.npy"}}, r"jobs: must be a list"),
-    ({"jobs": ["in.npy"]}, r"jobs\[0\]: must be a table"),
-    ({"job": [GOOD]}, r"unknown top-level field\(s\) 'job'"),
-    ({}, r"nothing to do"),
-    ({"animation": {**ANIM, "frames": 0}}, r"animation\.frames: must be >= 1"),
-    ({"animation": {**ANIM, "output": "f/x.nii.gz"}}, r"animation\.output: must hold exactly"),
-    ({"animation": {**ANIM, "render": "f/%d.nii.gz"}}, r"animation\.render: .* must end in"),
-    ({"animation": {**ANIM, "render_style": "glow"}}, r"animation\.render_style: must be one"),
-    ({"animation": {**ANIM, "keyframes": []}}, r"animation\.keyframes: must be a non-empty"),
-    ({"animation": {**ANIM, "keyframes": [{"time": 1, "lattice": "a.json"},
-                                          {"time": 0.5, "lattice": "b.json"}]}},
-     r"animation\.keyframes\[1\]\.time: keyframe times must increase"),
-    ({"animation": {**ANIM, "keyframes": [{"time": 0, "lattice": "a.json", "w": 1}]}},
-     r"animation\.keyframes\[0\]: unknown field\(s\) 'w'"),
-])
+@pytest.mark.parametrize(
+    "doc, match",
+    [
+        ({"jobs": [{**GOOD, "ordr": 1}]}, r"jobs\[0\]: unknown field\(s\) 'ordr'"),
+        (
+            {"jobs": [GOOD, {"input": "in.npy", "output": "o.nii"}]},
+            r"jobs\[1\]: missing required field\(s\) 'lattice'",
+        ),
+        ({"jobs": [{**GOOD, "order": "1"}]}, r"jobs\[0\]\.order: must be one of 0, 1, 3"),
+        ({"jobs": [{**GOOD, "order": 2}]}, r"jobs\[0\]\.order: must be one of"),
+        ({"jobs": [{**GOOD, "cval": True}]}, r"jobs\[0\]\.cval: must be a number"),
+        ({"jobs": [{**GOOD, "output_shape": [4, 4]}]}, r"jobs\[0\]\.output_shape: must be a list"),
+        ({"jobs": [{**GOOD, "output_shape": [4, 0, 4]}]}, r"jobs\[0\]\.output_shape\[1\]: must be"),
+        ({"jobs": [{**GOOD, "output_spacing": -1}]}, r"jobs\[0\]\.output_spacing: must be > 0"),
+        ({"jobs": [{**GOOD, "dtype": "object"}]}, r"jobs\[0\]\.dtype: must name a numeric dtype"),
+        ({"jobs": [{**GOOD, "like": "in.npy", "output_shape": [2, 2, 2]}]}, r"either 'like'"),
+        ({"jobs": [{**GOOD, "output": "out/x.png"}]}, r"jobs\[0\]\.output: 'out/x.png' is not a"),
+        ({"jobs": [{**GOOD, "input": 3}]}, r"jobs\[0\]\.input: must be a non-empty string"),
+        ({"jobs": [GOOD, GOOD]}, r"jobs\[1\]\.output writes the same file as jobs\[0\]\.output"),
+        ({"jobs": {"input": "in.npy"}}, r"jobs: must be a list"),
+        ({"jobs": ["in.npy"]}, r"jobs\[0\]: must be a table"),
+        ({"job": [GOOD]}, r"unknown top-level field\(s\) 'job'"),
+        ({}, r"nothing to do"),
+        ({"animation": {**ANIM, "frames": 0}}, r"animation\.frames: must be >= 1"),
+        ({"animation": {**ANIM, "output": "f/x.nii.gz"}}, r"animation\.output: must hold exactly"),
+        ({"animation": {**ANIM, "render": "f/%d.nii.gz"}}, r"animation\.render: .* must end in"),
+        ({"animation": {**ANIM, "render_style": "glow"}}, r"animation\.render_style: must be one"),
+        ({"animation": {**ANIM, "keyframes": []}}, r"animation\.keyframes: must be a non-empty"),
+        (
+            {
+                "animation": {
+                    **ANIM,
+                    "keyframes": [
+                        {"time": 1, "lattice": "a.json"},
+                        {"time": 0.5, "lattice": "b.json"},
+                    ],
+                }
+            },
+            r"animation\.keyframes\[1\]\.time: keyframe times must increase",
+        ),
+        (
+            {"animation": {**ANIM, "keyframes": [{"time": 0, "lattice": "a.json", "w": 1}]}},
+            r"animation\.keyframes\[0\]: unknown field\(s\) 'w'",
+        ),
+    ],
+)
 def test_bad_job_files_name_the_field(project, doc, match):
     path = write_jobs(project, doc)
     with pytest.raises(BatchFileError, match=match) as info:
@@ -308,12 +375,20 @@ def test_unreadable_job_files(project):
 
 def test_animation_frames_and_renders(project):
     frames = 5
-    doc = {"animation": {
-        "input": "in.npy", "frames": frames, "output": "frames/frame_%04d.nii.gz",
-        "render": "frames/frame_%04d.png", "render_size": [160, 120], "order": 1,
-        "keyframes": [{"time": 0.0, "lattice": "bend.json"},
-                      {"time": 2.0, "lattice": "bend2.json"}],
-    }}
+    doc = {
+        "animation": {
+            "input": "in.npy",
+            "frames": frames,
+            "output": "frames/frame_%04d.nii.gz",
+            "render": "frames/frame_%04d.png",
+            "render_size": [160, 120],
+            "order": 1,
+            "keyframes": [
+                {"time": 0.0, "lattice": "bend.json"},
+                {"time": 2.0, "lattice": "bend2.json"},
+            ],
+        }
+    }
     vol = b.read_volume(project / "in.npy")
     lo, hi = box_of(vol)
     key0 = b.load_lattice(project / "bend.json")
@@ -345,9 +420,13 @@ def test_animation_frames_and_renders(project):
 
 
 def test_animation_with_mismatched_keyframes_fails_clearly(project):
-    doc = {"animation": {**ANIM, "keyframes": [{"time": 0, "lattice": "bend.json"},
-                                               {"time": 1, "lattice": "apex.json"}]},
-           "jobs": [GOOD]}
+    doc = {
+        "animation": {
+            **ANIM,
+            "keyframes": [{"time": 0, "lattice": "bend.json"}, {"time": 1, "lattice": "apex.json"}],
+        },
+        "jobs": [GOOD],
+    }
     summary = run_batch(write_jobs(project, doc), quiet=True)
     assert summary.ok == ["jobs[0] out/x.nii.gz"]
     assert len(summary.failed) == 1

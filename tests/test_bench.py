@@ -100,8 +100,9 @@ def test_solve3_and_affine_guess():
     rng = np.random.default_rng(0)
     jac = rng.normal(size=(50, 3, 3)) + 3 * np.eye(3)
     rhs = rng.normal(size=(50, 3))
-    np.testing.assert_allclose(solve3(jac, rhs), np.linalg.solve(jac, rhs[..., None])[..., 0],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        solve3(jac, rhs), np.linalg.solve(jac, rhs[..., None])[..., 0], atol=1e-12
+    )
     cp = parallelepiped(rng)
     a, b = affine_guess(solve(cp))
     np.testing.assert_allclose(b, cp[0, 0, 0], atol=1e-12)
@@ -184,8 +185,9 @@ def test_timed_slow_rule_and_memory():
     t = measure.timed(run, repeats=5, slow_repeats=2, warmup=lambda: None)
     assert t.slow and t.runs == 2 and calls == [True, False]
     assert t.traced_peak >= 6 << 23
-    fast = measure.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1,
-                         min_seconds=0.0)
+    fast = measure.timed(
+        lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1, min_seconds=0.0
+    )
     assert not fast.slow and fast.runs == 5
     more = measure.timed(lambda first: (None, {"e2e": 0.01}), repeats=5, slow_repeats=1)
     assert more.runs == measure.MAX_REPEATS  # 40 x 0.01 s < MIN_TIMED_SECONDS
@@ -211,8 +213,13 @@ def test_kernel_launcher_matches_warp(small_case, order, dtype):
     for variant in ("row", "voxel"):
         run, output = runs.kernel_launcher(rt, small_case, variant, order, dtype)
         assert run(measure.DEFAULT_LOCAL[variant]) > 0
-        expected = warp(small_case.volume(dtype), small_case.ffd, order=order,
-                        variant=variant, **small_case.warp_kwargs())
+        expected = warp(
+            small_case.volume(dtype),
+            small_case.ffd,
+            order=order,
+            variant=variant,
+            **small_case.warp_kwargs(),
+        )
         np.testing.assert_array_equal(output(), expected)
         assert run(2) > 0  # another work-group size, same kernel
         np.testing.assert_array_equal(output(), expected)
@@ -235,8 +242,11 @@ def test_case_spec_and_grid_params(small_case):
     d1 = d1.with_rest_box(d1.bounds())
     chain = compose(d1, load_lattice(example_path("figure3")).with_rest_box(d1.bounds()))
     lo, hi = d1.bounds()
-    spec = WarpSpec.build(chain, Grid((8,) * 3, tuple((hi - lo) / 8), tuple(lo + (hi - lo) / 16)),
-                          output_shape=(6, 7, 8))
+    spec = WarpSpec.build(
+        chain,
+        Grid((8,) * 3, tuple((hi - lo) / 8), tuple(lo + (hi - lo) / 16)),
+        output_shape=(6, 7, 8),
+    )
     got = runs.grid_params(spec.map, (0, 6)).reshape(-1, 3)
     want = chain.inverse(spec.out_grid.world_points((0, 6)).reshape(-1, 3))
     with np.errstate(invalid="ignore"):
@@ -260,16 +270,30 @@ def test_environment_fields():
 def test_run_bench_quick(tmp_path):
     lines = []
     json_path, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    res = suite.run_bench(None, (0, 1), ("uint8", "float32"), repeats=2, slow_repeats=1,
-                          quick=True, json_path=str(json_path), plot_path=str(png),
-                          out=lines.append)
+    res = suite.run_bench(
+        None,
+        (0, 1),
+        ("uint8", "float32"),
+        repeats=2,
+        slow_repeats=1,
+        quick=True,
+        json_path=str(json_path),
+        plot_path=str(png),
+        out=lines.append,
+    )
     methods = {r["method"] for r in res["rows"]}
-    for expected in ("numpy reference", "numpy closed form + map_coordinates",
-                     "newton + map_coordinates", "newton (ffd.forward/.jacobian)",
-                     "vtk reslice (inverse grid transform)", "vtk reslice, Update() only",
-                     "opencl row kernel only",
-                     "opencl row end to end", "opencl voxel kernel only",
-                     "opencl voxel end to end"):
+    for expected in (
+        "numpy reference",
+        "numpy closed form + map_coordinates",
+        "newton + map_coordinates",
+        "newton (ffd.forward/.jacobian)",
+        "vtk reslice (inverse grid transform)",
+        "vtk reslice, Update() only",
+        "opencl row kernel only",
+        "opencl row end to end",
+        "opencl voxel kernel only",
+        "opencl voxel end to end",
+    ):
         assert expected in methods
     assert all(r["best_mvox_s"] > 0 and r["median_mvox_s"] > 0 for r in res["rows"])
     assert all(r["runs"] == 2 for r in res["rows"])
@@ -280,8 +304,11 @@ def test_run_bench_quick(tmp_path):
     assert res["lattices"] and len(res["lattice_targets"]) == 2 * 2 * len(suite.QUICK_SIZES)
     e2e = [r for r in res["rows"] if r["clock"] == "e2e"]
     assert all(r["rss_mib"] is not None for r in e2e)
-    f32 = [r for r in res["rows"] if r["method"].startswith("opencl row")
-           and r["order"] == 1 and r["dtype"] == "float32"]
+    f32 = [
+        r
+        for r in res["rows"]
+        if r["method"].startswith("opencl row") and r["order"] == 1 and r["dtype"] == "float32"
+    ]
     assert all(r["x_newton"] > 1 and r["max_abs_error"] < 1e-3 for r in f32)
     text = "\n".join(lines)
     assert "PoCL" in text and "LLVM" in text and "slow repeats" in text
@@ -318,13 +345,30 @@ def _readme_table():
 
 def test_cli_entry(tmp_path):
     parser = suite.add_bench_arguments(argparse.ArgumentParser())
-    args = parser.parse_args(["--quick", "--sizes", "10", "--methods", "opencl,copy",
-                              "--orders", "1", "--dtypes", "float32", "--repeats", "1",
-                              "--nets", "figure2", "--json", str(tmp_path / "b.json")])
+    args = parser.parse_args(
+        [
+            "--quick",
+            "--sizes",
+            "10",
+            "--methods",
+            "opencl,copy",
+            "--orders",
+            "1",
+            "--dtypes",
+            "float32",
+            "--repeats",
+            "1",
+            "--nets",
+            "figure2",
+            "--json",
+            str(tmp_path / "b.json"),
+        ]
+    )
     assert suite.bench_main(args) == 0
     data = json.loads((tmp_path / "b.json").read_text())
     assert {r["method"] for r in data["rows"]} == {
-        f"opencl {v} {c}" for v in ("row", "voxel") for c in ("kernel only", "end to end")}
+        f"opencl {v} {c}" for v in ("row", "voxel") for c in ("kernel only", "end to end")
+    }
     with pytest.raises(ValueError, match="unknown methods"):
         suite.run_bench((10,), (1,), ("float32",), methods=("magic",), out=lambda s: None)
     assert suite.bench_main(parser.parse_args(["--methods", "magic"])) == 2
@@ -342,8 +386,16 @@ def test_grid_and_case_placement():
 
 
 def test_slow_methods_skipped_when_predicted_too_slow():
-    res = suite.run_bench((8, 10), (1,), ("float32",), repeats=1, methods=("numpy", "newton"),
-                          nets=("figure2",), slow_max_seconds=1e-9, out=lambda s: None)
+    res = suite.run_bench(
+        (8, 10),
+        (1,),
+        ("float32",),
+        repeats=1,
+        methods=("numpy", "newton"),
+        nets=("figure2",),
+        slow_max_seconds=1e-9,
+        out=lambda s: None,
+    )
     sizes = {r["size"] for r in res["rows"] if r["method"].startswith("newton")}
     assert sizes == {8} and len(res["skipped"]) == 1 and "predicted" in res["skipped"][0]
 
@@ -376,17 +428,28 @@ def test_bench_lattices_on_the_case_box(small_case):
 
 def test_run_bench_lattices_only(tmp_path):
     lines = []
-    res = suite.run_bench((10,), None, None, repeats=1, slow_repeats=1, quick=True,
-                          nets=("figure2",), methods=("lattices",), out=lines.append,
-                          json_path=str(tmp_path / "lat.json"))
+    res = suite.run_bench(
+        (10,),
+        None,
+        None,
+        repeats=1,
+        slow_repeats=1,
+        quick=True,
+        nets=("figure2",),
+        methods=("lattices",),
+        out=lines.append,
+        json_path=str(tmp_path / "lat.json"),
+    )
     assert res["rows"] == []
     rows = res["lattices"]
     assert {r["lattice"] for r in rows} == {"single", "plane", "column"}
-    timed_rows = [r for r in rows if r["lattice"] != "single"
-                  and r["method"].startswith("opencl")]
+    timed_rows = [r for r in rows if r["lattice"] != "single" and r["method"].startswith("opencl")]
     assert {(r["lattice"], r["method"]) for r in timed_rows} == {
-        (k, f"opencl {v} {c}") for k in ("plane", "column") for v in ("row", "voxel")
-        for c in ("kernel only", "end to end")}
+        (k, f"opencl {v} {c}")
+        for k in ("plane", "column")
+        for v in ("row", "voxel")
+        for c in ("kernel only", "end to end")
+    }
     for r in timed_rows:
         assert np.isfinite(r["x_single"]) and r["x_single"] > 0
         assert np.isfinite(r["x_numpy_scipy"]) and r["x_numpy_scipy"] > 0
@@ -400,7 +463,19 @@ def test_run_bench_lattices_only(tmp_path):
     loaded = json.loads((tmp_path / "lat.json").read_text())
     assert len(loaded["lattices"]) == len(rows) and len(loaded["lattice_targets"]) == 2
     args = suite.add_bench_arguments(argparse.ArgumentParser()).parse_args(
-        ["--methods", "lattices", "--sizes", "8", "--nets", "figure3", "--repeats", "1",
-         "--quick", "--json", str(tmp_path / "cli.json")])
+        [
+            "--methods",
+            "lattices",
+            "--sizes",
+            "8",
+            "--nets",
+            "figure3",
+            "--repeats",
+            "1",
+            "--quick",
+            "--json",
+            str(tmp_path / "cli.json"),
+        ]
+    )
     assert suite.bench_main(args) == 0
     assert json.loads((tmp_path / "cli.json").read_text())["lattice_targets"]

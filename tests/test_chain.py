@@ -24,9 +24,14 @@ def bends():
     a projective bend) and a type (1,1,2) one (lines through a far apex, quadric z faces),
     the second on a smaller rest box."""
     c = (LO + HI) / 2
-    planes = [(-LO[0] - 0.08 * (0 - c[1]), 1, -0.08, 0), (-HI[0], 1, 0, 0.06),
-              (-LO[1], 0, 1, 0), (-HI[1] + 0.05 * c[0], -0.05, 1, 0),
-              (-LO[2], 0.04, 0, 1), (-HI[2], 0, 0, 1)]
+    planes = [
+        (-LO[0] - 0.08 * (0 - c[1]), 1, -0.08, 0),
+        (-HI[0], 1, 0, 0.06),
+        (-LO[1], 0, 1, 0),
+        (-HI[1] + 0.05 * c[0], -0.05, 1, 0),
+        (-LO[2], 0.04, 0, 1),
+        (-HI[2], 0, 0, 1),
+    ]
     d1 = bf.from_planes(*planes, free_weights=(1.0, 1.4, 0.8, 1.25)).with_rest_box((LO, HI))
     lo2, hi2 = LO + 2.0, HI - 2.0
     apex = np.array([c[0], c[1], lo2[2] - 300.0])
@@ -43,8 +48,11 @@ def bends():
 
 def h(x):
     """A smooth volume with detail at 6-10 voxels."""
-    return (np.sin(x[..., 0] / 1.7) * np.cos(x[..., 1] / 1.3) + np.sin(x[..., 2] / 1.1 + 0.5)
-            + 0.01 * x[..., 0])
+    return (
+        np.sin(x[..., 0] / 1.7) * np.cos(x[..., 1] / 1.3)
+        + np.sin(x[..., 2] / 1.1 + 0.5)
+        + 0.01 * x[..., 0]
+    )
 
 
 def test_chain_maps_compose_by_hand():
@@ -72,12 +80,22 @@ def test_chain_jacobians_against_finite_differences():
     chain = compose(d1, d2)
     p = np.random.default_rng(1).uniform(0.3, 0.7, (50, 3))
     e = 1e-6
-    fd = np.stack([(chain.forward(p + e * np.eye(3)[a]) - chain.forward(p - e * np.eye(3)[a]))
-                   / (2 * e) for a in range(3)], axis=-1)
+    fd = np.stack(
+        [
+            (chain.forward(p + e * np.eye(3)[a]) - chain.forward(p - e * np.eye(3)[a])) / (2 * e)
+            for a in range(3)
+        ],
+        axis=-1,
+    )
     np.testing.assert_allclose(chain.jacobian(p), fd, rtol=1e-6, atol=1e-6)
     x = chain.forward(p)
-    fd_inv = np.stack([(chain.inverse(x + e * np.eye(3)[a]) - chain.inverse(x - e * np.eye(3)[a]))
-                       / (2 * e) for a in range(3)], axis=-1)
+    fd_inv = np.stack(
+        [
+            (chain.inverse(x + e * np.eye(3)[a]) - chain.inverse(x - e * np.eye(3)[a])) / (2 * e)
+            for a in range(3)
+        ],
+        axis=-1,
+    )
     np.testing.assert_allclose(chain.inverse_jacobian(x), fd_inv, rtol=1e-6, atol=1e-8)
 
 
@@ -126,7 +144,7 @@ def test_chain_mass_and_jacobian():
         inside = np.all((p >= 0) & (p <= 1), axis=1)
     box = np.prod(HI - LO)
     want = 1.0 / (np.linalg.det(chain.inverse_jacobian(x[inside])) * box)
-    np.testing.assert_allclose(ref.reshape(-1)[inside], want, rtol=2 ** -24)  # float32 out
+    np.testing.assert_allclose(ref.reshape(-1)[inside], want, rtol=2**-24)  # float32 out
     np.testing.assert_allclose(jac.reshape(-1)[inside], want, rtol=1e-4)
 
 
@@ -146,8 +164,7 @@ def test_chain_interpolates_once(order):
     x = grid.world_points().reshape(-1, 3)
     y = chain.deform_inverse(x)
     idx = y - GRID.origin  # unit spacing, axis-aligned: index = world - origin
-    inner = np.all(np.isfinite(y), axis=1) & np.all((idx > 3) & (idx < GRID.size_xyz - 4),
-                                                    axis=1)
+    inner = np.all(np.isfinite(y), axis=1) & np.all((idx > 3) & (idx < GRID.size_xyz - 4), axis=1)
     truth = h(y[inner])
     err_once = once.reshape(-1)[inner] - truth
     err_twice = twice.reshape(-1)[inner] - truth
@@ -155,8 +172,10 @@ def test_chain_interpolates_once(order):
     # detail kept: standard deviation of the result relative to the truth's
     keep_once = float(np.std(once.reshape(-1)[inner]) / np.std(truth))
     keep_twice = float(np.std(twice.reshape(-1)[inner]) / np.std(truth))
-    print(f"order {order}: rms error chain {rms_once:.4f}, sequential {rms_twice:.4f}; "
-          f"detail kept {keep_once:.3f} vs {keep_twice:.3f}")
+    print(
+        f"order {order}: rms error chain {rms_once:.4f}, sequential {rms_twice:.4f}; "
+        f"detail kept {keep_once:.3f} vs {keep_twice:.3f}"
+    )
     assert inner.sum() > 10000
     assert rms_once < 0.75 * rms_twice
     assert keep_once > keep_twice
@@ -170,8 +189,9 @@ def test_chain_points_on_the_device():
     ok = np.all(np.isfinite(x), axis=1)
     np.testing.assert_allclose(chain.forward(p[ok], backend="opencl"), x[ok], atol=2e-4)
     # each stage within PARAM_ERROR_BOUND in its parameters; two stages through a box of ~48
-    np.testing.assert_allclose(chain.inverse(x[ok], backend="opencl"), p[ok],
-                               atol=4 * PARAM_ERROR_BOUND)
+    np.testing.assert_allclose(
+        chain.inverse(x[ok], backend="opencl"), p[ok], atol=4 * PARAM_ERROR_BOUND
+    )
 
 
 def test_chain_domain_thinner_than_the_region_samples():
@@ -224,8 +244,9 @@ def test_transformed_is_the_map_then_the_affine_map():
     moved = d1.transformed(h)
     p = rng.uniform(0, 1, (500, 3))
     want = d1.forward(p) @ h[:3, :3].T + h[:3, 3]
-    np.testing.assert_allclose(moved.forward(p), want, rtol=0,
-                               atol=64 * np.finfo(float).eps * np.abs(want).max())
+    np.testing.assert_allclose(
+        moved.forward(p), want, rtol=0, atol=64 * np.finfo(float).eps * np.abs(want).max()
+    )
     # the weights are solved again from the same free weights: affine-invariant, so equal
     # up to the solve's float64 rounding
     np.testing.assert_allclose(moved.weights, d1.weights, rtol=64 * np.finfo(float).eps)
@@ -243,8 +264,7 @@ def test_identity_on_a_rest_box_off_the_voxel_grid(order):
     lo, hi = grid.world_box()
     box = (lo + np.array([0.37, 0.55, 0.8]), hi - np.array([0.61, 0.25, 0.9]))
     ident = bf.BirationalFFD.identity(box)
-    out = warp(vol.data, ident, order=order, spacing=grid.spacing, origin=grid.origin,
-               like=grid)
+    out = warp(vol.data, ident, order=order, spacing=grid.spacing, origin=grid.origin, like=grid)
     want, valid = world_truth(vol, ident, vol.affine, grid.shape, order)
     assert valid.mean() > 0.4
     # order 0: the same voxel (ties excluded by the truth); order 1: the module's bound
@@ -252,8 +272,11 @@ def test_identity_on_a_rest_box_off_the_voxel_grid(order):
     data = vol.data.astype(float)
     lip = sum(np.abs(np.diff(data, axis=a)).max() for a in range(3))
     eps32 = np.finfo(np.float32).eps
-    tol = 0.0 if order == 0 else (lip * PARAM_ERROR_BOUND * max(grid.shape)
-                                  + 16 * eps32 * np.abs(data).max())
+    tol = (
+        0.0
+        if order == 0
+        else (lip * PARAM_ERROR_BOUND * max(grid.shape) + 16 * eps32 * np.abs(data).max())
+    )
     assert np.abs(out[valid] - want[valid]).max() <= tol
     x = grid.world_points()
     outside = np.any((x < box[0] - 1e-6) | (x > box[1] + 1e-6), axis=-1)

@@ -47,8 +47,13 @@ def cli(capsys, *args) -> tuple[int, str, str]:
 
 
 def cli_subprocess(*args, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", *map(str, args)], cwd=cwd,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "birffd_cl.apps.cli", *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def assert_one_line_error(rc: int, err: str, command: str) -> None:
@@ -91,20 +96,64 @@ def test_warp_quiet_prints_nothing(tmp_path, capsys, fig2):
 def test_warp_options_are_passed_through(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2, "in.nii.gz")
     dst = tmp_path / "out.nii.gz"
-    rc, _, err = cli(capsys, "warp", src, dst, "-l", "figure2", "--order", "3", "--mode",
-                     "nearest", "--dtype", "uint16", "--output-spacing", "0.25",
-                     "--memory-limit", "16M", "--quiet")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        src,
+        dst,
+        "-l",
+        "figure2",
+        "--order",
+        "3",
+        "--mode",
+        "nearest",
+        "--dtype",
+        "uint16",
+        "--output-spacing",
+        "0.25",
+        "--memory-limit",
+        "16M",
+        "--quiet",
+    )
     assert rc == 0, err
     vol = read_volume(src)
     scaled = Volume(vol.data * 1000, vol.spacing, vol.origin)
     write_volume(tmp_path / "scaled.nii.gz", scaled)
     dst2 = tmp_path / "out2.nii.gz"
-    assert cli(capsys, "warp", tmp_path / "scaled.nii.gz", dst2, "-l", "figure2", "--order",
-               "3", "--mode", "nearest", "--dtype", "uint16", "--output-spacing", "0.25",
-               "--memory-limit", "16M", "--cval", "7", "-q")[0] == 0
-    expected = warp_volume(read_volume(tmp_path / "scaled.nii.gz"), fig2, order=3,
-                           mode="nearest", output_dtype=np.uint16, output_spacing=0.25,
-                           memory_limit=16 << 20, cval=7.0)
+    assert (
+        cli(
+            capsys,
+            "warp",
+            tmp_path / "scaled.nii.gz",
+            dst2,
+            "-l",
+            "figure2",
+            "--order",
+            "3",
+            "--mode",
+            "nearest",
+            "--dtype",
+            "uint16",
+            "--output-spacing",
+            "0.25",
+            "--memory-limit",
+            "16M",
+            "--cval",
+            "7",
+            "-q",
+        )[0]
+        == 0
+    )
+    expected = warp_volume(
+        read_volume(tmp_path / "scaled.nii.gz"),
+        fig2,
+        order=3,
+        mode="nearest",
+        output_dtype=np.uint16,
+        output_spacing=0.25,
+        memory_limit=16 << 20,
+        cval=7.0,
+    )
     got = read_volume(dst2)
     assert got.data.dtype == np.uint16
     np.testing.assert_array_equal(got.data, expected.data)
@@ -114,8 +163,9 @@ def test_warp_options_are_passed_through(tmp_path, capsys, fig2):
 def test_warp_mass_preserving_numpy_backend(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
     dst = tmp_path / "out.npy"
-    rc, out, err = cli(capsys, "warp", src, dst, "-l", "figure2", "--mass-preserving",
-                       "--backend", "numpy")
+    rc, out, err = cli(
+        capsys, "warp", src, dst, "-l", "figure2", "--mass-preserving", "--backend", "numpy"
+    )
     assert rc == 0, err
     assert "numpy" in out
     expected = warp_volume(read_volume(src), fig2, mass_preserving=True, backend="numpy")
@@ -124,8 +174,16 @@ def test_warp_mass_preserving_numpy_backend(tmp_path, capsys, fig2):
 
 def test_warp_jacobian(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
-    rc, out, err = cli(capsys, "warp", src, tmp_path / "out.nii.gz", "-l", "figure2",
-                       "--jacobian", tmp_path / "jac.nii.gz")
+    rc, out, err = cli(
+        capsys,
+        "warp",
+        src,
+        tmp_path / "out.nii.gz",
+        "-l",
+        "figure2",
+        "--jacobian",
+        tmp_path / "jac.nii.gz",
+    )
     assert rc == 0, err
     assert "Jacobian" in out
     jac = read_volume(tmp_path / "jac.nii.gz")
@@ -138,11 +196,21 @@ def test_warp_jacobian(tmp_path, capsys, fig2):
 
 def test_warp_like(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
-    ref = Volume(np.zeros((7, 9, 11), np.uint8), spacing=(0.4, 0.5, 0.3),
-                 origin=(-2.0, -2.5, 0.2))
+    ref = Volume(np.zeros((7, 9, 11), np.uint8), spacing=(0.4, 0.5, 0.3), origin=(-2.0, -2.5, 0.2))
     write_volume(tmp_path / "ref.vti", ref)
-    rc, _, err = cli(capsys, "warp", src, tmp_path / "out.vti", "-l", "figure2", "--like",
-                     tmp_path / "ref.vti", "--jacobian", tmp_path / "jac.npy", "-q")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        src,
+        tmp_path / "out.vti",
+        "-l",
+        "figure2",
+        "--like",
+        tmp_path / "ref.vti",
+        "--jacobian",
+        tmp_path / "jac.npy",
+        "-q",
+    )
     assert rc == 0, err
     got = read_volume(tmp_path / "out.vti")
     assert got.shape == ref.shape
@@ -155,14 +223,25 @@ def test_warp_like(tmp_path, capsys, fig2):
 
 def test_warp_output_shape_and_origin(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2)
-    rc, _, err = cli(capsys, "warp", src, tmp_path / "out.npy", "-l", "figure2",
-                     "--output-shape", "6,7,8", "--output-origin=-2,-2.5,0.1", "-q")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        src,
+        tmp_path / "out.npy",
+        "-l",
+        "figure2",
+        "--output-shape",
+        "6,7,8",
+        "--output-origin=-2,-2.5,0.1",
+        "-q",
+    )
     assert rc == 0, err
     got = read_volume(tmp_path / "out.npy")
     assert got.shape == (6, 7, 8)
     np.testing.assert_allclose(got.origin, (-2, -2.5, 0.1))
-    expected = warp_volume(read_volume(src), fig2, output_shape=(6, 7, 8),
-                           output_origin=(-2, -2.5, 0.1))
+    expected = warp_volume(
+        read_volume(src), fig2, output_shape=(6, 7, 8), output_origin=(-2, -2.5, 0.1)
+    )
     np.testing.assert_array_equal(got.data, expected.data)
 
 
@@ -170,9 +249,12 @@ def test_warp_refuses_to_overwrite_inputs(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2, "in.nii.gz")
     before = src.read_bytes()
     mtime = src.stat().st_mtime_ns
-    for extra in ([src], [tmp_path / "o.nii.gz", "--jacobian", src],
-                  [tmp_path / "o.nii.gz", "--jacobian", tmp_path / "o.nii.gz"],
-                  [tmp_path / "o.nii.gz", "--like", tmp_path / "o.nii.gz"]):
+    for extra in (
+        [src],
+        [tmp_path / "o.nii.gz", "--jacobian", src],
+        [tmp_path / "o.nii.gz", "--jacobian", tmp_path / "o.nii.gz"],
+        [tmp_path / "o.nii.gz", "--like", tmp_path / "o.nii.gz"],
+    ):
         rc, out, err = cli(capsys, "warp", src, *extra, "-l", "figure2")
         assert_one_line_error(rc, err, "warp")
     assert src.read_bytes() == before and src.stat().st_mtime_ns == mtime
@@ -196,8 +278,13 @@ def _user_error_cases(tmp: Path):
     bad_json = tmp / "bad.json"
     bad_json.write_text("{ not json")
     warped = tmp / "twisted.json"
-    cp = np.array([[[[0, 0, 0], [0, 0, 1]], [[0, 1, 0], [0, 1, 1]]],
-                   [[[1, 0, 0], [1, 0, 1]], [[1, 1, 0], [1.3, 0.8, 1.4]]]], dtype=float)
+    cp = np.array(
+        [
+            [[[0, 0, 0], [0, 0, 1]], [[0, 1, 0], [0, 1, 1]]],
+            [[[1, 0, 0], [1, 0, 1]], [[1, 1, 0], [1.3, 0.8, 1.4]]],
+        ],
+        dtype=float,
+    )
     warped.write_text(json.dumps({"control_points": cp.tolist()}))
     inp = str(tmp / "in.npy")
     out = str(tmp / "out.npy")
@@ -211,14 +298,32 @@ def _user_error_cases(tmp: Path):
         "bad shape": ["warp", inp, out, "-l", "figure2", "--output-shape", "4,0,4"],
         "bad memory": ["warp", inp, out, "-l", "figure2", "--memory-limit", "lots"],
         "bad dtype": ["warp", inp, out, "-l", "figure2", "--dtype", "complex64"],
-        "like and shape": ["warp", inp, out, "-l", "figure2", "--like", inp,
-                           "--output-shape", "4,4,4"],
+        "like and shape": [
+            "warp",
+            inp,
+            out,
+            "-l",
+            "figure2",
+            "--like",
+            inp,
+            "--output-shape",
+            "4,4,4",
+        ],
         "2D output format": ["warp", inp, tmp / "out.png", "-l", "figure2"],
         "missing output dir": ["warp", inp, tmp / "no" / "out.npy", "-l", "figure2"],
         "no lattice": ["warp", inp, out],
         "opencl unavailable": ["warp", inp, out, "-l", "figure2", "--device", "nosuchdevice"],
-        "device with numpy": ["warp", inp, out, "-l", "figure2", "--backend", "numpy",
-                              "--device", "0:0"],
+        "device with numpy": [
+            "warp",
+            inp,
+            out,
+            "-l",
+            "figure2",
+            "--backend",
+            "numpy",
+            "--device",
+            "0:0",
+        ],
         "info missing": ["info", tmp / "missing.nii.gz"],
         "info corrupt": ["info", corrupt],
         "info bad lattice": ["info", bad_json],
@@ -233,12 +338,31 @@ def _user_error_cases(tmp: Path):
 
 
 CASES = (
-    "missing input", "corrupt input", "unknown lattice", "lattice not json", "not birational",
-    "bad order", "bad shape", "bad memory", "bad dtype", "like and shape", "2D output format",
-    "missing output dir", "no lattice", "opencl unavailable", "device with numpy",
-    "info missing", "info corrupt", "info bad lattice", "render mip lattice",
-    "render bad suffix", "render over input", "render bad size", "demo into a file",
-    "demo too small", "solve bad net",
+    "missing input",
+    "corrupt input",
+    "unknown lattice",
+    "lattice not json",
+    "not birational",
+    "bad order",
+    "bad shape",
+    "bad memory",
+    "bad dtype",
+    "like and shape",
+    "2D output format",
+    "missing output dir",
+    "no lattice",
+    "opencl unavailable",
+    "device with numpy",
+    "info missing",
+    "info corrupt",
+    "info bad lattice",
+    "render mip lattice",
+    "render bad suffix",
+    "render over input",
+    "render bad size",
+    "demo into a file",
+    "demo too small",
+    "solve bad net",
 )
 
 
@@ -260,8 +384,9 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys, fig2, case):
     assert not (tmp_path / "out.npy").exists()
 
 
-@pytest.mark.parametrize("case", ["missing input", "not birational", "bad order",
-                                  "opencl unavailable"])
+@pytest.mark.parametrize(
+    "case", ["missing input", "not birational", "bad order", "opencl unavailable"]
+)
 def test_user_errors_in_a_subprocess(tmp_path, fig2, case):
     write_input(tmp_path, fig2)
     args = _user_error_cases(tmp_path)[case]
@@ -275,8 +400,9 @@ def test_subprocess_warp_works(tmp_path, fig2):
     r = cli_subprocess("warp", src, "out.tif", "-l", "figure2", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
-    np.testing.assert_array_equal(read_volume(tmp_path / "out.tif").data,
-                                  warp_volume(read_volume(src), fig2).data)
+    np.testing.assert_array_equal(
+        read_volume(tmp_path / "out.tif").data, warp_volume(read_volume(src), fig2).data
+    )
 
 
 # ------------------------------------------------------------------------------ info, devices
@@ -286,8 +412,15 @@ def test_info_volume(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2, "in.nii.gz")
     rc, out, err = cli(capsys, "info", src)
     assert rc == 0, err
-    for word in ("shape (z, y, x): 10 x 12 x 14", "dtype: float32", "channels: 1",
-                 "spacing", "origin", "direction: identity", "value range"):
+    for word in (
+        "shape (z, y, x): 10 x 12 x 14",
+        "dtype: float32",
+        "channels: 1",
+        "spacing",
+        "origin",
+        "direction: identity",
+        "value range",
+    ):
         assert word in out
     rc, out, _ = cli(capsys, "info", src, "--json")
     info = json.loads(out)
@@ -341,8 +474,17 @@ def test_render_png(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2, "in.nii.gz")
     rc, _, err = cli(capsys, "warp", src, tmp_path / "w.nii.gz", "-l", "figure2", "-q")
     assert rc == 0, err
-    rc, out, err = cli(capsys, "render", tmp_path / "w.nii.gz", "-o", tmp_path / "w.png",
-                       "--lattice", "figure2", "--size", "160,120")
+    rc, out, err = cli(
+        capsys,
+        "render",
+        tmp_path / "w.nii.gz",
+        "-o",
+        tmp_path / "w.png",
+        "--lattice",
+        "figure2",
+        "--size",
+        "160,120",
+    )
     assert rc == 0, err
     assert "w.png" in out
     img = _read_image(tmp_path / "w.png")
@@ -379,10 +521,23 @@ def test_demo_writes_its_files_and_reruns_safely(tmp_path, capsys):
     assert str(outdir) in out and "index.md" in out
     expected = ["index.md"]
     for net in ("figure2", "figure3"):
-        expected += [f"{net}_{s}" for s in (
-            "input.nii.gz", "warped.nii.gz", "warped.vti", "labels_warped.nii.gz",
-            "jacobian.nii.gz", "before_volume.png", "after_volume.png", "before_slices.png",
-            "after_slices.png", "before_mip.png", "after_mip.png", "jacobian_slices.png")]
+        expected += [
+            f"{net}_{s}"
+            for s in (
+                "input.nii.gz",
+                "warped.nii.gz",
+                "warped.vti",
+                "labels_warped.nii.gz",
+                "jacobian.nii.gz",
+                "before_volume.png",
+                "after_volume.png",
+                "before_slices.png",
+                "after_slices.png",
+                "before_mip.png",
+                "after_mip.png",
+                "jacobian_slices.png",
+            )
+        ]
     expected += ["local_bump_warped.nii.gz", "local_bump_slices.png"]  # a local deformation
     assert sorted(p.name for p in outdir.iterdir()) == sorted(expected)
     assert "local_bump" in out and "unchanged outside: True" in out
@@ -397,8 +552,7 @@ def test_demo_writes_its_files_and_reruns_safely(tmp_path, capsys):
         assert before.shape == (20, 20, 20)
         assert after.data.max() > 0.5
         assert after.shape != before.shape or not np.allclose(after.data, before.data)
-        np.testing.assert_array_equal(read_volume(outdir / f"{net}_warped.vti").data,
-                                      after.data)
+        np.testing.assert_array_equal(read_volume(outdir / f"{net}_warped.vti").data, after.data)
         labels = read_volume(outdir / f"{net}_labels_warped.nii.gz")
         assert labels.data.dtype == np.uint8 and labels.data.max() >= 2
         assert np.abs(read_volume(outdir / f"{net}_jacobian.nii.gz").data).max() > 0
@@ -479,8 +633,9 @@ def test_batch_real_jobs(tmp_path, capsys, fig2):
     rc, out, err = cli(capsys, "batch", jobs)
     assert rc == 0, err
     assert "1 ok" in out
-    np.testing.assert_array_equal(read_volume(tmp_path / "out" / "a.nii.gz").data,
-                                  warp_volume(read_volume(src), fig2).data)
+    np.testing.assert_array_equal(
+        read_volume(tmp_path / "out" / "a.nii.gz").data, warp_volume(read_volume(src), fig2).data
+    )
     broken = {"input": "missing.npy", "lattice": "figure2", "output": "out/b.nii.gz"}
     jobs.write_text(json.dumps({"jobs": [good, broken]}))
     rc, out, err = cli(capsys, "batch", jobs, "--quiet")
@@ -498,9 +653,22 @@ def test_module_entry_point_help():
 
 def test_bench_command_quick(tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", "bench", "--quick",
-                           "--methods", "opencl,scipy,copy", "--json", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "birffd_cl.apps.cli",
+            "bench",
+            "--quick",
+            "--methods",
+            "opencl,scipy,copy",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
     assert report and "environment" in report
@@ -511,14 +679,26 @@ def test_warp_zarr_to_zarr(tmp_path):
     lo, hi = ffd.bounds()
     vol = np.random.default_rng(3).random((24, 26, 28), dtype=np.float32)
     spacing = (hi - lo) / np.array(vol.shape[::-1])
-    src = zarr.create_array(store=str(tmp_path / "in.zarr"), shape=vol.shape, chunks=(8, 8, 8),
-                            dtype=vol.dtype)
+    src = zarr.create_array(
+        store=str(tmp_path / "in.zarr"), shape=vol.shape, chunks=(8, 8, 8), dtype=vol.dtype
+    )
     src[...] = vol
     src.attrs["spacing"] = spacing.tolist()
     src.attrs["origin"] = (lo + spacing / 2).tolist()
-    cmd = [sys.executable, "-m", "birffd_cl.apps.cli", "warp", str(tmp_path / "in.zarr"),
-           str(tmp_path / "out.zarr"), "-l", "figure3", "--chunks", "10",
-           "--scheduler", "synchronous"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "birffd_cl.apps.cli",
+        "warp",
+        str(tmp_path / "in.zarr"),
+        str(tmp_path / "out.zarr"),
+        "-l",
+        "figure3",
+        "--chunks",
+        "10",
+        "--scheduler",
+        "synchronous",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")

@@ -35,9 +35,12 @@ BLOCK_CHUNKS = [16, (20, 17, 23)]  # split along y/x too
 
 @pytest.fixture(scope="module")
 def client():
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as cluster, \
-            distributed.Client(cluster) as c:
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+        ) as cluster,
+        distributed.Client(cluster) as c,
+    ):
         yield c
 
 
@@ -84,11 +87,18 @@ def test_chain_and_oblique_match_warp(client, mode):
 
     d1, d2 = bends()
     grid = stored(GRID, "oblique")  # the same box's centre, rotated axes
-    vol = Volume(h(grid.world_points()).astype(np.float32), grid.spacing, grid.origin,
-                 grid.direction)
+    vol = Volume(
+        h(grid.world_points()).astype(np.float32), grid.spacing, grid.origin, grid.direction
+    )
     chain = compose(d1, d2)
-    kw = dict(spacing=vol.spacing, origin=vol.origin, direction=vol.direction, order=1,
-              mode=mode, output_shape=(30, 32, 34))
+    kw = dict(
+        spacing=vol.spacing,
+        origin=vol.origin,
+        direction=vol.direction,
+        order=1,
+        mode=mode,
+        output_shape=(30, 32, 34),
+    )
     ref = warp(vol.data, chain, **kw)
     x = da.from_array(vol.data, chunks=(20, 22, 24))
     for chunks in ((10, -1, -1), 12):
@@ -106,12 +116,17 @@ def test_options_match_warp(client, tmp_path):
     vol1 = vol[..., 0]
     for mode, cval in (("nearest", 0.0), ("constant", -5.0)):
         ref = warp(vol1, ffd, mode=mode, cval=cval, spacing=sp, origin=org)
-        z = zarr.create_array(store=str(tmp_path / f"{mode}.zarr"), shape=vol1.shape,
-                              chunks=(16, 16, 16), dtype=vol1.dtype)
+        z = zarr.create_array(
+            store=str(tmp_path / f"{mode}.zarr"),
+            shape=vol1.shape,
+            chunks=(16, 16, 16),
+            dtype=vol1.dtype,
+        )
         z[...] = vol1
         for chunks in ((10, -1, -1), 15):
-            out = warp_dask(z, ffd, chunks=chunks, mode=mode, cval=cval, spacing=sp,
-                            origin=org).compute()
+            out = warp_dask(
+                z, ffd, chunks=chunks, mode=mode, cval=cval, spacing=sp, origin=org
+            ).compute()
             check_bitwise(out, ref)
 
 
@@ -127,19 +142,24 @@ def test_blocks_read_only_their_region(client, tmp_path):
     sizes = [len(deps[k]) for k in _flat(out.__dask_keys__())]
     assert max(sizes) < n_in and np.mean(sizes) < n_in / 4
     # every block's box is well under the whole input, and the graph holds no OpenCL state
-    plans = [p for p in block_plans(x, ffd, chunks=16, spacing=sp, origin=org)
-             if p.lo is not None]
+    plans = [p for p in block_plans(x, ffd, chunks=16, spacing=sp, origin=org) if p.lo is not None]
     boxes = [np.prod(np.subtract(p.read_hi, p.read_lo)) for p in plans]
     assert max(boxes) < vol.size / 2 and np.mean(boxes) < vol.size / 5
     assert b"pyopencl" not in cloudpickle.dumps(dict(graph))
     check_bitwise(out.compute(), warp(vol, ffd, spacing=sp, origin=org))
     # a Zarr source with a small region budget: blocks computed in z slabs, same result
     z = write_input(tmp_path / "in.zarr", vol, sp, org)
-    slabbed = [p for p in block_plans(z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org,
-                                      max_region_bytes=64 << 10) if p.parts]
+    slabbed = [
+        p
+        for p in block_plans(
+            z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org, max_region_bytes=64 << 10
+        )
+        if p.parts
+    ]
     assert slabbed and all(len(p.parts) > 1 for p in slabbed)
-    exact = warp_dask(z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org,
-                      max_region_bytes=64 << 10)
+    exact = warp_dask(
+        z, ffd, chunks=(32, -1, -1), spacing=sp, origin=org, max_region_bytes=64 << 10
+    )
     np.testing.assert_array_equal(exact.compute(), warp(vol, ffd, spacing=sp, origin=org))
 
 
@@ -160,8 +180,13 @@ def test_per_worker_pocl_cache(client):
 
 
 def write_input(path, vol, sp, org, direction=None, chunks=16):
-    z = zarr.create_array(store=str(path), shape=vol.shape, chunks=(chunks,) * 3,
-                          dtype=vol.dtype, attributes=geometry_attrs(sp, org, direction))
+    z = zarr.create_array(
+        store=str(path),
+        shape=vol.shape,
+        chunks=(chunks,) * 3,
+        dtype=vol.dtype,
+        attributes=geometry_attrs(sp, org, direction),
+    )
     z[...] = vol
     return z
 
@@ -172,8 +197,14 @@ def test_zarr_round_trip(client, tmp_path, rotated):
     c, s = np.cos(0.3), np.sin(0.3)
     direction = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) if rotated else np.eye(3)
     write_input(tmp_path / "in.zarr", vol, sp, org, direction)
-    summary = warp_zarr(tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=(16, -1, -1),
-                        scheduler=client.scheduler.address, order=1)
+    summary = warp_zarr(
+        tmp_path / "in.zarr",
+        tmp_path / "out.zarr",
+        ffd,
+        chunks=(16, -1, -1),
+        scheduler=client.scheduler.address,
+        order=1,
+    )
     assert summary["computed"] == summary["blocks"] == 3
     ref = warp_volume(Volume(vol, sp, org, direction), ffd, order=1)
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")
@@ -185,7 +216,8 @@ def test_zarr_round_trip(client, tmp_path, rotated):
     step = max(float(np.abs(np.diff(vol, axis=a)).max()) for a in range(3))
     assert valid.sum() > 0.1 * valid.size  # figure 2 fills ~16% of its bounding box
     assert np.abs(out[...][valid] - want[valid]).max() <= (
-        PARAM_ERROR_BOUND * max(vol.shape) * step + 1e-6)
+        PARAM_ERROR_BOUND * max(vol.shape) * step + 1e-6
+    )
     geom = read_geometry(out.attrs)
     np.testing.assert_allclose(geom["spacing"], ref.spacing)
     np.testing.assert_allclose(geom["origin"], ref.origin, atol=1e-12)
@@ -204,8 +236,9 @@ def test_zarr_round_trip(client, tmp_path, rotated):
 def test_zarr_default_local_cluster(tmp_path):
     ffd, vol, sp, org = placed("figure3", (24, 24, 24), seed=3)
     write_input(tmp_path / "in.zarr", vol, sp, org)
-    summary = warp_zarr(tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=8,
-                        order=0, memory_limit="1GiB")
+    summary = warp_zarr(
+        tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=8, order=0, memory_limit="1GiB"
+    )
     assert len(summary["workers"]) == 2
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")[...]
     check_bitwise(out, warp(vol, ffd, order=0, spacing=sp, origin=org))
@@ -221,8 +254,9 @@ def test_worker_killed_then_resume(client, tmp_path):
     result, killed_at = {}, []
 
     def run():
-        result["summary"] = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8,
-                                      scheduler=client)
+        result["summary"] = warp_zarr(
+            tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client
+        )
 
     thread = threading.Thread(target=run)
     thread.start()
@@ -249,10 +283,12 @@ def test_worker_killed_then_resume(client, tmp_path):
     for idx in lost:
         (out_path / DONE_DIR / ".".join(map(str, idx))).unlink()
         out[tuple(slice(8 * i, 8 * i + 8) for i in idx)] = np.nan
-    summary = warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
-                        resume=True)
+    summary = warp_zarr(
+        tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client, resume=True
+    )
     assert summary["computed"] == len(lost) and summary["skipped"] == total - len(lost)
     check_bitwise(out[...], ref)
     with pytest.raises(ValueError, match="cannot resume"):
-        warp_zarr(tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client,
-                  resume=True, order=0)
+        warp_zarr(
+            tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client, resume=True, order=0
+        )

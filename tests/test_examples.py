@@ -18,8 +18,12 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
 def run_example(name: str, out: Path, *extra: str) -> str:
-    proc = subprocess.run([sys.executable, str(EXAMPLES / name), "--small", "--out", str(out),
-                           *extra], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / name), "--small", "--out", str(out), *extra],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, f"{name} failed:\n{proc.stdout}\n{proc.stderr[-3000:]}"
     return proc.stdout
 
@@ -32,8 +36,12 @@ def read_png(path: Path) -> np.ndarray:
 
 def test_examples_have_docstring_and_main():
     scripts = sorted(EXAMPLES.glob("*.py"))
-    assert {p.name for p in scripts} >= {"paper_figures.py", "mri_nifti.py", "frog_labels.py",
-                                         "animation.py"}
+    assert {p.name for p in scripts} >= {
+        "paper_figures.py",
+        "mri_nifti.py",
+        "frog_labels.py",
+        "animation.py",
+    }
     for path in scripts:
         text = path.read_text(encoding="utf-8")
         assert text.startswith('"""'), path
@@ -42,8 +50,15 @@ def test_examples_have_docstring_and_main():
 
 def test_paper_figures(tmp_path):
     out = run_example("paper_figures.py", tmp_path)
-    for fraction in ("81326/64389", "20881/28561", "41134/64389", "936662/837057",
-                     "19/18", "361/414", "361/351"):
+    for fraction in (
+        "81326/64389",
+        "20881/28561",
+        "41134/64389",
+        "936662/837057",
+        "19/18",
+        "361/414",
+        "361/351",
+    ):
         assert fraction in out
     for name in ("figure2", "figure3"):
         img = read_png(tmp_path / f"{name}.png")
@@ -109,8 +124,7 @@ def test_itk_check(tmp_path):
     """The README's SimpleITK check: ITK resampling through the exported field equals
     birffd's warp within a few 1e-6 of the value range on the input's and a rotated grid."""
     out = run_example("itk_check.py", tmp_path)
-    ratios = [float(v) for v in
-              __import__("re").findall(r"\(([0-9.e+-]+) of the range\)", out)]
+    ratios = [float(v) for v in __import__("re").findall(r"\(([0-9.e+-]+) of the range\)", out)]
     assert len(ratios) == 2 and max(ratios) < 1e-5, out
     assert out.count("both 0 there: True") == 2, out
 
@@ -126,8 +140,9 @@ def test_local_bump(tmp_path):
     assert 0.05 < changed < 0.5, out
     moved = float(re.search(r"maximum displacement: ([0-9.]+) mm", out).group(1))
     assert moved > 2.0, out  # 20% of the rest box's 36 mm height: 7.2 mm
-    vol = b.read_volume(Path(__import__("nibabel").__file__).parent / "tests" / "data"
-                        / "anatomical.nii")
+    vol = b.read_volume(
+        Path(__import__("nibabel").__file__).parent / "tests" / "data" / "anatomical.nii"
+    )
     warped = b.read_volume(tmp_path / "anatomical_bump.nii.gz")
     assert warped.shape == vol.shape and warped.data.dtype == vol.data.dtype
     np.testing.assert_allclose(warped.affine, vol.affine, atol=1e-5)
@@ -143,8 +158,10 @@ def test_flatten_layer(tmp_path):
     import re
 
     out = run_example("flatten_layer.py", tmp_path)
-    before, after = (float(v) for v in
-                     re.search(r"layer height std: ([0-9.]+) -> ([0-9.]+) voxels", out).groups())
+    before, after = (
+        float(v)
+        for v in re.search(r"layer height std: ([0-9.]+) -> ([0-9.]+) voxels", out).groups()
+    )
     assert before > 1.5 and after * 3 <= before, out
     assert "0 voxels left at cval" in out, out
     vol = b.read_volume(tmp_path / "oct_input.nii.gz")

@@ -33,8 +33,14 @@ MEASURED_PARAM_ERROR = 7e-7
 """Worst parameter error of the float32 kernels measured over random nets (README)."""
 # Parameter-space planes (c, a, b, d): c + a s + b t + d u = 0, tilted off the cube's faces
 # (coefficients chosen so that no row of voxel centres lies on a face).
-BENT_PLANES = ((0.0, 1.0, 0.0, -0.061), (-1.0, 1.0, -0.083, 0.0), (0.031, 0.0, 1.0, 0.0),
-               (-1.0, 0.052, 1.0, 0.0), (0.0, 0.0, -0.043, 1.0), (-1.053, -0.1, 0.0, 1.0))
+BENT_PLANES = (
+    (0.0, 1.0, 0.0, -0.061),
+    (-1.0, 1.0, -0.083, 0.0),
+    (0.031, 0.0, 1.0, 0.0),
+    (-1.0, 0.052, 1.0, 0.0),
+    (0.0, 0.0, -0.043, 1.0),
+    (-1.053, -0.1, 0.0, 1.0),
+)
 
 
 def rest_affine(lo, hi) -> np.ndarray:
@@ -54,8 +60,13 @@ def apex_net(lo, hi) -> b.BirationalFFD:
     """Type (1,1,2): four lines from an apex below the box through its bottom corners (a
     frustum), two points on each at uneven distances, so the bottom and top are quadrics."""
     size = hi - lo
-    v = np.array([(lo[0] + hi[0]) / 2 + 0.1 * size[0], (lo[1] + hi[1]) / 2 - 0.07 * size[1],
-                  lo[2] - 4 * size[2]])
+    v = np.array(
+        [
+            (lo[0] + hi[0]) / 2 + 0.1 * size[0],
+            (lo[1] + hi[1]) / 2 - 0.07 * size[1],
+            lo[2] - 4 * size[2],
+        ]
+    )
     dirs, dist = np.zeros((2, 2, 3)), np.zeros((2, 2, 2))
     near, far = (0.05, -0.04, 0.03, -0.06), (0.08, -0.05, -0.07, 0.06)
     for m, (i, j) in enumerate(np.ndindex(2, 2)):
@@ -93,8 +104,9 @@ def rotated_ref(ffd, path, spacing=(1.7, 2.3, 1.9)) -> str:
     perm = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])
     direction = rot @ perm @ np.diag([1.0, -1.0, 1.0])
     grid = b.Grid.covering(*ffd.bounds(direction), spacing, direction)
-    b.write_volume(path, b.Volume(np.zeros(grid.shape, np.uint8), grid.spacing, grid.origin,
-                                  grid.direction))
+    b.write_volume(
+        path, b.Volume(np.zeros(grid.shape, np.uint8), grid.spacing, grid.origin, grid.direction)
+    )
     return str(path)
 
 
@@ -120,24 +132,45 @@ def compare(in_path: str, ref_path: str, ffd, tmp_path) -> dict:
     lattice = b.save_lattice(tmp_path / "net.json", ffd)
     out, fld = tmp_path / "out.nii.gz", tmp_path / "field.nii.gz"
     # float32 output: birffd rounds integer outputs half-even, ITK truncates them.
-    assert cli(["-q", "warp", in_path, str(out), "--lattice", str(lattice), "--like",
-                ref_path, "--order", "1", "--dtype", "float32"]) == 0
-    assert cli(["-q", "export-field", str(lattice), str(fld), "--like", ref_path,
-                "--input", in_path]) == 0
+    assert (
+        cli(
+            [
+                "-q",
+                "warp",
+                in_path,
+                str(out),
+                "--lattice",
+                str(lattice),
+                "--like",
+                ref_path,
+                "--order",
+                "1",
+                "--dtype",
+                "float32",
+            ]
+        )
+        == 0
+    )
+    assert (
+        cli(["-q", "export-field", str(lattice), str(fld), "--like", ref_path, "--input", in_path])
+        == 0
+    )
     # float64 input: ITK interpolates and stores in float64 (no integer truncation).
     image = sitk.ReadImage(in_path, sitk.sitkFloat64)
     ref = sitk.ReadImage(ref_path)
     field_img = sitk.ReadImage(str(fld), sitk.sitkVectorFloat64)
-    resampled = sitk.Resample(image, ref, sitk.DisplacementFieldTransform(field_img),
-                              sitk.sitkLinear, 0.0)
+    resampled = sitk.Resample(
+        image, ref, sitk.DisplacementFieldTransform(field_img), sitk.sitkLinear, 0.0
+    )
     ours_img = sitk.ReadImage(str(out))
     # The two frames agree: same grid (ITK's LPS is birffd's RAS with x, y negated) ...
     ours = b.read_volume(out)
     for img in (resampled, ours_img):
         assert img.GetSize() == ours.shape[::-1]
         np.testing.assert_allclose(np.array(img.GetOrigin()) * LPS, ours.origin, atol=1e-4)
-        np.testing.assert_allclose(LPS[:, None] * np.reshape(img.GetDirection(), (3, 3)),
-                                   ours.direction, atol=1e-6)
+        np.testing.assert_allclose(
+            LPS[:, None] * np.reshape(img.GetDirection(), (3, 3)), ours.direction, atol=1e-6
+        )
     # ... and arrays in the same (z, y, x) voxel order.
     itk = sitk.GetArrayFromImage(resampled)
     mine = sitk.GetArrayFromImage(ours_img).astype(float)
@@ -157,7 +190,8 @@ def compare(in_path: str, ref_path: str, ffd, tmp_path) -> dict:
     to_index = b.Grid.of(vol).world_to_index() @ rest_affine(lo, hi)
     g = to_index[1:, 1:]  # d(input index) / d(parameter)
     f = np.nan_to_num(src) @ np.linalg.inv(vol.affine[:3, :3]).T - np.linalg.solve(
-        vol.affine[:3, :3], vol.origin)
+        vol.affine[:3, :3], vol.origin
+    )
     e = eps * np.abs(g).sum(axis=1)  # index error per input axis: eps · Σ_b |∂f_a/∂p_b|
     n = np.array(vol.shape[::-1])
     in_box = np.all((f >= -0.5 + e) & (f <= n - 0.5 - e), axis=1)
@@ -188,8 +222,12 @@ def compare(in_path: str, ref_path: str, ffd, tmp_path) -> dict:
     assert np.all(itk.ravel()[cval] == 0.0) and np.all(mine.ravel()[cval] == 0.0)
     moved = np.linalg.norm(src[sel] - x[sel], axis=1).max()
     assert moved > 2 * min(vol.spacing), "the net should bend the volume"
-    return {"max_diff": float(diff[sel].max()), "ratio": ratio, "inside": int(sel.sum()),
-            "cval": int(cval.sum())}
+    return {
+        "max_diff": float(diff[sel].max()),
+        "ratio": ratio,
+        "inside": int(sel.sum()),
+        "cval": int(cval.sum()),
+    }
 
 
 @pytest.mark.parametrize("ref_kind", ["self", "rotated"])
@@ -201,8 +239,11 @@ def test_sitk_resample_equals_birffd_warp(which, net, ref_kind, oblique, tmp_pat
     ffd = NETS[net](*b.Grid.of(vol).world_box())
     assert ffd.kind == ("111" if net == "bent" else "112") and ffd.rest_box is None
     spacing = (1.7, 2.3, 1.9) if which == "anatomical" else (2.9, 3.7, 3.1)
-    ref = in_path if ref_kind == "self" else rotated_ref(
-        resolve(ffd, b.Grid.of(vol)), tmp_path / "ref.nii.gz", spacing)
+    ref = (
+        in_path
+        if ref_kind == "self"
+        else rotated_ref(resolve(ffd, b.Grid.of(vol)), tmp_path / "ref.nii.gz", spacing)
+    )
     stats = compare(in_path, ref, ffd, tmp_path)
     # `compare` holds every voxel to its bound (PARAM_ERROR_BOUND = 2e-6, guaranteed).
     # Measured (PoCL, x86 CPU): max |ITK - birffd| is 3.6-6.1 % of it (anatomical, values to
@@ -267,8 +308,10 @@ def test_missing_rest_box_needs_input():
     ffd = bent_net(*b.Grid.of(vol).world_box())
     with pytest.raises(ValueError, match="input="):
         displacement_field(ffd, vol)
-    np.testing.assert_array_equal(displacement_field(ffd, vol, input=b.Grid.of(vol)).data,
-                                  displacement_field(ffd, vol, input=vol).data)
+    np.testing.assert_array_equal(
+        displacement_field(ffd, vol, input=b.Grid.of(vol)).data,
+        displacement_field(ffd, vol, input=vol).data,
+    )
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -283,8 +326,9 @@ def test_written_field_is_read_by_sitk_as_lps(dtype, oblique, tmp_path):
     assert img.header["intent_code"] == 1006 and img.shape == vol.shape[::-1] + (1, 3)
     assert img.get_data_dtype() == dtype
     np.testing.assert_allclose(img.affine, vol.affine, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(img.dataobj)[:, :, :, 0].transpose(2, 1, 0, 3),
-                                  fld.data.astype(dtype))
+    np.testing.assert_array_equal(
+        np.asarray(img.dataobj)[:, :, :, 0].transpose(2, 1, 0, 3), fld.data.astype(dtype)
+    )
     itk = sitk.ReadImage(str(path), sitk.sitkVectorFloat64)
     assert itk.GetNumberOfComponentsPerPixel() == 3
     np.testing.assert_array_equal(sitk.GetArrayFromImage(itk), fld.data.astype(dtype) * LPS)
@@ -307,9 +351,11 @@ def test_field_file_has_the_reference_grid_bit_for_bit(tmp_path):
     fld = displacement_field(ffd, b.read_volume(ref))
     assert fld.metadata["grid_source"] == ref
     bare = b.Volume(fld.data, fld.spacing, fld.origin, fld.direction)
-    paths = {"auto": write_displacement_field(tmp_path / "a.nii.gz", fld),
-             "like": write_displacement_field(tmp_path / "l.nii.gz", bare, like=ref),
-             "bare": write_displacement_field(tmp_path / "b.nii.gz", bare)}
+    paths = {
+        "auto": write_displacement_field(tmp_path / "a.nii.gz", fld),
+        "like": write_displacement_field(tmp_path / "l.nii.gz", bare, like=ref),
+        "bare": write_displacement_field(tmp_path / "b.nii.gz", bare),
+    }
     want = nib.load(ref).header
     spacing = sitk.ReadImage(ref).GetSpacing()
     for kind, path in paths.items():
@@ -334,12 +380,15 @@ def test_why_not_nan(tmp_path):
     img = nib.Nifti1Image(arr.transpose(2, 1, 0, 3)[:, :, :, None, :], vol.affine)
     img.header["intent_code"] = 1006
     nib.save(img, tmp_path / "nan.nii.gz")
-    read = sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "nan.nii.gz"),
-                                                 sitk.sitkVectorFloat64))
+    read = sitk.GetArrayFromImage(
+        sitk.ReadImage(str(tmp_path / "nan.nii.gz"), sitk.sitkVectorFloat64)
+    )
     assert np.all(read[outside] == 0.0)
     image = sitk.ReadImage(ANATOMICAL, sitk.sitkFloat64)
-    for path, expect_cval in ((tmp_path / "nan.nii.gz", False),
-                              (write_displacement_field(tmp_path / "far.nii.gz", fld), True)):
+    for path, expect_cval in (
+        (tmp_path / "nan.nii.gz", False),
+        (write_displacement_field(tmp_path / "far.nii.gz", fld), True),
+    ):
         tx = sitk.DisplacementFieldTransform(sitk.ReadImage(str(path), sitk.sitkVectorFloat64))
         res = sitk.GetArrayFromImage(sitk.Resample(image, image, tx, sitk.sitkLinear, -1.0))
         assert np.all(res[outside] == -1.0) == expect_cval
@@ -355,14 +404,39 @@ def test_cli_export_field(oblique, tmp_path, capsys):
     assert "intent 1006" in capsys.readouterr().out
     expected = displacement_field(b.load_lattice(lattice), vol, input=vol)
     np.testing.assert_array_equal(b.read_volume(out).data, expected.data)
-    assert cli(["-q", "export-field", "figure2", str(tmp_path / "f32.nii"), "--like",
-                oblique, "--input", ANATOMICAL, "--dtype", "float32"]) == 0
+    assert (
+        cli(
+            [
+                "-q",
+                "export-field",
+                "figure2",
+                str(tmp_path / "f32.nii"),
+                "--like",
+                oblique,
+                "--input",
+                ANATOMICAL,
+                "--dtype",
+                "float32",
+            ]
+        )
+        == 0
+    )
     f32 = nib.load(tmp_path / "f32.nii")
     assert f32.get_data_dtype() == np.float32 and f32.header["intent_code"] == 1006
 
 
-@pytest.mark.parametrize("case", ["like_is_out", "input_is_out", "lattice_is_out", "not_nifti",
-                                  "no_such_ref", "bad_lattice", "no_dir"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "like_is_out",
+        "input_is_out",
+        "lattice_is_out",
+        "not_nifti",
+        "no_such_ref",
+        "bad_lattice",
+        "no_dir",
+    ],
+)
 def test_cli_export_field_errors(case, oblique, tmp_path, capsys):
     ref = tmp_path / "ref.nii.gz"
     b.write_volume(ref, b.read_volume(oblique))

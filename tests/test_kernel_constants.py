@@ -13,10 +13,12 @@ import pytest
 from birffd_cl.core import closed_form
 from birffd_cl.engine import launch, opencl, stages, warpmap
 
-CL_FILES = sorted(p.name for p in files("birffd_cl.kernels").iterdir()
-                  if p.name.endswith(".cl"))
-FALLBACK = re.compile(r"^[ \t]*#[ \t]*ifndef[ \t]+(\w+)[ \t]*\n[ \t]*#[ \t]*define[ \t]+(\w+)"
-                      r"[ \t]+(.+?)[ \t]*\n[ \t]*#[ \t]*endif", re.M)
+CL_FILES = sorted(p.name for p in files("birffd_cl.kernels").iterdir() if p.name.endswith(".cl"))
+FALLBACK = re.compile(
+    r"^[ \t]*#[ \t]*ifndef[ \t]+(\w+)[ \t]*\n[ \t]*#[ \t]*define[ \t]+(\w+)"
+    r"[ \t]+(.+?)[ \t]*\n[ \t]*#[ \t]*endif",
+    re.M,
+)
 DEFINE = re.compile(r"^[ \t]*#[ \t]*define[ \t]+(\w+)", re.M)
 CONDITIONAL = re.compile(r"^[ \t]*#[ \t]*(?:if|elif|ifdef|ifndef)\b(.*)$", re.M)
 
@@ -57,12 +59,16 @@ def test_shared_defines_are_the_python_constants():
     assert shared == {
         "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
         "BLOCK_SIZE": closed_form.BLOCK_SIZE,
-        "PLANE_P": closed_form.PLANE_P, "PLANE_Q": closed_form.PLANE_Q,
-        "PLANE_A0": closed_form.PLANE_A0, "PLANE_B0": closed_form.PLANE_B0,
-        "PLANE_A1": closed_form.PLANE_A1, "PLANE_B1": closed_form.PLANE_B1,
+        "PLANE_P": closed_form.PLANE_P,
+        "PLANE_Q": closed_form.PLANE_Q,
+        "PLANE_A0": closed_form.PLANE_A0,
+        "PLANE_B0": closed_form.PLANE_B0,
+        "PLANE_A1": closed_form.PLANE_A1,
+        "PLANE_B1": closed_form.PLANE_B1,
         "INDEX_MAP_FLOATS": warpmap.INDEX_MAP_FLOATS,
         "STAGE_HEADER": warpmap.STAGE_HEADER,
-        "LATTICE_SINGLE": stages.SINGLE, "LATTICE_PLANE": stages.PLANE,
+        "LATTICE_SINGLE": stages.SINGLE,
+        "LATTICE_PLANE": stages.PLANE,
         "LATTICE_COLUMN": stages.COLUMN,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
@@ -75,7 +81,7 @@ def test_shared_defines_are_the_python_constants():
 
 def test_every_build_gets_the_shared_defines():
     options = opencl.build_options({"ORDER": 3})
-    assert options[:len(opencl.DEFAULT_BUILD_OPTIONS)] == opencl.DEFAULT_BUILD_OPTIONS
+    assert options[: len(opencl.DEFAULT_BUILD_OPTIONS)] == opencl.DEFAULT_BUILD_OPTIONS
     for name, value in opencl.shared_defines().items():
         assert options.count(f"-D{name}={value}") == 1
     assert "-DORDER=3" in options
@@ -103,7 +109,8 @@ def test_shared_constants_are_only_defined_as_fallbacks():
         defined = DEFINE.findall(text)
         for macro in set(defined) & set(shared):
             assert defined.count(macro) == 1 and macro in fallbacks(text), (
-                f"{name} defines {macro} outside one #ifndef fallback")
+                f"{name} defines {macro} outside one #ifndef fallback"
+            )
 
 
 @pytest.mark.parametrize("name", CL_FILES)

@@ -24,8 +24,12 @@ def diameter(cp):
 def face_residuals(cp):
     """Largest distance of a face's 4 points from their plane, per (axis, side), relative."""
     d = diameter(cp)
-    return np.array([[fit_plane(np.take(cp, s, axis=a).reshape(4, 3))[1] / d for s in range(2)]
-                     for a in range(3)])
+    return np.array(
+        [
+            [fit_plane(np.take(cp, s, axis=a).reshape(4, 3))[1] / d for s in range(2)]
+            for a in range(3)
+        ]
+    )
 
 
 def assert_close_points(got, want, rtol=1e-9):
@@ -81,15 +85,20 @@ def apex_pair(seed, finite_a: bool, finite_b: bool):
     return a, b
 
 
-APEX_CASES = [(s, fa, fb) for s in range(3)
-              for fa, fb in ((True, True), (False, False), (True, False))]
+APEX_CASES = [
+    (s, fa, fb) for s in range(3) for fa, fb in ((True, True), (False, False), (True, False))
+]
 
 
 def test_endpoints_reproduce_keyframes():
     pairs = [hex_pair(0), apex_pair(0, True, False)]
     a, b = apex_pair(1, True, True)
-    pairs.append((solve(permute_net(a.control_points, (2, 0, 1))),
-                  solve(permute_net(b.control_points, (2, 0, 1)))))
+    pairs.append(
+        (
+            solve(permute_net(a.control_points, (2, 0, 1))),
+            solve(permute_net(b.control_points, (2, 0, 1))),
+        )
+    )
     for a, b in pairs:
         assert_close_points(interpolate(a, b, 0.0).control_points, a.control_points)
         assert_close_points(interpolate(a, b, 1.0).control_points, b.control_points)
@@ -107,8 +116,9 @@ def test_hexahedral_frames_stay_planar(seed):
         assert f.kind == "111"
         assert face_residuals(f.control_points).max() < 1e-10
         # The frame is the solved net of its own control points (it is birational).
-        np.testing.assert_allclose(solve(f.control_points, f.free_weights).weights, f.weights,
-                                   rtol=1e-9)
+        np.testing.assert_allclose(
+            solve(f.control_points, f.free_weights).weights, f.weights, rtol=1e-9
+        )
         # Its planes interpolate the keyframes' planes (same orientation, unit normals).
         for name in PLANE_NAMES:
             n = f.planes[name][1:]
@@ -116,8 +126,9 @@ def test_hexahedral_frames_stay_planar(seed):
             lerp = (1 - t) * na + t * nb
             np.testing.assert_allclose(n, lerp / np.linalg.norm(lerp), atol=1e-9)
     # Free weights interpolate geometrically.
-    np.testing.assert_allclose(interpolate(a, b, 0.5).free_weights,
-                               np.sqrt(a.free_weights * b.free_weights), rtol=1e-12)
+    np.testing.assert_allclose(
+        interpolate(a, b, 0.5).free_weights, np.sqrt(a.free_weights * b.free_weights), rtol=1e-12
+    )
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -146,8 +157,7 @@ def test_apex_frames_keep_property_c(seed, finite_a, finite_b):
         for i, j in itertools.product(range(2), repeat=2):
             seg = cp[i, j, 1] - cp[i, j, 0]
             to_v = v[1:] - v[0] * cp[i, j, 0]
-            sin = np.linalg.norm(np.cross(seg, to_v)) / (np.linalg.norm(seg)
-                                                         * np.linalg.norm(to_v))
+            sin = np.linalg.norm(np.cross(seg, to_v)) / (np.linalg.norm(seg) * np.linalg.norm(to_v))
             assert sin < 1e-9
 
 
@@ -201,8 +211,11 @@ def test_keyframe_sequence_is_piecewise_and_clamps():
 def test_different_kinds_name_the_keyframes():
     a, _ = hex_pair(0)
     b, _ = apex_pair(0, True, True)
-    with pytest.raises(KeyframeError, match=r"keyframes 0 \(time 0, kind 111\) and 1 "
-                                            r"\(time 2, kind 112\)"):
+    with pytest.raises(
+        KeyframeError,
+        match=r"keyframes 0 \(time 0, kind 111\) and 1 "
+        r"\(time 2, kind 112\)",
+    ):
         keyframe_sequence([(0.0, a), (2.0, b)], [1.0])
     with pytest.raises(NotBirationalError, match="different kinds"):
         interpolate(a, b, 0.5)
@@ -210,10 +223,22 @@ def test_different_kinds_name_the_keyframes():
 
 def test_failing_frame_names_its_time():
     """Both keyframes satisfy Configuration 1, their plane-wise midpoint does not."""
-    pa = [[0.1, 1.2, 0.9, -0.4], [0.5, -1.2, -0.6, -0.4], [-0.3, -0.8, 0.5, -0.5],
-          [0.9, -0.4, -0.8, -0.1], [0.2, -0.2, 0.9, 0.8], [0.9, -0.3, -0.3, -1.7]]
-    pb = [[-0.4, 1.4, 0.1, -0.7], [0.7, -1.0, -0.9, -0.1], [-0.4, -0.5, 0.5, 0.3],
-          [1.2, 0.6, -1.1, -0.5], [0.3, 0.7, 0.7, 1.8], [1.2, -0.4, 0.8, -1.7]]
+    pa = [
+        [0.1, 1.2, 0.9, -0.4],
+        [0.5, -1.2, -0.6, -0.4],
+        [-0.3, -0.8, 0.5, -0.5],
+        [0.9, -0.4, -0.8, -0.1],
+        [0.2, -0.2, 0.9, 0.8],
+        [0.9, -0.3, -0.3, -1.7],
+    ]
+    pb = [
+        [-0.4, 1.4, 0.1, -0.7],
+        [0.7, -1.0, -0.9, -0.1],
+        [-0.4, -0.5, 0.5, 0.3],
+        [1.2, 0.6, -1.1, -0.5],
+        [0.3, 0.7, 0.7, 1.8],
+        [1.2, -0.4, 0.8, -1.7],
+    ]
     a, b = from_planes(*pa), from_planes(*pb)
     with pytest.raises(KeyframeError, match=r"frame at time 5 .*Configuration 1"):
         keyframe_sequence([(0.0, a), (10.0, b)], [0.0, 5.0, 10.0])

@@ -120,8 +120,9 @@ def test_cli_errors_exit_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     for args in (["solve", str(bad)], ["solve", str(tmp_path / "none.json")]):
-        proc = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", *args],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, "-m", "birffd_cl.apps.cli", *args], capture_output=True, text=True
+        )
         assert proc.returncode == 2
         assert "Traceback" not in proc.stderr
         assert proc.stderr.count("\n") == 1 and "error:" in proc.stderr

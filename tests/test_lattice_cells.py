@@ -66,7 +66,7 @@ def test_each_cell_is_the_papers_map(kind):
     for idx in itertools.product(range(4), repeat=3):
         cell = lat.cell(*idx)
         a, b, c = idx
-        alone = bf.solve(lat.control_points[a:a + 2, b:b + 2, c:c + 2], cell.free_weights)
+        alone = bf.solve(lat.control_points[a : a + 2, b : b + 2, c : c + 2], cell.free_weights)
         np.testing.assert_allclose(alone.weights, cell.weights, rtol=1e-12)
         assert cell.kind in (("111",) if kind == "plane" else ("111", "112"))
 
@@ -80,12 +80,22 @@ def test_round_trip_and_jacobians(kind):
     q = np.random.default_rng(2).uniform(0.02, 0.98, (200, 3))
     q = q[np.all(np.abs(q * 4 - np.rint(q * 4)) > 0.02, axis=1)]  # away from cell faces
     e = 1e-7
-    fd = np.stack([(lat.forward(q + e * np.eye(3)[m]) - lat.forward(q - e * np.eye(3)[m]))
-                   / (2 * e) for m in range(3)], axis=-1)
+    fd = np.stack(
+        [
+            (lat.forward(q + e * np.eye(3)[m]) - lat.forward(q - e * np.eye(3)[m])) / (2 * e)
+            for m in range(3)
+        ],
+        axis=-1,
+    )
     np.testing.assert_allclose(lat.jacobian(q), fd, rtol=1e-6, atol=1e-6)
     xq = lat.forward(q)
-    fd_inv = np.stack([(lat.inverse(xq + e * np.eye(3)[m]) - lat.inverse(xq - e * np.eye(3)[m]))
-                       / (2 * e) for m in range(3)], axis=-1)
+    fd_inv = np.stack(
+        [
+            (lat.inverse(xq + e * np.eye(3)[m]) - lat.inverse(xq - e * np.eye(3)[m])) / (2 * e)
+            for m in range(3)
+        ],
+        axis=-1,
+    )
     np.testing.assert_allclose(lat.inverse_jacobian(xq), fd_inv, rtol=1e-5, atol=1e-8)
 
 

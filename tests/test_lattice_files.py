@@ -78,8 +78,9 @@ def assert_one_line_error(rc, err, command, words):
 def test_load_lattice_accepts_bundled_names(name, weights):
     ffd = load_lattice(name)
     np.testing.assert_allclose(ffd.weights, weight_array(weights), rtol=1e-12)
-    np.testing.assert_allclose(ffd.control_points, fig2() if name == "figure2" else fig3(),
-                               rtol=1e-15)
+    np.testing.assert_allclose(
+        ffd.control_points, fig2() if name == "figure2" else fig3(), rtol=1e-15
+    )
 
 
 def test_existing_path_wins_over_bundled_name(tmp_path, monkeypatch):
@@ -109,8 +110,9 @@ def test_rest_box_round_trip(tmp_path):
     plain = save_lattice(tmp_path / "plain.json", b.solve(fig3()))
     assert "rest_box" not in json.loads(plain.read_text())
     assert load_lattice(plain).rest_box is None
-    doc = json.loads(example_path("figure3").read_text()) | {"rest_box": [["-1/2", 0, 0],
-                                                                          [1, "9/4", 2]]}
+    doc = json.loads(example_path("figure3").read_text()) | {
+        "rest_box": [["-1/2", 0, 0], [1, "9/4", 2]]
+    }
     np.testing.assert_array_equal(parse_lattice(doc).rest_box[1], [1.0, 2.25, 2.0])
 
 
@@ -119,15 +121,19 @@ def test_rest_box_round_trip(tmp_path):
 
 def test_box_units_resolve_on_each_volumes_world_box(tmp_path):
     frac = fractions(fig3())
-    path = write_json(tmp_path / "box.json", {"units": "box", "control_points": frac.tolist(),
-                                              "free_weights": [1, 2, 1, "1/2"]})
+    path = write_json(
+        tmp_path / "box.json",
+        {"units": "box", "control_points": frac.tolist(), "free_weights": [1, 2, 1, "1/2"]},
+    )
     lattice = load_lattice(path)
     assert isinstance(lattice, BoxLattice) and lattice.kind == "112"
     assert lattice.rest_box is None
     with pytest.raises(ValueError, match="box units"):
         lattice.bounds()
-    for shape, spacing, origin in (((8, 9, 10), (0.5, 0.5, 1.0), (10.0, -5.0, 3.0)),
-                                   ((6, 12, 7), (2.0, 1.0, 3.0), (-40.0, 7.0, 0.0))):
+    for shape, spacing, origin in (
+        ((8, 9, 10), (0.5, 0.5, 1.0), (10.0, -5.0, 3.0)),
+        ((6, 12, 7), (2.0, 1.0, 3.0), (-40.0, 7.0, 0.0)),
+    ):
         vol = volume(shape, spacing, origin)
         lo, hi = world_box(shape, spacing, origin)
         ffd = resolve(lattice, Grid.of(vol))
@@ -135,8 +141,10 @@ def test_box_units_resolve_on_each_volumes_world_box(tmp_path):
         np.testing.assert_allclose(ffd.rest_box, (lo, hi), rtol=1e-15)
         # warp resolves it the same way: equal to the explicit map on that box.
         explicit = b.solve(lo + frac * (hi - lo), [1, 2, 1, 0.5], rest_box=(lo, hi))
-        np.testing.assert_array_equal(b.warp_volume(vol, lattice, backend="numpy").data,
-                                      b.warp_volume(vol, explicit, backend="numpy").data)
+        np.testing.assert_array_equal(
+            b.warp_volume(vol, lattice, backend="numpy").data,
+            b.warp_volume(vol, explicit, backend="numpy").data,
+        )
     # With a rest box in the file the fractions are converted at load.
     box = [[1.0, 2.0, 3.0], [5.0, 4.0, 11.0]]
     doc = json.loads(path.read_text()) | {"rest_box": box}
@@ -151,8 +159,9 @@ def test_box_units_resolve_on_each_volumes_world_box(tmp_path):
 
 @pytest.mark.parametrize("backend", ["opencl", "numpy"])
 def test_identity_in_box_units_reproduces_the_input(tmp_path, backend):
-    path = write_json(tmp_path / "id.json", {"units": "box",
-                                             "control_points": UNIT_CORNERS.tolist()})
+    path = write_json(
+        tmp_path / "id.json", {"units": "box", "control_points": UNIT_CORNERS.tolist()}
+    )
     vol = volume((7, 9, 11), (0.5, 0.5, 1.0), (10.0, -5.0, 3.0), seed=3)
     out = b.warp_volume(vol, load_lattice(path), like=vol, backend=backend)
     np.testing.assert_array_equal(out.data, vol.data)
@@ -164,15 +173,20 @@ def test_identity_in_box_units_reproduces_the_input(tmp_path, backend):
 def test_chain_file_equals_composed_members(tmp_path):
     a = b.solve(fig2() * 3 + 1, [1, 1, 2 / 3, 1])
     save_lattice(tmp_path / "a.json", a)
-    inline = {"units": "box", "control_points": fractions(fig3()).tolist(),
-              "rest_box": [[0, 0, 0], [8, 16, 10]]}
-    path = write_json(tmp_path / "chain.json", {"chain": ["a.json", "figure3", inline],
-                                                "name": "three"})
+    inline = {
+        "units": "box",
+        "control_points": fractions(fig3()).tolist(),
+        "rest_box": [[0, 0, 0], [8, 16, 10]],
+    }
+    path = write_json(
+        tmp_path / "chain.json", {"chain": ["a.json", "figure3", inline], "name": "three"}
+    )
     sources: list[Path] = []
     chain = load_lattice(path, sources=sources)
     assert sources == [path, tmp_path / "a.json", example_path("figure3")]
-    want = compose(load_lattice(tmp_path / "a.json"), load_lattice("figure3"),
-                   parse_lattice(inline))
+    want = compose(
+        load_lattice(tmp_path / "a.json"), load_lattice("figure3"), parse_lattice(inline)
+    )
     assert isinstance(chain, Chain) and len(chain) == 3
     for got, exp in zip(chain.maps, want.maps, strict=True):
         np.testing.assert_array_equal(got.control_points, exp.control_points)
@@ -192,17 +206,24 @@ def test_chain_file_equals_composed_members(tmp_path):
 
 def test_chain_with_box_units_members_resolves_on_the_input(tmp_path):
     frac = fractions(fig3())
-    path = write_json(tmp_path / "c.json", {"chain": [
-        {"units": "box", "control_points": UNIT_CORNERS.tolist()},
-        {"units": "box", "control_points": frac.tolist()}]})
+    path = write_json(
+        tmp_path / "c.json",
+        {
+            "chain": [
+                {"units": "box", "control_points": UNIT_CORNERS.tolist()},
+                {"units": "box", "control_points": frac.tolist()},
+            ]
+        },
+    )
     chain = load_lattice(path)
     vol = volume((6, 7, 8), (1.0, 2.0, 0.5), (3.0, 1.0, -2.0))
     lo, hi = world_box(vol.shape, vol.spacing, vol.origin)
     resolved = resolve(chain, Grid.of(vol))
     np.testing.assert_allclose(resolved.maps[1].control_points, lo + frac * (hi - lo))
     got = b.warp_volume(vol, chain, backend="numpy").data
-    want = b.warp_volume(vol, b.solve(lo + frac * (hi - lo), rest_box=(lo, hi)),
-                         backend="numpy").data
+    want = b.warp_volume(
+        vol, b.solve(lo + frac * (hi - lo), rest_box=(lo, hi)), backend="numpy"
+    ).data
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
@@ -245,18 +266,32 @@ def test_cli_warp_fit_bends_the_whole_volume(tmp_path, capsys):
 
 def test_zarr_warp_fit_and_output_direction(tmp_path, capsys):
     data = np.random.default_rng(3).random((12, 13, 14), dtype=np.float32)
-    src = zarr.create_array(store=str(tmp_path / "in.zarr"), shape=data.shape,
-                            chunks=(8, 8, 8), dtype=data.dtype)
+    src = zarr.create_array(
+        store=str(tmp_path / "in.zarr"), shape=data.shape, chunks=(8, 8, 8), dtype=data.dtype
+    )
     src[...] = data
     src.attrs["spacing"], src.attrs["origin"] = [0.5, 0.5, 1.0], [10.0, -5.0, 3.0]
     d = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    rc, _, err = cli(capsys, "warp", tmp_path / "in.zarr", tmp_path / "out.zarr", "-l",
-                     "figure3", "--fit", "--scheduler", "synchronous", "--output-direction",
-                     "0,1,0,1,0,0,0,0,1")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        tmp_path / "in.zarr",
+        tmp_path / "out.zarr",
+        "-l",
+        "figure3",
+        "--fit",
+        "--scheduler",
+        "synchronous",
+        "--output-direction",
+        "0,1,0,1,0,0,0,0,1",
+    )
     assert rc == 0, err
     box = world_box(data.shape, (0.5, 0.5, 1.0), (10.0, -5.0, 3.0))
-    want = b.warp_volume(b.Volume(data, (0.5, 0.5, 1.0), (10.0, -5.0, 3.0)),
-                         fit_to_box(load_lattice("figure3"), box), output_direction=d)
+    want = b.warp_volume(
+        b.Volume(data, (0.5, 0.5, 1.0), (10.0, -5.0, 3.0)),
+        fit_to_box(load_lattice("figure3"), box),
+        output_direction=d,
+    )
     out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")
     np.testing.assert_array_equal(out[...], want.data)
     np.testing.assert_allclose(out.attrs["direction"], d)
@@ -272,8 +307,9 @@ def test_like_takes_the_whole_grid_and_nifti_affine(tmp_path, capsys):
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     ref = tmp_path / "ref.nii.gz"
     b.write_volume(ref, volume((9, 8, 7), (2.0, 1.0, 1.5), (8.0, 4.0, 6.0), direction=rot))
-    lat = write_json(tmp_path / "id.json", {"units": "box",
-                                            "control_points": UNIT_CORNERS.tolist()})
+    lat = write_json(
+        tmp_path / "id.json", {"units": "box", "control_points": UNIT_CORNERS.tolist()}
+    )
     dst = tmp_path / "out.nii.gz"
     rc, _, err = cli(capsys, "warp", src, dst, "-l", lat, "--like", ref)
     assert rc == 0, err
@@ -289,18 +325,29 @@ def test_output_direction_option(tmp_path, capsys):
     b.write_volume(src, vol)
     d = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
     dst = tmp_path / "out.nii.gz"
-    rc, _, err = cli(capsys, "warp", src, dst, "-l", "figure3", "--fit",
-                     "--output-direction", ",".join(f"{v:g}" for v in d.ravel()))
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        src,
+        dst,
+        "-l",
+        "figure3",
+        "--fit",
+        "--output-direction",
+        ",".join(f"{v:g}" for v in d.ravel()),
+    )
     assert rc == 0, err
     got = b.read_volume(dst)
     np.testing.assert_allclose(got.direction, d)
     box = world_box(vol.shape, vol.spacing, vol.origin)
-    want = b.warp_volume(b.read_volume(src), fit_to_box(load_lattice("figure3"), box),
-                         output_direction=d)
+    want = b.warp_volume(
+        b.read_volume(src), fit_to_box(load_lattice("figure3"), box), output_direction=d
+    )
     np.testing.assert_allclose(got.data, want.data, atol=1e-6)
     with pytest.raises(SystemExit) as exc:
-        main(["warp", str(src), str(dst), "-l", "figure3", "--output-direction",
-              "1,0,0,0,2,0,0,0,1"])
+        main(
+            ["warp", str(src), str(dst), "-l", "figure3", "--output-direction", "1,0,0,0,2,0,0,0,1"]
+        )
     assert exc.value.code == 2 and "orthonormal" in capsys.readouterr().err
 
 
@@ -310,8 +357,9 @@ def test_output_direction_option(tmp_path, capsys):
 def test_info_and_solve_show_rest_boxes(tmp_path, capsys):
     rc, out, _ = cli(capsys, "info", "figure3")
     assert rc == 0 and "rest box: the input's box" in out
-    box_path = write_json(tmp_path / "box.json", {"units": "box",
-                                                  "control_points": UNIT_CORNERS.tolist()})
+    box_path = write_json(
+        tmp_path / "box.json", {"units": "box", "control_points": UNIT_CORNERS.tolist()}
+    )
     rc, out, _ = cli(capsys, "info", box_path)
     assert rc == 0 and "box units" in out and "rest box: the input's box" in out
     rb = save_lattice(tmp_path / "rb.json", b.solve(fig3(), rest_box=((0, 1, 2), (4, 5, 6))))
@@ -340,13 +388,18 @@ def _bad_files(tmp: Path) -> dict[str, tuple[Path, list[str]]]:
     twisted[1, 1, 1] = [1.3, 0.8, 1.4]
     doc = json.loads(example_path("figure3").read_text())
     return {
-        "invalid box units": (write_json(tmp / "tw.json", {"units": "box",
-                                                           "control_points": twisted.tolist()}),
-                              ["box units"]),
-        "bad rest box": (write_json(tmp / "rb.json", doc | {"rest_box": [[0, 0, 5], [1, 1, 5]]}),
-                         ["rest_box", "lo < hi", "on z"]),
-        "unknown field": (write_json(tmp / "uf.json", doc | {"restbox": 1}),
-                          ["unknown field(s) restbox"]),
+        "invalid box units": (
+            write_json(tmp / "tw.json", {"units": "box", "control_points": twisted.tolist()}),
+            ["box units"],
+        ),
+        "bad rest box": (
+            write_json(tmp / "rb.json", doc | {"rest_box": [[0, 0, 5], [1, 1, 5]]}),
+            ["rest_box", "lo < hi", "on z"],
+        ),
+        "unknown field": (
+            write_json(tmp / "uf.json", doc | {"restbox": 1}),
+            ["unknown field(s) restbox"],
+        ),
     }
 
 
@@ -355,13 +408,16 @@ def test_cli_errors_exit_2_with_one_line(tmp_path, capsys, case):
     path, words = _bad_files(tmp_path)[case]
     src = tmp_path / "in.npy"
     b.write_volume(src, volume((4, 5, 6), 1.0, 0.0))
-    for args in (["warp", src, tmp_path / "out.npy", "-l", path], ["info", path],
-                 ["solve", path]):
+    for args in (["warp", src, tmp_path / "out.npy", "-l", path], ["info", path], ["solve", path]):
         rc, _, err = cli(capsys, *args)
         assert_one_line_error(rc, err, args[0], words)
     assert not (tmp_path / "out.npy").exists()
-    r = subprocess.run([sys.executable, "-m", "birffd_cl.apps.cli", "info", str(path)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "birffd_cl.apps.cli", "info", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.stdout == ""
     assert_one_line_error(r.returncode, r.stderr, "info", words)
 
@@ -374,16 +430,18 @@ def test_keyframes_keep_rest_boxes_and_interpolate_chains():
     c = b.solve(fig3() * 1.1 + 0.2, rest_box=((1, 0, 0), (3, 4, 2)))
     mid = interpolate(a, c, 0.5)
     np.testing.assert_allclose(mid.rest_box, ((0.5, 0, 0), (2.5, 3, 2)))
-    np.testing.assert_allclose(mid.control_points,
-                               interpolate(a.with_rest_box(None), c.with_rest_box(None),
-                                           0.5).control_points)
+    np.testing.assert_allclose(
+        mid.control_points,
+        interpolate(a.with_rest_box(None), c.with_rest_box(None), 0.5).control_points,
+    )
     with pytest.raises(KeyframeError, match="one has a rest box"):
         interpolate(a, c.with_rest_box(None), 0.5)
     h1, h2 = b.solve(fig2()), b.solve(fig2() * 0.9 + 0.1)
     chain = interpolate(compose(a, h1), compose(c, h2), 0.25)
     assert isinstance(chain, Chain)
-    np.testing.assert_allclose(chain.maps[1].control_points,
-                               interpolate(h1, h2, 0.25).control_points)
+    np.testing.assert_allclose(
+        chain.maps[1].control_points, interpolate(h1, h2, 0.25).control_points
+    )
     np.testing.assert_allclose(chain.maps[0].rest_box, interpolate(a, c, 0.25).rest_box)
     with pytest.raises(KeyframeError, match="chains of different lengths"):
         interpolate(compose(a, h1), compose(c), 0.5)
@@ -401,10 +459,14 @@ def test_batch_chain_job_and_member_changes(tmp_path):
     vol = volume((8, 9, 10), (1.0, 1.5, 2.0), (3.0, -2.0, 1.0))
     b.write_volume(tmp_path / "in.npy", vol)
     write_json(tmp_path / "m.json", {"units": "box", "control_points": fractions(fig3()).tolist()})
-    write_json(tmp_path / "chain.json", {"chain": [
-        {"units": "box", "control_points": UNIT_CORNERS.tolist()}, "m.json"]})
-    jobs = write_json(tmp_path / "jobs.json", {"jobs": [
-        {"input": "in.npy", "lattice": "chain.json", "output": "out.npy"}]})
+    write_json(
+        tmp_path / "chain.json",
+        {"chain": [{"units": "box", "control_points": UNIT_CORNERS.tolist()}, "m.json"]},
+    )
+    jobs = write_json(
+        tmp_path / "jobs.json",
+        {"jobs": [{"input": "in.npy", "lattice": "chain.json", "output": "out.npy"}]},
+    )
     assert run_batch(jobs, quiet=True).ok == ["jobs[0] out.npy"]
     want = b.warp_volume(vol, load_lattice(tmp_path / "chain.json"))
     np.testing.assert_array_equal(b.read_volume(tmp_path / "out.npy").data, want.data)

@@ -68,8 +68,9 @@ def assert_same_cells(lat, truth) -> None:
     assert lat.kind == truth.kind and lat.cells == truth.cells
     np.testing.assert_allclose(lat.control_points, truth.control_points, rtol=0, atol=1e-12)
     for key in itertools.product(*(range(n) for n in truth.cells)):
-        np.testing.assert_allclose(lat.cell(*key).weights, truth.cell(*key).weights,
-                                   rtol=1e-12, err_msg=str(key))
+        np.testing.assert_allclose(
+            lat.cell(*key).weights, truth.cell(*key).weights, rtol=1e-12, err_msg=str(key)
+        )
 
 
 def cli(capsys, *args) -> tuple[int, str, str]:
@@ -87,8 +88,11 @@ def test_file_lattice_equals_solve_lattice(tmp_path):
     cp = column_vertices()
     free = [1.0, 1.2, 0.9, 1.1]
     path = tmp_path / "col.json"
-    path.write_text(json.dumps(doc_of(cp, free_weights=free, multipliers=MULT,
-                                      rest_box=[LO.tolist(), HI.tolist()])))
+    path.write_text(
+        json.dumps(
+            doc_of(cp, free_weights=free, multipliers=MULT, rest_box=[LO.tolist(), HI.tolist()])
+        )
+    )
     lat = load_lattice(path)
     truth = solve_lattice(cp, free, rest_box=(LO, HI), multipliers=MULT)
     assert_same_cells(lat, truth)
@@ -116,17 +120,20 @@ def test_box_units_and_bundled_bump():
     assert_same_cells(on, truth)
     assert on.outside == "identity"
     # a file in box units with a rest box is converted at load
-    lat = parse_lattice(doc_of(g, units="box", outside="identity",
-                               rest_box=[box[0].tolist(), box[1].tolist()]))
-    assert_same_cells(lat, solve_lattice(box[0] + g * (box[1] - box[0]), rest_box=box,
-                                         outside="identity"))
+    lat = parse_lattice(
+        doc_of(g, units="box", outside="identity", rest_box=[box[0].tolist(), box[1].tolist()])
+    )
+    assert_same_cells(
+        lat, solve_lattice(box[0] + g * (box[1] - box[0]), rest_box=box, outside="identity")
+    )
 
 
 def test_save_and_document_round_trip(tmp_path):
     """`save_lattice` of a lattice, a box-units lattice and a chain holding lattices loads
     back with the same vertices, weights, multipliers, outside and rest box."""
-    lat = solve_lattice(column_vertices(), [1.0, 1.2, 0.9, 1.1], rest_box=(LO, HI),
-                        multipliers=MULT)
+    lat = solve_lattice(
+        column_vertices(), [1.0, 1.2, 0.9, 1.1], rest_box=(LO, HI), multipliers=MULT
+    )
     back = load_lattice(save_lattice(tmp_path / "a.json", lat))
     assert_same_cells(back, lat)
     assert back.cell(0, 0, 1).free_weights[3] == pytest.approx(1.1)
@@ -177,8 +184,12 @@ def test_fit_to_box_maps_the_vertex_box():
     fitted = fit_to_box(lat, box)
     cp = lat.control_points
     lo, ext = cp.reshape(-1, 3).min(axis=0), np.ptp(cp.reshape(-1, 3), axis=0)
-    truth = solve_lattice(box[0] + (cp - lo) * (box[1] - box[0]) / ext, [1.0, 1.2, 0.9, 1.1],
-                          rest_box=box, multipliers=MULT)
+    truth = solve_lattice(
+        box[0] + (cp - lo) * (box[1] - box[0]) / ext,
+        [1.0, 1.2, 0.9, 1.1],
+        rest_box=box,
+        multipliers=MULT,
+    )
     assert_same_cells(fitted, truth)
     np.testing.assert_array_equal(fitted.rest_box[1], box[1])
 
@@ -187,8 +198,9 @@ def test_fit_to_box_maps_the_vertex_box():
 
 
 def test_cli_solve_and_info(tmp_path, capsys):
-    lat = solve_lattice(column_vertices(), [1.0, 1.2, 0.9, 1.1], rest_box=(LO, HI),
-                        multipliers=MULT)
+    lat = solve_lattice(
+        column_vertices(), [1.0, 1.2, 0.9, 1.1], rest_box=(LO, HI), multipliers=MULT
+    )
     path = save_lattice(tmp_path / "col.json", lat)
     rc, out, _ = cli(capsys, "solve", path)
     assert rc == 0
@@ -219,8 +231,17 @@ def test_cli_warp_equals_warp_volume(tmp_path, capsys):
     cp = column_vertices()
     lat = solve_lattice(cp, rest_box=(LO, HI), outside="identity")
     save_lattice(tmp_path / "col.json", lat)
-    rc, _, err = cli(capsys, "warp", tmp_path / "in.npy", tmp_path / "out.npy", "--lattice",
-                     tmp_path / "col.json", "--backend", "numpy", "-q")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        tmp_path / "in.npy",
+        tmp_path / "out.npy",
+        "--lattice",
+        tmp_path / "col.json",
+        "--backend",
+        "numpy",
+        "-q",
+    )
     assert rc == 0, err
     truth = bf.warp_volume(v, lat, backend="numpy")
     got = bf.read_volume(tmp_path / "out.npy")
@@ -231,22 +252,47 @@ def test_cli_warp_equals_warp_volume(tmp_path, capsys):
     g[1, 1, 1, 2] -= 0.15
     shifted = vol(bf.Grid((24, 22, 20), (1, 1, 1), (-3.5, 4.5, 2.5)))  # box (-4, 4, 2) + HI
     bf.write_volume(tmp_path / "shifted.npy", shifted)
-    rc, _, err = cli(capsys, "warp", tmp_path / "shifted.npy", tmp_path / "bump.npy",
-                     "--lattice", "bump", "--backend", "numpy", "-q")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        tmp_path / "shifted.npy",
+        tmp_path / "bump.npy",
+        "--lattice",
+        "bump",
+        "--backend",
+        "numpy",
+        "-q",
+    )
     assert rc == 0, err
     lo = np.array([-4.0, 4.0, 2.0])
     bump = solve_lattice(lo + g * (HI - LO), rest_box=(lo, lo + HI), outside="identity")
-    np.testing.assert_allclose(bf.read_volume(tmp_path / "bump.npy").data,
-                               bf.warp_volume(shifted, bump, backend="numpy").data, atol=1e-6)
+    np.testing.assert_allclose(
+        bf.read_volume(tmp_path / "bump.npy").data,
+        bf.warp_volume(shifted, bump, backend="numpy").data,
+        atol=1e-6,
+    )
     # --fit: the vertices' box (here half the volume) onto the input's box
     small = solve_lattice(cp / 2)
     save_lattice(tmp_path / "small.json", small)
-    rc, _, err = cli(capsys, "warp", tmp_path / "in.npy", tmp_path / "fit.npy", "--lattice",
-                     tmp_path / "small.json", "--fit", "--backend", "numpy", "-q")
+    rc, _, err = cli(
+        capsys,
+        "warp",
+        tmp_path / "in.npy",
+        tmp_path / "fit.npy",
+        "--lattice",
+        tmp_path / "small.json",
+        "--fit",
+        "--backend",
+        "numpy",
+        "-q",
+    )
     assert rc == 0, err
     fitted = solve_lattice(cp, rest_box=(LO, HI))
-    np.testing.assert_allclose(bf.read_volume(tmp_path / "fit.npy").data,
-                               bf.warp_volume(v, fitted, backend="numpy").data, atol=1e-5)
+    np.testing.assert_allclose(
+        bf.read_volume(tmp_path / "fit.npy").data,
+        bf.warp_volume(v, fitted, backend="numpy").data,
+        atol=1e-5,
+    )
 
 
 def test_lattice_polydata_joins_neighbouring_vertices():
@@ -264,9 +310,10 @@ def test_lattice_polydata_joins_neighbouring_vertices():
     lines, segments, at = poly.lines, set(), 0
     while at < len(lines):
         n = lines[at]
-        ids = lines[at + 1:at + 1 + n]
-        segments |= {(int(min(p, q)), int(max(p, q))) for p, q in zip(ids[:-1], ids[1:],
-                                                                       strict=True)}
+        ids = lines[at + 1 : at + 1 + n]
+        segments |= {
+            (int(min(p, q)), int(max(p, q))) for p, q in zip(ids[:-1], ids[1:], strict=True)
+        }
         at += n + 1
     assert segments == truth
     np.testing.assert_array_equal(poly.points, cp.reshape(-1, 3))
@@ -285,11 +332,31 @@ def test_cli_render_draws_the_lattice(tmp_path, capsys):
     """`birffd render --lattice bump`: the orange wireframe appears (none without it), also
     inside the outer box, where the interior grid lines are."""
     bf.write_volume(tmp_path / "in.npy", vol())
-    rc, _, err = cli(capsys, "render", tmp_path / "in.npy", "-o", tmp_path / "l.png",
-                     "--lattice", "bump", "--slices", "--size", "320,240", "-q")
+    rc, _, err = cli(
+        capsys,
+        "render",
+        tmp_path / "in.npy",
+        "-o",
+        tmp_path / "l.png",
+        "--lattice",
+        "bump",
+        "--slices",
+        "--size",
+        "320,240",
+        "-q",
+    )
     assert rc == 0, err
-    rc, _, err = cli(capsys, "render", tmp_path / "in.npy", "-o", tmp_path / "n.png",
-                     "--slices", "--size", "320,240", "-q")
+    rc, _, err = cli(
+        capsys,
+        "render",
+        tmp_path / "in.npy",
+        "-o",
+        tmp_path / "n.png",
+        "--slices",
+        "--size",
+        "320,240",
+        "-q",
+    )
     assert rc == 0, err
     with_net, without = _orange(tmp_path / "l.png"), _orange(tmp_path / "n.png")
     assert without.sum() == 0 and with_net.sum() > 500
@@ -297,10 +364,11 @@ def test_cli_render_draws_the_lattice(tmp_path, capsys):
     outer = column_lattice((LO, HI), (1, 1, 1))
     render_volume(vol(), tmp_path / "o.png", ffd=outer, style="slices", window_size=(320, 240))
     ys, xs = np.nonzero(with_net)
-    centre = with_net[ys.min() + 40:ys.max() - 40, xs.min() + 40:xs.max() - 40]
+    centre = with_net[ys.min() + 40 : ys.max() - 40, xs.min() + 40 : xs.max() - 40]
     ys, xs = np.nonzero(_orange(tmp_path / "o.png"))
-    centre_outer = _orange(tmp_path / "o.png")[ys.min() + 40:ys.max() - 40,
-                                               xs.min() + 40:xs.max() - 40]
+    centre_outer = _orange(tmp_path / "o.png")[
+        ys.min() + 40 : ys.max() - 40, xs.min() + 40 : xs.max() - 40
+    ]
     assert centre.sum() > centre_outer.sum() + 50
 
 
@@ -311,13 +379,15 @@ def test_keyframe_midpoint_of_column_lattices_stays_on_the_columns():
     rest = column_lattice((LO, HI), (3, 2, 2))
     bent = solve_lattice(column_vertices(), rest_box=(LO, HI), outside="identity")
     mid = interpolate(rest, bent, 0.5)
-    np.testing.assert_allclose(mid.control_points[..., :2], rest.control_points[..., :2],
-                               atol=1e-12)
-    np.testing.assert_allclose(mid.control_points[..., 2],
-                               (rest.control_points[..., 2] + bent.control_points[..., 2]) / 2,
-                               atol=1e-12)
-    assert_same_cells(mid, solve_lattice(mid.control_points, rest_box=(LO, HI),
-                                         outside="identity"))
+    np.testing.assert_allclose(
+        mid.control_points[..., :2], rest.control_points[..., :2], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        mid.control_points[..., 2],
+        (rest.control_points[..., 2] + bent.control_points[..., 2]) / 2,
+        atol=1e-12,
+    )
+    assert_same_cells(mid, solve_lattice(mid.control_points, rest_box=(LO, HI), outside="identity"))
     assert mid.outside == "identity"
 
 
@@ -329,8 +399,10 @@ def test_keyframe_plane_lattices_interpolate_their_planes():
     assert mid.kind == "plane"
     for axis in range(3):
         for n in range(mid.control_points.shape[axis]):
-            planes = [fit_plane(np.take(m.control_points, n, axis=axis).reshape(-1, 3))
-                      for m in (a, b, mid)]
+            planes = [
+                fit_plane(np.take(m.control_points, n, axis=axis).reshape(-1, 3))
+                for m in (a, b, mid)
+            ]
             assert planes[2][1] < 1e-9 * 30  # planar
             na, nb, nm = (p[0][1:] for p in planes)
             nb = nb if nb @ na > 0 else -nb
@@ -367,24 +439,39 @@ def test_batch_lattice_job_and_animation(tmp_path):
     bent = solve_lattice(column_vertices(), rest_box=(LO, HI), outside="identity")
     save_lattice(tmp_path / "rest.json", rest)
     save_lattice(tmp_path / "bent.json", bent)
-    job = WarpJob(0, "j", tmp_path / "in.npy", tmp_path / "bent.json", tmp_path / "j.npy",
-                  WarpOptions(backend="numpy"))
+    job = WarpJob(
+        0,
+        "j",
+        tmp_path / "in.npy",
+        tmp_path / "bent.json",
+        tmp_path / "j.npy",
+        WarpOptions(backend="numpy"),
+    )
     result = run_warp_job(job)
     truth = bf.warp_volume(v, bent, backend="numpy")
     np.testing.assert_allclose(result.output.data, truth.data, atol=1e-6)
-    doc = {"jobs": [{"input": "in.npy", "lattice": "bump", "output": "bump.npy",
-                     "backend": "numpy"}],
-           "animation": {"input": "in.npy", "frames": 3, "output": "f_%02d.npy",
-                         "render": "f_%02d.png", "render_style": "slices",
-                         "render_size": [160, 120], "backend": "numpy",
-                         "keyframes": [{"time": 0, "lattice": "rest.json"},
-                                       {"time": 1, "lattice": "bent.json"}]}}
+    doc = {
+        "jobs": [{"input": "in.npy", "lattice": "bump", "output": "bump.npy", "backend": "numpy"}],
+        "animation": {
+            "input": "in.npy",
+            "frames": 3,
+            "output": "f_%02d.npy",
+            "render": "f_%02d.png",
+            "render_style": "slices",
+            "render_size": [160, 120],
+            "backend": "numpy",
+            "keyframes": [{"time": 0, "lattice": "rest.json"}, {"time": 1, "lattice": "bent.json"}],
+        },
+    }
     (tmp_path / "jobs.json").write_text(json.dumps(doc))
     summary = run_batch(tmp_path / "jobs.json", quiet=True)
     assert summary.success, summary.failed
     bump = load_lattice("bump").on_box((LO, HI))
-    np.testing.assert_allclose(bf.read_volume(tmp_path / "bump.npy").data,
-                               bf.warp_volume(v, bump, backend="numpy").data, atol=1e-6)
+    np.testing.assert_allclose(
+        bf.read_volume(tmp_path / "bump.npy").data,
+        bf.warp_volume(v, bump, backend="numpy").data,
+        atol=1e-6,
+    )
     cp = (rest.control_points + bent.control_points) / 2
     mid = solve_lattice(cp, rest_box=(LO, HI), outside="identity")
     frame = bf.read_volume(tmp_path / "f_01.npy")

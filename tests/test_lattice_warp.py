@@ -68,8 +68,7 @@ def test_lattice_warp_is_the_world_map_without_seams(kind):
     x = GRID.world_points().reshape(-1, 3)
     y = lat.with_rest_box((LO, HI)).deform_inverse(x)
     idx = y - np.asarray(GRID.origin)
-    inner = np.all(np.isfinite(y), axis=1) & np.all((idx >= 0) & (idx <= GRID.size_xyz - 1),
-                                                    axis=1)
+    inner = np.all(np.isfinite(y), axis=1) & np.all((idx >= 0) & (idx <= GRID.size_xyz - 1), axis=1)
     assert inner.mean() > 0.8
     err = np.abs(out.reshape(-1)[inner] - h(y[inner]))
     assert err.max() < TRILINEAR_H + 1e-4, err.max()
@@ -106,10 +105,12 @@ def test_lattice_jacobian_map():
     located cells' inverse Jacobian (BirationalLattice.inverse_jacobian)."""
     lat = tilted_planes()
     stats = WarpStats()
-    jac = jacobian_map(GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID,
-                       stats=stats)
-    ref = jacobian_map(GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID,
-                       backend="numpy")
+    jac = jacobian_map(
+        GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID, stats=stats
+    )
+    ref = jacobian_map(
+        GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, like=GRID, backend="numpy"
+    )
     x = GRID.world_points().reshape(-1, 3)
     p = lat.with_rest_box((LO, HI)).inverse(x)
     band = face_band(lat, GRID, 1e-4).reshape(-1)
@@ -152,8 +153,9 @@ def test_lattice_dask_blocks_equal_warp():
     vol = volume(BIG)
     kw = dict(spacing=BIG.spacing, origin=BIG.origin, order=1)
     ref = warp(vol.data, lat, like=BIG, **kw)
-    out = warp_dask(da.from_array(vol.data, chunks=20), lat, chunks=(16, -1, 24), like=BIG,
-                    **kw).compute(scheduler="synchronous")
+    out = warp_dask(
+        da.from_array(vol.data, chunks=20), lat, chunks=(16, -1, 24), like=BIG, **kw
+    ).compute(scheduler="synchronous")
     np.testing.assert_array_equal(out, ref)
     slabbed = warp(vol.data, lat, like=BIG, slab_depth=7, **kw)
     np.testing.assert_array_equal(slabbed, ref)
@@ -167,8 +169,9 @@ def test_identity_outside_bitwise_on_coarse_grids():
     off = np.zeros((5, 5, 5))
     off[2, 2, 2] = -10.0
     lat = bf.column_lattice((lo + 25, hi - 25), (4, 4, 4), offsets=off)
-    vol = bf.Volume(np.random.default_rng(0).random(g.shape).astype(np.float32), g.spacing,
-                    g.origin)
+    vol = bf.Volume(
+        np.random.default_rng(0).random(g.shape).astype(np.float32), g.spacing, g.origin
+    )
     x = g.world_points()
     rlo, rhi = lat.rest_box
     outside = ~np.all((x >= rlo) & (x <= rhi), axis=-1)

@@ -18,11 +18,11 @@ from birffd_cl.engine.opencl import (
 
 
 def run_python(code: str, **env) -> subprocess.CompletedProcess:
-    full_env = {k: v for k, v in os.environ.items() if k not in ("POCL_CACHE_DIR",
-                                                                  "PYOPENCL_CTX")}
+    full_env = {k: v for k, v in os.environ.items() if k not in ("POCL_CACHE_DIR", "PYOPENCL_CTX")}
     full_env.update(env)
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=full_env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=full_env, timeout=300
+    )
 
 
 def test_kernel_objects_are_kept():
@@ -34,8 +34,10 @@ def test_kernel_objects_are_kept():
 
 
 def test_pocl_cache_dir_chosen_and_respected(tmp_path):
-    code = ("import os; from birffd_cl.engine.opencl import list_devices; list_devices(); "
-            "print(os.environ['POCL_CACHE_DIR'])")
+    code = (
+        "import os; from birffd_cl.engine.opencl import list_devices; list_devices(); "
+        "print(os.environ['POCL_CACHE_DIR'])"
+    )
     proc = run_python(code, XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert proc.returncode == 0, proc.stderr
     chosen = proc.stdout.strip()
@@ -58,7 +60,7 @@ def test_device_selection():
 
 
 def test_pyopencl_ctx_respected():
-    code = ("from birffd_cl.engine.opencl import get_runtime; print(get_runtime().device.name)")
+    code = "from birffd_cl.engine.opencl import get_runtime; print(get_runtime().device.name)"
     proc = run_python(code, PYOPENCL_CTX="0:0")
     assert proc.returncode == 0, proc.stderr
     proc_bad = run_python(code, PYOPENCL_CTX="7:3")
@@ -66,14 +68,16 @@ def test_pyopencl_ctx_respected():
 
 
 def test_no_device_is_a_clear_error_naming_the_fix():
-    code = ("import numpy as np, birffd_cl as bf\n"
-            "ffd = bf.BirationalFFD.identity(((-0.5,) * 3, (3.5,) * 3))\n"
-            "try:\n"
-            "    bf.warp(np.zeros((4, 4, 4), np.float32), ffd)\n"
-            "except bf.opencl.OpenCLUnavailableError as e:\n"
-            "    print('ERR', e)\n"
-            "out = bf.warp(np.ones((4, 4, 4), np.float32), ffd, backend='numpy')\n"
-            "print('NUMPY', float(out.sum()))\n")
+    code = (
+        "import numpy as np, birffd_cl as bf\n"
+        "ffd = bf.BirationalFFD.identity(((-0.5,) * 3, (3.5,) * 3))\n"
+        "try:\n"
+        "    bf.warp(np.zeros((4, 4, 4), np.float32), ffd)\n"
+        "except bf.opencl.OpenCLUnavailableError as e:\n"
+        "    print('ERR', e)\n"
+        "out = bf.warp(np.ones((4, 4, 4), np.float32), ffd, backend='numpy')\n"
+        "print('NUMPY', float(out.sum()))\n"
+    )
     proc = run_python("import birffd_cl.engine.opencl\n" + code, POCL_DEVICES="nosuch")
     assert "ERR no OpenCL device found" in proc.stdout, proc.stdout + proc.stderr
     assert "pip install" in proc.stdout and "backend='numpy'" in proc.stdout

@@ -107,8 +107,11 @@ def expected(ffd, in_grid: Grid, out_grid: Grid, margin: float):
         # inside the rest box but off the input's voxels (beyond float32 rounding): cval
         off = inside & np.any((idx < -0.5 - 1e-4) | (idx > n - 0.5 + 1e-4), axis=1)
     inside = inside & ~off
-    return g(y).reshape(out_grid.shape), inside.reshape(out_grid.shape), \
-        exact.reshape(out_grid.shape)
+    return (
+        g(y).reshape(out_grid.shape),
+        inside.reshape(out_grid.shape),
+        exact.reshape(out_grid.shape),
+    )
 
 
 def step(grid: Grid) -> float:
@@ -117,8 +120,9 @@ def step(grid: Grid) -> float:
 
 
 def tolerance(grid: Grid, values: np.ndarray) -> float:
-    return PARAM_ERROR_BOUND * float(grid.size_xyz.max()) * step(grid) \
-        + 8 * EPS32 * float(np.abs(values).max())
+    return PARAM_ERROR_BOUND * float(grid.size_xyz.max()) * step(grid) + 8 * EPS32 * float(
+        np.abs(values).max()
+    )
 
 
 CUBIC_MARGIN = 4
@@ -132,14 +136,18 @@ def test_storage_invariance_against_world_truth(kind, order, backend):
     ways: every result is g(D⁻¹(X)), and the six agree with each other."""
     lo, hi = BASE.world_box()
     ffd = bf.solve(fitted(NETS[kind], (lo, hi)), rest_box=(lo, hi))
-    ref = Grid((16, 17, 19), (0.8, 0.8, 0.8),
-               tuple((lo + hi) / 2 - rotation(0.1, 0.2, -0.3) @ (np.array([9, 8, 7.5]) * 0.8)),
-               rotation(0.1, 0.2, -0.3))
+    ref = Grid(
+        (16, 17, 19),
+        (0.8, 0.8, 0.8),
+        tuple((lo + hi) / 2 - rotation(0.1, 0.2, -0.3) @ (np.array([9, 8, 7.5]) * 0.8)),
+        rotation(0.1, 0.2, -0.3),
+    )
     results = {}
     for name in STORAGE:
         grid = stored(BASE, name)
-        np.testing.assert_allclose(grid.world_box(), (lo, hi) if name != "oblique"
-                                   else grid.world_box())
+        np.testing.assert_allclose(
+            grid.world_box(), (lo, hi) if name != "oblique" else grid.world_box()
+        )
         vol = bf.Volume(sampled(grid), grid.spacing, grid.origin, grid.direction)
         out = warp(vol, ffd, like=ref, order=order, backend=backend)
         if backend == "opencl":
@@ -147,8 +155,11 @@ def test_storage_invariance_against_world_truth(kind, order, backend):
             assert np.abs(voxel - out).max() <= 2 * tolerance(grid, out)
         want, inside, exact = expected(ffd, grid, ref, margin=0 if order == 1 else CUBIC_MARGIN)
         # numpy: float64 arithmetic, so only the float32 storage of g is left
-        tol = tolerance(grid, want[exact]) if backend == "opencl" else \
-            8 * EPS32 * float(np.abs(want[exact]).max())
+        tol = (
+            tolerance(grid, want[exact])
+            if backend == "opencl"
+            else 8 * EPS32 * float(np.abs(want[exact]).max())
+        )
         if order == 3:
             tol += step(grid) * POLE**CUBIC_MARGIN / 6
         assert exact.sum() > 300
@@ -197,8 +208,10 @@ def test_identity_on_rest_box_reproduces_input(name, order):
             np.testing.assert_allclose(out.data, data, rtol=0, atol=64 * EPS32 * 22)
     # The rest box defaults to the input's box: same result without the net's own box.
     free = ident.with_rest_box(None)
-    np.testing.assert_array_equal(warp_volume(vol, free, like=vol, order=order).data,
-                                  warp_volume(vol, ident, like=vol, order=order).data)
+    np.testing.assert_array_equal(
+        warp_volume(vol, free, like=vol, order=order).data,
+        warp_volume(vol, ident, like=vol, order=order).data,
+    )
 
 
 @pytest.mark.parametrize("name", ["flip_x", "permuted", "oblique"])
@@ -208,8 +221,9 @@ def test_like_reference_is_the_whole_grid(name, tmp_path):
     lo, hi = BASE.world_box()
     vol = bf.Volume(sampled(BASE), BASE.spacing, BASE.origin)
     ref_grid = stored(BASE, name)
-    ref = bf.Volume(np.zeros(ref_grid.shape, np.float32), ref_grid.spacing, ref_grid.origin,
-                    ref_grid.direction)
+    ref = bf.Volume(
+        np.zeros(ref_grid.shape, np.float32), ref_grid.spacing, ref_grid.origin, ref_grid.direction
+    )
     ffd = bf.solve(fitted(NETS["112"], (lo, hi)))
     out = warp_volume(vol, ffd, like=ref)
     assert out.shape == ref.shape
@@ -239,12 +253,14 @@ def test_default_output_grid_follows_the_input_direction():
         # the net's corners (the region's extremes) lie inside the output box
         corners = ffd.control_points.reshape(8, 3) @ want_dir
         blo, bhi = got.box()[0], got.box()[1]
-        rel = (corners - np.asarray(got.origin) @ want_dir)  # along the grid's axes
+        rel = corners - np.asarray(got.origin) @ want_dir  # along the grid's axes
         box_lo = blo - np.asarray(got.origin)
         box_hi = bhi - np.asarray(got.origin)
         assert np.all(rel >= box_lo - 1e-9) and np.all(rel <= box_hi + 1e-9)
-        assert np.all(got.size_xyz * np.asarray(got.spacing) - (corners.max(0) - corners.min(0))
-                      < np.asarray(got.spacing) + 1e-9)
+        assert np.all(
+            got.size_xyz * np.asarray(got.spacing) - (corners.max(0) - corners.min(0))
+            < np.asarray(got.spacing) + 1e-9
+        )
         want, _, exact = expected(ffd, grid, got, margin=0)
         assert exact.sum() > 500
         assert np.abs(out.data[exact] - want[exact]).max() <= tolerance(grid, want[exact])
@@ -255,8 +271,14 @@ def test_output_shape_grid_is_the_deformed_region_box():
     lo, hi = BASE.world_box()
     ffd = bf.solve(fitted(NETS["112"], (lo, hi)))
     stats = WarpStats()
-    warp(sampled(BASE), ffd, spacing=BASE.spacing, origin=BASE.origin, output_shape=(7, 9, 11),
-         stats=stats)
+    warp(
+        sampled(BASE),
+        ffd,
+        spacing=BASE.spacing,
+        origin=BASE.origin,
+        output_shape=(7, 9, 11),
+        stats=stats,
+    )
     blo, bhi = ffd.bounds()
     np.testing.assert_allclose(stats.grid.box()[0], blo, atol=1e-12)
     np.testing.assert_allclose(stats.grid.box()[1], bhi, atol=1e-12)
@@ -275,14 +297,22 @@ def test_mass_preserved_at_another_output_spacing(backend):
     lo, hi = grid.world_box()
     ffd = bf.solve(fitted(NETS["111"], (lo, hi)))
     out_sp = (0.25, 0.5, 0.75)
-    out = warp(blob, ffd, spacing=grid.spacing, origin=(0, 0, 0), output_spacing=out_sp,
-               mass_preserving=True, backend=backend)
+    out = warp(
+        blob,
+        ffd,
+        spacing=grid.spacing,
+        origin=(0, 0, 0),
+        output_spacing=out_sp,
+        mass_preserving=True,
+        backend=backend,
+    )
     mass_in = blob.sum(dtype=np.float64) * 0.5**3
     mass_out = out.sum(dtype=np.float64) * np.prod(out_sp)
     # Resampling a smooth blob (sigma 4-8 voxels): measured 0.1%; stated 0.5%.
     assert abs(mass_out / mass_in - 1) < 5e-3, mass_out / mass_in
-    plain = warp(blob, ffd, spacing=grid.spacing, origin=(0, 0, 0), output_spacing=out_sp,
-                 backend=backend)
+    plain = warp(
+        blob, ffd, spacing=grid.spacing, origin=(0, 0, 0), output_spacing=out_sp, backend=backend
+    )
     assert abs(plain.sum(dtype=np.float64) * np.prod(out_sp) / mass_in - 1) > 0.05
 
 
@@ -330,8 +360,20 @@ def test_like_nifti_keeps_reference_codes_and_time_step(tmp_path):
     ref.set_qform(ref_grid.affine(), code=2)
     nib.save(ref, tmp_path / "ref.nii.gz")
     bf.save_lattice(tmp_path / "net.json", bf.solve(fitted(NETS["111"], (lo, hi))))
-    assert main(["warp", str(tmp_path / "in.nii.gz"), str(tmp_path / "out.nii.gz"), "--lattice",
-                 str(tmp_path / "net.json"), "--like", str(tmp_path / "ref.nii.gz")]) == 0
+    assert (
+        main(
+            [
+                "warp",
+                str(tmp_path / "in.nii.gz"),
+                str(tmp_path / "out.nii.gz"),
+                "--lattice",
+                str(tmp_path / "net.json"),
+                "--like",
+                str(tmp_path / "ref.nii.gz"),
+            ]
+        )
+        == 0
+    )
     out = nib.load(tmp_path / "out.nii.gz")
     assert out.shape[:3] == ref.shape and out.shape[3] == 2
     np.testing.assert_allclose(out.affine, ref.affine, atol=1e-5)
@@ -346,5 +388,6 @@ def test_grid_slab_is_the_grid_s_planes(name):
     for z0, z1 in ((0, 1), (3, 5), (2, 8), (8, grid.shape[0])):  # z1 - z0 != z1 ^ z0
         sub = grid.slab(z0, z1)
         assert sub.shape == (z1 - z0,) + grid.shape[1:]
-        np.testing.assert_allclose(sub.world_points(), grid.world_points((z0, z1)),
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            sub.world_points(), grid.world_points((z0, z1)), rtol=0, atol=1e-12
+        )

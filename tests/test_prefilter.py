@@ -45,8 +45,9 @@ def assert_rounded_from(got, exact):
     assert excess.max() <= 0, f"worst excess {excess.max():.3g} over the rounding bound"
 
 
-@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 1, 7), (3, 1, 4), (2, 30, 2), (5, 7, 9),
-                                   (18, 21, 24), (40, 3, 33)])
+@pytest.mark.parametrize(
+    "shape", [(1, 1, 1), (1, 1, 7), (3, 1, 4), (2, 30, 2), (5, 7, 9), (18, 21, 24), (40, 3, 33)]
+)
 def test_matches_scipy_float64(rt, shape):
     data = np.random.default_rng(sum(shape)).normal(size=shape + (1,)).astype(np.float32)
     assert_rounded_from(coefficients(rt, data), cubic_coefficients(data, np.float64))
@@ -56,12 +57,12 @@ def test_matches_scipy_float64(rt, shape):
 def test_input_dtypes_and_channels(rt, dtype):
     rng = np.random.default_rng(2)
     data = rng.random((9, 11, 13, 3)) * (200 if np.dtype(dtype).kind in "iu" else 4) - (
-        0 if np.dtype(dtype).kind == "u" else 2)
+        0 if np.dtype(dtype).kind == "u" else 2
+    )
     data = data.astype(dtype)
     # the device reads float64 input as float32, so the exact reference uses that too
     exact_in = data.astype(np.float32) if dtype == "float64" else data
-    assert_rounded_from(coefficients(rt, data),
-                        cubic_coefficients(exact_in, np.float64))
+    assert_rounded_from(coefficients(rt, data), cubic_coefficients(exact_in, np.float64))
 
 
 def test_uneven_padding_as_numpy_pad(rt):

@@ -31,8 +31,10 @@ print("done", flush=True)
 
 
 def volume(seed):
-    return bf.Volume(np.random.default_rng(seed).random((64, 256, 256)).astype(np.float32),
-                     spacing=(1.0, 1.0, 2.0))
+    return bf.Volume(
+        np.random.default_rng(seed).random((64, 256, 256)).astype(np.float32),
+        spacing=(1.0, 1.0, 2.0),
+    )
 
 
 def temps(directory: Path) -> list[str]:
@@ -67,11 +69,14 @@ def assert_old_or_complete_new(target: Path, old: bytes | None, new: np.ndarray)
     return "new"
 
 
-@pytest.mark.parametrize("ext,delays", [
-    ("nii.gz", (0.0, 0.05, 0.2, 0.4)),
-    ("tif", (0.02, 0.3)),
-    ("npy", (0.0, 0.01, 0.03)),
-])
+@pytest.mark.parametrize(
+    "ext,delays",
+    [
+        ("nii.gz", (0.0, 0.05, 0.2, 0.4)),
+        ("tif", (0.02, 0.3)),
+        ("npy", (0.0, 0.01, 0.03)),
+    ],
+)
 def test_sigkill_during_write_leaves_old_or_complete_file(tmp_path, ext, delays):
     target = tmp_path / f"vol.{ext}"
     new = volume(1).data
@@ -115,8 +120,19 @@ def test_sigkill_during_birffd_warp(tmp_path):
     data = np.random.default_rng(5).random((32, 64, 64)).astype(np.float32)
     bf.write_volume(src, bf.Volume(data))
     out = tmp_path / "out.nii.gz"
-    argv = [sys.executable, "-m", "birffd_cl", "warp", str(src), str(out), "-l", "figure2",
-            "--output-shape", "96,160,160", "-q"]
+    argv = [
+        sys.executable,
+        "-m",
+        "birffd_cl",
+        "warp",
+        str(src),
+        str(out),
+        "-l",
+        "figure2",
+        "--output-shape",
+        "96,160,160",
+        "-q",
+    ]
     t0 = time.perf_counter()
     assert subprocess.run(argv, timeout=300).returncode == 0
     full = time.perf_counter() - t0
@@ -137,9 +153,13 @@ def test_sigkill_during_birffd_warp(tmp_path):
 def test_remove_stale_temps_only_touches_its_targets_siblings(tmp_path):
     target = tmp_path / "a.nii.gz"
     past = time.time() - 2 * atomic.STALE_TEMP_SECONDS
-    names = {".a.tmp-deadbeef.nii.gz": True, ".a.tmp-0000000.nii.gz": False,
-             ".a.tmp-deadbeef.nii": False, ".ab.tmp-deadbeef.nii.gz": False,
-             "a.tmp-deadbeef.nii.gz": False}
+    names = {
+        ".a.tmp-deadbeef.nii.gz": True,
+        ".a.tmp-0000000.nii.gz": False,
+        ".a.tmp-deadbeef.nii": False,
+        ".ab.tmp-deadbeef.nii.gz": False,
+        "a.tmp-deadbeef.nii.gz": False,
+    }
     for name in names:
         (tmp_path / name).write_bytes(b"x")
         os.utime(tmp_path / name, (past, past))
@@ -154,8 +174,7 @@ def test_remove_stale_temps_only_touches_its_targets_siblings(tmp_path):
     old_dir.mkdir()
     (old_dir / "000.png").write_bytes(b"x")
     os.utime(old_dir, (past, past))
-    bf.write_volume(tmp_path / "slices" / "%03d.png",
-                    bf.Volume(np.zeros((2, 3, 4), np.uint8)))
+    bf.write_volume(tmp_path / "slices" / "%03d.png", bf.Volume(np.zeros((2, 3, 4), np.uint8)))
     assert not old_dir.exists() and (tmp_path / "slices" / "001.png").exists()
 
 
@@ -180,22 +199,27 @@ def one_line_exit_2(capsys, *argv):
 def test_build_failure_through_the_cli(monkeypatch, capsys, tmp_path, small_input):
     rt = opencl.get_runtime()
     real = opencl.kernel_source
-    monkeypatch.setattr(opencl, "kernel_source",
-                        lambda name: "this is not OpenCL C;" if name == "warp.cl" else real(name))
+    monkeypatch.setattr(
+        opencl,
+        "kernel_source",
+        lambda name: "this is not OpenCL C;" if name == "warp.cl" else real(name),
+    )
     monkeypatch.setattr(rt, "_programs", {})
     monkeypatch.setattr(rt, "_kernels", {})
     out = tmp_path / "out.nii.gz"
     err = one_line_exit_2(capsys, "warp", small_input, out, "-l", "figure2")
     assert "OpenCL build of warp failed" in err and "--backend numpy is the fallback" in err
     assert not out.exists()
-    assert main(["warp", str(small_input), str(out), "-l", "figure2", "--backend", "numpy",
-                 "-q"]) == 0
+    assert (
+        main(["warp", str(small_input), str(out), "-l", "figure2", "--backend", "numpy", "-q"]) == 0
+    )
     assert out.exists()
 
 
 def _raise(exc):
     def fail(*args, **kwargs):
         raise exc
+
     return fail
 
 
@@ -206,8 +230,11 @@ def test_out_of_resources_during_enqueue(monkeypatch, capsys, tmp_path, small_in
     if error == "MemoryError":
         exc = cl.MemoryError("clEnqueueNDRangeKernel failed: MEM_OBJECT_ALLOCATION_FAILURE")
     else:
-        exc = cl.RuntimeError(cl._cl._ErrorRecord(
-            "clEnqueueNDRangeKernel failed: OUT_OF_RESOURCES", -5, "clEnqueueNDRangeKernel"))
+        exc = cl.RuntimeError(
+            cl._cl._ErrorRecord(
+                "clEnqueueNDRangeKernel failed: OUT_OF_RESOURCES", -5, "clEnqueueNDRangeKernel"
+            )
+        )
     monkeypatch.setattr(launch, "launch_warp", _raise(exc))
     monkeypatch.setattr(launch, "launch_jacobian", _raise(exc))
     vol = bf.read_volume(small_input)
@@ -216,7 +243,7 @@ def test_out_of_resources_during_enqueue(monkeypatch, capsys, tmp_path, small_in
         bf.warp_volume(vol, ffd)
     text = str(info.value)
     assert "OpenCL failed on" in text and "warping output planes" in text
-    assert ("MEM_OBJECT_ALLOCATION_FAILURE" in text or "OUT_OF_RESOURCES" in text)
+    assert "MEM_OBJECT_ALLOCATION_FAILURE" in text or "OUT_OF_RESOURCES" in text
     assert "smaller memory limit" in text and "backend='numpy'" in text
     with pytest.raises(opencl.OpenCLRuntimeError, match="Jacobian"):
         bf.jacobian_map(vol.data, ffd)
@@ -227,22 +254,39 @@ def test_out_of_resources_during_enqueue(monkeypatch, capsys, tmp_path, small_in
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("POCL_CACHE_DIR", "PYOPENCL_CTX",
-                                                            "BIRFFD_DEVICE")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("POCL_CACHE_DIR", "PYOPENCL_CTX", "BIRFFD_DEVICE")
+    }
     env.update(extra)
     return env
 
 
 def test_no_opencl_device_cli_subprocess(tmp_path, small_input):
-    argv = [sys.executable, "-m", "birffd_cl", "warp", str(small_input),
-            str(tmp_path / "out.npy"), "-l", "figure2"]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300,
-                          env=_env(POCL_DEVICES="nosuch"))
+    argv = [
+        sys.executable,
+        "-m",
+        "birffd_cl",
+        "warp",
+        str(small_input),
+        str(tmp_path / "out.npy"),
+        "-l",
+        "figure2",
+    ]
+    proc = subprocess.run(
+        argv, capture_output=True, text=True, timeout=300, env=_env(POCL_DEVICES="nosuch")
+    )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
     assert "no OpenCL device" in proc.stderr and "--backend numpy is the fallback" in proc.stderr
     assert not (tmp_path / "out.npy").exists()
-    proc = subprocess.run(argv + ["--backend", "numpy", "-q"], capture_output=True, text=True,
-                          timeout=300, env=_env(POCL_DEVICES="nosuch"))
+    proc = subprocess.run(
+        argv + ["--backend", "numpy", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=_env(POCL_DEVICES="nosuch"),
+    )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "out.npy").exists()
 
@@ -260,9 +304,15 @@ for order in (0, 1, 3):
 def test_two_processes_share_a_fresh_pocl_cache(tmp_path, small_input):
     cache = tmp_path / "pocl-cache"
     env = _env(POCL_CACHE_DIR=str(cache))
-    procs = [subprocess.Popen([sys.executable, "-c", CONCURRENT, str(small_input),
-                               str(tmp_path / f"p{n}")], env=env, stderr=subprocess.PIPE,
-                              text=True) for n in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", CONCURRENT, str(small_input), str(tmp_path / f"p{n}")],
+            env=env,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for n in range(2)
+    ]
     errors = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errors
     assert cache.is_dir() and any(cache.rglob("*"))

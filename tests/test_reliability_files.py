@@ -67,7 +67,7 @@ def test_byte_mutation_loop_never_escapes(tmp_path, ext):
             for _ in range(rng.randint(1, 8)):
                 b[rng.randrange(len(b))] = rng.randrange(256)
         elif kind == 1:
-            b = b[:rng.randrange(len(b))]
+            b = b[: rng.randrange(len(b))]
         elif kind == 2:
             p = rng.randrange(min(len(b), 400))
             b[p:p] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
@@ -113,20 +113,23 @@ def test_npy_header_claiming_1e12_voxels(tmp_path):
         path = tmp_path / "huge.npy"
         with open(path, "wb") as fh:
             np.lib.format.write_array_header_1_0(
-                fh, {"descr": descr, "fortran_order": False, "shape": shape})
+                fh, {"descr": descr, "fortran_order": False, "shape": shape}
+            )
             fh.write(b"\0" * 4096)
         expect_clear(path, "truncated file or corrupt header")
     path = tmp_path / "obj.npy"
     with open(path, "wb") as fh:
         np.lib.format.write_array_header_1_0(
-            fh, {"descr": "|O", "fortran_order": False, "shape": (2, 2, 2)})
+            fh, {"descr": "|O", "fortran_order": False, "shape": (2, 2, 2)}
+        )
         fh.write(b"\0" * 64)
     expect_clear(path, "not numeric")
 
 
 @pytest.mark.parametrize("ext", ["nii", "nii.gz"])
-@pytest.mark.parametrize("dims", [(10000, 10000, 10000), (32767, 32767, 32767), (-5, 4, 4),
-                                  (0, 4, 4)])
+@pytest.mark.parametrize(
+    "dims", [(10000, 10000, 10000), (32767, 32767, 32767), (-5, 4, 4), (0, 4, 4)]
+)
 def test_nifti_header_claiming_huge_or_no_dimensions(tmp_path, ext, dims):
     raw = bytearray(written(tmp_path, "nii").read_bytes())
     struct.pack_into("<8h", raw, 40, 3, *dims, 1, 1, 1, 1)
@@ -136,8 +139,7 @@ def test_nifti_header_claiming_huge_or_no_dimensions(tmp_path, ext, dims):
 
 
 def test_tiff_claiming_huge_dimensions(tmp_path):
-    raw = bytearray(written(tmp_path, "tif", bf.Volume(np.zeros((2, 4, 4), np.uint8)))
-                    .read_bytes())
+    raw = bytearray(written(tmp_path, "tif", bf.Volume(np.zeros((2, 4, 4), np.uint8))).read_bytes())
     assert raw[:4] == b"II*\0"
     offset = struct.unpack_from("<I", raw, 4)[0]
     for k in range(struct.unpack_from("<H", raw, offset)[0]):
@@ -152,8 +154,10 @@ def test_tiff_claiming_huge_dimensions(tmp_path):
     expect_clear(tmp_path / "huge.tif")
 
 
-@pytest.mark.parametrize("extent", ["0 99999 0 99999 0 99999", "0 2999 0 2999 0 2999",
-                                    "0 -5 0 3 0 1", "0 3 0 3", "a b c d e f"])
+@pytest.mark.parametrize(
+    "extent",
+    ["0 99999 0 99999 0 99999", "0 2999 0 2999 0 2999", "0 -5 0 3 0 1", "0 3 0 3", "a b c d e f"],
+)
 def test_vti_extent_claiming_huge_or_negative_size(tmp_path, extent):
     """VTK allocates what the extent says and aborts the process on std::bad_alloc: the
     extent is checked against the file size and the memory before VTK reads it."""
@@ -163,19 +167,20 @@ def test_vti_extent_claiming_huge_or_negative_size(tmp_path, extent):
     expect_clear(tmp_path / "huge.vti")
 
 
-@pytest.mark.parametrize("field,value", [(0, 4_000_000_000), (0, 100_000_000), (2, 4_000_000_000),
-                                         (1, 1)])
+@pytest.mark.parametrize(
+    "field,value", [(0, 4_000_000_000), (0, 100_000_000), (2, 4_000_000_000), (1, 1)]
+)
 def test_vti_compressed_block_header_claiming_huge_sizes(tmp_path, field, value):
     """nblocks = 4e9 in the compression header made VTK throw std::bad_alloc (abort)."""
     path = written(tmp_path, "vti", bf.Volume(np.zeros((2, 4, 4), np.float32)))
     text = path.read_bytes()
     start = text.index(b'format="binary"')
     start = text.index(b">", start) + 1
-    while text[start:start + 1].isspace():
+    while text[start : start + 1].isspace():
         start += 1
-    header = list(struct.unpack("<3I", base64.b64decode(text[start:start + 16])))
+    header = list(struct.unpack("<3I", base64.b64decode(text[start : start + 16])))
     header[field] = value
-    text = text[:start] + base64.b64encode(struct.pack("<3I", *header)) + text[start + 16:]
+    text = text[:start] + base64.b64encode(struct.pack("<3I", *header)) + text[start + 16 :]
     path.write_bytes(text)
     expect_clear(path, "corrupt file")
 
@@ -194,8 +199,11 @@ def test_vti_written_by_vtk_in_every_encoding_still_reads(tmp_path):
     arr = numpy_support.numpy_to_vtk(data.ravel(), deep=True)
     arr.SetName("v")
     img.GetPointData().SetScalars(arr)
-    for n, (mode, encode, comp, u64, big) in enumerate(itertools.product(
-            ("Binary", "Appended", "Ascii"), (0, 1), ("None", "ZLib", "LZ4"), (0, 1), (0, 1))):
+    for n, (mode, encode, comp, u64, big) in enumerate(
+        itertools.product(
+            ("Binary", "Appended", "Ascii"), (0, 1), ("None", "ZLib", "LZ4"), (0, 1), (0, 1)
+        )
+    ):
         w = vtk.vtkXMLImageDataWriter()
         w.SetInputData(img)
         w.SetFileName(str(tmp_path / f"e{n}.vti"))
@@ -213,7 +221,8 @@ def test_huge_header_cli_is_one_line(tmp_path, capsys):
     path = tmp_path / "huge.npy"
     with open(path, "wb") as fh:
         np.lib.format.write_array_header_1_0(
-            fh, {"descr": "<f4", "fortran_order": False, "shape": (10**4, 10**4, 10**4)})
+            fh, {"descr": "<f4", "fortran_order": False, "shape": (10**4, 10**4, 10**4)}
+        )
     one_line_exit_2(capsys, "info", path)
     err = one_line_exit_2(capsys, "warp", path, tmp_path / "out.nii.gz", "-l", "figure2")
     assert "corrupt header" in err and not (tmp_path / "out.nii.gz").exists()
@@ -245,17 +254,23 @@ def test_symlinked_inputs(tmp_path, capsys):
 
 
 def _read_as_nobody(path, twin) -> subprocess.CompletedProcess:
-    code = ("import contextlib, io, os, sys\n"
-            "from birffd_cl.apps.cli import main\n"
-            "with contextlib.redirect_stdout(io.StringIO()), \\\n"
-            "        contextlib.redirect_stderr(io.StringIO()):\n"
-            "    main(['info', sys.argv[2]]); main(['info', sys.argv[2] + '.missing.npy'])\n"
-            "if os.getuid() == 0:\n"  # everything is imported: now drop to nobody
-            "    os.setgid(65534); os.setuid(65534)\n"
-            "sys.exit(main(['info', sys.argv[1]]))\n")
-    return subprocess.run([sys.executable, "-c", code, str(path), str(twin)],
-                          capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "HOME": "/tmp"})
+    code = (
+        "import contextlib, io, os, sys\n"
+        "from birffd_cl.apps.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()), \\\n"
+        "        contextlib.redirect_stderr(io.StringIO()):\n"
+        "    main(['info', sys.argv[2]]); main(['info', sys.argv[2] + '.missing.npy'])\n"
+        "if os.getuid() == 0:\n"  # everything is imported: now drop to nobody
+        "    os.setgid(65534); os.setuid(65534)\n"
+        "sys.exit(main(['info', sys.argv[1]]))\n"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", code, str(path), str(twin)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "HOME": "/tmp"},
+    )
 
 
 def test_unreadable_file(tmp_path):
@@ -345,8 +360,9 @@ def test_binary_and_huge_lattice_files(tmp_path, capsys):
         fh.truncate(17 << 20)  # sparse, 17 MiB of zeros
     with pytest.raises(bf.LatticeFileError, match="too large"):
         load_lattice(tmp_path / "big.json")
-    one_line_exit_2(capsys, "warp", written(tmp_path, "npy"), tmp_path / "o.npy", "-l",
-                    tmp_path / "big.json")
+    one_line_exit_2(
+        capsys, "warp", written(tmp_path, "npy"), tmp_path / "o.npy", "-l", tmp_path / "big.json"
+    )
     assert not (tmp_path / "o.npy").exists()
 
 
@@ -360,14 +376,21 @@ def test_batch_jacobian_and_animation_outputs_cannot_escape(tmp_path):
 
     root = tmp_path / "project"
     root.mkdir()
-    bf.write_volume(root / "in.npy", bf.Volume(np.random.default_rng(0).random((5, 6, 7))
-                                                .astype(np.float32)))
+    bf.write_volume(
+        root / "in.npy", bf.Volume(np.random.default_rng(0).random((5, 6, 7)).astype(np.float32))
+    )
     bf.save_lattice(root / "id.json", bf.BirationalFFD.identity(([-0.5] * 3, [6.5, 5.5, 4.5])))
-    doc = {"jobs": [{"input": "in.npy", "lattice": "id.json", "output": "ok.npy",
-                     "jacobian": "../jac.npy"}],
-           "animation": {"input": "in.npy", "frames": 2, "output": "../frames/f_%02d.npy",
-                         "keyframes": [{"time": 0, "lattice": "id.json"},
-                                       {"time": 1, "lattice": "id.json"}]}}
+    doc = {
+        "jobs": [
+            {"input": "in.npy", "lattice": "id.json", "output": "ok.npy", "jacobian": "../jac.npy"}
+        ],
+        "animation": {
+            "input": "in.npy",
+            "frames": 2,
+            "output": "../frames/f_%02d.npy",
+            "keyframes": [{"time": 0, "lattice": "id.json"}, {"time": 1, "lattice": "id.json"}],
+        },
+    }
     (root / "jobs.json").write_text(json.dumps(doc))
     summary = run_batch(root / "jobs.json", quiet=True)
     assert len(summary.failed) == 3 and not summary.ok
@@ -386,8 +409,11 @@ def test_valid_file_too_big_for_memory_is_refused_before_reading(tmp_path, monke
     else:
         path = written(tmp_path, ext)
     monkeypatch.setattr(memory, "available_memory", lambda: 64)  # 64 bytes "available"
-    msg = expect_clear(path) if ext != "slices" else str(
-        pytest.raises(bf.VolumeFileError, bf.read_volume, path).value)
+    msg = (
+        expect_clear(path)
+        if ext != "slices"
+        else str(pytest.raises(bf.VolumeFileError, bf.read_volume, path).value)
+    )
     assert "memory available" in msg
     monkeypatch.setattr(memory, "available_memory", lambda: None)
     np.testing.assert_array_equal(bf.read_volume(path).data, VOLUME.data)

@@ -46,8 +46,7 @@ def check_solve(cp, free=None, tol=None) -> str:
         x = ffd.forward(SAMPLE)
         assert np.all(np.isfinite(x))
         back = ffd.inverse(x)
-        n, m = closed_form.numerators(
-            closed_form.plane_values(ffd.inverse_coefficients(), x))
+        n, m = closed_form.numerators(closed_form.plane_values(ffd.inverse_coefficients(), x))
     limit = max(ROUND_TRIP, 100 * (tol or DEFAULT_TOL))
     assert np.abs(back - SAMPLE).max() <= limit
     scale = np.abs(n) + np.abs(m)
@@ -93,24 +92,44 @@ def adversarial_nets(draw):
     cp = base_net(kind, rng)
     diameter = np.ptp(cp.reshape(8, 3), axis=0).max()
     flat = cp.reshape(8, 3)
-    mutation = draw(st.sampled_from(
-        ["none", "none", "nan", "inf", "repeat", "planar_edge", "planar_edge", "jitter",
-         "collapse", "swap"]))
+    mutation = draw(
+        st.sampled_from(
+            [
+                "none",
+                "none",
+                "nan",
+                "inf",
+                "repeat",
+                "planar_edge",
+                "planar_edge",
+                "jitter",
+                "collapse",
+                "swap",
+            ]
+        )
+    )
     if mutation == "nan":
         flat[draw(st.integers(0, 7)), draw(st.integers(0, 2))] = np.nan
     elif mutation == "inf":
         flat[draw(st.integers(0, 7)), draw(st.integers(0, 2))] = draw(
-            st.sampled_from([np.inf, -np.inf]))
+            st.sampled_from([np.inf, -np.inf])
+        )
     elif mutation == "repeat":
         a, b = draw(st.lists(st.integers(0, 7), min_size=2, max_size=2, unique=True))
         flat[a] = flat[b] + draw(st.sampled_from([0.0, 1e-12, 1e-9])) * diameter
     elif mutation == "planar_edge":  # a face pushed just inside / outside the tolerance
         ratio = draw(st.sampled_from([0.25, 0.5, 0.9, 0.99, 1.0, 1.01, 1.1, 2.0, 10.0]))
-        cp = face_normal_push(cp, draw(st.integers(0, 2)), draw(st.integers(0, 1)),
-                              draw(st.integers(0, 3)), 2 * ratio * DEFAULT_TOL * diameter)
+        cp = face_normal_push(
+            cp,
+            draw(st.integers(0, 2)),
+            draw(st.integers(0, 1)),
+            draw(st.integers(0, 3)),
+            2 * ratio * DEFAULT_TOL * diameter,
+        )
     elif mutation == "jitter":
         cp = cp + rng.normal(size=cp.shape) * diameter * 10.0 ** draw(
-            st.sampled_from([-12, -9, -8, -7, -3, -1]))
+            st.sampled_from([-12, -9, -8, -7, -3, -1])
+        )
     elif mutation == "collapse":  # a face flattened onto a line
         axis = draw(st.integers(0, 2))
         idx = [slice(None)] * 3
@@ -122,11 +141,18 @@ def adversarial_nets(draw):
         flat[[a, b]] = flat[[b, a]]
     cp = np.asarray(cp).reshape(2, 2, 2, 3)
     with np.errstate(all="ignore"):
-        cp = cp * 10.0 ** draw(st.sampled_from([0] * 8 + [-320, -300, -150, -12, 12, 150, 300,
-                                                          307]))
+        cp = cp * 10.0 ** draw(
+            st.sampled_from([0] * 8 + [-320, -300, -150, -12, 12, 150, 300, 307])
+        )
         cp = cp + draw(st.sampled_from([0.0] * 6 + [1e3, 1e9, 1e15, 1e250, -1e307]))
-    free = draw(st.one_of(st.none(), st.lists(
-        st.floats(1e-3, 1e3) | st.sampled_from([1e-300, 1e300]), min_size=4, max_size=4)))
+    free = draw(
+        st.one_of(
+            st.none(),
+            st.lists(
+                st.floats(1e-3, 1e3) | st.sampled_from([1e-300, 1e300]), min_size=4, max_size=4
+            ),
+        )
+    )
     return cp, free
 
 
@@ -139,10 +165,12 @@ def test_adversarial_nets_all_permutations(case):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=24,
-                max_size=24),
-       st.one_of(st.none(), st.lists(st.floats(allow_nan=True, allow_infinity=True),
-                                     min_size=4, max_size=4)))
+@given(
+    st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=24, max_size=24),
+    st.one_of(
+        st.none(), st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=4, max_size=4)
+    ),
+)
 def test_arbitrary_floats(values, free):
     """Any 24 floats and 4 free weights: a map that holds or `NotBirationalError`."""
     check_solve(np.array(values).reshape(2, 2, 2, 3), free)

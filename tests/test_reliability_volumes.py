@@ -184,8 +184,17 @@ def test_cli_huge_output_is_one_line_exit_2(tmp_path, capsys):
     from birffd_cl.apps.cli import main
 
     bf.write_volume(tmp_path / "in.npy", bf.Volume(np.zeros((4, 4, 4), np.float32)))
-    rc = main(["warp", str(tmp_path / "in.npy"), str(tmp_path / "out.nii.gz"), "-l", "figure2",
-               "--output-shape", "100000,100000,100000"])
+    rc = main(
+        [
+            "warp",
+            str(tmp_path / "in.npy"),
+            str(tmp_path / "out.nii.gz"),
+            "-l",
+            "figure2",
+            "--output-shape",
+            "100000,100000,100000",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "out of memory" in err and "--output-shape" in err
     assert not (tmp_path / "out.nii.gz").exists()
@@ -212,19 +221,29 @@ def test_bitwise_identical_in_a_fresh_process(tmp_path):
     """A new process (new OpenCL context, kernels from the PoCL cache) gives the same bits."""
     data = np.random.default_rng(9).random(SHAPE).astype(np.float32)
     np.save(tmp_path / "in.npy", data)
-    code = ("import sys, hashlib, numpy as np, birffd_cl as bf\n"
-            "sys.path.insert(0, sys.argv[2])\n"
-            "from test_reliability_volumes import box_net\n"
-            "d = np.load(sys.argv[1])\n"
-            "for order in (0, 1, 3):\n"
-            "    out = bf.warp(d, box_net(), order=order, output_shape=(9, 10, 11))\n"
-            "    print(hashlib.sha256(out.tobytes()).hexdigest())\n")
+    code = (
+        "import sys, hashlib, numpy as np, birffd_cl as bf\n"
+        "sys.path.insert(0, sys.argv[2])\n"
+        "from test_reliability_volumes import box_net\n"
+        "d = np.load(sys.argv[1])\n"
+        "for order in (0, 1, 3):\n"
+        "    out = bf.warp(d, box_net(), order=order, output_shape=(9, 10, 11))\n"
+        "    print(hashlib.sha256(out.tobytes()).hexdigest())\n"
+    )
     here = str(__import__("pathlib").Path(__file__).parent)
-    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "in.npy"), here],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "in.npy"), here],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     import hashlib
 
-    mine = [hashlib.sha256(bf.warp(data, box_net(), order=o, output_shape=(9, 10, 11))
-                           .tobytes()).hexdigest() for o in (0, 1, 3)]
+    mine = [
+        hashlib.sha256(
+            bf.warp(data, box_net(), order=o, output_shape=(9, 10, 11)).tobytes()
+        ).hexdigest()
+        for o in (0, 1, 3)
+    ]
     assert proc.stdout.split() == mine

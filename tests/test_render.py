@@ -352,10 +352,15 @@ def test_missing_gl_is_a_clear_error_not_a_crash(tmp_path):
         f"render_volume(v, {str(tmp_path / 'm.png')!r}, style='mip')\n"
         "print('MIP OK')\n"
     )
-    env = {**os.environ, "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent.json",
-           "LIBGL_DRIVERS_PATH": "/nonexistent", "DISPLAY": ""}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=env, timeout=180)
+    env = {
+        **os.environ,
+        "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent.json",
+        "LIBGL_DRIVERS_PATH": "/nonexistent",
+        "DISPLAY": "",
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "MIP OK" in proc.stdout
     if "CLEAR" not in proc.stdout:

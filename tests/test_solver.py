@@ -52,7 +52,8 @@ def test_figure3_weights_exact_and_apex():
 def test_round_trip_all_permutations(example, perm):
     cp, free, weights = (
         (fig2(), [float(w) for w in FIG2_FREE], weight_array(FIG2_WEIGHTS))
-        if example == "fig2" else (fig3(), None, weight_array(FIG3_WEIGHTS))
+        if example == "fig2"
+        else (fig3(), None, weight_array(FIG3_WEIGHTS))
     )
     base = solve(cp, free)
     ffd = solve(permute_net(cp, perm), permute_free(free or [1, 1, 1, 1], perm))
@@ -92,8 +93,11 @@ def test_random_hexahedral_nets(seed, scale):
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**32 - 1), at_infinity=st.booleans(),
-       scale=st.sampled_from([1e-2, 1.0, 300.0]))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    at_infinity=st.booleans(),
+    scale=st.sampled_from([1e-2, 1.0, 300.0]),
+)
 def test_random_apex_nets(seed, at_infinity, scale):
     rng = np.random.default_rng(seed)
     cp = random_apex_net(rng, at_infinity=at_infinity, scale=scale)
@@ -115,8 +119,12 @@ def test_apex_at_infinity_unit_weights_remark_4_3():
     # Parallel lines over a parallelogram: Σ0 ∥ Σ1 and T0 ∥ T1, quadric Υ faces.
     base = np.array([[[0, 0], [0.3, 1.0]], [[1.2, 0.1], [1.5, 1.1]]])
     heights = np.array([[[0.0, 1.0], [0.2, 1.4]], [[-0.1, 0.8], [0.3, 1.1]]])
-    cp = np.concatenate([np.broadcast_to(base[:, :, None, :], (2, 2, 2, 2)),
-                         heights[..., None]], axis=-1) @ np.diag([1.0, 1.0, 2.0]).T
+    cp = (
+        np.concatenate(
+            [np.broadcast_to(base[:, :, None, :], (2, 2, 2, 2)), heights[..., None]], axis=-1
+        )
+        @ np.diag([1.0, 1.0, 2.0]).T
+    )
     cp = cp @ random_rotation_fixed().T + [3.0, -1.0, 2.0]
     ffd = solve(cp)
     assert ffd.kind == "112"
@@ -137,8 +145,10 @@ def test_parallelepiped_unit_weights_remark_3_4():
         assert ffd.kind == "111"
         np.testing.assert_allclose(ffd.weights, np.ones((2, 2, 2)), rtol=1e-12)
         p = cube_points(200)
-        edges = np.stack([cp[1, 0, 0] - cp[0, 0, 0], cp[0, 1, 0] - cp[0, 0, 0],
-                          cp[0, 0, 1] - cp[0, 0, 0]], axis=1)
+        edges = np.stack(
+            [cp[1, 0, 0] - cp[0, 0, 0], cp[0, 1, 0] - cp[0, 0, 0], cp[0, 0, 1] - cp[0, 0, 0]],
+            axis=1,
+        )
         np.testing.assert_allclose(ffd.forward(p), cp[0, 0, 0] + p @ edges.T, atol=1e-12)
 
 
@@ -165,20 +175,28 @@ def test_identity_box():
     np.testing.assert_array_equal(ffd.weights, np.ones((2, 2, 2)))
 
 
-@pytest.mark.parametrize("make", [lambda: solve(fig2(), [1, 1, 2 / 3, 1]), lambda: solve(fig3()),
-                                  lambda: solve(permute_net(fig3(), (2, 0, 1)))])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: solve(fig2(), [1, 1, 2 / 3, 1]),
+        lambda: solve(fig3()),
+        lambda: solve(permute_net(fig3(), (2, 0, 1))),
+    ],
+)
 def test_jacobians(make):
     ffd = make()
     p = RNG.uniform(0.05, 0.95, size=(50, 3))
     jac = ffd.jacobian(p)
     h = 1e-6
-    fd = np.stack([(ffd.forward(p + h * e) - ffd.forward(p - h * e)) / (2 * h)
-                   for e in np.eye(3)], axis=-1)
+    fd = np.stack(
+        [(ffd.forward(p + h * e) - ffd.forward(p - h * e)) / (2 * h) for e in np.eye(3)], axis=-1
+    )
     np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-7)
     x = ffd.forward(p)
     ijac = ffd.inverse_jacobian(x)
-    fdi = np.stack([(ffd.inverse(x + h * e) - ffd.inverse(x - h * e)) / (2 * h)
-                    for e in np.eye(3)], axis=-1)
+    fdi = np.stack(
+        [(ffd.inverse(x + h * e) - ffd.inverse(x - h * e)) / (2 * h) for e in np.eye(3)], axis=-1
+    )
     np.testing.assert_allclose(ijac, fdi, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(ijac, np.linalg.inv(jac), rtol=1e-9, atol=1e-12)
 
@@ -269,9 +287,14 @@ def test_reject_property_c():
 
 
 def test_reject_configuration_1():
-    planes = [np.array([0.0, 1, 0, 0]), np.array([1.0, -1, 0, 0]),
-              np.array([0.0, 0, 1, 0]), np.array([1.0, 0, -1, 0]),
-              np.array([0.0, 0, 0, 1]), np.array([1.0, 0.0, 0, -1])]
+    planes = [
+        np.array([0.0, 1, 0, 0]),
+        np.array([1.0, -1, 0, 0]),
+        np.array([0.0, 0, 1, 0]),
+        np.array([1.0, 0, -1, 0]),
+        np.array([0.0, 0, 0, 1]),
+        np.array([1.0, 0.0, 0, -1]),
+    ]
     planes[1] = np.array([1.0, -1, 0, -1.6])  # Σ1 tilted: crosses Σ0 inside the box
     with pytest.raises(NotBirationalError, match=r"Configuration 1 .* control point p\d{3}"):
         from_planes(*planes)
@@ -319,8 +342,14 @@ def test_reject_three_planes_through_one_line():
 
 def test_reject_zero_delta_planes_without_a_vertex():
     # Σ1 coincides with T1: the planes of vertex p11k share a line (Δ11k = 0).
-    planes = [[0, 1, 0, 0], [1, -1, -1, 0], [0, 0, 1, 0], [1, -1, -1, 0],
-              [0, 0, 0, 1], [1, 0, 0, -1]]
+    planes = [
+        [0, 1, 0, 0],
+        [1, -1, -1, 0],
+        [0, 0, 1, 0],
+        [1, -1, -1, 0],
+        [0, 0, 0, 1],
+        [1, 0, 0, -1],
+    ]
     with pytest.raises(NotBirationalError, match="do not meet in one point"):
         from_planes(*planes)
 
@@ -378,8 +407,12 @@ def test_snap_rejects_unknown_kind():
 
 def test_from_planes_reproduces_figure2():
     planes = [
-        [8, 4, 1, 0], [10, -20, 7.5, 0], [24, -14.5, 16, -9], [24, -0.5, -16, 3],
-        [0, 0, 0, 1], [6, 2, 0, -3],
+        [8, 4, 1, 0],
+        [10, -20, 7.5, 0],
+        [24, -14.5, 16, -9],
+        [24, -0.5, -16, 3],
+        [0, 0, 0, 1],
+        [6, 2, 0, -3],
     ]
     ffd = from_planes(*planes, free_weights=[1, 1, 2 / 3, 1])
     np.testing.assert_allclose(ffd.control_points, fig2(), atol=1e-12)

@@ -198,8 +198,9 @@ def test_voxel_variant_mass_preservation(kind):
     shape = (30, 30, 30)
     vol = smooth_volume(shape, seed=10).astype(np.float32)
     geom = place(ffd, shape)
-    kw = dict(order=1, mode="constant", mass_preserving=True, output_spacing=geom["spacing"],
-              **geom)
+    kw = dict(
+        order=1, mode="constant", mass_preserving=True, output_spacing=geom["spacing"], **geom
+    )
     cl = warp(vol, ffd, variant="voxel", **kw)
     ref = warp(vol, ffd, backend="numpy", **kw)
     # As the row variant's test: sums within 1%, and far from it without the factor.
@@ -221,8 +222,18 @@ def test_voxel_variant_mass_preservation(kind):
     pn, n = reference_params(ffd, shape, geom, output_spacing=geom["spacing"])
     inside = np.all((pn >= 0) & (pn <= n), axis=-1)
     assert np.ptp(factor[inside]) > 0.5  # a real, varying volume change
-    assert_matches_reference(cl, ref, vol, pn, n, 1, "constant", np.float32, scale=factor,
-                             rel=48 * np.finfo(np.float32).eps)
+    assert_matches_reference(
+        cl,
+        ref,
+        vol,
+        pn,
+        n,
+        1,
+        "constant",
+        np.float32,
+        scale=factor,
+        rel=48 * np.finfo(np.float32).eps,
+    )
 
 
 @pytest.mark.parametrize("dtype", ["uint8", "uint16", "int16", "float16", "float32", "float64"])
@@ -242,8 +253,9 @@ def test_opencl_matches_reference_dtypes(dtype, order):
         # reference's exactly that of its float64 result, the kernels' within half a unit
         # of it (plus the float32 tolerance; saturation is 1-Lipschitz).
         info = np.iinfo(dtype)
-        exact = np.clip(warp(vol, ffd, backend="numpy", output_dtype=np.float64, **kw),
-                        info.min, info.max)
+        exact = np.clip(
+            warp(vol, ffd, backend="numpy", output_dtype=np.float64, **kw), info.min, info.max
+        )
         np.testing.assert_array_equal(ref, np.rint(exact).astype(dtype))
         assert_matches_reference(cl, exact, vol, pn, n, order, "constant", dtype)
 
@@ -325,8 +337,15 @@ def test_parallelepiped_equals_scipy_affine_transform():
     for order in (1, 3):
         for backend in ("opencl", "numpy"):
             src = vol if backend == "numpy" else vol.astype(np.float32)
-            ours = warp(src, ffd, order=order, mode="nearest",
-                        output_shape=out_shape, backend=backend, **geom)
+            ours = warp(
+                src,
+                ffd,
+                order=order,
+                mode="nearest",
+                output_shape=out_shape,
+                backend=backend,
+                **geom,
+            )
             in_grid = Grid(vol.shape, geom["spacing"], geom["origin"])
             out_grid = output_grid(ffd, in_grid, output_shape=out_shape)
             # Output index (z, y, x) -> input index (z, y, x): affine, from the exact inverse.
@@ -337,8 +356,9 @@ def test_parallelepiped_equals_scipy_affine_transform():
             m_xyz = np.stack(cols, axis=1)
             matrix = m_xyz[::-1, ::-1]
             offset = base[::-1]
-            theirs = ndimage.affine_transform(vol, matrix, offset, output_shape=out_shape,
-                                              order=order, mode="nearest")
+            theirs = ndimage.affine_transform(
+                vol, matrix, offset, output_shape=out_shape, order=order, mode="nearest"
+            )
             pn, nn = reference_params(ffd, vol.shape, geom, output_shape=out_shape)
             inside = np.all((pn >= 0) & (pn <= nn), axis=-1)
             # float32: the module docstring's bound. float64 (ours and scipy's): the same
@@ -347,8 +367,7 @@ def test_parallelepiped_equals_scipy_affine_transform():
             # coordinates built from it). Measured: 1.1e-14 (orders 1 and 3) vs 8e-14, 1.6e-13.
             eps32 = np.finfo(np.float32).eps
             lip = sum(np.abs(np.diff(vol, axis=a)).max() for a in range(3))
-            tol = ((2 if order == 3 else 1) * lip * PARAM_ERROR_BOUND * nn.max()
-                   + 16 * eps32)
+            tol = (2 if order == 3 else 1) * lip * PARAM_ERROR_BOUND * nn.max() + 16 * eps32
             if backend == "numpy":
                 tol *= 2 * np.finfo(np.float64).eps / eps32
             np.testing.assert_allclose(ours[inside], theirs[inside], atol=tol, rtol=0)
@@ -430,12 +449,20 @@ def test_memory_limit_slabs_and_memmap(tmp_path):
     geom = place(ffd, vol.shape)
     kw = dict(order=1, output_shape=(40, 36, 38), **geom)
     one = warp(vol, ffd, **kw)
-    out = np.lib.format.open_memmap(tmp_path / "out.npy", mode="w+", dtype=np.float32,
-                                    shape=(40, 36, 38))
+    out = np.lib.format.open_memmap(
+        tmp_path / "out.npy", mode="w+", dtype=np.float32, shape=(40, 36, 38)
+    )
     stats = WarpStats()
     done = []
-    warp(mm, ffd, out=out, memory_limit=200_000, stats=stats,
-         progress=lambda i, n: done.append((i, n)), **kw)
+    warp(
+        mm,
+        ffd,
+        out=out,
+        memory_limit=200_000,
+        stats=stats,
+        progress=lambda i, n: done.append((i, n)),
+        **kw,
+    )
     assert stats.slabs >= 3 and done[-1] == (stats.slabs, stats.slabs)
     assert 0 < stats.copied_input_bytes < stats.slabs * vol.nbytes
     np.testing.assert_array_equal(np.asarray(out), one)
@@ -462,8 +489,13 @@ def test_jacobian_map_against_finite_differences(kind, backend):
     inside = np.all((stu >= 0) & (stu <= 1), axis=1)
     box_lo, box_hi = in_grid.box()
     h = 1e-6
-    fd = np.stack([(ffd.forward(stu[inside] + h * e) - ffd.forward(stu[inside] - h * e))
-                   / (2 * h) for e in np.eye(3)], axis=-1)
+    fd = np.stack(
+        [
+            (ffd.forward(stu[inside] + h * e) - ffd.forward(stu[inside] - h * e)) / (2 * h)
+            for e in np.eye(3)
+        ],
+        axis=-1,
+    )
     expected = np.linalg.det(fd) / np.prod(box_hi - box_lo)
     got = jac.reshape(-1)[inside]
     # Relative tolerance per voxel, derived:
@@ -490,8 +522,9 @@ def test_jacobian_map_against_finite_differences(kind, backend):
 
 def det_condition(m):
     """Condition number of 3x3 determinants `(n, 3, 3)`: sum of |terms| / |det|."""
-    terms = sum(np.abs(m[:, 0, i] * m[:, 1, j] * m[:, 2, k])
-                for i, j, k in itertools.permutations(range(3)))
+    terms = sum(
+        np.abs(m[:, 0, i] * m[:, 1, j] * m[:, 2, k]) for i, j, k in itertools.permutations(range(3))
+    )
     return terms / np.abs(np.linalg.det(m))
 
 
@@ -508,8 +541,9 @@ def test_mass_preservation(kind):
     vol = smooth_volume(shape, seed=10).astype(np.float32)
     geom = place(ffd, shape)
     # Output at the input spacing: sums compare directly.
-    kw = dict(order=1, mode="constant", mass_preserving=True, output_spacing=geom["spacing"],
-              **geom)
+    kw = dict(
+        order=1, mode="constant", mass_preserving=True, output_spacing=geom["spacing"], **geom
+    )
     for backend in ("opencl", "numpy"):
         out = warp(vol, ffd, backend=backend, **kw)
         # Stated tolerance: 1% (resampling a smooth density at the same resolution).
@@ -564,8 +598,12 @@ def test_points_opencl_match_numpy():
         # Measured: at most 1.05 eps32 diameters.
         cp = ffd.control_points.reshape(-1, 3)
         diameter = np.linalg.norm(cp[:, None] - cp[None], axis=-1).max()
-        np.testing.assert_allclose(ffd.forward(p, backend="opencl"), x,
-                                   atol=8 * np.finfo(np.float32).eps * diameter, rtol=0)
+        np.testing.assert_allclose(
+            ffd.forward(p, backend="opencl"),
+            x,
+            atol=8 * np.finfo(np.float32).eps * diameter,
+            rtol=0,
+        )
         np.testing.assert_allclose(ffd.inverse(x, backend="opencl"), p, atol=PARAM_ERROR_BOUND)
 
 
@@ -576,8 +614,11 @@ def test_voxel_box_against_world_corners(direction):
     by the input's own inverse affine: the index map is affine, so its extremes are at
     corners; then the stencil and the volume's bounds."""
     c, s = np.cos(0.4), np.sin(0.4)
-    dirs = {"axes": np.eye(3), "flipped": np.diag([1.0, -1.0, -1.0]),
-            "oblique": np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])}
+    dirs = {
+        "axes": np.eye(3),
+        "flipped": np.diag([1.0, -1.0, -1.0]),
+        "oblique": np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+    }
     in_grid = Grid(SHAPE, (0.7, 1.1, 0.9), (2.0, -3.0, 5.0), dirs[direction])
     ffd = NETS["112"]
     wmap = warpmap.build(ffd, in_grid, output_grid(ffd, in_grid, output_shape=(9, 10, 11)))
@@ -589,8 +630,9 @@ def test_voxel_box_against_world_corners(direction):
         plo, phi = np.sort(rng.uniform(-0.2, 1.2, (2, 3)), axis=0)
         stencil = int(rng.integers(0, 3))
         box = np.clip([plo, phi], 0.0, 1.0)
-        corners = np.array([[box[i][0], box[j][1], box[k][2]]
-                            for i, j, k in itertools.product((0, 1), repeat=3)])
+        corners = np.array(
+            [[box[i][0], box[j][1], box[k][2]] for i, j, k in itertools.product((0, 1), repeat=3)]
+        )
         world = lo_box + corners * (hi_box - lo_box)
         f = world @ to_index[1:, 1:].T + to_index[1:, 0]
         want_lo = np.clip(np.floor(f.min(axis=0)).astype(int) - stencil, 0, n - 1)
@@ -604,13 +646,20 @@ def test_fit_float32_rescales_only_far_out_plane_groups():
     of two when its largest coefficient is outside [2^-60, 2^60], into [1/2, 1): the map is
     unchanged (N / (N + M) of exactly scaled N and M: bitwise), float32 can hold it, and
     groups inside the range, bounds included, are left alone."""
-    base = compose_affine(NETS["112"].inverse_coefficients(),
-                          output_grid(NETS["112"], Grid(SHAPE), output_shape=(9, 10, 11))
-                          .index_to_world())
+    base = compose_affine(
+        NETS["112"].inverse_coefficients(),
+        output_grid(NETS["112"], Grid(SHAPE), output_shape=(9, 10, 11)).index_to_world(),
+    )
     pts = np.random.default_rng(6).uniform(0, 10, (500, 3))
     groups = ([0, 1], [2, 3, 4, 5])
-    for exponent, moved in ((60, False), (61, True), (-60, False), (-61, True),
-                            (100, True), (-100, True)):
+    for exponent, moved in (
+        (60, False),
+        (61, True),
+        (-60, False),
+        (-61, True),
+        (100, True),
+        (-100, True),
+    ):
         planes = base.reshape(3, 6, 4).copy()
         for axis in range(3):
             for g in groups:

@@ -27,8 +27,9 @@ def world_truth(volume: bf.Volume, deformation, out_affine: np.ndarray, out_shap
     n = np.array(volume.shape[::-1], float)
     slack = PARAM_ERROR_BOUND * n.max() + 1e-6
     with np.errstate(invalid="ignore"):
-        valid = np.all(np.isfinite(f), axis=1) & np.all((f >= -0.5 + slack)
-                                                        & (f <= n - 0.5 - slack), axis=1)
+        valid = np.all(np.isfinite(f), axis=1) & np.all(
+            (f >= -0.5 + slack) & (f <= n - 0.5 - slack), axis=1
+        )
         if order == 0:
             frac = f - np.floor(f)
             valid &= np.all(np.abs(frac - 0.5) > slack, axis=1)

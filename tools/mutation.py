@@ -80,8 +80,9 @@ def sample(args):
             keep |= {group[int((j + 0.5) * len(group) / k)].job_id for j in range(k)}
             print(f"{f}: {k} of {len(group)} mutants")
         drop = [it.job_id for g in groups.values() for it in g if it.job_id not in keep]
-        db.set_multiple_results(drop, WorkResult(output="not in the sample",
-                                                 worker_outcome=WorkerOutcome.SKIPPED))
+        db.set_multiple_results(
+            drop, WorkResult(output="not in the sample", worker_outcome=WorkerOutcome.SKIPPED)
+        )
         print(f"sample: {len(keep)} of {sum(map(len, groups.values()))} mutants")
 
 
@@ -98,9 +99,12 @@ def run(args):
             result = mutate_and_test(item.mutations, cfg.test_command, cfg.timeout)
             db.set_result(item.job_id, result)
             m = item.mutations[0]
-            print(f"[{n + 1}/{len(pending)}] {time.monotonic() - t0:5.1f}s "
-                  f"{(result.test_outcome or result.worker_outcome).value}: {m.module_path}:"
-                  f"{m.start_pos[0]} {m.operator_name}#{m.occurrence}", flush=True)
+            print(
+                f"[{n + 1}/{len(pending)}] {time.monotonic() - t0:5.1f}s "
+                f"{(result.test_outcome or result.worker_outcome).value}: {m.module_path}:"
+                f"{m.start_pos[0]} {m.operator_name}#{m.occurrence}",
+                flush=True,
+            )
 
 
 def report(args):
@@ -116,8 +120,15 @@ def report(args):
             counts[outcome] += 1
             if result.test_outcome == TestOutcome.SURVIVED:
                 m = item.mutations[0]
-                survivors.append((str(m.module_path), m.start_pos[0], m.operator_name,
-                                  m.occurrence, result.diff or ""))
+                survivors.append(
+                    (
+                        str(m.module_path),
+                        m.start_pos[0],
+                        m.operator_name,
+                        m.occurrence,
+                        result.diff or "",
+                    )
+                )
     survivors.sort()
     counts["pending"] = pending
     summary = {k: counts[k] for k in sorted(counts)}
@@ -133,17 +144,22 @@ def report(args):
 
 def retry(args):
     with use_db(args.session, WorkDB.Mode.open) as db:
-        ids = [item.job_id for item, result in db.completed_work_items
-               if result.test_outcome == TestOutcome.SURVIVED]
+        ids = [
+            item.job_id
+            for item, result in db.completed_work_items
+            if result.test_outcome == TestOutcome.SURVIVED
+        ]
         with db._session_maker.begin() as session:  # cosmic-ray has no public delete
-            session.query(WorkResultStorage).filter(
-                WorkResultStorage.job_id.in_(ids)).delete(synchronize_session=False)
+            session.query(WorkResultStorage).filter(WorkResultStorage.job_id.in_(ids)).delete(
+                synchronize_session=False
+            )
     print(f"{len(ids)} survivors pending again")
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("sample")
     p.add_argument("session")

@@ -69,8 +69,11 @@ def _signature(path: Path) -> dict | None:
         entries = [e.stat() for e in os.scandir(d) if e.is_file()]
         if not entries:
             return None
-        return {"size": sum(s.st_size for s in entries),
-                "mtime_ns": max(s.st_mtime_ns for s in entries), "files": len(entries)}
+        return {
+            "size": sum(s.st_size for s in entries),
+            "mtime_ns": max(s.st_mtime_ns for s in entries),
+            "files": len(entries),
+        }
     try:
         st = os.stat(p)
     except OSError:
@@ -92,8 +95,9 @@ def _input_signature(path: Path) -> dict | None:
         d = p if os.path.isdir(p) else (os.path.dirname(p) or ".")
         if not os.path.isdir(d):
             return None
-        entries = sorted((e.name, e.stat().st_size, e.stat().st_mtime_ns)
-                         for e in os.scandir(d) if e.is_file())
+        entries = sorted(
+            (e.name, e.stat().st_size, e.stat().st_mtime_ns) for e in os.scandir(d) if e.is_file()
+        )
         return {"files": hashlib.sha256(repr(entries).encode()).hexdigest()}
     return _signature(path)
 
@@ -141,8 +145,9 @@ class _Manifest:
         doc = {"format": MANIFEST_FORMAT, "version": 1, "outputs": self.entries}
         text = json.dumps(doc, indent=1, sort_keys=True) + "\n"
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f"{MANIFEST_NAME}.", suffix=".tmp",
-                                       dir=self.path.parent)
+            fd, tmp = tempfile.mkstemp(
+                prefix=f"{MANIFEST_NAME}.", suffix=".tmp", dir=self.path.parent
+            )
             try:
                 with os.fdopen(fd, "w", encoding="utf-8") as fh:
                     fh.write(text)
@@ -212,11 +217,14 @@ class BatchSummary:
         return self.voxels / self.warp_seconds / 1e6 if self.warp_seconds > 0 else 0.0
 
     def __str__(self) -> str:
-        line = (f"{self.jobs_file.name}: {len(self.ok)} ok, {len(self.skipped)} skipped, "
-                f"{len(self.failed)} failed in {self.seconds:.2f} s")
+        line = (
+            f"{self.jobs_file.name}: {len(self.ok)} ok, {len(self.skipped)} skipped, "
+            f"{len(self.failed)} failed in {self.seconds:.2f} s"
+        )
         if self.voxels:
-            line += (f"; {self.voxels / 1e6:.3g} Mvoxel warped at "
-                     f"{self.mvoxels_per_second:.3g} Mvoxel/s")
+            line += (
+                f"; {self.voxels / 1e6:.3g} Mvoxel warped at {self.mvoxels_per_second:.3g} Mvoxel/s"
+            )
         return "\n".join([line] + [f"  FAILED {name}: {msg}" for name, msg in self.failed])
 
 
@@ -232,8 +240,13 @@ def _message(exc: BaseException) -> str:
     from ..core.solver import NotBirationalError
     from ..io.volume_io import VolumeFileError
 
-    known = (VolumeFileError, LatticeFileError, NotBirationalError, BatchFileError,
-             FileNotFoundError)
+    known = (
+        VolumeFileError,
+        LatticeFileError,
+        NotBirationalError,
+        BatchFileError,
+        FileNotFoundError,
+    )
     text = str(exc) or type(exc).__name__
     return text if isinstance(exc, known) else f"{type(exc).__name__}: {text}"
 
@@ -292,10 +305,17 @@ class _Runner:
         from ..engine.warp import WarpStats, warp_volume
 
         stats = WarpStats()
-        kwargs = dict(order=options.order, mode=options.mode, cval=options.cval,
-                      backend=options.backend, device=self.device,
-                      output_dtype=options.dtype, mass_preserving=options.mass_preserving,
-                      stats=stats, **grid)
+        kwargs = dict(
+            order=options.order,
+            mode=options.mode,
+            cval=options.cval,
+            backend=options.backend,
+            device=self.device,
+            output_dtype=options.dtype,
+            mass_preserving=options.mass_preserving,
+            stats=stats,
+            **grid,
+        )
         out = warp_volume(volume, ffd, **kwargs)
         self.count(out, stats)
         return out, stats
@@ -331,15 +351,19 @@ class _Runner:
     # -- warp jobs
     def run_job(self, job: WarpJob) -> None:
         def digest():
-            return _digest({
-                "kind": "warp", "input": self.manifest.key(job.input),
-                "input_signature": _input_signature(job.input),
-                "lattice": _lattice_digest(job.lattice),
-                "like": None if job.like is None else [self.manifest.key(job.like),
-                                                       _input_signature(job.like)],
-                "options": job.options.as_dict(),
-                "outputs": [self.manifest.key(p) for p in job.outputs],
-            })
+            return _digest(
+                {
+                    "kind": "warp",
+                    "input": self.manifest.key(job.input),
+                    "input_signature": _input_signature(job.input),
+                    "lattice": _lattice_digest(job.lattice),
+                    "like": None
+                    if job.like is None
+                    else [self.manifest.key(job.like), _input_signature(job.like)],
+                    "options": job.options.as_dict(),
+                    "outputs": [self.manifest.key(p) for p in job.outputs],
+                }
+            )
 
         def work():
             result = run_warp_job(job, device=self.device, read=self.read)
@@ -382,16 +406,19 @@ class _Runner:
             if not state:
                 volume = self.read(anim.input)
                 state["volume"] = volume
-                state["grid"] = _union_grid(volume, [f for f in ffds if f is not None],
-                                            anim.options)
+                state["grid"] = _union_grid(
+                    volume, [f for f in ffds if f is not None], anim.options
+                )
                 data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
                 lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
                 state["clim"] = (lo, hi) if hi > lo else None
             return state
 
         common = {
-            "kind": "animation", "input": self.manifest.key(anim.input),
-            "options": anim.options.as_dict(), "frames": anim.frames,
+            "kind": "animation",
+            "input": self.manifest.key(anim.input),
+            "options": anim.options.as_dict(),
+            "frames": anim.frames,
             "render": [anim.render, anim.render_style, list(anim.render_size), anim.render_net],
         }
         for n, (t, ffd) in enumerate(zip(times, ffds, strict=True)):
@@ -402,9 +429,16 @@ class _Runner:
             def digest(n=n, t=t, outputs=outputs):
                 if errors[n] is not None:
                     raise KeyframeError(errors[n])
-                return _digest({**common, "input_signature": _input_signature(anim.input),
-                                "keyframes": key_digests, "frame": n, "time": float(t),
-                                "outputs": [self.manifest.key(p) for p in outputs]})
+                return _digest(
+                    {
+                        **common,
+                        "input_signature": _input_signature(anim.input),
+                        "keyframes": key_digests,
+                        "frame": n,
+                        "time": float(t),
+                        "outputs": [self.manifest.key(p) for p in outputs],
+                    }
+                )
 
             def work(n=n, ffd=ffd, outputs=outputs):
                 from ..io.volume_io import write_volume
@@ -422,8 +456,14 @@ class _Runner:
                     if anim.render_net and anim.render_style != "mip":
                         net = resolve(ffd, Grid.of(s["volume"]))
                         net = net if isinstance(net, MAP_TYPES) else None
-                    render_volume(out, outputs[1], ffd=net, style=anim.render_style,
-                                  window_size=anim.render_size, clim=s["clim"])
+                    render_volume(
+                        out,
+                        outputs[1],
+                        ffd=net,
+                        style=anim.render_style,
+                        window_size=anim.render_size,
+                        clim=s["clim"],
+                    )
 
             self.unit(names[n], outputs, [anim.input], digest, work)
 
@@ -448,12 +488,14 @@ def _union_grid(volume, ffds: list, options: WarpOptions):
     if not ffds:
         return in_grid
     union = _Union([resolve(f, in_grid) for f in ffds])
-    return output_grid(union, in_grid, output_shape=options.output_shape,
-                       output_spacing=options.output_spacing)
+    return output_grid(
+        union, in_grid, output_shape=options.output_shape, output_spacing=options.output_spacing
+    )
 
 
-def run_batch(jobs_path: str | os.PathLike, *, device=None, quiet: bool = False,
-              allow_outside: bool = False) -> BatchSummary:
+def run_batch(
+    jobs_path: str | os.PathLike, *, device=None, quiet: bool = False, allow_outside: bool = False
+) -> BatchSummary:
     """Run every job (and the animation) of a jobs file; return the summary.
 
     Raises `BatchFileError` when the file itself is invalid; a failing job is reported in
@@ -467,8 +509,13 @@ def run_batch(jobs_path: str | os.PathLike, *, device=None, quiet: bool = False,
     total = len(jobs.jobs) + (jobs.animation.frames if jobs.animation else 0)
     from tqdm import tqdm
 
-    with tqdm(total=total, unit="job", disable=quiet, file=sys.stderr,
-              desc=f"birffd batch {jobs.path.name}") as bar:
+    with tqdm(
+        total=total,
+        unit="job",
+        disable=quiet,
+        file=sys.stderr,
+        desc=f"birffd batch {jobs.path.name}",
+    ) as bar:
         runner.bar = bar
         for job in jobs.jobs:
             runner.run_job(job)

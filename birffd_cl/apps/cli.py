@@ -68,19 +68,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="birffd",
         description="Birational free-form deformations of 3D volumes (closed-form inverse, "
-                    "OpenCL on PoCL).",
+        "OpenCL on PoCL).",
         formatter_class=RAW,
         epilog="examples:\n  birffd demo                 phantom through the paper's nets\n"
-               "  birffd solve figure2        weights and closed-form inverse of a net\n"
-               "  birffd warp in.nii.gz out.nii.gz --lattice figure2\n"
-               "run `birffd COMMAND --help` for a command's options",
+        "  birffd solve figure2        weights and closed-form inverse of a net\n"
+        "  birffd warp in.nii.gz out.nii.gz --lattice figure2\n"
+        "run `birffd COMMAND --help` for a command's options",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    parser.add_argument("-q", "--quiet", dest="global_quiet", action="store_true",
-                        help="no progress bars or summary lines in any command")
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        dest="global_quiet",
+        action="store_true",
+        help="no progress bars or summary lines in any command",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (add_solve, add_warp, add_info, add_render, add_devices, add_demo, add_batch,
-                add_bench, add_export_field):
+    for add in (
+        add_solve,
+        add_warp,
+        add_info,
+        add_render,
+        add_devices,
+        add_demo,
+        add_batch,
+        add_bench,
+        add_export_field,
+    ):
         add(sub)
     return parser
 

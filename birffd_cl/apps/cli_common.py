@@ -68,8 +68,7 @@ class Parser(argparse.ArgumentParser):
 
 # ------------------------------------------------------------------------- argument types
 
-DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float16", "float32",
-          "float64")
+DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float16", "float32", "float64")
 _SIZE_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
 
 
@@ -140,7 +139,8 @@ def parse_bytes(text: str) -> int:
     m = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?)(?:i?b)?\s*", text, re.IGNORECASE)
     if not m:
         raise argparse.ArgumentTypeError(
-            f"memory limit: cannot read {text!r} (use e.g. 2G, 512M, 1.5GiB)")
+            f"memory limit: cannot read {text!r} (use e.g. 2G, 512M, 1.5GiB)"
+        )
     value = int(float(m.group(1)) * _SIZE_UNITS[m.group(2).lower()])
     if value < 1 << 20:
         raise argparse.ArgumentTypeError(f"memory limit {text!r} is below 1 MiB")
@@ -153,8 +153,7 @@ def parse_dtype(text: str) -> str:
     except TypeError:
         name = None
     if name not in DTYPES:
-        raise argparse.ArgumentTypeError(
-            f"dtype: {text!r} is not one of {', '.join(DTYPES)}")
+        raise argparse.ArgumentTypeError(f"dtype: {text!r} is not one of {', '.join(DTYPES)}")
     return name
 
 
@@ -173,18 +172,29 @@ def parse_chunks(text: str) -> tuple[int, ...]:
 
 
 def add_quiet(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-q", "--quiet", action="store_true",
-                   help="no progress bar and no summary line (warp, render and demo show "
-                        "progress only on a terminal)")
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress bar and no summary line (warp, render and demo show "
+        "progress only on a terminal)",
+    )
 
 
 def add_backend(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
-                   help="opencl (default; PoCL on the CPU) or the float64 numpy reference, "
-                        "the fallback when OpenCL is unavailable")
-    p.add_argument("--device", metavar="D",
-                   help="OpenCL device: 'PLATFORM:DEVICE' index or a name substring "
-                        "(see `birffd devices`); default $BIRFFD_DEVICE or the first CPU")
+    p.add_argument(
+        "--backend",
+        choices=("opencl", "numpy"),
+        default="opencl",
+        help="opencl (default; PoCL on the CPU) or the float64 numpy reference, "
+        "the fallback when OpenCL is unavailable",
+    )
+    p.add_argument(
+        "--device",
+        metavar="D",
+        help="OpenCL device: 'PLATFORM:DEVICE' index or a name substring "
+        "(see `birffd devices`); default $BIRFFD_DEVICE or the first CPU",
+    )
 
 
 def quiet(args) -> bool:

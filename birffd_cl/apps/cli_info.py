@@ -56,8 +56,9 @@ def inverse_formulas(ffd) -> list[str]:
 
 
 def _weights_dict(weights: np.ndarray) -> dict:
-    return {f"w{i}{j}{k}": float(weights[i, j, k])
-            for i in range(2) for j in range(2) for k in range(2)}
+    return {
+        f"w{i}{j}{k}": float(weights[i, j, k]) for i in range(2) for j in range(2) for k in range(2)
+    }
 
 
 def _box_list(box):
@@ -75,9 +76,14 @@ def lattice_solve_report(lat, rest_box, box_units: bool) -> dict:
         for b in range(nm):
             for c in range(nn):
                 cell = lat.cell(a, b, c)
-                cells.append({"cell": [a, b, c], "kind": cell.kind,
-                              "weights": _weights_dict(cell.weights),
-                              "free_weights": cell.free_weights.tolist()})
+                cells.append(
+                    {
+                        "cell": [a, b, c],
+                        "kind": cell.kind,
+                        "weights": _weights_dict(cell.weights),
+                        "free_weights": cell.free_weights.tolist(),
+                    }
+                )
     return {
         "kind": lat.kind,
         "cells": list(lat.cells),
@@ -109,17 +115,24 @@ def solve_report(ffd) -> dict:
         return lattice_solve_report(ffd, rest_box, box_units)
     report = {
         "kind": ffd.kind,
-        "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
-                    for i in range(2) for j in range(2) for k in range(2)},
+        "weights": {
+            f"w{i}{j}{k}": float(ffd.weights[i, j, k])
+            for i in range(2)
+            for j in range(2)
+            for k in range(2)
+        },
         "free_weights": ffd.free_weights.tolist(),
         "planes": {name: plane.tolist() for name, plane in ffd.planes.items()},
         "apex": None if ffd.apex is None else ffd.apex.tolist(),
-        "constants": {k: float(v) for k, v in ffd.details.items()
-                      if k in ("alpha", "beta", "gamma", "epsilon")},
+        "constants": {
+            k: float(v)
+            for k, v in ffd.details.items()
+            if k in ("alpha", "beta", "gamma", "epsilon")
+        },
         "bounds": None if box_units else [b.tolist() for b in ffd.bounds()],
         "inverse_coefficients": ffd.inverse_coefficients().tolist(),
         "inverse_layout": "3 axes (s,t,u) x planes (P,Q,A0,B0,A1,B1) x (c,x,y,z); "
-                          "N=P*A0+Q*B0, M=P*A1+Q*B1, param=N/(N+M)",
+        "N=P*A0+Q*B0, M=P*A1+Q*B1, param=N/(N+M)",
         "inverse": inverse_formulas(ffd),
         "rest_box": None if rest_box is None else [rest_box[0].tolist(), rest_box[1].tolist()],
         "box_units": box_units,
@@ -143,8 +156,10 @@ def cmd_solve(args) -> int:
     return 0
 
 
-LATTICE_KINDS = {"plane": "plane lattice: every cell face on one of three families of planes",
-                 "column": "column lattice: cells of type (1,1,2) along columns through V"}
+LATTICE_KINDS = {
+    "plane": "plane lattice: every cell face on one of three families of planes",
+    "column": "column lattice: cells of type (1,1,2) along columns through V",
+}
 
 
 def _print_lattice_solve(report: dict, pad: str) -> None:
@@ -155,25 +170,35 @@ def _print_lattice_solve(report: dict, pad: str) -> None:
     verts = " x ".join(map(str, report["vertices"]))
     say(f"kind: {report['kind']} ({LATTICE_KINDS[report['kind']]})")
     say(f"cells: {cells} (vertices {verts})")
-    say("outside: " + ("identity (the deformation is the identity outside the lattice)"
-                       if report["outside"] == "identity" else
-                       "none (nothing outside the lattice is deformed onto)"))
+    say(
+        "outside: "
+        + (
+            "identity (the deformation is the identity outside the lattice)"
+            if report["outside"] == "identity"
+            else "none (nothing outside the lattice is deformed onto)"
+        )
+    )
     if report["box_units"]:
-        say("rest box: the input's box; control points in box units (cells reported on the "
-            "unit box)")
+        say(
+            "rest box: the input's box; control points in box units (cells reported on the "
+            "unit box)"
+        )
     elif report["rest_box"] is None:
         say("rest box: the input's box (its axis-aligned world bounding box)")
     else:
         say(f"rest box (x, y, z): {_box_text(report['rest_box'])}")
-    say(f"free weights of cell (0, 0, 0) (w000, w100, w010, w001): "
-        f"{_fmt_vec(report['free_weights'])}")
+    say(
+        f"free weights of cell (0, 0, 0) (w000, w100, w010, w001): "
+        f"{_fmt_vec(report['free_weights'])}"
+    )
     if any(v != 1.0 for row in report["multipliers"] for v in row):
         say("multipliers (s, t, u): " + ", ".join(_fmt_vec(r) for r in report["multipliers"]))
     say("cells (a, b, c): kind, weights min .. max:")
     for cell in report["cell_maps"]:
         w = list(cell["weights"].values())
-        say(f"  ({', '.join(map(str, cell['cell']))}): {cell['kind']}, "
-            f"{min(w):.6g} .. {max(w):.6g}")
+        say(
+            f"  ({', '.join(map(str, cell['cell']))}): {cell['kind']}, {min(w):.6g} .. {max(w):.6g}"
+        )
 
 
 def _print_solve(ffd, report: dict, pad: str) -> None:
@@ -185,13 +210,18 @@ def _print_solve(ffd, report: dict, pad: str) -> None:
         return
     if report["box_units"]:
         ffd = ffd.unit
-        say("control points in box units: planes, V and inverse are on the unit box "
-            "[0,1]^3 (the rest box is the input's box)")
+        say(
+            "control points in box units: planes, V and inverse are on the unit box "
+            "[0,1]^3 (the rest box is the input's box)"
+        )
     if report["rest_box"] is not None:
         say(f"rest box (x, y, z): {_box_text(report['rest_box'])}")
-    kinds = {"111": "hexahedral, type (1,1,1)", "112": "type (1,1,2): Υ faces are quadrics",
-             "121": "type (1,2,1): T faces are quadrics",
-             "211": "type (2,1,1): Σ faces are quadrics"}
+    kinds = {
+        "111": "hexahedral, type (1,1,1)",
+        "112": "type (1,1,2): Υ faces are quadrics",
+        "121": "type (1,2,1): T faces are quadrics",
+        "211": "type (2,1,1): Σ faces are quadrics",
+    }
     say(f"kind: {ffd.kind} ({kinds[ffd.kind]})")
     say("weights:")
     for name, w in report["weights"].items():
@@ -217,14 +247,18 @@ def add_solve(sub) -> None:
         "solve",
         help="classify a control net, solve its weights, print the inverse",
         description="Classify a lattice, compute the 8 weights that make it birational and "
-                    "print the closed-form inverse; for a lattice of cells its kind, cells, "
-                    "outside, rest box and every cell's kind and weights.",
+        "print the closed-form inverse; for a lattice of cells its kind, cells, "
+        "outside, rest box and every cell's kind and weights.",
         epilog="example: birffd solve figure2   (a bundled example)   "
-               "birffd solve my_net.json --json   birffd solve bump   (a lattice of cells)",
+        "birffd solve my_net.json --json   birffd solve bump   (a lattice of cells)",
     )
-    p.add_argument("lattice", nargs="?", default="figure2",
-                   help="lattice JSON file, or the name of a bundled example "
-                        "(figure2, figure3, bump); default figure2")
+    p.add_argument(
+        "lattice",
+        nargs="?",
+        default="figure2",
+        help="lattice JSON file, or the name of a bundled example "
+        "(figure2, figure3, bump); default figure2",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_solve)
 
@@ -253,17 +287,27 @@ def lattice_info(ffd, source: str | None) -> dict:
     if isinstance(ffd, Chain):
         maps = [lattice_info(m, None) for m in ffd.maps]
         known = all(m["rest_box"] is not None for m in maps)
-        return {"file": source, "type": "lattice", "kind": ffd.kind, "chain": maps,
-                "rest_box": maps[0]["rest_box"], "bounds": box_list(ffd.bounds()) if known
-                else None}
+        return {
+            "file": source,
+            "type": "lattice",
+            "kind": ffd.kind,
+            "chain": maps,
+            "rest_box": maps[0]["rest_box"],
+            "bounds": box_list(ffd.bounds()) if known else None,
+        }
     meta = getattr(ffd, "details", {}).get("file", {})
     box_units = isinstance(ffd, BoxLattice)
     lat = ffd.unit if box_units else ffd
     if isinstance(lat, BirationalLattice):
         return {
-            "file": source, "type": "lattice", "kind": lat.kind, "cells": list(lat.cells),
-            "outside": lat.outside, "name": meta.get("name"),
-            "description": meta.get("description"), "units": meta.get("units"),
+            "file": source,
+            "type": "lattice",
+            "kind": lat.kind,
+            "cells": list(lat.cells),
+            "outside": lat.outside,
+            "name": meta.get("name"),
+            "description": meta.get("description"),
+            "units": meta.get("units"),
             "box_units": box_units or meta.get("units") == BOX_UNITS,
             "free_weights": lat.free_weights.tolist(),
             "cell_kinds": sorted({lat.cell(*k).kind for k in np.ndindex(*lat.cells)}),
@@ -278,8 +322,12 @@ def lattice_info(ffd, source: str | None) -> dict:
         "description": meta.get("description"),
         "units": meta.get("units"),
         "box_units": box_units or meta.get("units") == BOX_UNITS,
-        "weights": {f"w{i}{j}{k}": float(ffd.weights[i, j, k])
-                    for i in range(2) for j in range(2) for k in range(2)},
+        "weights": {
+            f"w{i}{j}{k}": float(ffd.weights[i, j, k])
+            for i in range(2)
+            for j in range(2)
+            for k in range(2)
+        },
         "free_weights": ffd.free_weights.tolist(),
         "rest_box": box_list(ffd.rest_box),
         "bounds": None if box_units else box_list(ffd.bounds()),
@@ -287,16 +335,20 @@ def lattice_info(ffd, source: str | None) -> dict:
 
 
 def _print_lattice(info: dict, pad: str) -> None:
-    units = "" if info.get("box_units") or info.get("units") in (None, "", "1") else (
-        f" {info['units']}")
+    units = (
+        ""
+        if info.get("box_units") or info.get("units") in (None, "", "1")
+        else (f" {info['units']}")
+    )
     if info["description"]:
         print(f"{pad}description: {info['description']}")
     if "cells" in info:
-        print(f"{pad}cells: {' x '.join(map(str, info['cells']))} (of kind "
-              f"{', '.join(info['cell_kinds'])}); outside: {info['outside']}")
+        print(
+            f"{pad}cells: {' x '.join(map(str, info['cells']))} (of kind "
+            f"{', '.join(info['cell_kinds'])}); outside: {info['outside']}"
+        )
     else:
-        print(f"{pad}weights: "
-              + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
+        print(f"{pad}weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
     print(f"{pad}free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
     box_units = "; control points in box units (fractions of it)" if info["box_units"] else ""
     if info["rest_box"] is None:
@@ -337,8 +389,10 @@ def cmd_info(args) -> int:
             return 0
         if "chain" not in info:
             what = "lattice of cells" if "cells" in info else "lattice"
-            print(f"{args.file}: {what}, kind {info['kind']}"
-                  + (f" ({info['name']})" if info["name"] else ""))
+            print(
+                f"{args.file}: {what}, kind {info['kind']}"
+                + (f" ({info['name']})" if info["name"] else "")
+            )
             _print_lattice(info, "  ")
             return 0
         print(f"{args.file}: lattice, chain of {len(info['chain'])} maps, applied first to last")
@@ -370,8 +424,10 @@ def cmd_info(args) -> int:
     if "box" in info:
         print(f"  box (x, y, z): {_fmt_vec(info['box'][0])} .. {_fmt_vec(info['box'][1])}")
     if "rest_box" in info:
-        print(f"  rest box (x, y, z): {_box_text(info['rest_box'])}  (where a lattice without "
-              "one rests: the world bounding box, edge to edge)")
+        print(
+            f"  rest box (x, y, z): {_box_text(info['rest_box'])}  (where a lattice without "
+            "one rests: the world bounding box, edge to edge)"
+        )
     if info["min"] is None:
         print("  value range: (no finite values)")
     else:
@@ -382,15 +438,19 @@ def cmd_info(args) -> int:
 
 def add_info(sub) -> None:
     p = sub.add_parser(
-        "info", formatter_class=RAW,
+        "info",
+        formatter_class=RAW,
         help="describe a volume or a lattice file",
         description="Print a volume's shape, dtype, channels, spacing, origin, direction and "
-                    "value range,\nor a lattice's kind, weights and bounds.",
+        "value range,\nor a lattice's kind, weights and bounds.",
         epilog="examples:\n  birffd info head.nii.gz\n  birffd info slices/%04d.png --json\n"
-               "  birffd info figure2        (a bundled lattice)",
+        "  birffd info figure2        (a bundled lattice)",
     )
-    p.add_argument("file", metavar="FILE", help="volume file / slice pattern / folder, or a "
-                                                "lattice .json (or bundled name)")
+    p.add_argument(
+        "file",
+        metavar="FILE",
+        help="volume file / slice pattern / folder, or a lattice .json (or bundled name)",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_info)
 
@@ -408,25 +468,26 @@ def device_report() -> dict:
     default = get_runtime(None).device
     rows = []
     for pi, di, dev in devices:
-        rows.append({
-            "id": f"{pi}:{di}",
-            "default": dev.int_ptr == default.int_ptr,
-            "platform": dev.platform.name,
-            "platform_version": dev.platform.version,
-            "device": dev.name,
-            "type": cl.device_type.to_string(dev.type),
-            "compute_units": int(dev.max_compute_units),
-            "max_clock_mhz": int(dev.max_clock_frequency),
-            "global_mem_bytes": int(dev.global_mem_size),
-            "max_work_group_size": int(dev.max_work_group_size),
-            "version": dev.version,
-            "opencl_c_version": dev.opencl_c_version,
-            "driver_version": dev.driver_version,
-            "fp64": bool(dev.double_fp_config),
-        })
+        rows.append(
+            {
+                "id": f"{pi}:{di}",
+                "default": dev.int_ptr == default.int_ptr,
+                "platform": dev.platform.name,
+                "platform_version": dev.platform.version,
+                "device": dev.name,
+                "type": cl.device_type.to_string(dev.type),
+                "compute_units": int(dev.max_compute_units),
+                "max_clock_mhz": int(dev.max_clock_frequency),
+                "global_mem_bytes": int(dev.global_mem_size),
+                "max_work_group_size": int(dev.max_work_group_size),
+                "version": dev.version,
+                "opencl_c_version": dev.opencl_c_version,
+                "driver_version": dev.driver_version,
+                "fp64": bool(dev.double_fp_config),
+            }
+        )
     env = {k: os.environ[k] for k in ("BIRFFD_DEVICE", "PYOPENCL_CTX") if os.environ.get(k)}
-    return {"pocl_cache_dir": os.environ.get("POCL_CACHE_DIR"), "environment": env,
-            "devices": rows}
+    return {"pocl_cache_dir": os.environ.get("POCL_CACHE_DIR"), "environment": env, "devices": rows}
 
 
 def cmd_devices(args) -> int:
@@ -438,26 +499,31 @@ def cmd_devices(args) -> int:
         mark = "  (default)" if row["default"] else ""
         print(f"[{row['id']}] {row['device']}{mark}")
         print(f"    platform: {row['platform']} ({row['platform_version']})")
-        print(f"    type {row['type']}, {row['compute_units']} compute units, "
-              f"{row['max_clock_mhz']} MHz, {row['global_mem_bytes'] / 2**30:.1f} GiB, "
-              f"fp64 {'yes' if row['fp64'] else 'no'}")
+        print(
+            f"    type {row['type']}, {row['compute_units']} compute units, "
+            f"{row['max_clock_mhz']} MHz, {row['global_mem_bytes'] / 2**30:.1f} GiB, "
+            f"fp64 {'yes' if row['fp64'] else 'no'}"
+        )
         print(f"    {row['version']}; {row['opencl_c_version']}; driver {row['driver_version']}")
     print(f"PoCL kernel cache: {report['pocl_cache_dir']}")
     for key, value in report["environment"].items():
         print(f"{key}={value}")
-    print("choose one with --device ID (e.g. --device 0:0) or a name substring; "
-          "BIRFFD_DEVICE sets the default")
+    print(
+        "choose one with --device ID (e.g. --device 0:0) or a name substring; "
+        "BIRFFD_DEVICE sets the default"
+    )
     return 0
 
 
 def add_devices(sub) -> None:
     p = sub.add_parser(
-        "devices", formatter_class=RAW,
+        "devices",
+        formatter_class=RAW,
         help="list OpenCL platforms and devices",
         description="List OpenCL platforms and devices (compute units, versions), the default "
-                    "device\nand PoCL's kernel cache directory.",
+        "device\nand PoCL's kernel cache directory.",
         epilog="examples:\n  birffd devices\n  birffd devices --json\n"
-               "  BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2",
+        "  BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2",
     )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_devices)

@@ -32,8 +32,9 @@ def cmd_render(args) -> int:
     out = Path(args.output)
     if not out.parent.is_dir():
         raise UserError(f"{out}: output directory {out.parent} does not exist")
-    refuse_overwrite(args.output, args.volume, *(lattice_inputs(args.lattice)
-                                                 if args.lattice else []))
+    refuse_overwrite(
+        args.output, args.volume, *(lattice_inputs(args.lattice) if args.lattice else [])
+    )
     ffd = load_lattice_arg(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
     if ffd is not None:
@@ -42,52 +43,85 @@ def cmd_render(args) -> int:
         from ..engine.warp import resolve
 
         if isinstance(ffd, Chain):
-            raise UserError(f"--lattice {args.lattice} is a chain: no single control net to "
-                            "draw (draw one of its members)")
+            raise UserError(
+                f"--lattice {args.lattice} is a chain: no single control net to "
+                "draw (draw one of its members)"
+            )
         ffd = resolve(ffd, Grid.of(volume))
     from .render import RenderUnavailableError, render_volume
 
     try:
-        path = render_volume(volume, out, ffd=ffd, style=style, window_size=args.size,
-                             cmap=args.cmap, clim=args.clim, channel=args.channel,
-                             axis=args.axis)
+        path = render_volume(
+            volume,
+            out,
+            ffd=ffd,
+            style=style,
+            window_size=args.size,
+            cmap=args.cmap,
+            clim=args.clim,
+            channel=args.channel,
+            axis=args.axis,
+        )
     except (ValueError, RenderUnavailableError) as exc:
         raise UserError(error_text(exc)) from None
     if not quiet(args):
-        what = f"MIP along {args.axis}" if style == "mip" else (
-            f"{style}, {args.size[0]}x{args.size[1]}")
+        what = (
+            f"MIP along {args.axis}"
+            if style == "mip"
+            else (f"{style}, {args.size[0]}x{args.size[1]}")
+        )
         print(f"{path}: {what}" + (f", lattice {args.lattice}" if ffd is not None else ""))
     return 0
 
 
 def add_render(sub) -> None:
     p = sub.add_parser(
-        "render", formatter_class=RAW,
+        "render",
+        formatter_class=RAW,
         help="render a volume to an image (off-screen)",
         description="Render VOLUME off-screen: a volume rendering (default), three orthogonal "
-                    "slices\n(--slices) or a maximum intensity projection (--mip, written "
-                    "as .png or .exr).\n--lattice draws a control net (not with --mip).",
+        "slices\n(--slices) or a maximum intensity projection (--mip, written "
+        "as .png or .exr).\n--lattice draws a control net (not with --mip).",
         epilog="examples:\n"
-               "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
-               "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
-               "  birffd render warped.nii.gz -o mip.png --mip --axis y",
+        "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
+        "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
+        "  birffd render warped.nii.gz -o mip.png --mip --axis y",
     )
     p.add_argument("volume", metavar="VOLUME", help="volume file, slice pattern or folder")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.png",
-                   help="image to write (.png; also .jpg/.tif, or .exr for --mip)")
-    p.add_argument("-l", "--lattice", metavar="L",
-                   help="lattice JSON file or bundled example to draw as a wireframe (a "
-                        "lattice of cells: all its cell edges)")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT.png",
+        help="image to write (.png; also .jpg/.tif, or .exr for --mip)",
+    )
+    p.add_argument(
+        "-l",
+        "--lattice",
+        metavar="L",
+        help="lattice JSON file or bundled example to draw as a wireframe (a "
+        "lattice of cells: all its cell edges)",
+    )
     style = p.add_mutually_exclusive_group()
     style.add_argument("--slices", action="store_true", help="three orthogonal slices")
     style.add_argument("--mip", action="store_true", help="maximum intensity projection")
-    p.add_argument("--axis", choices=("x", "y", "z"), default="z",
-                   help="projection axis for --mip (default z)")
-    p.add_argument("--size", type=parse_window, default=(800, 600), metavar="W,H",
-                   help="image size in pixels (default 800,600; not for --mip)")
+    p.add_argument(
+        "--axis", choices=("x", "y", "z"), default="z", help="projection axis for --mip (default z)"
+    )
+    p.add_argument(
+        "--size",
+        type=parse_window,
+        default=(800, 600),
+        metavar="W,H",
+        help="image size in pixels (default 800,600; not for --mip)",
+    )
     p.add_argument("--cmap", default="gray", help="matplotlib colour map (default gray)")
-    p.add_argument("--clim", type=parse_clim, metavar="LO,HI",
-                   help="value range mapped to the colour map (default the data range)")
+    p.add_argument(
+        "--clim",
+        type=parse_clim,
+        metavar="LO,HI",
+        help="value range mapped to the colour map (default the data range)",
+    )
     p.add_argument("--channel", type=int, metavar="C", help="channel of a multi-channel volume")
     add_quiet(p)
     p.set_defaults(func=cmd_render)
@@ -101,8 +135,14 @@ def cmd_demo(args) -> int:
 
     check_backend(args)
     try:
-        run_demo(args.outdir, size=args.size, quiet=quiet(args), backend=args.backend,
-                 device=args.device, progress=show_progress(args))
+        run_demo(
+            args.outdir,
+            size=args.size,
+            quiet=quiet(args),
+            backend=args.backend,
+            device=args.device,
+            progress=show_progress(args),
+        )
     except ValueError as exc:
         raise UserError(error_text(exc)) from None
     return 0
@@ -110,18 +150,25 @@ def cmd_demo(args) -> int:
 
 def add_demo(sub) -> None:
     p = sub.add_parser(
-        "demo", formatter_class=RAW,
+        "demo",
+        formatter_class=RAW,
         help="warp a 3D Shepp-Logan phantom through the paper's nets",
         description="Build a 3D Shepp-Logan phantom, warp it through the bundled figure2 and "
-                    "figure3\nnets, and write the warped volumes (.nii.gz, .vti), Jacobian "
-                    "maps, before/after\nrenders and an index.md into OUTDIR. Re-running "
-                    "overwrites the demo's own files.",
+        "figure3\nnets, and write the warped volumes (.nii.gz, .vti), Jacobian "
+        "maps, before/after\nrenders and an index.md into OUTDIR. Re-running "
+        "overwrites the demo's own files.",
         epilog="examples:\n  birffd demo\n  birffd demo /tmp/birffd-demo --size 64",
     )
-    p.add_argument("outdir", metavar="OUTDIR", nargs="?", default="birffd-demo",
-                   help="output directory (default ./birffd-demo; created if needed)")
-    p.add_argument("--size", type=int, default=128, metavar="N",
-                   help="phantom size N^3 (default 128)")
+    p.add_argument(
+        "outdir",
+        metavar="OUTDIR",
+        nargs="?",
+        default="birffd-demo",
+        help="output directory (default ./birffd-demo; created if needed)",
+    )
+    p.add_argument(
+        "--size", type=int, default=128, metavar="N", help="phantom size N^3 (default 128)"
+    )
     add_backend(p)
     add_quiet(p)
     p.set_defaults(func=cmd_demo)

@@ -107,8 +107,9 @@ class BlockPlan:
     @property
     def read_slices(self) -> tuple[slice, slice, slice]:
         """Input slices `(z, y, x)` the block reads."""
-        return tuple(slice(lo, hi) for lo, hi in zip(self.read_lo[::-1], self.read_hi[::-1],
-                                                     strict=True))
+        return tuple(
+            slice(lo, hi) for lo, hi in zip(self.read_lo[::-1], self.read_hi[::-1], strict=True)
+        )
 
 
 class BlockRegionFinder(RegionFinder):
@@ -123,8 +124,7 @@ class BlockRegionFinder(RegionFinder):
 
     def __init__(self, wmap: WarpMap, stencil: int):
         super().__init__(wmap, stencil)
-        _, self.index, self.reaches, _ = self._lattice(np.zeros(3), np.ones(3),
-                                                       REGION_SAMPLES, 1.0)
+        _, self.index, self.reaches, _ = self._lattice(np.zeros(3), np.ones(3), REGION_SAMPLES, 1.0)
 
     def box(self, start, shape):
         """Input box `(lo, hi)` `(x, y, z)` of output block `start`/`shape` `(z, y, x)`,
@@ -161,10 +161,17 @@ class BlockRegionFinder(RegionFinder):
         # refinements: the nearest lattice point of a parameter is half a step away on
         # each axis (REFINE_REACH = 1/2); the whole-cube lattice keeps RegionFinder's rule
         with np.errstate(invalid="ignore"):
-            reaches = np.array([
-                factor * sum(float(np.nanmax(np.abs(np.diff(idx[..., c], axis=a)),
-                                             initial=0.0)) for a in range(3))
-                + 1.0 for c in range(3)])
+            reaches = np.array(
+                [
+                    factor
+                    * sum(
+                        float(np.nanmax(np.abs(np.diff(idx[..., c], axis=a)), initial=0.0))
+                        for a in range(3)
+                    )
+                    + 1.0
+                    for c in range(3)
+                ]
+            )
         return params.reshape(-1, 3), idx.reshape(-1, 3), reaches, (phi - plo) / (m - 1)
 
 
@@ -172,8 +179,10 @@ def _nearest_box(settings: Settings, start, shape, stencil):
     """Input box of a block in mode nearest, from the exact inverse sampled on the block
     every `NEAREST_STRIDE` voxels (faces included), widened by the largest parameter
     step between samples; an axis whose samples leave [-1, 2] is read whole."""
-    axes = [np.unique(np.r_[np.arange(s, s + k, NEAREST_STRIDE), s + k - 1])
-            for s, k in zip(start, shape, strict=True)]
+    axes = [
+        np.unique(np.r_[np.arange(s, s + k, NEAREST_STRIDE), s + k - 1])
+        for s, k in zip(start, shape, strict=True)
+    ]
     iz, iy, ix = np.meshgrid(*axes, indexing="ij")
     pts = np.stack([ix, iy, iz], axis=-1).reshape(-1, 3).astype(float)
     stu = settings.wmap.raw_params(pts, "nearest").reshape(iz.shape + (3,))
@@ -212,8 +221,7 @@ def _read_cost(settings: Settings, plan: BlockPlan) -> int:
     return voxels * per * settings.channels
 
 
-def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
-                ) -> list[BlockPlan]:
+def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None) -> list[BlockPlan]:
     """The blocks of the output for dask-style `chunks` `((z...), (y...), (x...))`.
 
     A block whose input region would cost more than `max_region_bytes` gets `parts`:
@@ -239,8 +247,11 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
         return BlockPlan(index, start, shape, box[0], box[1], rlo, rhi)
 
     def split(plan):
-        if (max_region_bytes is None or plan.shape[0] < 2
-                or _read_cost(settings, plan) <= max_region_bytes):
+        if (
+            max_region_bytes is None
+            or plan.shape[0] < 2
+            or _read_cost(settings, plan) <= max_region_bytes
+        ):
             return [plan]
         half = plan.shape[0] // 2
         out = []
@@ -261,28 +272,65 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None
             if not parts:
                 plan = BlockPlan(plan.index, start, shape, None, None, None, None)
             else:
-                plan = BlockPlan(plan.index, start, shape, plan.lo, plan.hi, plan.read_lo,
-                                 plan.read_hi, parts=parts)
+                plan = BlockPlan(
+                    plan.index,
+                    start,
+                    shape,
+                    plan.lo,
+                    plan.hi,
+                    plan.read_lo,
+                    plan.read_hi,
+                    parts=parts,
+                )
         plans.append(plan)
     return plans
 
 
-def _make_settings(shape, dtype, ffd, *, order, mode, cval, spacing, origin, output_shape,
-                   output_spacing, output_origin, like, output_dtype, backend, device,
-                   direction=None, output_direction=None):
+def _make_settings(
+    shape,
+    dtype,
+    ffd,
+    *,
+    order,
+    mode,
+    cval,
+    spacing,
+    origin,
+    output_shape,
+    output_spacing,
+    output_origin,
+    like,
+    output_dtype,
+    backend,
+    device,
+    direction=None,
+    output_direction=None,
+):
     if device is not None and not isinstance(device, str):
-        raise TypeError("device must be a device spec string such as '0:0' (a pyopencl "
-                        "Device cannot travel to workers)")
+        raise TypeError(
+            "device must be a device spec string such as '0:0' (a pyopencl "
+            "Device cannot travel to workers)"
+        )
     if len(shape) not in (3, 4):
         raise ValueError(f"volume must be (z, y, x) or (z, y, x, c), got shape {shape}")
-    in_grid = Grid(shape[:3], 1.0 if spacing is None else spacing,
-                   0.0 if origin is None else origin, direction)
+    in_grid = Grid(
+        shape[:3], 1.0 if spacing is None else spacing, 0.0 if origin is None else origin, direction
+    )
     spec = WarpSpec.build(
-        ffd, in_grid, order=order, mode=mode, cval=cval, backend=backend,
+        ffd,
+        in_grid,
+        order=order,
+        mode=mode,
+        cval=cval,
+        backend=backend,
         out_dtype=output_dtype if output_dtype is not None else dtype,
-        channels=None if len(shape) == 3 else int(shape[3]), output_shape=output_shape,
-        output_spacing=output_spacing, output_origin=output_origin,
-        output_direction=output_direction, like=like)
+        channels=None if len(shape) == 3 else int(shape[3]),
+        output_shape=output_shape,
+        output_spacing=output_spacing,
+        output_origin=output_origin,
+        output_direction=output_direction,
+        like=like,
+    )
     return Settings(spec=spec, in_dtype=np.dtype(dtype).str, backend=backend, device=device)
 
 
@@ -295,9 +343,15 @@ def _pieces(plan: BlockPlan, chunks) -> tuple[list, tuple]:
         first = int(np.searchsorted(b, lo, side="right") - 1)
         last = int(np.searchsorted(b, hi, side="left") - 1)
         idx_lists.append(list(range(first, last + 1)))
-        sl_lists.append([(slice(max(lo, b[i]) - b[i], min(hi, b[i + 1]) - b[i]),
-                          slice(max(lo, b[i]) - lo, min(hi, b[i + 1]) - lo))
-                         for i in range(first, last + 1)])
+        sl_lists.append(
+            [
+                (
+                    slice(max(lo, b[i]) - b[i], min(hi, b[i + 1]) - b[i]),
+                    slice(max(lo, b[i]) - lo, min(hi, b[i + 1]) - lo),
+                )
+                for i in range(first, last + 1)
+            ]
+        )
     indices, pieces = [], []
     for k in np.ndindex(*(len(v) for v in idx_lists)):
         indices.append(tuple(idx_lists[a][k[a]] for a in range(3)))

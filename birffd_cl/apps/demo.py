@@ -62,8 +62,16 @@ class _Steps:
             self.bar.close()
 
 
-def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
-              backend: str, device, steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
+def _demo_net(
+    name: str,
+    out: Path,
+    phantom: np.ndarray,
+    labels: np.ndarray,
+    *,
+    backend: str,
+    device,
+    steps: _Steps,
+) -> tuple[list[tuple[str, str]], dict]:
     from ..core.lattice import example_path, load_lattice
     from ..core.solver import BirationalFFD
     from ..engine.warp import jacobian_volume, warp_volume
@@ -91,10 +99,16 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
         (f"{name}_input.nii.gz", before, "input: the phantom filling the net's bounding box"),
         (f"{name}_warped.nii.gz", after, "phantom warped through the net (trilinear)"),
         (f"{name}_warped.vti", after, "the same, as VTK image data (ParaView)"),
-        (f"{name}_labels_warped.nii.gz", after_labels,
-         "ellipsoid labels 0-10 warped with order 0 (nearest)"),
-        (f"{name}_jacobian.nii.gz", jac,
-         "Jacobian determinant of the deformation on the output grid (0 outside)"),
+        (
+            f"{name}_labels_warped.nii.gz",
+            after_labels,
+            "ellipsoid labels 0-10 warped with order 0 (nearest)",
+        ),
+        (
+            f"{name}_jacobian.nii.gz",
+            jac,
+            "Jacobian determinant of the deformation on the output grid (0 outside)",
+        ),
     ]
     for fname, vol, what in volumes:
         with steps(f"{name}: write {fname}"):
@@ -108,8 +122,13 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
         ("after_slices", after, ffd, "slices", "three orthogonal slices of the warped phantom"),
         ("before_mip", before, None, "mip", "maximum intensity projection along z, input"),
         ("after_mip", after, None, "mip", "maximum intensity projection along z, warped"),
-        ("jacobian_slices", jac, ffd, "slices",
-         "slices of the Jacobian determinant (blue < 0 < red)"),
+        (
+            "jacobian_slices",
+            jac,
+            ffd,
+            "slices",
+            "slices of the Jacobian determinant (blue < 0 < red)",
+        ),
     ]
     lim = float(np.abs(jac.data).max()) or 1.0
     try:
@@ -119,11 +138,9 @@ def _demo_net(name: str, out: Path, phantom: np.ndarray, labels: np.ndarray, *,
         renders = [r for r in renders if r[3] == "mip"]  # MIPs need no GL
     for tag, vol, net, style, what in renders:
         fname = f"{name}_{tag}.png"
-        extra = ({"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian")
-                 else {})
+        extra = {"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian") else {}
         with steps(f"{name}: render {fname}"):
-            render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE,
-                          **extra)
+            render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE, **extra)
         files.append((fname, what))
     info = {
         "kind": ffd.kind,
@@ -147,13 +164,13 @@ def local_bump_lattice(size: int):
 
     lo, hi = local_rest_box(size)
     profile = np.array([0.0, 0.5, 1.0, 0.5, 0.0])
-    offsets = -LOCAL_BUMP * (hi[2] - lo[2]) * np.einsum("i,j,k->ijk", profile, profile,
-                                                         profile)
+    offsets = -LOCAL_BUMP * (hi[2] - lo[2]) * np.einsum("i,j,k->ijk", profile, profile, profile)
     return column_lattice((lo, hi), (4, 4, 4), offsets=offsets)
 
 
-def _demo_local(out: Path, phantom: np.ndarray, *, backend: str, device,
-                steps: _Steps) -> tuple[list[tuple[str, str]], dict]:
+def _demo_local(
+    out: Path, phantom: np.ndarray, *, backend: str, device, steps: _Steps
+) -> tuple[list[tuple[str, str]], dict]:
     """The phantom in 1 mm voxels (the box `[0, n]^3` mm), warped onto its own grid through
     `local_bump_lattice`; the picture is the central x-z slice before and after, side by
     side (z up; no GL)."""
@@ -162,41 +179,63 @@ def _demo_local(out: Path, phantom: np.ndarray, *, backend: str, device,
     from .render import render_volume
 
     size = phantom.shape[0]
-    before = Volume(phantom, spacing=(1.0, 1.0, 1.0), origin=(0.5, 0.5, 0.5),
-                    metadata={"description": "3D Shepp-Logan phantom"})
+    before = Volume(
+        phantom,
+        spacing=(1.0, 1.0, 1.0),
+        origin=(0.5, 0.5, 0.5),
+        metadata={"description": "3D Shepp-Logan phantom"},
+    )
     lat = local_bump_lattice(size)
     with steps(f"{LOCAL}: warp (order 1)"):
-        after = warp_volume(before, lat, order=1, like=before, backend=backend,
-                            device=device)
+        after = warp_volume(before, lat, order=1, like=before, backend=backend, device=device)
     warped = f"{LOCAL}_warped.nii.gz"
     with steps(f"{LOCAL}: write {warped}"):
         write_volume(out / warped, after)
     j = phantom.shape[1] // 2
     gap = np.zeros((phantom.shape[0], 1, max(phantom.shape[2] // 16, 1)), np.float32)
-    side = np.concatenate([before.data[::-1, j:j + 1], gap, after.data[::-1, j:j + 1]],
-                          axis=2)
+    side = np.concatenate([before.data[::-1, j : j + 1], gap, after.data[::-1, j : j + 1]], axis=2)
     picture = f"{LOCAL}_slices.png"
     with steps(f"{LOCAL}: render {picture}"):
-        render_volume(Volume(np.ascontiguousarray(side)), out / picture, style="mip",
-                      axis="y", clim=(0.0, 0.35))  # soft tissue visible, skull saturated
-    files = [(warped, "phantom pushed down inside a 4x4x4 column lattice (trilinear), on "
-              "the input's grid: bitwise unchanged outside the lattice's rest box"),
-             (picture, "central x-z slice before (left) and after (right), z up")]
+        render_volume(
+            Volume(np.ascontiguousarray(side)),
+            out / picture,
+            style="mip",
+            axis="y",
+            clim=(0.0, 0.35),
+        )  # soft tissue visible, skull saturated
+    files = [
+        (
+            warped,
+            "phantom pushed down inside a 4x4x4 column lattice (trilinear), on "
+            "the input's grid: bitwise unchanged outside the lattice's rest box",
+        ),
+        (picture, "central x-z slice before (left) and after (right), z up"),
+    ]
     # voxel centres per axis (x, y, z); the rest box is axis-aligned, so "inside" separates
     rlo, rhi = local_rest_box(size)
     centres = [0.5 + np.arange(phantom.shape[2 - m]) for m in range(3)]
     ix, iy, iz = ((c >= rlo[m]) & (c <= rhi[m]) for m, c in enumerate(centres))
     inside = iz[:, None, None] & iy[None, :, None] & ix[None, None, :]
-    info = {"kind": lat.kind, "cells": list(lat.cells),
-            "rest_box": [np.round(v, 6).tolist() for v in (rlo, rhi)], "shape": list(after.shape),
-            "changed_fraction": float(np.mean(after.data != before.data)),
-            "unchanged_outside": bool(np.array_equal(after.data[~inside],
-                                                     before.data[~inside]))}
+    info = {
+        "kind": lat.kind,
+        "cells": list(lat.cells),
+        "rest_box": [np.round(v, 6).tolist() for v in (rlo, rhi)],
+        "shape": list(after.shape),
+        "changed_fraction": float(np.mean(after.data != before.data)),
+        "unchanged_outside": bool(np.array_equal(after.data[~inside], before.data[~inside])),
+    }
     return files, info
 
 
-def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float,
-                backend: str, local: tuple[list, dict] | None = None) -> str:
+def _index_text(
+    outdir: Path,
+    size: int,
+    files: dict,
+    info: dict,
+    seconds: float,
+    backend: str,
+    local: tuple[list, dict] | None = None,
+) -> str:
     lines = [
         "# birffd demo",
         "",
@@ -220,10 +259,16 @@ def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float
             "| --- | --- |",
         ]
         lines += [f"| [{f}]({f}) | {what} |" for f, what in entries]
-        lines += ["", f"![before]({name}_before_volume.png) ![after]({name}_after_volume.png)",
-                  "", "Re-run the warp yourself:", "",
-                  f"    birffd warp {name}_input.nii.gz my_{name}.nii.gz --lattice {name} "
-                  f"--jacobian my_{name}_jacobian.nii.gz", ""]
+        lines += [
+            "",
+            f"![before]({name}_before_volume.png) ![after]({name}_after_volume.png)",
+            "",
+            "Re-run the warp yourself:",
+            "",
+            f"    birffd warp {name}_input.nii.gz my_{name}.nii.gz --lattice {name} "
+            f"--jacobian my_{name}_jacobian.nii.gz",
+            "",
+        ]
     if local is not None:
         entries, meta = local
         (rlo, rhi), cells = meta["rest_box"], "x".join(map(str, meta["cells"]))
@@ -246,8 +291,15 @@ def _index_text(outdir: Path, size: int, files: dict, info: dict, seconds: float
     return "\n".join(lines)
 
 
-def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quiet: bool = False,
-             backend: str = "opencl", device=None, progress: bool | None = None) -> dict:
+def run_demo(
+    outdir: str | os.PathLike = "birffd-demo",
+    *,
+    size: int = 128,
+    quiet: bool = False,
+    backend: str = "opencl",
+    device=None,
+    progress: bool | None = None,
+) -> dict:
     """Build the phantom, warp it through `figure2` and `figure3` and one local column-lattice
     bump, write volumes, Jacobian maps, renders and `index.md` to `outdir`; return
     `{"outdir", "files", "seconds", "timings", "nets", "local"}`. Prints where things are
@@ -275,8 +327,9 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
             phantom = shepp_logan_3d(shape)
             labels = shepp_logan_labels(shape)
         for name in DEMO_NETS:
-            files[name], info[name] = _demo_net(name, out, phantom, labels, backend=backend,
-                                                device=device, steps=steps)
+            files[name], info[name] = _demo_net(
+                name, out, phantom, labels, backend=backend, device=device, steps=steps
+            )
         local = _demo_local(out, phantom, backend=backend, device=device, steps=steps)
         seconds = time.perf_counter() - t0
         with steps("index.md"):
@@ -285,8 +338,11 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
     finally:
         steps.close()
     seconds = time.perf_counter() - t0
-    listed = ["index.md"] + [f for entries in files.values() for f, _ in entries] \
+    listed = (
+        ["index.md"]
+        + [f for entries in files.values() for f, _ in entries]
         + [f for f, _ in local[0]]
+    )
     result = {
         "outdir": str(out),
         "files": [str(out / f) for f in listed],
@@ -296,19 +352,28 @@ def run_demo(outdir: str | os.PathLike = "birffd-demo", *, size: int = 128, quie
         "local": local[1],
     }
     if not quiet:
-        warp_s = sum(v for k, v in steps.timings.items()
-                     if k.endswith(("(order 1)", "(order 0)", ": jacobian")))
+        warp_s = sum(
+            v
+            for k, v in steps.timings.items()
+            if k.endswith(("(order 1)", "(order 0)", ": jacobian"))
+        )
         render_s = sum(v for k, v in steps.timings.items() if ": render " in k)
         print(f"birffd demo: {len(listed)} files in {out}/ (see {out / 'index.md'})")
         for name in DEMO_NETS:
             meta = info[name]
-            print(f"  {name} (kind {meta['kind']}): {name}_warped.nii.gz/.vti "
-                  f"{'x'.join(map(str, meta['output_shape']))}, {name}_jacobian.nii.gz, "
-                  f"{name}_*.png")
+            print(
+                f"  {name} (kind {meta['kind']}): {name}_warped.nii.gz/.vti "
+                f"{'x'.join(map(str, meta['output_shape']))}, {name}_jacobian.nii.gz, "
+                f"{name}_*.png"
+            )
         meta = local[1]
-        print(f"  {LOCAL} ({'x'.join(map(str, meta['cells']))} column lattice): "
-              f"{LOCAL}_warped.nii.gz, {LOCAL}_slices.png; {meta['changed_fraction']:.1%} "
-              f"of the voxels changed, unchanged outside: {meta['unchanged_outside']}")
-        print(f"  time {seconds:.1f} s: warps + Jacobians {warp_s:.1f} s, renders "
-              f"{render_s:.1f} s, size {size}^3, backend {backend}")
+        print(
+            f"  {LOCAL} ({'x'.join(map(str, meta['cells']))} column lattice): "
+            f"{LOCAL}_warped.nii.gz, {LOCAL}_slices.png; {meta['changed_fraction']:.1%} "
+            f"of the voxels changed, unchanged outside: {meta['unchanged_outside']}"
+        )
+        print(
+            f"  time {seconds:.1f} s: warps + Jacobians {warp_s:.1f} s, renders "
+            f"{render_s:.1f} s, size {size}^3, backend {backend}"
+        )
     return result

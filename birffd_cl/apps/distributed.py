@@ -121,8 +121,12 @@ def ensure_process_cache_dir(tag: str | None = None, base: str | None = None) ->
 
     from ..engine.opencl import default_cache_dir
 
-    base = (base or os.environ.get(CACHE_BASE_ENV) or os.environ.get("POCL_CACHE_DIR")
-            or str(default_cache_dir()))
+    base = (
+        base
+        or os.environ.get(CACHE_BASE_ENV)
+        or os.environ.get("POCL_CACHE_DIR")
+        or str(default_cache_dir())
+    )
     if tag is None:
         tag = _worker_name()
     tag = "".join(c if c.isalnum() or c in "-_." else "_" for c in (tag or f"p{pid}"))
@@ -187,8 +191,7 @@ def _local_coefficients(region: np.ndarray, read_lo, read_hi, lo, hi, n, runner)
     pad = []
     for a in range(3):  # region axes are (z, y, x)
         ax = 2 - a
-        pad.append((CUBIC_PAD if read_lo[ax] == 0 else 0,
-                    CUBIC_PAD if read_hi[ax] == n[ax] else 0))
+        pad.append((CUBIC_PAD if read_lo[ax] == 0 else 0, CUBIC_PAD if read_hi[ax] == n[ax] else 0))
     padded = runner.cubic_coefficients(region, pad)
     # padded-frame index of padded[0] along each axis (x, y, z)
     first = [read_lo[ax] + CUBIC_PAD - pad[2 - ax][0] for ax in range(3)]
@@ -214,21 +217,24 @@ def warp_block(region: np.ndarray | None, settings: Settings, plan: BlockPlan) -
     src = region if region.ndim == 4 else region[..., None]
     n = tuple(int(v) for v in in_grid.size_xyz)
     if order == 3:
-        src, offset = _local_coefficients(src, plan.read_lo, plan.read_hi, plan.lo, plan.hi, n,
-                                          runner)
+        src, offset = _local_coefficients(
+            src, plan.read_lo, plan.read_hi, plan.lo, plan.hi, n, runner
+        )
         full = tuple(v + 2 * CUBIC_PAD for v in n)
     else:
         offset, full = plan.read_lo, n
     src = np.ascontiguousarray(src, dtype=runner.src_dtype(src.dtype, order))
     z0, y0, x0 = plan.start
     dst = np.empty(plan.shape + (settings.channels,), out_dtype)
-    runner.run(settings.spec, src, tuple(int(v) for v in offset), full, dst, (x0, y0, z0),
-               WarpStats())
+    runner.run(
+        settings.spec, src, tuple(int(v) for v in offset), full, dst, (x0, y0, z0), WarpStats()
+    )
     return dst if settings.channels > 1 else dst[..., 0]
 
 
-def _block_from_zarr(settings: Settings, plan: BlockPlan, source,
-                     timing: dict | None = None) -> np.ndarray:
+def _block_from_zarr(
+    settings: Settings, plan: BlockPlan, source, timing: dict | None = None
+) -> np.ndarray:
     """One block read straight from a Zarr array (part by part when it has `parts`)."""
     timing = {"read": 0.0, "warp": 0.0} if timing is None else timing
 
@@ -246,15 +252,14 @@ def _block_from_zarr(settings: Settings, plan: BlockPlan, source,
     out = warp_block(None, settings, plan)  # cval where no part maps
     for part in plan.parts:
         dz = part.start[0] - plan.start[0]
-        out[dz:dz + part.shape[0]] = run(part)
+        out[dz : dz + part.shape[0]] = run(part)
     return out
 
 
 def _block_from_chunks(settings: Settings, plan: BlockPlan, parts: list) -> np.ndarray:
     region = None
     if plan.lo is not None:
-        shape = tuple(h - lo for lo, h in zip(plan.read_lo[::-1], plan.read_hi[::-1],
-                                               strict=True))
+        shape = tuple(h - lo for lo, h in zip(plan.read_lo[::-1], plan.read_hi[::-1], strict=True))
         first = parts[0]
         region = np.empty(shape + first.shape[3:], first.dtype)
         for (src_sl, dst_sl), part in zip(plan.pieces, parts, strict=True):
@@ -301,35 +306,63 @@ def _prepare(source, ffd, chunks, max_region_bytes, **options):
             if options.get(key) is None:
                 options[key] = geom[key]
     settings = _make_settings(arr.shape, arr.dtype, ffd, **options)
-    out_chunks = _normalize_chunks(chunks, settings.out_grid.shape,
-                                   np.dtype(settings.out_dtype))
+    out_chunks = _normalize_chunks(chunks, settings.out_grid.shape, np.dtype(settings.out_dtype))
     plans = plan_blocks(settings, out_chunks, max_region_bytes if zsrc is not None else None)
     return x, zsrc, settings, out_chunks, plans
 
 
-def block_plans(source, ffd, *, chunks=128, max_region_bytes: int | None = DEFAULT_REGION_BYTES,
-                **options) -> list[BlockPlan]:
+def block_plans(
+    source, ffd, *, chunks=128, max_region_bytes: int | None = DEFAULT_REGION_BYTES, **options
+) -> list[BlockPlan]:
     """The blocks `warp_dask(source, ffd, chunks=chunks, **options)` computes, with the
     input box each reads (to inspect a run's memory before starting it)."""
     return _prepare(source, ffd, chunks, max_region_bytes, **_with_defaults(options))[4]
 
 
 def _with_defaults(options: dict) -> dict:
-    defaults = dict(order=1, mode="constant", cval=0.0, spacing=None, origin=None,
-                    direction=None, output_shape=None, output_spacing=None,
-                    output_origin=None, output_direction=None, like=None,
-                    output_dtype=None, backend="opencl", device=None)
+    defaults = dict(
+        order=1,
+        mode="constant",
+        cval=0.0,
+        spacing=None,
+        origin=None,
+        direction=None,
+        output_shape=None,
+        output_spacing=None,
+        output_origin=None,
+        output_direction=None,
+        like=None,
+        output_dtype=None,
+        backend="opencl",
+        device=None,
+    )
     unknown = set(options) - set(defaults)
     if unknown:
         raise TypeError(f"unknown option(s): {', '.join(sorted(unknown))}")
     return {**defaults, **options}
 
 
-def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant",
-              cval: float = 0.0, spacing=None, origin=None, direction=None, output_shape=None,
-              output_spacing=None, output_origin=None, output_direction=None, like=None,
-              output_dtype=None, backend: str = "opencl", device: str | None = None,
-              max_region_bytes: int | None = DEFAULT_REGION_BYTES) -> da.Array:
+def warp_dask(
+    source,
+    ffd,
+    *,
+    chunks=128,
+    order: int = 1,
+    mode: str = "constant",
+    cval: float = 0.0,
+    spacing=None,
+    origin=None,
+    direction=None,
+    output_shape=None,
+    output_spacing=None,
+    output_origin=None,
+    output_direction=None,
+    like=None,
+    output_dtype=None,
+    backend: str = "opencl",
+    device: str | None = None,
+    max_region_bytes: int | None = DEFAULT_REGION_BYTES,
+) -> da.Array:
     """Lazy `warp()` of a dask array, Zarr array or Zarr path, block by block.
 
     `chunks` (dask syntax: an int, a `(z, y, x)` tuple with -1 for whole axes, or
@@ -341,25 +374,54 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
     docstring for exactness.
     """
     x, zsrc, settings, out_chunks, plans = _prepare(
-        source, ffd, chunks, max_region_bytes, order=order, mode=mode, cval=cval,
-        spacing=spacing, origin=origin, direction=direction, output_shape=output_shape,
-        output_spacing=output_spacing, output_origin=output_origin,
-        output_direction=output_direction, like=like, output_dtype=output_dtype,
-        backend=backend, device=device)
+        source,
+        ffd,
+        chunks,
+        max_region_bytes,
+        order=order,
+        mode=mode,
+        cval=cval,
+        spacing=spacing,
+        origin=origin,
+        direction=direction,
+        output_shape=output_shape,
+        output_spacing=output_spacing,
+        output_origin=output_origin,
+        output_direction=output_direction,
+        like=like,
+        output_dtype=output_dtype,
+        backend=backend,
+        device=device,
+    )
     from dask.base import tokenize
     from dask.highlevelgraph import HighLevelGraph
 
     if x is not None and x.ndim == 4 and len(x.chunks[3]) > 1:
         x = x.rechunk({3: -1})
-    src_token = x.name if x is not None else (str(zsrc.store), getattr(zsrc, "path", ""),
-                                             zsrc.shape, str(zsrc.dtype))
+    src_token = (
+        x.name
+        if x is not None
+        else (str(zsrc.store), getattr(zsrc, "path", ""), zsrc.shape, str(zsrc.dtype))
+    )
     wmap = settings.wmap
     name = "birffd-warp-" + tokenize(
-        src_token, [st.blocks for st in wmap.stage_list],
-        wmap.index_map, wmap.scale, wmap.det_scale,
-        repr(settings.in_grid), repr(settings.out_grid), settings.order, settings.mode,
-        settings.cval, settings.in_dtype, settings.out_dtype, settings.channels,
-        settings.backend, settings.device, out_chunks)
+        src_token,
+        [st.blocks for st in wmap.stage_list],
+        wmap.index_map,
+        wmap.scale,
+        wmap.det_scale,
+        repr(settings.in_grid),
+        repr(settings.out_grid),
+        settings.order,
+        settings.mode,
+        settings.cval,
+        settings.in_dtype,
+        settings.out_dtype,
+        settings.channels,
+        settings.backend,
+        settings.device,
+        out_chunks,
+    )
     tail = (0,) if settings.channels > 1 else ()
     dsk = {}
     for plan in plans:
@@ -370,8 +432,16 @@ def warp_dask(source, ffd, *, chunks=128, order: int = 1, mode: str = "constant"
             dsk[key] = (_block_from_zarr, settings, plan, zsrc)
         else:
             indices, pieces = _pieces(plan, x.chunks[:3])
-            plan = BlockPlan(plan.index, plan.start, plan.shape, plan.lo, plan.hi,
-                             plan.read_lo, plan.read_hi, pieces)
+            plan = BlockPlan(
+                plan.index,
+                plan.start,
+                plan.shape,
+                plan.lo,
+                plan.hi,
+                plan.read_lo,
+                plan.read_hi,
+                pieces,
+            )
             keys = [(x.name, *i, *((0,) if x.ndim == 4 else ())) for i in indices]
             dsk[key] = (_block_from_chunks, settings, plan, keys)
     deps = [x] if x is not None else []
@@ -396,8 +466,11 @@ def done_blocks(output_path) -> set[tuple[int, int, int]]:
     d = _done_dir(output_path)
     if not d.is_dir():
         return set()
-    return {tuple(int(v) for v in p.name.split(".")) for p in d.iterdir()
-            if p.name.count(".") == 2 and not p.name.startswith(".")}
+    return {
+        tuple(int(v) for v in p.name.split("."))
+        for p in d.iterdir()
+        if p.name.count(".") == 2 and not p.name.startswith(".")
+    }
 
 
 _OUTPUTS: dict = {}
@@ -425,17 +498,30 @@ def _warp_store(settings: Settings, plan: BlockPlan, source, output_path: str) -
     tmp = d / f".{_marker(plan.index)}.{os.getpid()}.tmp"
     tmp.write_text(json.dumps({"start": plan.start, "shape": plan.shape}))
     os.replace(tmp, d / _marker(plan.index))
-    return {"index": plan.index, "seconds": time.perf_counter() - t0, "pid": os.getpid(),
-            "voxels": int(np.prod(plan.shape)), "write": time.perf_counter() - t1, **timing}
+    return {
+        "index": plan.index,
+        "seconds": time.perf_counter() - t0,
+        "pid": os.getpid(),
+        "voxels": int(np.prod(plan.shape)),
+        "write": time.perf_counter() - t1,
+        **timing,
+    }
 
 
 def _run_config(settings: Settings, input_path, chunks) -> dict:
     from ..core.lattice import lattice_document
 
-    return {"version": 1, "lattice": lattice_document(settings.ffd), "order": settings.order,
-            "mode": settings.mode, "cval": settings.cval, "input": str(input_path),
-            "input_shape": list(settings.in_grid.shape), "chunks": list(chunks),
-            "output_dtype": np.dtype(settings.out_dtype).name}
+    return {
+        "version": 1,
+        "lattice": lattice_document(settings.ffd),
+        "order": settings.order,
+        "mode": settings.mode,
+        "cval": settings.cval,
+        "input": str(input_path),
+        "input_shape": list(settings.in_grid.shape),
+        "chunks": list(chunks),
+        "output_dtype": np.dtype(settings.out_dtype).name,
+    }
 
 
 @contextlib.contextmanager
@@ -448,9 +534,16 @@ def _client(scheduler, n_workers: int, memory_limit):
     from distributed import Client, LocalCluster
 
     if scheduler is None or scheduler == "local":
-        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                          memory_limit=memory_limit, dashboard_address=":0") as cluster, \
-                Client(cluster) as client:
+        with (
+            LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=1,
+                processes=True,
+                memory_limit=memory_limit,
+                dashboard_address=":0",
+            ) as cluster,
+            Client(cluster) as client,
+        ):
             cores = max(1, (os.cpu_count() or 1) // n_workers)
             client.register_plugin(PoclCachePlugin(max_cu=cores))
             yield client
@@ -464,13 +557,31 @@ def _client(scheduler, n_workers: int, memory_limit):
         yield client
 
 
-def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order: int = 1,
-              mode: str = "constant", cval: float = 0.0, output_shape=None,
-              output_spacing=None, output_origin=None, output_direction=None, like=None,
-              output_dtype=None, backend: str = "opencl", device: str | None = None,
-              resume: bool = False,
-              overwrite: bool = False, n_workers: int = 2, memory_limit="auto",
-              max_region_bytes: int | None = None, progress=None) -> dict:
+def warp_zarr(
+    input_path,
+    output_path,
+    ffd,
+    *,
+    chunks=128,
+    scheduler=None,
+    order: int = 1,
+    mode: str = "constant",
+    cval: float = 0.0,
+    output_shape=None,
+    output_spacing=None,
+    output_origin=None,
+    output_direction=None,
+    like=None,
+    output_dtype=None,
+    backend: str = "opencl",
+    device: str | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    n_workers: int = 2,
+    memory_limit="auto",
+    max_region_bytes: int | None = None,
+    progress=None,
+) -> dict:
     """Warp a Zarr array into a new Zarr array, one task per output chunk.
 
     Geometry (`spacing`, `origin`, `direction`) comes from the input's attributes and
@@ -491,22 +602,38 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
     t_start = time.perf_counter()
     src = zarr.open_array(str(input_path), mode="r")
     geom = read_geometry(src.attrs)
-    settings = _make_settings(src.shape, src.dtype, ffd, order=order, mode=mode, cval=cval,
-                              spacing=geom["spacing"], origin=geom["origin"],
-                              direction=geom["direction"], output_shape=output_shape,
-                              output_spacing=output_spacing, output_origin=output_origin,
-                              output_direction=output_direction, like=like,
-                              output_dtype=output_dtype, backend=backend, device=device)
+    settings = _make_settings(
+        src.shape,
+        src.dtype,
+        ffd,
+        order=order,
+        mode=mode,
+        cval=cval,
+        spacing=geom["spacing"],
+        origin=geom["origin"],
+        direction=geom["direction"],
+        output_shape=output_shape,
+        output_spacing=output_spacing,
+        output_origin=output_origin,
+        output_direction=output_direction,
+        like=like,
+        output_dtype=output_dtype,
+        backend=backend,
+        device=device,
+    )
     config = _run_config(settings, input_path, ())
-    out_shape = settings.out_grid.shape + ((settings.channels,) if settings.channels > 1
-                                           else ())
+    out_shape = settings.out_grid.shape + ((settings.channels,) if settings.channels > 1 else ())
     if isinstance(chunks, int):
         chunks = (chunks,) * 3
-    chunk_shape = tuple(min(int(c) if c != -1 else n, n)
-                        for c, n in zip(chunks, settings.out_grid.shape, strict=True))
+    chunk_shape = tuple(
+        min(int(c) if c != -1 else n, n)
+        for c, n in zip(chunks, settings.out_grid.shape, strict=True)
+    )
     config["chunks"] = list(chunk_shape)
-    out_chunks = tuple(tuple(min(c, n - s) for s in range(0, n, c))
-                       for c, n in zip(chunk_shape, settings.out_grid.shape, strict=True))
+    out_chunks = tuple(
+        tuple(min(c, n - s) for s in range(0, n, c))
+        for c, n in zip(chunk_shape, settings.out_grid.shape, strict=True)
+    )
     grid = settings.out_grid
     attrs = {**geometry_attrs(grid.spacing, grid.origin, grid.direction), ATTRS_KEY: config}
     out_dtype = np.dtype(settings.out_dtype)
@@ -516,10 +643,15 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
     if exists and resume:
         out = zarr.open_array(output_path, mode="r")
         old = dict(out.attrs).get(ATTRS_KEY)
-        if (tuple(out.shape) != out_shape or out.dtype != out_dtype
-                or json.loads(json.dumps(config)) != old):
-            raise ValueError(f"{output_path}: cannot resume, it was written with other "
-                             "settings (shape, dtype, lattice, options or chunks differ)")
+        if (
+            tuple(out.shape) != out_shape
+            or out.dtype != out_dtype
+            or json.loads(json.dumps(config)) != old
+        ):
+            raise ValueError(
+                f"{output_path}: cannot resume, it was written with other "
+                "settings (shape, dtype, lattice, options or chunks differ)"
+            )
         done = done_blocks(output_path)
     elif exists and not overwrite:
         raise ZarrOutputExistsError(f"{output_path} exists")
@@ -529,9 +661,14 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
         if exists:
             shutil.rmtree(output_path)
         fill = to_dtype(np.asarray(float(cval)), out_dtype).item()
-        zarr.create_array(store=output_path, shape=out_shape,
-                          chunks=chunk_shape + out_shape[3:], dtype=out_dtype,
-                          fill_value=fill, attributes=attrs)
+        zarr.create_array(
+            store=output_path,
+            shape=out_shape,
+            chunks=chunk_shape + out_shape[3:],
+            dtype=out_dtype,
+            fill_value=fill,
+            attributes=attrs,
+        )
     _done_dir(output_path).mkdir(exist_ok=True)
     if max_region_bytes is None:
         max_region_bytes = DEFAULT_REGION_BYTES
@@ -540,28 +677,46 @@ def warp_zarr(input_path, output_path, ffd, *, chunks=128, scheduler=None, order
 
             limit = parse_bytes(memory_limit) if isinstance(memory_limit, str) else memory_limit
             max_region_bytes = int(limit) // 4
-    plans = [p for p in plan_blocks(settings, out_chunks, max_region_bytes)
-             if p.index not in done]
+    plans = [p for p in plan_blocks(settings, out_chunks, max_region_bytes) if p.index not in done]
     total = int(np.prod([len(c) for c in out_chunks]))
-    summary = {"blocks": total, "skipped": total - len(plans), "computed": 0,
-               "output_shape": out_shape, "chunks": chunk_shape,
-               "split_blocks": sum(1 for p in plans if p.parts),
-               "max_region_bytes": max([_read_cost(settings, q) for p in plans
-                                        for q in (p.parts or (p,))], default=0)}
-    results, seconds = _compute_blocks(settings, plans, src, output_path, scheduler,
-                                       n_workers, memory_limit, progress,
-                                       total - len(plans), total)
+    summary = {
+        "blocks": total,
+        "skipped": total - len(plans),
+        "computed": 0,
+        "output_shape": out_shape,
+        "chunks": chunk_shape,
+        "split_blocks": sum(1 for p in plans if p.parts),
+        "max_region_bytes": max(
+            [_read_cost(settings, q) for p in plans for q in (p.parts or (p,))], default=0
+        ),
+    }
+    results, seconds = _compute_blocks(
+        settings,
+        plans,
+        src,
+        output_path,
+        scheduler,
+        n_workers,
+        memory_limit,
+        progress,
+        total - len(plans),
+        total,
+    )
     voxels = sum(r["voxels"] for r in results)
     summary.update({k: sum(r[k] for r in results) for k in ("read", "warp", "write")})
-    summary.update(computed=len(results), seconds=seconds,
-                   total_seconds=time.perf_counter() - t_start,
-                   mvoxel_per_s=voxels / seconds / 1e6 if seconds > 0 else 0.0,
-                   workers=sorted({r["pid"] for r in results}))
+    summary.update(
+        computed=len(results),
+        seconds=seconds,
+        total_seconds=time.perf_counter() - t_start,
+        mvoxel_per_s=voxels / seconds / 1e6 if seconds > 0 else 0.0,
+        workers=sorted({r["pid"] for r in results}),
+    )
     return summary
 
 
-def _compute_blocks(settings, plans, src, output_path, scheduler, n_workers, memory_limit,
-                    progress, already, total) -> tuple[list[dict], float]:
+def _compute_blocks(
+    settings, plans, src, output_path, scheduler, n_workers, memory_limit, progress, already, total
+) -> tuple[list[dict], float]:
     """Run the block tasks; returns their reports and the seconds they took (cluster
     start-up excluded)."""
     if not plans:
@@ -569,17 +724,26 @@ def _compute_blocks(settings, plans, src, output_path, scheduler, n_workers, mem
     with _client(scheduler, n_workers, memory_limit) as client:
         t0 = time.perf_counter()
         if client is None:
-            tasks = [dask.delayed(_warp_store, pure=False)(settings, p, src, output_path)
-                     for p in plans]
+            tasks = [
+                dask.delayed(_warp_store, pure=False)(settings, p, src, output_path) for p in plans
+            ]
             results = list(dask.compute(*tasks, scheduler=scheduler))
             return results, time.perf_counter() - t0
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
-        futures = [client.submit(_warp_store, settings, p, src, output_path, pure=False,
-                                 key=f"birffd-block-{_marker(p.index)}-{os.getpid()}-"
-                                     f"{time.monotonic_ns()}")
-                   for p in plans]
+        futures = [
+            client.submit(
+                _warp_store,
+                settings,
+                p,
+                src,
+                output_path,
+                pure=False,
+                key=f"birffd-block-{_marker(p.index)}-{os.getpid()}-{time.monotonic_ns()}",
+            )
+            for p in plans
+        ]
         results = []
         try:
             for fut in as_completed(futures):
@@ -591,8 +755,10 @@ def _compute_blocks(settings, plans, src, output_path, scheduler, n_workers, mem
             raise WarpZarrError(
                 f"warp_zarr: workers kept dying while warping ({exc}); "
                 f"{already + len(results)} of {total} blocks are written and recorded in "
-                f"{_done_dir(output_path)}", hint="rerun with resume=True to finish the rest",
-                cli_hint="rerun with --resume to finish the rest") from exc
+                f"{_done_dir(output_path)}",
+                hint="rerun with resume=True to finish the rest",
+                cli_hint="rerun with --resume to finish the rest",
+            ) from exc
         except Exception as exc:
             client.cancel(futures)
             raise WarpZarrError(

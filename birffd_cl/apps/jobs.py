@@ -73,14 +73,40 @@ VOLUME_SUFFIXES = (".nii.gz", ".nii", ".vti", ".npy", ".tif", ".tiff", ".exr")
 _FIELD_RE = re.compile(r"%0?\d*d")
 
 WARP_FIELDS = {
-    "input", "lattice", "output", "order", "mode", "cval", "output_shape", "output_spacing",
-    "like", "jacobian", "backend", "dtype", "mass_preserving", "name",
+    "input",
+    "lattice",
+    "output",
+    "order",
+    "mode",
+    "cval",
+    "output_shape",
+    "output_spacing",
+    "like",
+    "jacobian",
+    "backend",
+    "dtype",
+    "mass_preserving",
+    "name",
 }
 WARP_REQUIRED = ("input", "lattice", "output")
 ANIMATION_FIELDS = {
-    "input", "keyframes", "frames", "output", "render", "render_style", "render_size",
-    "render_net", "order", "mode", "cval", "output_shape", "output_spacing", "backend",
-    "dtype", "mass_preserving", "name",
+    "input",
+    "keyframes",
+    "frames",
+    "output",
+    "render",
+    "render_style",
+    "render_size",
+    "render_net",
+    "order",
+    "mode",
+    "cval",
+    "output_shape",
+    "output_spacing",
+    "backend",
+    "dtype",
+    "mass_preserving",
+    "name",
 }
 ANIMATION_REQUIRED = ("input", "keyframes", "frames", "output")
 KEYFRAME_FIELDS = {"time", "lattice"}
@@ -119,9 +145,13 @@ class WarpOptions:
         """The options as hashed into a batch manifest: `output_origin` and
         `output_direction` only when set, so that older manifests stay valid."""
         doc = {
-            "order": self.order, "mode": self.mode, "cval": self.cval,
-            "output_shape": self.output_shape, "output_spacing": self.output_spacing,
-            "backend": self.backend, "dtype": self.dtype,
+            "order": self.order,
+            "mode": self.mode,
+            "cval": self.cval,
+            "output_shape": self.output_shape,
+            "output_spacing": self.output_spacing,
+            "backend": self.backend,
+            "dtype": self.dtype,
             "mass_preserving": self.mass_preserving,
         }
         for key in ("output_origin", "output_direction"):
@@ -131,9 +161,11 @@ class WarpOptions:
 
     def grid_options(self) -> dict:
         """The output-grid keywords of `warp_volume` that are set (no `like`)."""
-        return {key: getattr(self, key) for key in
-                ("output_shape", "output_spacing", "output_origin", "output_direction")
-                if getattr(self, key) is not None}
+        return {
+            key: getattr(self, key)
+            for key in ("output_shape", "output_spacing", "output_origin", "output_direction")
+            if getattr(self, key) is not None
+        }
 
 
 @dataclass(frozen=True)
@@ -198,7 +230,7 @@ class JobsFile:
 
 def _fill(pattern: str, n: int) -> str:
     match = _FIELD_RE.search(pattern)
-    return pattern[: match.start()] + match.group() % n + pattern[match.end():]
+    return pattern[: match.start()] + match.group() % n + pattern[match.end() :]
 
 
 def _is_slice_pattern(path: str | Path) -> bool:
@@ -220,8 +252,11 @@ class _Checker:
             self.fail(where, f"must be a table/object, got {_type(value)}")
         unknown = sorted(set(value) - allowed)
         if unknown:
-            self.fail(where, f"unknown field(s) {', '.join(map(repr, unknown))}; allowed: "
-                      + ", ".join(sorted(allowed)))
+            self.fail(
+                where,
+                f"unknown field(s) {', '.join(map(repr, unknown))}; allowed: "
+                + ", ".join(sorted(allowed)),
+            )
         missing = [k for k in required if k not in value]
         if missing:
             self.fail(where, f"missing required field(s) {', '.join(map(repr, missing))}")
@@ -269,8 +304,10 @@ class _Checker:
     def spacing(self, value, where: str) -> tuple[float, float, float]:
         if isinstance(value, list):
             if len(value) != 3:
-                self.fail(where, f"must be a number or a list of 3 numbers (x, y, z), "
-                          f"got {len(value)} values")
+                self.fail(
+                    where,
+                    f"must be a number or a list of 3 numbers (x, y, z), got {len(value)} values",
+                )
             return tuple(self.number(v, f"{where}[{n}]", True) for n, v in enumerate(value))
         s = self.number(value, where, True)
         return (s, s, s)
@@ -282,8 +319,9 @@ class _Checker:
         except TypeError:
             dt = None
         if dt is None or dt.kind not in "biuf":
-            self.fail(where, f"must name a numeric dtype such as 'float32' or 'uint8', "
-                      f"got {text!r}")
+            self.fail(
+                where, f"must name a numeric dtype such as 'float32' or 'uint8', got {text!r}"
+            )
         return dt.name
 
     def volume_path(self, value, where: str, pattern_ok: bool) -> Path:
@@ -292,17 +330,23 @@ class _Checker:
         if pattern_ok and _is_slice_pattern(text):
             return self.path_of(text, where)
         if not name.endswith(VOLUME_SUFFIXES):
-            self.fail(where, f"{text!r} is not a volume file name; use one of "
-                      + ", ".join(VOLUME_SUFFIXES)
-                      + (" or a slice pattern like DIR/%04d.png" if pattern_ok else ""))
+            self.fail(
+                where,
+                f"{text!r} is not a volume file name; use one of "
+                + ", ".join(VOLUME_SUFFIXES)
+                + (" or a slice pattern like DIR/%04d.png" if pattern_ok else ""),
+            )
         return self.path_of(text, where)
 
     def frame_pattern(self, value, where: str, suffixes: tuple) -> str:
         text = self.string(value, where)
         fields = _FIELD_RE.findall(text)
         if len(fields) != 1:
-            self.fail(where, f"must hold exactly one %d-style field for the frame index "
-                      f"(e.g. frames/frame_%04d{suffixes[0]}), got {text!r}")
+            self.fail(
+                where,
+                f"must hold exactly one %d-style field for the frame index "
+                f"(e.g. frames/frame_%04d{suffixes[0]}), got {text!r}",
+            )
         if not os.path.basename(_fill(text, 0)).lower().endswith(suffixes):
             self.fail(where, f"{text!r} must end in one of {', '.join(suffixes)}")
         return os.path.expanduser(text)
@@ -337,14 +381,18 @@ class _Checker:
         if "dtype" in doc:
             kw["dtype"] = self.dtype(doc["dtype"], f"{where}.dtype")
         if "mass_preserving" in doc:
-            kw["mass_preserving"] = self.boolean(doc["mass_preserving"],
-                                                 f"{where}.mass_preserving")
+            kw["mass_preserving"] = self.boolean(doc["mass_preserving"], f"{where}.mass_preserving")
         return WarpOptions(**kw)
 
 
 def _type(value) -> str:
-    return {dict: "a table", list: "a list", str: "a string", bool: "a boolean",
-            type(None): "null"}.get(type(value), type(value).__name__)
+    return {
+        dict: "a table",
+        list: "a list",
+        str: "a string",
+        bool: "a boolean",
+        type(None): "null",
+    }.get(type(value), type(value).__name__)
 
 
 def _parse_text(path: Path, text: str) -> dict:
@@ -384,12 +432,20 @@ def _warp_job(check: _Checker, doc, index: int) -> WarpJob:
     if "jacobian" in doc:
         jacobian = check.volume_path(doc["jacobian"], f"{where}.jacobian", pattern_ok=False)
     name = doc.get("name")
-    name = (check.string(name, f"{where}.name") if name is not None
-            else f"jobs[{index}] {doc['output']}")
+    name = (
+        check.string(name, f"{where}.name")
+        if name is not None
+        else f"jobs[{index}] {doc['output']}"
+    )
     return WarpJob(
-        index=index, name=name, input=check.path_of(doc["input"], f"{where}.input"),
-        lattice=check.lattice(doc["lattice"], f"{where}.lattice"), output=output,
-        options=options, like=like, jacobian=jacobian,
+        index=index,
+        name=name,
+        input=check.path_of(doc["input"], f"{where}.input"),
+        lattice=check.lattice(doc["lattice"], f"{where}.lattice"),
+        output=output,
+        options=options,
+        like=like,
+        jacobian=jacobian,
     )
 
 
@@ -408,11 +464,12 @@ def _animation(check: _Checker, doc) -> AnimationJob:
         key = check.table(key, kw, KEYFRAME_FIELDS, ("time", "lattice"))
         t = check.number(key["time"], f"{kw}.time")
         if keys and t <= keys[-1][0]:
-            check.fail(f"{kw}.time", f"keyframe times must increase strictly, got {t:g} "
-                       f"after {keys[-1][0]:g}")
+            check.fail(
+                f"{kw}.time",
+                f"keyframe times must increase strictly, got {t:g} after {keys[-1][0]:g}",
+            )
         keys.append((t, check.lattice(key["lattice"], f"{kw}.lattice")))
-    style = check.choice(doc.get("render_style", "volume"), f"{where}.render_style",
-                         RENDER_STYLES)
+    style = check.choice(doc.get("render_style", "volume"), f"{where}.render_style", RENDER_STYLES)
     render = None
     if "render" in doc:
         suffixes = MIP_SUFFIXES if style == "mip" else SCREENSHOT_SUFFIXES
@@ -423,11 +480,16 @@ def _animation(check: _Checker, doc) -> AnimationJob:
     render_net = check.boolean(doc.get("render_net", True), f"{where}.render_net")
     name = check.string(doc.get("name", "animation"), f"{where}.name")
     return AnimationJob(
-        name=name, root=check.root, input=check.path_of(doc["input"], f"{where}.input"),
+        name=name,
+        root=check.root,
+        input=check.path_of(doc["input"], f"{where}.input"),
         keyframes=tuple(keys),
         frames=check.integer(doc["frames"], f"{where}.frames"),
         output=check.frame_pattern(doc["output"], f"{where}.output", VOLUME_SUFFIXES),
-        options=options, render=render, render_style=style, render_size=tuple(size),
+        options=options,
+        render=render,
+        render_style=style,
+        render_size=tuple(size),
         render_net=render_net,
     )
 
@@ -447,8 +509,10 @@ def load_jobs(path: str | os.PathLike) -> JobsFile:
         raise BatchFileError(f"{path}: the top level must be a table/object")
     unknown = sorted(set(doc) - {"jobs", "animation"})
     if unknown:
-        raise BatchFileError(f"{path}: unknown top-level field(s) "
-                             f"{', '.join(map(repr, unknown))}; allowed: animation, jobs")
+        raise BatchFileError(
+            f"{path}: unknown top-level field(s) "
+            f"{', '.join(map(repr, unknown))}; allowed: animation, jobs"
+        )
     if "jobs" not in doc and "animation" not in doc:
         raise BatchFileError(f"{path}: nothing to do: give 'jobs' (a list) and/or 'animation'")
     jobs_doc = doc.get("jobs", [])
@@ -487,8 +551,9 @@ class WarpJobResult:
     stats: Any
 
 
-def run_warp_job(job: WarpJob, *, device=None, read=None, memory_limit: int | None = None,
-                 progress=None) -> WarpJobResult:
+def run_warp_job(
+    job: WarpJob, *, device=None, read=None, memory_limit: int | None = None, progress=None
+) -> WarpJobResult:
     """Run one warp job: load its lattice, read its input (with `read`, default
     `read_volume`; a batch passes its cache), fit the lattice onto the input's world box
     (`job.fit`), read `like`, warp, compute the Jacobian map (`job.jacobian`, on the
@@ -515,14 +580,26 @@ def run_warp_job(job: WarpJob, *, device=None, read=None, memory_limit: int | No
     opts = job.options
     grid = {"like": read_volume(job.like)} if job.like is not None else opts.grid_options()
     stats = WarpStats()
-    out = warp_volume(volume, ffd, order=opts.order, mode=opts.mode, cval=opts.cval,
-                      backend=opts.backend, device=device, output_dtype=opts.dtype,
-                      mass_preserving=opts.mass_preserving, memory_limit=memory_limit,
-                      progress=progress, stats=stats, **grid)
+    out = warp_volume(
+        volume,
+        ffd,
+        order=opts.order,
+        mode=opts.mode,
+        cval=opts.cval,
+        backend=opts.backend,
+        device=device,
+        output_dtype=opts.dtype,
+        mass_preserving=opts.mass_preserving,
+        memory_limit=memory_limit,
+        progress=progress,
+        stats=stats,
+        **grid,
+    )
     jacobian = None
     if job.jacobian is not None:
-        jacobian = jacobian_volume(volume, ffd, like=grid.get("like", stats.grid),
-                                   backend=opts.backend, device=device)
+        jacobian = jacobian_volume(
+            volume, ffd, like=grid.get("like", stats.grid), backend=opts.backend, device=device
+        )
     write_volume(job.output, out)
     if jacobian is not None:
         write_volume(job.jacobian, jacobian)

@@ -18,16 +18,16 @@ __all__ = ["ELLIPSOIDS", "phantom_volume", "shepp_logan_3d", "shepp_logan_labels
 # intensity, semi-axes (a, b, c), centre (x0, y0, z0), Euler angles (phi, theta, psi) in degrees
 ELLIPSOIDS: tuple[tuple[float, ...], ...] = (
     # A      a       b      c      x0     y0      z0     phi  theta  psi
-    (1.0, 0.6900, 0.920, 0.810, 0.00, 0.0000, 0.00, 0.0, 0.0, 0.0),    # skull
+    (1.0, 0.6900, 0.920, 0.810, 0.00, 0.0000, 0.00, 0.0, 0.0, 0.0),  # skull
     (-0.8, 0.6624, 0.874, 0.780, 0.00, -0.0184, 0.00, 0.0, 0.0, 0.0),  # brain
     (-0.2, 0.1100, 0.310, 0.220, 0.22, 0.0000, 0.00, -18.0, 0.0, 10.0),  # right ventricle
     (-0.2, 0.1600, 0.410, 0.280, -0.22, 0.0000, 0.00, 18.0, 0.0, 10.0),  # left ventricle
-    (0.1, 0.2100, 0.250, 0.410, 0.00, 0.3500, -0.15, 0.0, 0.0, 0.0),   # upper blob
+    (0.1, 0.2100, 0.250, 0.410, 0.00, 0.3500, -0.15, 0.0, 0.0, 0.0),  # upper blob
     (0.1, 0.0460, 0.046, 0.050, 0.00, 0.1000, 0.25, 0.0, 0.0, 0.0),
     (0.1, 0.0460, 0.046, 0.050, 0.00, -0.1000, 0.25, 0.0, 0.0, 0.0),
     (0.1, 0.0460, 0.023, 0.050, -0.08, -0.6050, 0.00, 0.0, 0.0, 0.0),  # three small
-    (0.1, 0.0230, 0.023, 0.020, 0.00, -0.6060, 0.00, 0.0, 0.0, 0.0),   # tumours at
-    (0.1, 0.0230, 0.046, 0.020, 0.06, -0.6050, 0.00, 0.0, 0.0, 0.0),   # the bottom
+    (0.1, 0.0230, 0.023, 0.020, 0.00, -0.6060, 0.00, 0.0, 0.0, 0.0),  # tumours at
+    (0.1, 0.0230, 0.046, 0.020, 0.06, -0.6050, 0.00, 0.0, 0.0, 0.0),  # the bottom
 )
 
 
@@ -116,16 +116,20 @@ def shepp_logan_labels(shape=(128, 128, 128)) -> np.ndarray:
     return labels
 
 
-def phantom_volume(shape=(128, 128, 128), *, box=None, labels: bool = False,
-                   dtype=np.float32) -> Volume:
+def phantom_volume(
+    shape=(128, 128, 128), *, box=None, labels: bool = False, dtype=np.float32
+) -> Volume:
     """The phantom as a `Volume` whose box (edge to edge) is `box = (lo, hi)` in world
     `(x, y, z)` units, default `[-1, 1]^3`: `spacing = (hi - lo) / (nx, ny, nz)`,
     `origin = lo + spacing / 2`. Pass `box=ffd.bounds()` to fill a net's bounding box.
     `labels=True` gives the uint8 label map instead of intensities.
     """
     shape = _shape3(shape)
-    lo, hi = (np.full(3, -1.0), np.full(3, 1.0)) if box is None else (
-        np.asarray(b, dtype=float).reshape(3) for b in box)
+    lo, hi = (
+        (np.full(3, -1.0), np.full(3, 1.0))
+        if box is None
+        else (np.asarray(b, dtype=float).reshape(3) for b in box)
+    )
     if not np.all(hi > lo):
         raise ValueError(f"box needs hi > lo on every axis, got lo={lo}, hi={hi}")
     spacing = (hi - lo) / np.array(shape[::-1], dtype=float)

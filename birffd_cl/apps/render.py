@@ -286,8 +286,9 @@ def require_offscreen() -> None:
         import sys
 
         try:
-            proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True,
-                                  text=True, timeout=120)
+            proc = subprocess.run(
+                [sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120
+            )
             ok = proc.returncode == 0
             detail = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
         except (OSError, subprocess.TimeoutExpired) as exc:
@@ -317,8 +318,9 @@ def vtk_warnings_off() -> Iterator[None]:
 def _frame_isometric(plotter: pv.Plotter, bounds: np.ndarray) -> None:
     """Fixed isometric camera (from +x+y+z, z up) centred on and framing ``bounds``."""
     center = np.array([bounds[0] + bounds[1], bounds[2] + bounds[3], bounds[4] + bounds[5]]) / 2
-    radius = 0.5 * float(np.linalg.norm([bounds[1] - bounds[0], bounds[3] - bounds[2],
-                                         bounds[5] - bounds[4]]))
+    radius = 0.5 * float(
+        np.linalg.norm([bounds[1] - bounds[0], bounds[3] - bounds[2], bounds[5] - bounds[4]])
+    )
     cam = plotter.camera
     angle = np.radians(cam.view_angle)
     distance = max(radius, 1e-9) / np.sin(angle / 2) * 1.02

@@ -45,7 +45,6 @@ def sample_at_params(vol: np.ndarray, stu: np.ndarray, cval: float = 0.0) -> np.
     return out.reshape(stu.shape[:-1])
 
 
-
 def scipy_baseline(vol: np.ndarray, wmap: WarpMap, planes: int = 16) -> np.ndarray:
     """numpy closed-form inverse (float64, broadcast per slab of `planes`, from the stage
     blocks of `wmap`) + `scipy.ndimage.map_coordinates(order=1)` on the voxels inside the
@@ -71,8 +70,13 @@ def run_scipy(case: Case, grid: Grid | None = None) -> Callable[[bool], tuple]:
     return run
 
 
-def run_newton(case: Case, grid: Grid | None = None, evaluator: str = "fused",
-               info: dict | None = None, planes: int | None = None) -> Callable[[bool], tuple]:
+def run_newton(
+    case: Case,
+    grid: Grid | None = None,
+    evaluator: str = "fused",
+    info: dict | None = None,
+    planes: int | None = None,
+) -> Callable[[bool], tuple]:
     """Newton per voxel of `grid`, slab by slab, then `sample_at_params` at its positions.
 
     On the first timed run (`first`) the closed form is evaluated per slab too (outside
@@ -87,14 +91,21 @@ def run_newton(case: Case, grid: Grid | None = None, evaluator: str = "fused",
     def run(first=False):
         out = np.empty(grid.shape, np.float32)
         seconds = 0.0
-        acc = {"inside": 0, "nonconv": 0, "iters": [], "err_conv": 0.0, "err_all": 0.0,
-               "iters_all": 0}
+        acc = {
+            "inside": 0,
+            "nonconv": 0,
+            "iters": [],
+            "err_conv": 0.0,
+            "err_all": 0.0,
+            "iters_all": 0,
+        }
         for z0 in range(0, nz, planes):
             z1 = min(nz, z0 + planes)
             t = time.perf_counter()
             xyz = grid.world_points((z0, z1)).reshape(-1, 3)
-            stu, iters, conv = newton_inverse(case.ffd, xyz, PARAM_ERROR_BOUND,
-                                              NEWTON_MAX_ITER, evaluator=evaluator)
+            stu, iters, conv = newton_inverse(
+                case.ffd, xyz, PARAM_ERROR_BOUND, NEWTON_MAX_ITER, evaluator=evaluator
+            )
             out[z0:z1] = sample_at_params(vol, stu.reshape(z1 - z0, ny, nx, 3))
             seconds += time.perf_counter() - t
             if first and info is not None:
@@ -111,17 +122,21 @@ def run_newton(case: Case, grid: Grid | None = None, evaluator: str = "fused",
                     acc["err_all"] = max(acc["err_all"], float(np.nanmax(err[inside])))
         if first and info is not None:
             its = np.concatenate(acc["iters"]) if acc["iters"] else np.zeros(1)
-            info.update({
-                "evaluator": evaluator, "tolerance_param": PARAM_ERROR_BOUND,
-                "max_iter": NEWTON_MAX_ITER, "inside_voxels": acc["inside"],
-                "nonconverged_inside_fraction": acc["nonconv"] / max(1, acc["inside"]),
-                "iterations_inside_mean": float(its.mean()),
-                "iterations_inside_p99": float(np.percentile(its, 99)),
-                "iterations_inside_max": int(its.max()),
-                "iterations_all_mean": acc["iters_all"] / grid_voxels(grid),
-                "param_error_max_converged": acc["err_conv"],
-                "param_error_max_inside": acc["err_all"],
-            })
+            info.update(
+                {
+                    "evaluator": evaluator,
+                    "tolerance_param": PARAM_ERROR_BOUND,
+                    "max_iter": NEWTON_MAX_ITER,
+                    "inside_voxels": acc["inside"],
+                    "nonconverged_inside_fraction": acc["nonconv"] / max(1, acc["inside"]),
+                    "iterations_inside_mean": float(its.mean()),
+                    "iterations_inside_p99": float(np.percentile(its, 99)),
+                    "iterations_inside_max": int(its.max()),
+                    "iterations_all_mean": acc["iters_all"] / grid_voxels(grid),
+                    "param_error_max_converged": acc["err_conv"],
+                    "param_error_max_inside": acc["err_all"],
+                }
+            )
         return out, {"e2e": seconds}
 
     return run
@@ -129,7 +144,6 @@ def run_newton(case: Case, grid: Grid | None = None, evaluator: str = "fused",
 
 def grid_voxels(grid: Grid) -> int:
     return int(np.prod(grid.shape))
-
 
 
 # --- VTK -------------------------------------------------------------------------------------
@@ -148,8 +162,10 @@ class VtkConfig:
     iterations: int
 
     def label(self) -> str:
-        return (f"{self.nodes}^3 {self.interpolation} margin {self.margin:g} "
-                f"tol {self.tolerance:.1e} iter {self.iterations}")
+        return (
+            f"{self.nodes}^3 {self.interpolation} margin {self.margin:g} "
+            f"tol {self.tolerance:.1e} iter {self.iterations}"
+        )
 
 
 def vtk_quiet() -> None:
@@ -206,8 +222,9 @@ def vtk_map_points(inverse, xyz: np.ndarray) -> np.ndarray:
     return numpy_support.vtk_to_numpy(pout.GetData()).astype(np.float64)
 
 
-def vtk_reslice(case: Case, cfg: VtkConfig, grid: Grid | None = None,
-                vol: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+def vtk_reslice(
+    case: Case, cfg: VtkConfig, grid: Grid | None = None, vol: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """Warp with `vtkImageReslice` (linear) through VTK's inverse grid transform; returns
     the output and the seconds of `reslice.Update()` alone (the grid already built).
 
@@ -268,16 +285,20 @@ def _vtk_try(case: Case, cfg: VtkConfig, x_in, e_in, x_all) -> dict:
     t_all = time.perf_counter() - t
     err = np.abs((p - case.lo) / ext - e_in).max(axis=1)
     err = np.where(np.isfinite(err), err, 1e30)  # failed (NaN) points: huge
-    return {"config": cfg.__dict__ | {"label": cfg.label()},
-            "param_error_max": float(err.max()),
-            "param_error_p999": float(np.quantile(err, 0.999)),
-            "param_error_median": float(np.median(err)),
-            "wrong_root_fraction": float(np.mean(err > 1e-3)),
-            "inside_mpts_s": len(x_in) / t_in / 1e6, "all_mpts_s": len(x_all) / t_all / 1e6}
+    return {
+        "config": cfg.__dict__ | {"label": cfg.label()},
+        "param_error_max": float(err.max()),
+        "param_error_p999": float(np.quantile(err, 0.999)),
+        "param_error_median": float(np.median(err)),
+        "wrong_root_fraction": float(np.mean(err > 1e-3)),
+        "inside_mpts_s": len(x_in) / t_in / 1e6,
+        "all_mpts_s": len(x_all) / t_all / 1e6,
+    }
 
 
-def vtk_calibrate(case: Case, quick: bool = False, n_points: int = 20000,
-                  seed: int = 0) -> tuple[VtkConfig, list[dict], bool]:
+def vtk_calibrate(
+    case: Case, quick: bool = False, n_points: int = 20000, seed: int = 0
+) -> tuple[VtkConfig, list[dict], bool]:
     """Choose VTK's grid-transform settings by measurement on sample points.
 
     Stage 1 tries `vtk_candidates` (grid and margin, tight tolerance, 50 iterations);
@@ -311,8 +332,13 @@ def vtk_calibrate(case: Case, quick: bool = False, n_points: int = 20000,
     base = VtkConfig(**{k: v for k, v in first["config"].items() if k != "label"})
     ext_min = float(np.min(ext))
     for tol_factor, iters in ((0.1, 20), (0.5, 20), (0.5, 10)):
-        cfg = VtkConfig(base.nodes, base.interpolation, base.margin,
-                        tol_factor * PARAM_ERROR_BOUND * ext_min, iters)
+        cfg = VtkConfig(
+            base.nodes,
+            base.interpolation,
+            base.margin,
+            tol_factor * PARAM_ERROR_BOUND * ext_min,
+            iters,
+        )
         rows.append(_vtk_try(case, cfg, x_in, e_in, x_all))
     best, reached = pick(rows)
     best["chosen"] = True
@@ -330,4 +356,3 @@ def run_vtk(case: Case, cfg: VtkConfig, grid: Grid | None = None) -> Callable[[b
         return out, {"e2e": time.perf_counter() - t, "reslice": update}
 
     return run
-

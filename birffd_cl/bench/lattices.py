@@ -106,8 +106,9 @@ def _index_points(shape, z0: int, z1: int) -> np.ndarray:
     return np.stack([ix, iy, iz], axis=-1).reshape(-1, 3).astype(np.float64)
 
 
-def lattice_scipy_baseline(vol: np.ndarray, wmap: WarpMap, planes: int = 16,
-                           cval: float = 0.0) -> np.ndarray:
+def lattice_scipy_baseline(
+    vol: np.ndarray, wmap: WarpMap, planes: int = 16, cval: float = 0.0
+) -> np.ndarray:
     """The stages' float64 evaluation (`WarpMap.params`, mode constant: input indices `f`
     and validity) per slab of `planes` output planes, then
     `scipy.ndimage.map_coordinates(order=1)` at the valid voxels' `f`, clamped to the voxel
@@ -162,15 +163,13 @@ def add_lattice_ratios(rows: list[dict]) -> None:
         ref = single.get((r["variant"], r["clock"]))
         r["x_single"] = r["best_mvox_s"] / ref["best_mvox_s"] if ref else None
         if ref and r.get("inside_fraction") and ref.get("inside_fraction"):
-            r["x_single_inside"] = (r["x_single"] * r["inside_fraction"]
-                                    / ref["inside_fraction"])
+            r["x_single_inside"] = r["x_single"] * r["inside_fraction"] / ref["inside_fraction"]
         else:
             r["x_single_inside"] = None
         sp = scipy.get(r["lattice"])
         r["x_numpy_scipy"] = r["best_mvox_s"] / sp["best_mvox_s"] if sp else None
         r["single_ok"] = None if r["x_single"] is None else r["x_single"] >= SINGLE_TARGET
-        r["scipy_ok"] = (None if r["x_numpy_scipy"] is None
-                         else r["x_numpy_scipy"] >= SCIPY_TARGET)
+        r["scipy_ok"] = None if r["x_numpy_scipy"] is None else r["x_numpy_scipy"] >= SCIPY_TARGET
 
 
 def lattice_targets(rows: list[dict]) -> list[dict]:
@@ -180,34 +179,43 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
     keys = {(r["net"], r["size"], r["lattice"]) for r in rows if r["lattice"] != "single"}
     for net, size, kind in sorted(keys, key=lambda k: (k[0], k[1], LATTICE_KINDS.index(k[2]))):
         sel = [r for r in rows if r["net"] == net and r["size"] == size]
-        lat = [r for r in sel if r["lattice"] == kind and r["clock"] == "e2e"
-               and r["method"].startswith("opencl")]
+        lat = [
+            r
+            for r in sel
+            if r["lattice"] == kind and r["clock"] == "e2e" and r["method"].startswith("opencl")
+        ]
         one = [r for r in sel if r["lattice"] == "single" and r["clock"] == "e2e"]
-        sp = next((r for r in sel if r["lattice"] == kind and r["method"] == SCIPY_METHOD),
-                  None)
+        sp = next((r for r in sel if r["lattice"] == kind and r["method"] == SCIPY_METHOD), None)
         if not lat:
             continue
         top = max(lat, key=lambda r: r["best_mvox_s"])
         ref = max(one, key=lambda r: r["best_mvox_s"]) if one else None
-        t = {"net": net, "size": size, "lattice": kind, "label": top["label"],
-             "variant": top["variant"], "mvox_s": top["best_mvox_s"],
-             "single_variant": ref["variant"] if ref else None,
-             "single_mvox_s": ref["best_mvox_s"] if ref else None,
-             "scipy_mvox_s": sp["best_mvox_s"] if sp else None}
+        t = {
+            "net": net,
+            "size": size,
+            "lattice": kind,
+            "label": top["label"],
+            "variant": top["variant"],
+            "mvox_s": top["best_mvox_s"],
+            "single_variant": ref["variant"] if ref else None,
+            "single_mvox_s": ref["best_mvox_s"] if ref else None,
+            "scipy_mvox_s": sp["best_mvox_s"] if sp else None,
+        }
         t["x_single"] = t["mvox_s"] / t["single_mvox_s"] if ref else None
         t["x_numpy_scipy"] = t["mvox_s"] / t["scipy_mvox_s"] if sp else None
         t["single_ok"] = None if t["x_single"] is None else t["x_single"] >= SINGLE_TARGET
-        t["scipy_ok"] = (None if t["x_numpy_scipy"] is None
-                         else t["x_numpy_scipy"] >= SCIPY_TARGET)
+        t["scipy_ok"] = None if t["x_numpy_scipy"] is None else t["x_numpy_scipy"] >= SCIPY_TARGET
         found.append(t)
     return found
 
 
 # --- printing -------------------------------------------------------------------------------
 
-LATTICE_HEADER = (f"{'net':8} {'size':>5} {'lattice':13} {'method':34} {'runs':>4} "
-                  f"{'best':>9} {'median':>9} {'%in':>5} {'x single':>8} {'x sng/in':>8} "
-                  f"{'x np+sc':>8} {'target':>10}")
+LATTICE_HEADER = (
+    f"{'net':8} {'size':>5} {'lattice':13} {'method':34} {'runs':>4} "
+    f"{'best':>9} {'median':>9} {'%in':>5} {'x single':>8} {'x sng/in':>8} "
+    f"{'x np+sc':>8} {'target':>10}"
+)
 
 
 LATTICE_NOTE = (
@@ -219,7 +227,8 @@ LATTICE_NOTE = (
     "the same variant and clock; 'x sng/in': the same per voxel that samples the input; "
     "'x np+sc': to numpy closed form (WarpMap.params, float64, spec built in the timed call) "
     f"+ map_coordinates(order=1) on the same lattice; target: x single >= {SINGLE_TARGET:g} / "
-    f"x np+sc >= {SCIPY_TARGET:g}; errors (JSON): OpenCL against numpy + scipy, no face band")
+    f"x np+sc >= {SCIPY_TARGET:g}; errors (JSON): OpenCL against numpy + scipy, no face band"
+)
 
 
 def _num(v, fmt: str) -> str:
@@ -236,11 +245,13 @@ def format_lattice_row(r: dict) -> str:
     else:
         target = f"{_met(r.get('single_ok'))}/{_met(r.get('scipy_ok'))}"
     inside = r.get("inside_fraction")
-    return (f"{r['net']:8} {r['size']:>5} {r['label']:13} {r['method']:34} {r['runs']:>4} "
-            f"{r['best_mvox_s']:9.2f} {r['median_mvox_s']:9.2f} "
-            f"{_num(None if inside is None else 100 * inside, '5.1f'):>5} "
-            f"{_num(r.get('x_single'), '8.2f'):>8} {_num(r.get('x_single_inside'), '8.2f'):>8} "
-            f"{_num(r.get('x_numpy_scipy'), '8.1f'):>8} {target:>10}")
+    return (
+        f"{r['net']:8} {r['size']:>5} {r['label']:13} {r['method']:34} {r['runs']:>4} "
+        f"{r['best_mvox_s']:9.2f} {r['median_mvox_s']:9.2f} "
+        f"{_num(None if inside is None else 100 * inside, '5.1f'):>5} "
+        f"{_num(r.get('x_single'), '8.2f'):>8} {_num(r.get('x_single_inside'), '8.2f'):>8} "
+        f"{_num(r.get('x_numpy_scipy'), '8.1f'):>8} {target:>10}"
+    )
 
 
 def print_lattice_rows(rows: list[dict], out) -> None:
@@ -257,14 +268,24 @@ def print_lattice_targets(rows: list[dict], out) -> list[dict]:
     found = lattice_targets(rows)
     if not found:
         return found
-    out(f"\n# lattice targets, end to end (best OpenCL variant each): >= {SINGLE_TARGET:g}x "
-        f"the single-cell map on the same grid, >= {SCIPY_TARGET:g}x numpy + scipy")
+    out(
+        f"\n# lattice targets, end to end (best OpenCL variant each): >= {SINGLE_TARGET:g}x "
+        f"the single-cell map on the same grid, >= {SCIPY_TARGET:g}x numpy + scipy"
+    )
     for t in found:
-        single = ("-" if t["x_single"] is None else
-                  f"{t['x_single']:5.2f}x of {t['single_variant']} {t['single_mvox_s']:.1f} "
-                  f"({'met' if t['single_ok'] else 'NOT met'})")
-        scipy = ("-" if t["x_numpy_scipy"] is None else
-                 f"{t['x_numpy_scipy']:7.1f}x ({'met' if t['scipy_ok'] else 'NOT met'})")
-        out(f"  {t['net']:8} {t['size']:>5} {t['label']:13} {t['variant']:5} "
-            f"{t['mvox_s']:9.1f} Mvoxel/s  vs single {single}  vs numpy+scipy {scipy}")
+        single = (
+            "-"
+            if t["x_single"] is None
+            else f"{t['x_single']:5.2f}x of {t['single_variant']} {t['single_mvox_s']:.1f} "
+            f"({'met' if t['single_ok'] else 'NOT met'})"
+        )
+        scipy = (
+            "-"
+            if t["x_numpy_scipy"] is None
+            else f"{t['x_numpy_scipy']:7.1f}x ({'met' if t['scipy_ok'] else 'NOT met'})"
+        )
+        out(
+            f"  {t['net']:8} {t['size']:>5} {t['label']:13} {t['variant']:5} "
+            f"{t['mvox_s']:9.1f} Mvoxel/s  vs single {single}  vs numpy+scipy {scipy}"
+        )
     return found

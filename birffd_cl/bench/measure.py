@@ -44,23 +44,36 @@ def environment(rt=None) -> dict:
         pass
     import scipy
 
-    env = {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
-           "numpy": np.__version__, "scipy": scipy.__version__, "env": env_summary()}
+    env = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "env": env_summary(),
+    }
     if rt is not None:
         d = rt.description
         version = d["platform_version"]
         pocl = re.search(r"PoCL\s+(\S+)", version)
         llvm = re.search(r"LLVM\s+([\d.]+)", version)
-        env.update({
-            "opencl_platform": version, "pocl": pocl.group(1) if pocl else None,
-            "llvm": llvm.group(1) if llvm else None, "device": d["device"],
-            "device_version": d["device_version"], "compute_units": d["compute_units"],
-            "max_work_group_size": d["max_work_group_size"],
-            "work_group": {"row": f"{DEFAULT_LOCAL['row']} over (y, z): one output row "
-                                  "per work-item, 8-wide chunks, a tile of rows per group",
-                           "voxel": f"({DEFAULT_LOCAL['voxel']}, 1, 1) over (x, y, z): one "
-                                    "voxel per work-item"},
-        })
+        env.update(
+            {
+                "opencl_platform": version,
+                "pocl": pocl.group(1) if pocl else None,
+                "llvm": llvm.group(1) if llvm else None,
+                "device": d["device"],
+                "device_version": d["device_version"],
+                "compute_units": d["compute_units"],
+                "max_work_group_size": d["max_work_group_size"],
+                "work_group": {
+                    "row": f"{DEFAULT_LOCAL['row']} over (y, z): one output row "
+                    "per work-item, 8-wide chunks, a tile of rows per group",
+                    "voxel": f"({DEFAULT_LOCAL['voxel']}, 1, 1) over (x, y, z): one "
+                    "voxel per work-item",
+                },
+            }
+        )
     try:
         import vtk
 
@@ -151,15 +164,24 @@ class Timing:
 
     def figures(self, clock: str, n_voxels: int) -> dict:
         t = self.times[clock]
-        return {"best_mvox_s": n_voxels / min(t) / 1e6,
-                "median_mvox_s": n_voxels / statistics.median(t) / 1e6,
-                "best_s": min(t), "median_s": statistics.median(t), "runs": len(t)}
+        return {
+            "best_mvox_s": n_voxels / min(t) / 1e6,
+            "median_mvox_s": n_voxels / statistics.median(t) / 1e6,
+            "best_s": min(t),
+            "median_s": statistics.median(t),
+            "runs": len(t),
+        }
 
 
-def timed(run: Callable[..., tuple], *, repeats: int, slow_repeats: int,
-          warmup: Callable[[], object] | None = None,
-          slow_seconds: float = SLOW_SECONDS,
-          min_seconds: float = MIN_TIMED_SECONDS) -> Timing:
+def timed(
+    run: Callable[..., tuple],
+    *,
+    repeats: int,
+    slow_repeats: int,
+    warmup: Callable[[], object] | None = None,
+    slow_seconds: float = SLOW_SECONDS,
+    min_seconds: float = MIN_TIMED_SECONDS,
+) -> Timing:
     """Warm up, then time `run(first)` `repeats` times (`slow_repeats` if a run is slow), or
     more, up to `MAX_REPEATS`, until `min_seconds` were timed.
 

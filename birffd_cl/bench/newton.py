@@ -21,14 +21,18 @@ EVALUATORS = ("fused", "ffd")
 def _monomial_coefficients(ffd) -> np.ndarray:
     """`(8, 4)` coefficients of the homogeneous trilinear form `H = Σ w_ijk (p_ijk, 1) B B B`
     on the monomials `1, s, t, u, st, su, tu, stu`."""
-    h = np.concatenate([ffd.weights[..., None] * ffd.control_points,
-                        ffd.weights[..., None]], axis=-1)  # (2, 2, 2, 4) [i, j, k]
+    h = np.concatenate(
+        [ffd.weights[..., None] * ffd.control_points, ffd.weights[..., None]], axis=-1
+    )  # (2, 2, 2, 4) [i, j, k]
     c = np.empty((2, 2, 2, 4))
     for a, b, g in np.ndindex(2, 2, 2):
-        c[a, b, g] = sum((-1) ** ((a - i) + (b - j) + (g - k)) * h[i, j, k]
-                         for i in range(a + 1) for j in range(b + 1) for k in range(g + 1))
-    order = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1),
-             (1, 1, 1)]
+        c[a, b, g] = sum(
+            (-1) ** ((a - i) + (b - j) + (g - k)) * h[i, j, k]
+            for i in range(a + 1)
+            for j in range(b + 1)
+            for k in range(g + 1)
+        )
+    order = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)]
     return np.stack([c[m] for m in order])
 
 
@@ -44,8 +48,11 @@ class FusedEvaluator:
         c = _monomial_coefficients(ffd)
         k = np.zeros((8, 4, 4))  # monomial row, (H, dH/ds, dH/dt, dH/du), component
         k[:, 0] = c
-        for block, rows in ((1, {0: 1, 2: 4, 3: 5, 6: 7}), (2, {0: 2, 1: 4, 3: 6, 5: 7}),
-                            (3, {0: 3, 1: 5, 2: 6, 4: 7})):
+        for block, rows in (
+            (1, {0: 1, 2: 4, 3: 5, 6: 7}),
+            (2, {0: 2, 1: 4, 3: 6, 5: 7}),
+            (3, {0: 3, 1: 5, 2: 6, 4: 7}),
+        ):
             for row, mono in rows.items():
                 k[row, block] = c[mono]
         self.c = c
@@ -119,9 +126,17 @@ def solve3(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return out
 
 
-def newton_inverse(ffd, xyz, tol: float = PARAM_ERROR_BOUND, max_iter: int = 20, *,
-                   evaluator: str = "fused", max_step: float = 0.5, margin: float = 1.0,
-                   chunk: int = CHUNK_POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def newton_inverse(
+    ffd,
+    xyz,
+    tol: float = PARAM_ERROR_BOUND,
+    max_iter: int = 20,
+    *,
+    evaluator: str = "fused",
+    max_step: float = 0.5,
+    margin: float = 1.0,
+    chunk: int = CHUNK_POINTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newton's method for `φ(s, t, u) = xyz` per point; returns `(stu, iterations, converged)`.
 
     `xyz` `(n, 3)` world points (float64). Each point starts at the affine guess
@@ -146,8 +161,18 @@ def newton_inverse(ffd, xyz, tol: float = PARAM_ERROR_BOUND, max_iter: int = 20,
     converged = np.zeros(n, bool)
     for c0 in range(0, n, chunk):
         c1 = min(n, c0 + chunk)
-        _newton_chunk(ev, xyz[c0:c1], (xyz[c0:c1] - b) @ a_inv_t, tol, max_iter, max_step,
-                      margin, stu[c0:c1], iterations[c0:c1], converged[c0:c1])
+        _newton_chunk(
+            ev,
+            xyz[c0:c1],
+            (xyz[c0:c1] - b) @ a_inv_t,
+            tol,
+            max_iter,
+            max_step,
+            margin,
+            stu[c0:c1],
+            iterations[c0:c1],
+            converged[c0:c1],
+        )
     return stu, iterations, converged
 
 

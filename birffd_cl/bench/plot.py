@@ -28,22 +28,45 @@ def plot_results(results: dict, path: str) -> None:
                 headline.setdefault(key, []).append((r["size"], r["best_mvox_s"]))
             elif r["method"].startswith("opencl") and r["clock"] == "e2e":
                 other.setdefault(f"{key} o{r['order']} {r['dtype']}", []).append(
-                    (r["size"], r["best_mvox_s"]))
+                    (r["size"], r["best_mvox_s"])
+                )
         for i, (_label, pts) in enumerate(sorted(other.items())):
             pts.sort()
-            ax.plot(*zip(*pts, strict=True), color="0.6", lw=0.8, ls="--", marker=".",
-                    label="OpenCL end to end, other orders/dtypes" if i == 0 else None)
+            ax.plot(
+                *zip(*pts, strict=True),
+                color="0.6",
+                lw=0.8,
+                ls="--",
+                marker=".",
+                label="OpenCL end to end, other orders/dtypes" if i == 0 else None,
+            )
         for i, (label, pts) in enumerate(sorted(headline.items())):
             pts.sort()
-            ax.plot(*zip(*pts, strict=True), color=colours[i % len(colours)], lw=2,
-                    marker="o", label=label)
+            ax.plot(
+                *zip(*pts, strict=True),
+                color=colours[i % len(colours)],
+                lw=2,
+                marker="o",
+                label=label,
+            )
         floors = sorted(results.get("floors", []), key=lambda f: f["size"])
         if floors:
             xs = [f["size"] for f in floors]
-            ax.plot(xs, [f["copy_kernel"]["best_mvox_s"] for f in floors], "k:", marker="s",
-                    label="OpenCL copy kernel (floor)")
-            ax.plot(xs, [f["numpy_memcpy"]["best_mvox_s"] for f in floors], color="0.4",
-                    ls=":", marker="^", label="numpy memcpy")
+            ax.plot(
+                xs,
+                [f["copy_kernel"]["best_mvox_s"] for f in floors],
+                "k:",
+                marker="s",
+                label="OpenCL copy kernel (floor)",
+            )
+            ax.plot(
+                xs,
+                [f["numpy_memcpy"]["best_mvox_s"] for f in floors],
+                color="0.4",
+                ls=":",
+                marker="^",
+                label="numpy memcpy",
+            )
         ax.set_yscale("log")
         ax.set_xlabel("volume edge N (N³ voxels)")
         ax.set_ylabel("Mvoxel/s of output (best)")
@@ -55,4 +78,3 @@ def plot_results(results: dict, path: str) -> None:
     fig.tight_layout(rect=(0, 0, 1 - 2.8 / fig.get_figwidth(), 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
-

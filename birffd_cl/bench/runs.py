@@ -28,9 +28,10 @@ from ..engine.warpmap import WarpMap
 from .measure import DEFAULT_LOCAL
 
 WARMUP_EDGE = 16
-SWEEP_LOCAL = {"row": ((1, 1), (8, 1), (32, 1), (4, 4), (4, 8), (8, 4), (8, 8), (4, 16),
-                       (16, 8)),
-               "voxel": (4, 8, 16, 32, 64, 128, 256)}
+SWEEP_LOCAL = {
+    "row": ((1, 1), (8, 1), (32, 1), (4, 4), (4, 8), (8, 4), (8, 8), (4, 16), (16, 8)),
+    "voxel": (4, 8, 16, 32, 64, 128, 256),
+}
 OFF_THRESHOLD = 1e-3
 """An output voxel is "off" when it differs from the exact image by more than this."""
 
@@ -79,14 +80,20 @@ class Case:
         return self.volumes[dtype]
 
     def warp_kwargs(self, grid: Grid | None = None) -> dict:
-        return dict(spacing=tuple(self.spacing), origin=tuple(self.origin),
-                    like=grid or self.out_grid)
+        return dict(
+            spacing=tuple(self.spacing), origin=tuple(self.origin), like=grid or self.out_grid
+        )
 
     def spec(self, order: int = 1, dtype: str = "float32", grid: Grid | None = None) -> WarpSpec:
         """The `WarpSpec` `warp()` builds for this case's `dtype` input at `order` on `grid`
         (default: the output grid), mode constant."""
-        return WarpSpec.build(self.ffd, self.in_grid, order=order, out_dtype=np.dtype(dtype),
-                              like=grid or self.out_grid)
+        return WarpSpec.build(
+            self.ffd,
+            self.in_grid,
+            order=order,
+            out_dtype=np.dtype(dtype),
+            like=grid or self.out_grid,
+        )
 
 
 def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
@@ -104,8 +111,9 @@ def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
 # --- methods ---------------------------------------------------------------------------------
 
 
-def run_opencl(case: Case, order: int, dtype: str, variant: str, warm: bool = False,
-               deformation=None) -> Callable[[bool], tuple]:
+def run_opencl(
+    case: Case, order: int, dtype: str, variant: str, warm: bool = False, deformation=None
+) -> Callable[[bool], tuple]:
     """birffd_cl's `warp` (OpenCL); clocks "e2e" (the call) and "kernel" (profiling events).
 
     `warm`: a `WARMUP_EDGE`³ input and output instead, which builds the same kernel.
@@ -123,8 +131,7 @@ def run_opencl(case: Case, order: int, dtype: str, variant: str, warm: bool = Fa
     def run(first=False):
         stats = WarpStats()
         t = time.perf_counter()
-        out = warp(vol, deformation, order=order, variant=variant, stats=stats,
-                   **kwargs)
+        out = warp(vol, deformation, order=order, variant=variant, stats=stats, **kwargs)
         total = time.perf_counter() - t
         return out, {"e2e": total, "kernel": stats.kernel_seconds}
 
@@ -194,10 +201,21 @@ def kernel_launcher(rt, case: Case, variant: str, order: int = 1, dtype: str = "
 
     def run(local_size):
         ev = launch.launch_warp(
-            rt, kernel, variant, src_buf, dst_buf, block_buf, src_shape=src.shape[2::-1],
-            src_offset=(0, 0, 0), src_full=src.shape[2::-1], dst_shape=dst.shape[2::-1],
-            n_in=tuple(spec.map.scale), cval=spec.cval, det_scale=spec.map.det_scale,
-            local_size=local_size)
+            rt,
+            kernel,
+            variant,
+            src_buf,
+            dst_buf,
+            block_buf,
+            src_shape=src.shape[2::-1],
+            src_offset=(0, 0, 0),
+            src_full=src.shape[2::-1],
+            dst_shape=dst.shape[2::-1],
+            n_in=tuple(spec.map.scale),
+            cval=spec.cval,
+            det_scale=spec.map.det_scale,
+            local_size=local_size,
+        )
         ev.wait()
         return (ev.profile.end - ev.profile.start) * 1e-9
 
@@ -220,10 +238,17 @@ def workgroup_sweep(rt, case: Case, repeats: int) -> list[dict]:
                 continue
             run(ls)
             times = [run(ls) for _ in range(repeats)]
-            rows.append({"net": case.net, "size": case.size, "variant": variant,
-                         "local_size": ls, "default": ls == DEFAULT_LOCAL[variant],
-                         "best_mvox_s": case.n_out / min(times) / 1e6,
-                         "median_mvox_s": case.n_out / statistics.median(times) / 1e6})
+            rows.append(
+                {
+                    "net": case.net,
+                    "size": case.size,
+                    "variant": variant,
+                    "local_size": ls,
+                    "default": ls == DEFAULT_LOCAL[variant],
+                    "best_mvox_s": case.n_out / min(times) / 1e6,
+                    "median_mvox_s": case.n_out / statistics.median(times) / 1e6,
+                }
+            )
     return rows
 
 
@@ -257,7 +282,8 @@ def image_error(out, exact, band=None) -> dict:
     diff = np.abs(np.asarray(out, np.float64) - exact)
     if band is not None:
         diff = diff[~band]
-    return {"max_abs_error": float(diff.max()) if diff.size else 0.0,
-            "fraction_off": float((diff > OFF_THRESHOLD).mean()) if diff.size else 0.0,
-            "fraction_off_0.1": float((diff > 0.1).mean()) if diff.size else 0.0}
-
+    return {
+        "max_abs_error": float(diff.max()) if diff.size else 0.0,
+        "fraction_off": float((diff > OFF_THRESHOLD).mean()) if diff.size else 0.0,
+        "fraction_off_0.1": float((diff > 0.1).mean()) if diff.size else 0.0,
+    }

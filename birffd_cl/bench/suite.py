@@ -117,35 +117,50 @@ class _Run:
         the previous size of the same net, would exceed `slow_max_seconds` (0: never).
         `prev`: its earlier rows (default: the result rows of this net and method)."""
         if prev is None:
-            prev = [r for r in self.results["rows"]
-                    if r["net"] == case.net and r["method"] == method]
+            prev = [
+                r for r in self.results["rows"] if r["net"] == case.net and r["method"] == method
+            ]
         if not prev or self.slow_max_seconds <= 0:
             return False
         predicted = case.n_out / (prev[-1]["best_mvox_s"] * 1e6)
         if predicted <= self.slow_max_seconds:
             return False
-        note = (f"{method} skipped for {case.net} {case.size}^3: one run predicted "
-                f"{predicted:.0f} s > --slow-max-seconds {self.slow_max_seconds:g}")
+        note = (
+            f"{method} skipped for {case.net} {case.size}^3: one run predicted "
+            f"{predicted:.0f} s > --slow-max-seconds {self.slow_max_seconds:g}"
+        )
         self.results["skipped"].append(note)
         self.out(f"# {note}")
         return True
 
     def timed(self, run, warmup=None) -> Timing:
-        return timed(run, repeats=self.repeats, slow_repeats=self.slow_repeats,
-                     warmup=warmup, slow_seconds=self.slow_seconds,
-                     min_seconds=0.0 if self.quick else MIN_TIMED_SECONDS)
+        return timed(
+            run,
+            repeats=self.repeats,
+            slow_repeats=self.slow_repeats,
+            warmup=warmup,
+            slow_seconds=self.slow_seconds,
+            min_seconds=0.0 if self.quick else MIN_TIMED_SECONDS,
+        )
 
     def floors(self, size: int, n_out: int, out) -> float:
         t_copy = self.timed(copy_kernel(self.rt, n_out))
         t_mem = self.timed(memcpy(n_out))
         floor = t_copy.figures("kernel", n_out)
-        self.results["floors"].append({
-            "size": size, "output_voxels": n_out, "copy_kernel": floor,
-            "copy_kernel_e2e": t_copy.figures("e2e", n_out),
-            "numpy_memcpy": t_mem.figures("e2e", n_out)})
-        out(f"\n# {round(n_out ** (1 / 3))}^3 output: OpenCL copy kernel (memory-traffic floor) "
+        self.results["floors"].append(
+            {
+                "size": size,
+                "output_voxels": n_out,
+                "copy_kernel": floor,
+                "copy_kernel_e2e": t_copy.figures("e2e", n_out),
+                "numpy_memcpy": t_mem.figures("e2e", n_out),
+            }
+        )
+        out(
+            f"\n# {round(n_out ** (1 / 3))}^3 output: OpenCL copy kernel (memory-traffic floor) "
             f"best {floor['best_mvox_s']:.0f} Mvoxel/s, median {floor['median_mvox_s']:.0f}; "
-            f"numpy memcpy best {t_mem.figures('e2e', n_out)['best_mvox_s']:.0f} Mvoxel/s")
+            f"numpy memcpy best {t_mem.figures('e2e', n_out)['best_mvox_s']:.0f} Mvoxel/s"
+        )
         return floor["best_mvox_s"]
 
     def case(self, case: Case) -> list[dict]:
@@ -155,14 +170,28 @@ class _Run:
             exact, band = self.numpy(case, rows)
         if "scipy" in self.methods:
             tm = self.timed(run_scipy(case), run_scipy(case, case.warm_grid))
-            rows.append(result_row(case, "numpy closed form + map_coordinates", tm, "e2e",
-                                   **F32, **image_error(tm.output, exact, band)))
+            rows.append(
+                result_row(
+                    case,
+                    "numpy closed form + map_coordinates",
+                    tm,
+                    "e2e",
+                    **F32,
+                    **image_error(tm.output, exact, band),
+                )
+            )
         slow_ok = not self.slow_sizes or case.size in self.slow_sizes
-        if ("newton" in self.methods and slow_ok
-                and not self.too_slow(case, "newton + map_coordinates")):
+        if (
+            "newton" in self.methods
+            and slow_ok
+            and not self.too_slow(case, "newton + map_coordinates")
+        ):
             self.newton(case, rows, exact, band)
-        if ("vtk" in self.methods and slow_ok
-                and not self.too_slow(case, "vtk reslice (inverse grid transform)")):
+        if (
+            "vtk" in self.methods
+            and slow_ok
+            and not self.too_slow(case, "vtk reslice (inverse grid transform)")
+        ):
             self.vtk_rows(case, rows, exact, band)
         if "opencl" in self.methods:
             self.opencl(case, rows, exact, band)
@@ -177,16 +206,31 @@ class _Run:
         for kind, lattice in build_lattices(case).items():
             label = lattice_label(kind)
             ref = None
-            prev = [r for r in self.results["lattices"] if r["net"] == case.net
-                    and r["lattice"] == kind and r["method"] == SCIPY_METHOD]
+            prev = [
+                r
+                for r in self.results["lattices"]
+                if r["net"] == case.net and r["lattice"] == kind and r["method"] == SCIPY_METHOD
+            ]
             slow_ok = not self.slow_sizes or case.size in self.slow_sizes
             if slow_ok and not self.too_slow(case, f"{label} {SCIPY_METHOD}", prev):
-                tm = self.timed(run_lattice_scipy(case, lattice),
-                                run_lattice_scipy(case, lattice, case.warm_grid))
+                tm = self.timed(
+                    run_lattice_scipy(case, lattice),
+                    run_lattice_scipy(case, lattice, case.warm_grid),
+                )
                 ref = tm.output.astype(np.float64)
-                rows.append(result_row(case, SCIPY_METHOD, tm, "e2e", **F32, variant=None,
-                                       lattice=kind, label=label,
-                                       inside_fraction=inside_fraction(tm.output)))
+                rows.append(
+                    result_row(
+                        case,
+                        SCIPY_METHOD,
+                        tm,
+                        "e2e",
+                        **F32,
+                        variant=None,
+                        lattice=kind,
+                        label=label,
+                        inside_fraction=inside_fraction(tm.output),
+                    )
+                )
                 tm.output = None
             self.opencl_f32(case, lattice, kind, rows, ref)
             del ref
@@ -198,12 +242,18 @@ class _Run:
         errors against `ref` (numpy + scipy on the same deformation), if given."""
         label = "single cell" if kind == "single" else lattice_label(kind)
         for variant in launch.VARIANTS:
-            tm = self.timed(run_opencl(case, 1, "float32", variant, deformation=deformation),
-                            run_opencl(case, 1, "float32", variant, warm=True,
-                                       deformation=deformation))
-            extra = dict(**F32, variant=variant, lattice=kind, label=label,
-                         inside_fraction=inside_fraction(tm.output),
-                         **image_error(tm.output, ref))
+            tm = self.timed(
+                run_opencl(case, 1, "float32", variant, deformation=deformation),
+                run_opencl(case, 1, "float32", variant, warm=True, deformation=deformation),
+            )
+            extra = dict(
+                **F32,
+                variant=variant,
+                lattice=kind,
+                label=label,
+                inside_fraction=inside_fraction(tm.output),
+                **image_error(tm.output, ref),
+            )
             tm.output = None
             for clock, name in (("kernel", "kernel only"), ("e2e", "end to end")):
                 rows.append(result_row(case, f"opencl {variant} {name}", tm, clock, **extra))
@@ -213,11 +263,17 @@ class _Run:
         tm = self.timed(run_numpy_reference(case), run_numpy_reference(case, case.warm_grid))
         exact = tm.output.astype(np.float64)
         band = face_band(case)
-        self.results["face_band"].append({"net": case.net, "size": case.size,
-                                          "voxels": int(band.sum()),
-                                          "fraction": float(band.mean())})
-        rows.append(result_row(case, "numpy reference", tm, "e2e", **F32,
-                               **image_error(exact, exact)))
+        self.results["face_band"].append(
+            {
+                "net": case.net,
+                "size": case.size,
+                "voxels": int(band.sum()),
+                "fraction": float(band.mean()),
+            }
+        )
+        rows.append(
+            result_row(case, "numpy reference", tm, "e2e", **F32, **image_error(exact, exact))
+        )
         return exact, band
 
     def newton(self, case: Case, rows: list, exact, band) -> None:
@@ -225,12 +281,18 @@ class _Run:
         smallest = case.size == min(self.slow_sizes or self.results["settings"]["sizes"])
         for evaluator in ("fused", "ffd") if smallest else ("fused",):
             info = {"net": case.net, "size": case.size}
-            tm = self.timed(run_newton(case, evaluator=evaluator, info=info),
-                            run_newton(case, case.warm_grid, evaluator))
-            label = ("newton + map_coordinates" if evaluator == "fused"
-                     else "newton (ffd.forward/.jacobian)")
-            rows.append(result_row(case, label, tm, "e2e", **F32,
-                                   **image_error(tm.output, exact, band)))
+            tm = self.timed(
+                run_newton(case, evaluator=evaluator, info=info),
+                run_newton(case, case.warm_grid, evaluator),
+            )
+            label = (
+                "newton + map_coordinates"
+                if evaluator == "fused"
+                else "newton (ffd.forward/.jacobian)"
+            )
+            rows.append(
+                result_row(case, label, tm, "e2e", **F32, **image_error(tm.output, exact, band))
+            )
             self.results["newton"].append(info)
 
     def vtk_rows(self, case: Case, rows: list, exact, band) -> None:
@@ -238,47 +300,78 @@ class _Run:
         if case.net not in self.vtk:
             cfg, table, reached = vtk_calibrate(case, quick=self.quick)
             self.vtk[case.net] = (cfg, next(r for r in table if r.get("chosen")), reached)
-            self.results["vtk_calibration"].append({
-                "net": case.net, "size": case.size, "candidates": table,
-                "chosen": cfg.__dict__, "equal_accuracy": reached})
+            self.results["vtk_calibration"].append(
+                {
+                    "net": case.net,
+                    "size": case.size,
+                    "candidates": table,
+                    "chosen": cfg.__dict__,
+                    "equal_accuracy": reached,
+                }
+            )
         cfg, chosen, reached = self.vtk[case.net]
         tm = self.timed(run_vtk(case, cfg), run_vtk(case, cfg, case.warm_grid))
-        extra = dict(vtk_config=cfg.label(), vtk_equal_accuracy=reached,
-                     vtk_param_error_max=chosen["param_error_max"],
-                     vtk_wrong_root_fraction=chosen["wrong_root_fraction"],
-                     **image_error(tm.output, exact, band))
-        rows.append(result_row(case, "vtk reslice (inverse grid transform)", tm, "e2e", **F32,
-                               **extra))
-        rows.append(result_row(case, "vtk reslice, Update() only", tm, "reslice", **F32,
-                               **extra))
+        extra = dict(
+            vtk_config=cfg.label(),
+            vtk_equal_accuracy=reached,
+            vtk_param_error_max=chosen["param_error_max"],
+            vtk_wrong_root_fraction=chosen["wrong_root_fraction"],
+            **image_error(tm.output, exact, band),
+        )
+        rows.append(
+            result_row(case, "vtk reslice (inverse grid transform)", tm, "e2e", **F32, **extra)
+        )
+        rows.append(result_row(case, "vtk reslice, Update() only", tm, "reslice", **F32, **extra))
 
     def opencl(self, case: Case, rows: list, exact, band) -> None:
         """OpenCL `warp` per order, dtype and variant; the work-group sweep at its size."""
         for order in self.orders:
             for dtype in self.dtypes:
                 for variant in launch.VARIANTS:
-                    tm = self.timed(run_opencl(case, order, dtype, variant),
-                                    run_opencl(case, order, dtype, variant, warm=True))
-                    err = (image_error(tm.output, exact, band)
-                           if order == 1 and dtype == "float32" else {})
+                    tm = self.timed(
+                        run_opencl(case, order, dtype, variant),
+                        run_opencl(case, order, dtype, variant, warm=True),
+                    )
+                    err = (
+                        image_error(tm.output, exact, band)
+                        if order == 1 and dtype == "float32"
+                        else {}
+                    )
                     for clock, name in (("kernel", "kernel only"), ("e2e", "end to end")):
-                        rows.append(result_row(case, f"opencl {variant} {name}", tm, clock,
-                                               order=order, dtype=dtype, variant=variant,
-                                               **err))
+                        rows.append(
+                            result_row(
+                                case,
+                                f"opencl {variant} {name}",
+                                tm,
+                                clock,
+                                order=order,
+                                dtype=dtype,
+                                variant=variant,
+                                **err,
+                            )
+                        )
         if case.size == self.sweep_size:
             self.results["workgroup_sweep"].extend(workgroup_sweep(self.rt, case, self.repeats))
 
 
-def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
-              orders: Sequence[int] | str | None = DEFAULT_ORDERS,
-              dtypes: Sequence[str] | str | None = DEFAULT_DTYPES, *, repeats: int = 5,
-              slow_repeats: int = 5, json_path: str | None = None,
-              plot_path: str | None = None, quick: bool = False,
-              out: Callable[[str], object] = print, nets: Sequence[str] = NETS,
-              output_size: int | None = None, methods: Sequence[str] | str = METHODS,
-              slow_sizes: Sequence[int] | str | None = None,
-              slow_seconds: float = SLOW_SECONDS,
-              slow_max_seconds: float = SLOW_MAX_SECONDS) -> dict:
+def run_bench(
+    sizes: Sequence[int] | str | None = DEFAULT_SIZES,
+    orders: Sequence[int] | str | None = DEFAULT_ORDERS,
+    dtypes: Sequence[str] | str | None = DEFAULT_DTYPES,
+    *,
+    repeats: int = 5,
+    slow_repeats: int = 5,
+    json_path: str | None = None,
+    plot_path: str | None = None,
+    quick: bool = False,
+    out: Callable[[str], object] = print,
+    nets: Sequence[str] = NETS,
+    output_size: int | None = None,
+    methods: Sequence[str] | str = METHODS,
+    slow_sizes: Sequence[int] | str | None = None,
+    slow_seconds: float = SLOW_SECONDS,
+    slow_max_seconds: float = SLOW_MAX_SECONDS,
+) -> dict:
     """Run the benchmark; print its tables through `out` and return the results (the JSON
     document: environment, settings, rows, Newton and VTK details, sweep, scaling, targets).
 
@@ -311,15 +404,48 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
 
     rt = get_runtime() if {"opencl", "copy", "lattices"} & set(methods) else None
     env = environment(rt)
-    settings = settings_record(sizes, orders, dtypes, nets, output_size, repeats, slow_repeats,
-                         slow_seconds, slow_sizes, quick, methods)
+    settings = settings_record(
+        sizes,
+        orders,
+        dtypes,
+        nets,
+        output_size,
+        repeats,
+        slow_repeats,
+        slow_seconds,
+        slow_sizes,
+        quick,
+        methods,
+    )
     settings["slow_max_seconds"] = slow_max_seconds
     print_header(env, settings, out)
-    results = {"environment": env, "settings": settings, "rows": [], "floors": [],
-               "face_band": [], "newton": [], "vtk_calibration": [], "workgroup_sweep": [],
-               "lattices": [], "skipped": []}
-    run = _Run(rt, methods, orders, dtypes, repeats, slow_repeats, slow_seconds, quick,
-               _sweep_size(sizes), slow_sizes, slow_max_seconds, results, out)
+    results = {
+        "environment": env,
+        "settings": settings,
+        "rows": [],
+        "floors": [],
+        "face_band": [],
+        "newton": [],
+        "vtk_calibration": [],
+        "workgroup_sweep": [],
+        "lattices": [],
+        "skipped": [],
+    }
+    run = _Run(
+        rt,
+        methods,
+        orders,
+        dtypes,
+        repeats,
+        slow_repeats,
+        slow_seconds,
+        quick,
+        _sweep_size(sizes),
+        slow_sizes,
+        slow_max_seconds,
+        results,
+        out,
+    )
     for size in sizes:
         edge = output_size or size
         floor = run.floors(size, edge**3, out) if "copy" in methods else None
@@ -357,36 +483,70 @@ def run_bench(sizes: Sequence[int] | str | None = DEFAULT_SIZES,
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the `birffd bench` options to `parser`."""
-    parser.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)),
-                        help="volume edges N (N^3 input and output), default 128,256,384")
-    parser.add_argument("--orders", default=",".join(map(str, DEFAULT_ORDERS)),
-                        help="interpolation orders for the OpenCL kernels (default 0,1,3)")
-    parser.add_argument("--dtypes", default=",".join(DEFAULT_DTYPES),
-                        help="input dtypes for the OpenCL kernels (default uint8,float32)")
+    parser.add_argument(
+        "--sizes",
+        default=",".join(map(str, DEFAULT_SIZES)),
+        help="volume edges N (N^3 input and output), default 128,256,384",
+    )
+    parser.add_argument(
+        "--orders",
+        default=",".join(map(str, DEFAULT_ORDERS)),
+        help="interpolation orders for the OpenCL kernels (default 0,1,3)",
+    )
+    parser.add_argument(
+        "--dtypes",
+        default=",".join(DEFAULT_DTYPES),
+        help="input dtypes for the OpenCL kernels (default uint8,float32)",
+    )
     parser.add_argument("--nets", default=",".join(NETS), help="bundled nets (figure2,figure3)")
-    parser.add_argument("--output-size", type=int, metavar="M",
-                        help="fixed M^3 output grid (default: N^3, the input size)")
-    parser.add_argument("--methods", default=",".join(METHODS),
-                        help=f"subset of {','.join(METHODS)} (lattices: the 4x4x4 plane and "
-                             "column lattices against the single-cell map and numpy + "
-                             "scipy; --methods lattices runs only them)")
-    parser.add_argument("--slow-sizes", metavar="N,...",
-                        help="sizes Newton, VTK and the lattices' numpy + scipy baseline run "
-                             "at (default: all of --sizes)")
-    parser.add_argument("--slow-max-seconds", type=float, default=SLOW_MAX_SECONDS,
-                        help="skip Newton/VTK/lattice numpy + scipy at a size where one run "
-                             "is predicted to take "
-                             f"longer (default {SLOW_MAX_SECONDS:g}; 0: never skip)")
-    parser.add_argument("--repeats", type=int, default=5,
-                        help="timed runs per figure, at least (5; fast methods run until "
-                        f"{MIN_TIMED_SECONDS:g} s were timed, at most {MAX_REPEATS} runs)")
-    parser.add_argument("--slow-repeats", type=int, default=5,
-                        help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run "
-                        "(5; fewer for a quicker run)")
+    parser.add_argument(
+        "--output-size",
+        type=int,
+        metavar="M",
+        help="fixed M^3 output grid (default: N^3, the input size)",
+    )
+    parser.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help=f"subset of {','.join(METHODS)} (lattices: the 4x4x4 plane and "
+        "column lattices against the single-cell map and numpy + "
+        "scipy; --methods lattices runs only them)",
+    )
+    parser.add_argument(
+        "--slow-sizes",
+        metavar="N,...",
+        help="sizes Newton, VTK and the lattices' numpy + scipy baseline run "
+        "at (default: all of --sizes)",
+    )
+    parser.add_argument(
+        "--slow-max-seconds",
+        type=float,
+        default=SLOW_MAX_SECONDS,
+        help="skip Newton/VTK/lattice numpy + scipy at a size where one run "
+        "is predicted to take "
+        f"longer (default {SLOW_MAX_SECONDS:g}; 0: never skip)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed runs per figure, at least (5; fast methods run until "
+        f"{MIN_TIMED_SECONDS:g} s were timed, at most {MAX_REPEATS} runs)",
+    )
+    parser.add_argument(
+        "--slow-repeats",
+        type=int,
+        default=5,
+        help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run "
+        "(5; fewer for a quicker run)",
+    )
     parser.add_argument("--json", metavar="OUT", help="write all results as JSON")
     parser.add_argument("--plot", metavar="OUT.png", help="plot throughput against size")
-    parser.add_argument("--quick", action="store_true",
-                        help=f"tiny sizes ({','.join(map(str, QUICK_SIZES))}) for a smoke test")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"tiny sizes ({','.join(map(str, QUICK_SIZES))}) for a smoke test",
+    )
     return parser
 
 
@@ -394,11 +554,21 @@ def bench_main(args: argparse.Namespace) -> int:
     """Run `run_bench` from parsed `add_bench_arguments` options; returns the exit status
     (0, or 2 with a one-line message on stderr for bad options)."""
     try:
-        run_bench(args.sizes, args.orders, args.dtypes, repeats=args.repeats,
-                  slow_repeats=args.slow_repeats, json_path=args.json, plot_path=args.plot,
-                  quick=args.quick, nets=_parse_list(args.nets, str),
-                  output_size=args.output_size, methods=_parse_list(args.methods, str),
-                  slow_sizes=args.slow_sizes, slow_max_seconds=args.slow_max_seconds)
+        run_bench(
+            args.sizes,
+            args.orders,
+            args.dtypes,
+            repeats=args.repeats,
+            slow_repeats=args.slow_repeats,
+            json_path=args.json,
+            plot_path=args.plot,
+            quick=args.quick,
+            nets=_parse_list(args.nets, str),
+            output_size=args.output_size,
+            methods=_parse_list(args.methods, str),
+            slow_sizes=args.slow_sizes,
+            slow_max_seconds=args.slow_max_seconds,
+        )
     except ValueError as exc:
         print(f"birffd bench: error: {exc}", file=sys.stderr)
         return 2

@@ -40,7 +40,8 @@ def _as_vertices(control_points) -> np.ndarray:
     if cp.ndim != 4 or cp.shape[-1] != 3 or min(cp.shape[:3]) < 2:
         raise NotBirationalError(
             f"lattice control points must have shape (L+1, M+1, N+1, 3) with L, M, N >= 1, "
-            f"got {cp.shape}")
+            f"got {cp.shape}"
+        )
     if not np.all(np.isfinite(cp)):
         raise NotBirationalError("lattice control points must be finite")
     return cp
@@ -123,7 +124,8 @@ def _check_glue(cells: dict, shape, tol: float) -> None:
                     f"{_cell_label(a, b, c)} and {_cell_label(*idx)} do not glue: their "
                     f"weights on the shared {'stu'[axis]} face are not proportional (spread "
                     f"{spread:.3g} > {tol:g}); the lattice is neither a plane nor a column "
-                    "lattice")
+                    "lattice"
+                )
 
 
 def _check_orientation(cells: dict) -> None:
@@ -135,7 +137,8 @@ def _check_orientation(cells: dict) -> None:
             raise NotBirationalError(
                 f"{_cell_label(*key)} is flipped: its orientation is opposite to cell "
                 "(0, 0, 0)'s, so the lattice folds over itself (vertices out of order along "
-                "an axis)")
+                "an axis)"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,16 +192,16 @@ class BirationalLattice:
         """φ of global parameters `(n, 3)` (each in its cell)."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
-        return self._by_cell(idx, p.shape,
-                             lambda cell, sel: cell.forward(local[sel], backend=backend))
+        return self._by_cell(
+            idx, p.shape, lambda cell, sel: cell.forward(local[sel], backend=backend)
+        )
 
     def jacobian(self, stu) -> np.ndarray:
         """`dφ/d(global parameters)` `(n, 3, 3)`."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
         n = np.array(self.cells, float)
-        return self._by_cell(idx, (len(p), 3, 3),
-                             lambda cell, sel: cell.jacobian(local[sel]) * n)
+        return self._by_cell(idx, (len(p), 3, 3), lambda cell, sel: cell.jacobian(local[sel]) * n)
 
     def locate(self, xyz) -> tuple[np.ndarray, np.ndarray]:
         """`(cell index (n, 3), local parameters (n, 3))` of world points: per axis the
@@ -227,8 +230,9 @@ class BirationalLattice:
             for c in range(nn):
                 v = self.cell(0, 0, c).inverse(x)[:, 2]
                 with np.errstate(invalid="ignore"):
-                    hit = (best < 0) & (((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0))
-                                        | ((c == nn - 1) & (v > 1)))
+                    hit = (best < 0) & (
+                        ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
+                    )
                 best[hit] = c
             idx[:, 2] = np.maximum(best, 0)
         else:
@@ -240,8 +244,9 @@ class BirationalLattice:
                         continue
                     v = self.cell(*ab, c).inverse(x[sel])[:, 2]
                     with np.errstate(invalid="ignore"):
-                        hit = ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) \
-                            | ((c == nn - 1) & (v > 1))
+                        hit = (
+                            ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
+                        )
                     where = np.flatnonzero(sel)[hit]
                     best[where] = c
             idx[:, 2] = np.maximum(best, 0)
@@ -251,8 +256,10 @@ class BirationalLattice:
     def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
         """Global parameters `(n, 3)` of world points, in closed form per cell."""
         if backend != "numpy":
-            raise ValueError("lattice points are evaluated on the host (backend='numpy'); "
-                             "warps of lattices run in the OpenCL kernels")
+            raise ValueError(
+                "lattice points are evaluated on the host (backend='numpy'); "
+                "warps of lattices run in the OpenCL kernels"
+            )
         idx, local = self.locate(xyz)
         return (idx + local) / np.array(self.cells, float)
 
@@ -261,8 +268,9 @@ class BirationalLattice:
         x = np.asarray(xyz, dtype=float)
         idx, _ = self.locate(x)
         n = np.array(self.cells, float)[None, :, None]
-        return self._by_cell(idx, (len(x), 3, 3),
-                             lambda cell, sel: cell.inverse_jacobian(x[sel]) / n)
+        return self._by_cell(
+            idx, (len(x), 3, 3), lambda cell, sel: cell.inverse_jacobian(x[sel]) / n
+        )
 
     def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
         """Box of φ([0,1]³): the box of all vertices (each cell's is exact, see
@@ -275,8 +283,10 @@ class BirationalLattice:
     # -- world space (as BirationalFFD.deform / deform_inverse)
     def _resolved_box(self):
         if self.rest_box is None:
-            raise ValueError("this lattice has no rest box: give rest= or rest_box, or call "
-                             "with_rest_box((lo, hi)) (warp() uses the input volume's box)")
+            raise ValueError(
+                "this lattice has no rest box: give rest= or rest_box, or call "
+                "with_rest_box((lo, hi)) (warp() uses the input volume's box)"
+            )
         return self.rest_box
 
     def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
@@ -321,11 +331,20 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
                 raise NotBirationalError(
                     f'outside="identity" needs the outer faces at rest, but the face '
                     f"{face} moves by up to {moved:.3g} (tolerance {tol * diameter:.3g}); "
-                    "move only interior vertices")
+                    "move only interior vertices"
+                )
 
 
-def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEFAULT_TOL, *,
-                  rest_box=None, multipliers=None, outside: str = "none") -> BirationalLattice:
+def solve_lattice(
+    control_points,
+    free_weights=None,
+    rest=None,
+    tol: float = DEFAULT_TOL,
+    *,
+    rest_box=None,
+    multipliers=None,
+    outside: str = "none",
+) -> BirationalLattice:
     """Classify, glue and solve a lattice of `(L+1, M+1, N+1, 3)` vertices.
 
     `free_weights` are cell `(0, 0, 0)`'s `(w000, w100, w010, w001)`; `multipliers` (three
@@ -347,20 +366,25 @@ def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEF
     if rest is not None:
         rest = _as_vertices(rest)
         if rest.shape != cp.shape:
-            raise NotBirationalError(f"rest positions have shape {rest.shape}, the lattice "
-                                     f"{cp.shape}")
-        if not np.allclose(rest, _regular_grid(as_box(rest_box), shape),
-                           atol=tol * float(np.ptp(rest.reshape(-1, 3), axis=0).max())):
+            raise NotBirationalError(
+                f"rest positions have shape {rest.shape}, the lattice {cp.shape}"
+            )
+        if not np.allclose(
+            rest,
+            _regular_grid(as_box(rest_box), shape),
+            atol=tol * float(np.ptp(rest.reshape(-1, 3), axis=0).max()),
+        ):
             raise NotBirationalError(
                 "rest positions other than the regular grid of the rest box are not "
-                "supported yet: the warp samples the input at B(φ⁻¹(X)), B the rest box")
+                "supported yet: the warp samples the input at B(φ⁻¹(X)), B the rest box"
+            )
     kind = _kind_of(cp, tol)
     free0 = np.ones(4) if free_weights is None else np.asarray(free_weights, dtype=float)
     cells: dict = {}
     for a, b, c in itertools.product(*(range(n - 1) for n in shape)):
         free = _free_from_neighbours(cells, a, b, c, free0, multipliers)
         try:
-            cell = solve(cp[a:a + 2, b:b + 2, c:c + 2], free, tol=tol)
+            cell = solve(cp[a : a + 2, b : b + 2, c : c + 2], free, tol=tol)
         except NotBirationalError as exc:
             raise NotBirationalError(f"{_cell_label(a, b, c)}: {exc}") from None
         allowed = ("111",) if kind == "plane" else ("111", "112")
@@ -368,15 +392,23 @@ def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEF
             raise NotBirationalError(
                 f"{_cell_label(a, b, c)} is of type {cell.kind}, but the cells of a {kind} "
                 f"lattice are of type {' or '.join(allowed)} (its quadric faces must be the "
-                "u faces, along the columns)")
+                "u faces, along the columns)"
+            )
         cells[(a, b, c)] = cell
     _check_glue(cells, shape, GLUE_TOL)
     _check_orientation(cells)
     if shape == (2, 2, 2):
         kind = "plane" if cells[(0, 0, 0)].kind == "111" else "column"
     order = sorted(cells)
-    lat = BirationalLattice(cp, kind, tuple(cells[k] for k in order), free0, rest,
-                            None if rest_box is None else as_box(rest_box), outside)
+    lat = BirationalLattice(
+        cp,
+        kind,
+        tuple(cells[k] for k in order),
+        free0,
+        rest,
+        None if rest_box is None else as_box(rest_box),
+        outside,
+    )
     if outside == "identity":
         if lat.rest_box is None:
             raise NotBirationalError('outside="identity" needs rest positions or a rest_box')
@@ -384,9 +416,17 @@ def solve_lattice(control_points, free_weights=None, rest=None, tol: float = DEF
     return lat
 
 
-def plane_lattice(s_planes, t_planes, u_planes, multipliers=None, *, free_weights=None,
-                  rest_box=None, outside: str = "none",
-                  tol: float = DEFAULT_TOL) -> BirationalLattice:
+def plane_lattice(
+    s_planes,
+    t_planes,
+    u_planes,
+    multipliers=None,
+    *,
+    free_weights=None,
+    rest_box=None,
+    outside: str = "none",
+    tol: float = DEFAULT_TOL,
+) -> BirationalLattice:
     """A plane lattice from its three families of planes `(a0, a1, a2, a3)`:
     `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`."""
     fam = [np.asarray(f, dtype=float).reshape(-1, 4) for f in (s_planes, t_planes, u_planes)]
@@ -397,14 +437,22 @@ def plane_lattice(s_planes, t_planes, u_planes, multipliers=None, *, free_weight
         try:
             cp[a, b, c] = np.linalg.solve(m[:, 1:], -m[:, 0])
         except np.linalg.LinAlgError:
-            raise NotBirationalError(
-                f"planes σ{a}, τ{b}, υ{c} do not meet in one point") from None
-    return solve_lattice(cp, free_weights, tol=tol, rest_box=rest_box,
-                         multipliers=multipliers, outside=outside)
+            raise NotBirationalError(f"planes σ{a}, τ{b}, υ{c} do not meet in one point") from None
+    return solve_lattice(
+        cp, free_weights, tol=tol, rest_box=rest_box, multipliers=multipliers, outside=outside
+    )
 
 
-def column_lattice(rest_box, cells, *, direction=None, offsets=None, free_weights=None,
-                   outside: str | None = None, tol: float = DEFAULT_TOL) -> BirationalLattice:
+def column_lattice(
+    rest_box,
+    cells,
+    *,
+    direction=None,
+    offsets=None,
+    free_weights=None,
+    outside: str | None = None,
+    tol: float = DEFAULT_TOL,
+) -> BirationalLattice:
     """A column lattice on `rest_box` with `cells` `(L, M, N)` (`V` at infinity).
 
     The vertices start on the regular grid of the rest box and each slides along its
@@ -425,11 +473,12 @@ def column_lattice(rest_box, cells, *, direction=None, offsets=None, free_weight
     if not np.allclose(d[:2], 0.0, atol=1e-12):
         raise NotBirationalError(
             "a column lattice on a rest box slides its vertices along its columns, the u (z) "
-            f"axis: direction must be ±z, got {d.tolist()}")
+            f"axis: direction must be ±z, got {d.tolist()}"
+        )
     cp = grid + off[..., None] * d
-    interior_only = not (np.any(off[[0, -1]]) or np.any(off[:, [0, -1]])
-                         or np.any(off[:, :, [0, -1]]))
+    interior_only = not (
+        np.any(off[[0, -1]]) or np.any(off[:, [0, -1]]) or np.any(off[:, :, [0, -1]])
+    )
     if outside is None:
         outside = "identity" if interior_only else "none"
-    return solve_lattice(cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi),
-                         outside=outside)
+    return solve_lattice(cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside)

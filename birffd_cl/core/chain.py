@@ -43,8 +43,10 @@ class Chain:
             elif isinstance(m, MAP_TYPES) or _unresolved(m):
                 flat.append(m)
             else:
-                raise TypeError(f"a chain holds BirationalFFD maps, lattices, chains or nets "
-                                f"waiting for a rest box (BoxLattice), got {type(m).__name__}")
+                raise TypeError(
+                    f"a chain holds BirationalFFD maps, lattices, chains or nets "
+                    f"waiting for a rest box (BoxLattice), got {type(m).__name__}"
+                )
         if not flat:
             raise ValueError("a chain needs at least one map")
         self.maps: tuple[BirationalFFD, ...] = tuple(flat)
@@ -148,19 +150,21 @@ class Chain:
             y = lo + faces * (hi - lo) if i else None
             if i:
                 back = y
-                for earlier in self.maps[i - 1::-1]:
+                for earlier in self.maps[i - 1 :: -1]:
                     back = earlier.deform_inverse(back)
                 y = y[np.all(np.isfinite(back), axis=1)]
                 x = m.deform(y)
             else:
                 x = m.forward(faces)
-            for later in self.maps[i + 1:]:
+            for later in self.maps[i + 1 :]:
                 x = later.deform(x)
             pts.append(x[np.all(np.isfinite(x), axis=1)])
         pts = np.concatenate(pts)
         if not len(pts):
-            raise ValueError("the chain maps no point through every map: each map's image "
-                             "must overlap the next map's rest box")
+            raise ValueError(
+                "the chain maps no point through every map: each map's image "
+                "must overlap the next map's rest box"
+            )
         if direction is not None:
             pts = pts @ np.asarray(direction, dtype=float)
         return pts.min(axis=0), pts.max(axis=0)

@@ -90,8 +90,9 @@ def inverse_jacobian(block: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         return (m * grad_n - n * grad_m) / (n + m) ** 2
 
 
-def kernel_block(block: np.ndarray, n_in, out_extent: float, quadric_axis: int,
-                 rtol: float = 1e-9) -> tuple[np.ndarray, int]:
+def kernel_block(
+    block: np.ndarray, n_in, out_extent: float, quadric_axis: int, rtol: float = 1e-9
+) -> tuple[np.ndarray, int]:
     """The block as the kernels take it, and its `AFFINE_MASK`.
 
     A planar axis whose `N + M` is constant over the output grid (within `rtol` across
@@ -134,8 +135,16 @@ def fit_float32(block: np.ndarray, mask: int = 0, quadric_axis: int | None = Non
     return planes.reshape(BLOCK_SIZE)
 
 
-def inverse_map_grid(block: np.ndarray, z_range: tuple[int, int], ny: int, nx: int,
-                     dtype=np.float64, *, y0: int = 0, x0: int = 0) -> np.ndarray:
+def inverse_map_grid(
+    block: np.ndarray,
+    z_range: tuple[int, int],
+    ny: int,
+    nx: int,
+    dtype=np.float64,
+    *,
+    y0: int = 0,
+    x0: int = 0,
+) -> np.ndarray:
     """`inverse_map` on the index grid `iz in z_range`, `y0 <= iy < y0 + ny`,
     `x0 <= ix < x0 + nx`: `(nz', ny, nx, 3)`.
 

@@ -22,8 +22,9 @@ class HintedError(Exception):
     cli_hint: str | None = None
     """The same advice for the command line, where its wording differs (None: `hint`)."""
 
-    def __init__(self, message: object = "", *, hint: str | None = None,
-                 cli_hint: str | None = None) -> None:
+    def __init__(
+        self, message: object = "", *, hint: str | None = None, cli_hint: str | None = None
+    ) -> None:
         super().__init__(message)
         self.message = str(message)
         if hint is not None:

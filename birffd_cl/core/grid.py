@@ -34,8 +34,10 @@ def as_direction(value, name: str = "direction") -> np.ndarray:
         raise ValueError(f"{name} must be a finite 3x3 matrix, got {np.shape(value)}")
     err = float(np.abs(d.T @ d - np.eye(3)).max())
     if err > DIRECTION_TOL:
-        raise ValueError(f"{name} must be orthonormal (columns of unit length, at right "
-                         f"angles); |DᵀD - I| is {err:.3g}, over {DIRECTION_TOL:g}")
+        raise ValueError(
+            f"{name} must be orthonormal (columns of unit length, at right "
+            f"angles); |DᵀD - I| is {err:.3g}, over {DIRECTION_TOL:g}"
+        )
     return d
 
 
@@ -67,9 +69,13 @@ class Grid:
         return cls(obj.shape, obj.spacing, obj.origin, obj.direction)
 
     def __eq__(self, other) -> bool:
-        return (isinstance(other, Grid) and self.shape == other.shape
-                and self.spacing == other.spacing and self.origin == other.origin
-                and bool(np.array_equal(self.direction, other.direction)))
+        return (
+            isinstance(other, Grid)
+            and self.shape == other.shape
+            and self.spacing == other.spacing
+            and self.origin == other.origin
+            and bool(np.array_equal(self.direction, other.direction))
+        )
 
     def __hash__(self) -> int:
         return hash((self.shape, self.spacing, self.origin, self.direction.tobytes()))
@@ -92,8 +98,12 @@ class Grid:
     def corners(self) -> np.ndarray:
         """World positions `(8, 3)` of the box corners (index -1/2 and n - 1/2)."""
         n = self.size_xyz
-        idx = np.array([[n[a] - 0.5 if c[a] else -0.5 for a in range(3)]
-                        for c in itertools.product((0, 1), repeat=3)])
+        idx = np.array(
+            [
+                [n[a] - 0.5 if c[a] else -0.5 for a in range(3)]
+                for c in itertools.product((0, 1), repeat=3)
+            ]
+        )
         return idx @ self.affine()[:3, :3].T + np.asarray(self.origin)
 
     def world_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -126,16 +136,18 @@ class Grid:
     def world_points(self, z_range: tuple[int, int] | None = None) -> np.ndarray:
         """World coordinates of voxel centres `(nz', ny, nx, 3)` for slices `z_range`."""
         z0, z1 = z_range or (0, self.shape[0])
-        iz, iy, ix = np.meshgrid(np.arange(z0, z1), np.arange(self.shape[1]),
-                                 np.arange(self.shape[2]), indexing="ij")
+        iz, iy, ix = np.meshgrid(
+            np.arange(z0, z1), np.arange(self.shape[1]), np.arange(self.shape[2]), indexing="ij"
+        )
         idx = np.stack([ix, iy, iz], axis=-1).astype(float)
         return np.asarray(self.origin) + (idx * np.asarray(self.spacing)) @ self.direction.T
 
     def slab(self, z0: int, z1: int) -> Grid:
         """The sub-grid of output slices `z0:z1`."""
         org = np.asarray(self.origin) + self.direction[:, 2] * (z0 * self.spacing[2])
-        return Grid((z1 - z0, self.shape[1], self.shape[2]), self.spacing, tuple(org),
-                    self.direction)
+        return Grid(
+            (z1 - z0, self.shape[1], self.shape[2]), self.spacing, tuple(org), self.direction
+        )
 
     @classmethod
     def covering(cls, lo, hi, spacing, direction=None) -> Grid:
@@ -150,8 +162,16 @@ class Grid:
         return cls(tuple(int(v) for v in n[::-1]), tuple(spacing), tuple(origin), direction)
 
 
-def output_grid(deformation, input_grid: Grid, *, output_shape=None, output_spacing=None,
-                output_origin=None, output_direction=None, like=None) -> Grid:
+def output_grid(
+    deformation,
+    input_grid: Grid,
+    *,
+    output_shape=None,
+    output_spacing=None,
+    output_origin=None,
+    output_direction=None,
+    like=None,
+) -> Grid:
     """The output grid.
 
     `like` (a `Grid` or `Volume`) is taken whole: shape, spacing, origin and direction.
@@ -161,13 +181,18 @@ def output_grid(deformation, input_grid: Grid, *, output_shape=None, output_spac
     `output_spacing`, centred on it unless `output_origin` is given.
     """
     if like is not None:
-        if any(v is not None for v in (output_shape, output_spacing, output_origin,
-                                       output_direction)):
-            raise ValueError("give either like= or output_shape/output_spacing/"
-                             "output_origin/output_direction")
+        if any(
+            v is not None for v in (output_shape, output_spacing, output_origin, output_direction)
+        ):
+            raise ValueError(
+                "give either like= or output_shape/output_spacing/output_origin/output_direction"
+            )
         return Grid.of(like)
-    direction = (input_grid.direction if output_direction is None
-                 else as_direction(output_direction, "output_direction"))
+    direction = (
+        input_grid.direction
+        if output_direction is None
+        else as_direction(output_direction, "output_direction")
+    )
     lo, hi = deformation.bounds(direction)
     if output_shape is not None:
         shape = tuple(int(n) for n in output_shape)
@@ -187,6 +212,7 @@ def output_grid(deformation, input_grid: Grid, *, output_shape=None, output_spac
     spacing = input_grid.spacing if output_spacing is None else output_spacing
     grid = Grid.covering(lo, hi, spacing, direction)
     if output_origin is not None:
-        grid = Grid(grid.shape, grid.spacing, tuple(_triple(output_origin, "output_origin")),
-                    direction)
+        grid = Grid(
+            grid.shape, grid.spacing, tuple(_triple(output_origin, "output_origin")), direction
+        )
     return grid

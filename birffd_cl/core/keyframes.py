@@ -59,8 +59,10 @@ Keyframe = BirationalFFD | BirationalLattice | BoxLattice | Chain
 
 def _check_ffd(ffd, name: str) -> Keyframe:
     if not isinstance(ffd, BirationalFFD | BirationalLattice | BoxLattice | Chain):
-        raise TypeError(f"{name} must be a BirationalFFD, a BirationalLattice, a BoxLattice or "
-                        f"a Chain, got {type(ffd).__name__}")
+        raise TypeError(
+            f"{name} must be a BirationalFFD, a BirationalLattice, a BoxLattice or "
+            f"a Chain, got {type(ffd).__name__}"
+        )
     return ffd
 
 
@@ -217,25 +219,32 @@ def _slab_planes(lat: BirationalLattice, s_inv: np.ndarray) -> list[list[np.ndar
     return out
 
 
-def _lattice(a: BirationalLattice, b: BirationalLattice, t: float, s, s_inv,
-             free) -> BirationalLattice:
+def _lattice(
+    a: BirationalLattice, b: BirationalLattice, t: float, s, s_inv, free
+) -> BirationalLattice:
     ma, mb = (np.log(np.concatenate(lattice_multipliers(m))) for m in (a, b))
     flat = np.exp((1.0 - t) * ma + t * mb)
     cuts = np.cumsum(a.cells)[:-1]
     mult = [row.tolist() for row in np.split(flat, cuts)]
-    box = None if a.rest_box is None else tuple(
-        (1.0 - t) * pa + t * pb for pa, pb in zip(a.rest_box, b.rest_box, strict=True))
+    box = (
+        None
+        if a.rest_box is None
+        else tuple((1.0 - t) * pa + t * pb for pa, pb in zip(a.rest_box, b.rest_box, strict=True))
+    )
     if a.kind == b.kind == "plane":
         fams = []
-        for axis, (fa, fb) in enumerate(zip(_slab_planes(a, s_inv), _slab_planes(b, s_inv),
-                                            strict=True)):
+        for axis, (fa, fb) in enumerate(
+            zip(_slab_planes(a, s_inv), _slab_planes(b, s_inv), strict=True)
+        ):
             fam = []
             for n, (pa, pb) in enumerate(zip(fa, fb, strict=True)):
                 p = (1.0 - t) * pa + t * pb
                 norm = np.linalg.norm(p[1:])
                 if norm <= 1e-9:
-                    raise NotBirationalError(f"slab boundary {n} of {'stu'[axis]} turns by 180 "
-                                             "degrees between the keyframes")
+                    raise NotBirationalError(
+                        f"slab boundary {n} of {'stu'[axis]} turns by 180 "
+                        "degrees between the keyframes"
+                    )
                 fam.append(s.T @ (p / norm))
             fams.append(fam)
         return plane_lattice(*fams, mult, free_weights=free, rest_box=box, outside=a.outside)
@@ -246,20 +255,31 @@ def _lattice(a: BirationalLattice, b: BirationalLattice, t: float, s, s_inv,
 def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Keyframe:
     why = _mismatch(a, b)
     if why:
-        raise KeyframeError(f"cannot interpolate {pair}: {why}",
-                            hint="keyframes to be interpolated must belong to the same class")
+        raise KeyframeError(
+            f"cannot interpolate {pair}: {why}",
+            hint="keyframes to be interpolated must belong to the same class",
+        )
     if t == 0.0:
         return a
     if t == 1.0:
         return b
     if isinstance(a, Chain):
-        return compose(*(_interpolate(ma, mb, t, pair, f"map {n} of {when}")
-                         for n, (ma, mb) in enumerate(zip(a.maps, b.maps, strict=True))))
+        return compose(
+            *(
+                _interpolate(ma, mb, t, pair, f"map {n} of {when}")
+                for n, (ma, mb) in enumerate(zip(a.maps, b.maps, strict=True))
+            )
+        )
     if isinstance(a, BoxLattice):
         unit = _interpolate(a.unit, b.unit, t, pair, when)
         if isinstance(unit, BirationalLattice):
-            return BoxLattice(unit.control_points, unit.free_weights, lattice=True,
-                              multipliers=lattice_multipliers(unit), outside=unit.outside)
+            return BoxLattice(
+                unit.control_points,
+                unit.free_weights,
+                lattice=True,
+                multipliers=lattice_multipliers(unit),
+                outside=unit.outside,
+            )
         return BoxLattice(unit.control_points, unit.free_weights)
     s, s_inv = _frame(a, b)
     free = _free_weights(a, b, t)
@@ -271,8 +291,9 @@ def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Ke
         raise KeyframeError(f"{when} is not birational: {exc}") from None
     if a.rest_box is None:
         return out
-    return out.with_rest_box(tuple((1.0 - t) * pa + t * pb
-                                   for pa, pb in zip(a.rest_box, b.rest_box, strict=True)))
+    return out.with_rest_box(
+        tuple((1.0 - t) * pa + t * pb for pa, pb in zip(a.rest_box, b.rest_box, strict=True))
+    )
 
 
 def interpolate(ffd_a: Keyframe, ffd_b: Keyframe, t: float) -> Keyframe:
@@ -331,7 +352,10 @@ def _at(keys: list[tuple[float, Keyframe]], time: float) -> Keyframe:
     (ta, a), (tb, b) = keys[n - 1], keys[n]
     t = (time - ta) / (tb - ta)
     return _interpolate(
-        a, b, t, f"keyframes {n - 1} and {n}",
+        a,
+        b,
+        t,
+        f"keyframes {n - 1} and {n}",
         f"the frame at time {time:g} (between keyframes {n - 1} at {ta:g} and {n} at {tb:g})",
     )
 
@@ -341,8 +365,9 @@ def frame_at(keyframes: Sequence[tuple[float, Keyframe]], time: float) -> Keyfra
     return _at(_check_keys(keyframes), time)
 
 
-def keyframe_sequence(keyframes: Sequence[tuple[float, Keyframe]],
-                      times: Iterable[float]) -> list[Keyframe]:
+def keyframe_sequence(
+    keyframes: Sequence[tuple[float, Keyframe]], times: Iterable[float]
+) -> list[Keyframe]:
     """The nets at `times`: piecewise interpolation between consecutive `(time, ffd)` keys.
 
     Key times must increase strictly; times outside the keys clamp to the first/last key.

@@ -48,8 +48,17 @@ VERSION = 1
 BOX_UNITS = "box"
 META_FIELDS = ("units", "name", "description", "metadata")
 KNOWN_FIELDS = {
-    "format", "version", "control_points", "free_weights", "weights", "kind", "rest_box",
-    "chain", "multipliers", "outside", *META_FIELDS,
+    "format",
+    "version",
+    "control_points",
+    "free_weights",
+    "weights",
+    "kind",
+    "rest_box",
+    "chain",
+    "multipliers",
+    "outside",
+    *META_FIELDS,
 }
 LATTICE_KINDS = ("plane", "column")
 OUTSIDE = ("none", "identity")
@@ -57,8 +66,10 @@ UNIT_BOX = (np.zeros(3), np.ones(3))
 CHAIN_FIELDS = {"format", "version", "chain", "name", "description", "metadata"}
 MAX_CHAIN_DEPTH = 32
 WEIGHT_RTOL = 1e-9
-UNRESOLVED = ("this net is in box units and has no rest box yet: call on_box((lo, hi)) or "
-              "with_rest_box((lo, hi)), or warp it (the input's box is used)")
+UNRESOLVED = (
+    "this net is in box units and has no rest box yet: call on_box((lo, hi)) or "
+    "with_rest_box((lo, hi)), or warp it (the input's box is used)"
+)
 
 
 class LatticeFileError(HintedError, ValueError):
@@ -91,8 +102,9 @@ def _number(value, where: str, path: str) -> float:
     if not math.isfinite(out):
         raise LatticeFileError(
             f"{path}: {where} is not finite ({value!r}: beyond float64's range)"
-            if math.isinf(out) else
-            f"{path}: {where} is not finite ({value!r})")
+            if math.isinf(out)
+            else f"{path}: {where} is not finite ({value!r})"
+        )
     return out
 
 
@@ -121,8 +133,9 @@ def _array(value, shape_options, where: str, path: str) -> np.ndarray:
 def cell_weights(lat: BirationalLattice) -> np.ndarray:
     """The solved weights of every cell, `(L, M, N, 2, 2, 2)`."""
     nl, nm, nn = lat.cells
-    return np.array([[[lat.cell(a, b, c).weights for c in range(nn)] for b in range(nm)]
-                     for a in range(nl)])
+    return np.array(
+        [[[lat.cell(a, b, c).weights for c in range(nn)] for b in range(nm)] for a in range(nl)]
+    )
 
 
 def lattice_multipliers(lat: BirationalLattice) -> list[list[float]]:
@@ -142,8 +155,13 @@ def lattice_multipliers(lat: BirationalLattice) -> list[list[float]]:
 
 def relattice(lat: BirationalLattice, control_points, rest_box) -> BirationalLattice:
     """`lat`'s free weights, multipliers and `outside` on other vertices and rest box."""
-    return solve_lattice(control_points, lat.free_weights, rest_box=rest_box,
-                         multipliers=lattice_multipliers(lat), outside=lat.outside)
+    return solve_lattice(
+        control_points,
+        lat.free_weights,
+        rest_box=rest_box,
+        multipliers=lattice_multipliers(lat),
+        outside=lat.outside,
+    )
 
 
 def _with_details(ffd, details: dict):
@@ -164,13 +182,22 @@ class BoxLattice:
 
     rest_box = None
 
-    def __init__(self, fractions, free_weights=None, *, details: dict | None = None,
-                 multipliers=None, outside: str = "none", lattice: bool = False):
+    def __init__(
+        self,
+        fractions,
+        free_weights=None,
+        *,
+        details: dict | None = None,
+        multipliers=None,
+        outside: str = "none",
+        lattice: bool = False,
+    ):
         cp = np.asarray(fractions, dtype=float)
         self.unit: BirationalFFD | BirationalLattice
         if lattice or cp.shape != (2, 2, 2, 3):
-            self.unit = solve_lattice(cp, free_weights, rest_box=UNIT_BOX,
-                                      multipliers=multipliers, outside=outside)
+            self.unit = solve_lattice(
+                cp, free_weights, rest_box=UNIT_BOX, multipliers=multipliers, outside=outside
+            )
         else:
             self.unit = solve(cp, free_weights)
         self.details = dict(details or {})
@@ -239,7 +266,8 @@ def _rest_box(value, where: str) -> tuple[np.ndarray, np.ndarray]:
     if bad:
         raise LatticeFileError(
             f"{where}: rest_box [lo, hi] needs lo < hi on every axis, not so on "
-            f"{', '.join(bad)} (lo={lo.tolist()}, hi={hi.tolist()})")
+            f"{', '.join(bad)} (lo={lo.tolist()}, hi={hi.tolist()})"
+        )
     return as_box((lo, hi))
 
 
@@ -251,7 +279,8 @@ def _check_header(doc, where: str) -> dict:
     if unknown:
         raise LatticeFileError(
             f"{where}: unknown field(s) {', '.join(unknown)}; allowed: "
-            + ", ".join(sorted(KNOWN_FIELDS)) + " (put anything else under 'metadata')"
+            + ", ".join(sorted(KNOWN_FIELDS))
+            + " (put anything else under 'metadata')"
         )
     if doc.get("format", FORMAT) != FORMAT:
         raise LatticeFileError(f"{where}: 'format' must be {FORMAT!r}, got {doc['format']!r}")
@@ -274,20 +303,24 @@ def _control_points(value, where: str) -> np.ndarray:
     if cp.ndim != 4 or cp.shape[-1] != 3 or min(cp.shape[:3]) < 2:
         raise LatticeFileError(
             f"{where}: control_points must have shape (2, 2, 2, 3), (8, 3) or, for a lattice "
-            f"of cells, (L+1, M+1, N+1, 3) with every size >= 2, got {cp.shape}")
+            f"of cells, (L+1, M+1, N+1, 3) with every size >= 2, got {cp.shape}"
+        )
     return cp
 
 
 def _multipliers(value, cells, where: str) -> list[np.ndarray]:
     if not isinstance(value, list) or len(value) != 3:
-        raise LatticeFileError(f"{where}: 'multipliers' must be three lists (of {cells[0]}, "
-                               f"{cells[1]} and {cells[2]} numbers: one per slab of s, t, u)")
+        raise LatticeFileError(
+            f"{where}: 'multipliers' must be three lists (of {cells[0]}, "
+            f"{cells[1]} and {cells[2]} numbers: one per slab of s, t, u)"
+        )
     out = []
     for m, (row, count) in enumerate(zip(value, cells, strict=True)):
         arr = _array(row, [(count,)], f"multipliers[{m}]", where)
         if not np.all(arr > 0):
-            raise LatticeFileError(f"{where}: multipliers[{m}] must be positive, got "
-                                   f"{arr.tolist()}")
+            raise LatticeFileError(
+                f"{where}: multipliers[{m}] must be positive, got {arr.tolist()}"
+            )
         out.append(arr)
     return out
 
@@ -304,7 +337,8 @@ def _check_weights(doc: dict, ffd, where: str) -> None:
     cell = f"cell {tuple(int(v) for v in worst[:3])} " if len(worst) > 3 else ""
     raise LatticeFileError(
         f"{where}: stored weight {cell}w{''.join(map(str, worst[-3:]))} = {stored[worst]!r} "
-        f"differs from the solved {solved[worst]!r}")
+        f"differs from the solved {solved[worst]!r}"
+    )
 
 
 def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> Lattice:
@@ -321,13 +355,16 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
         if extra:
             raise LatticeFileError(
                 f"{where}: {', '.join(map(repr, extra))} belong to lattices of cells "
-                "((L+1, M+1, N+1, 3) control points, or 'kind' plane or column)")
-    mult = None if doc.get("multipliers") is None else _multipliers(doc["multipliers"], cells,
-                                                                    where)
+                "((L+1, M+1, N+1, 3) control points, or 'kind' plane or column)"
+            )
+    mult = (
+        None if doc.get("multipliers") is None else _multipliers(doc["multipliers"], cells, where)
+    )
     outside = doc.get("outside", "none")
     if outside not in OUTSIDE:
-        raise LatticeFileError(f"{where}: 'outside' must be \"none\" or \"identity\", got "
-                               f"{outside!r}")
+        raise LatticeFileError(
+            f'{where}: \'outside\' must be "none" or "identity", got {outside!r}'
+        )
     free = None
     if doc.get("free_weights") is not None:
         free = _array(doc["free_weights"], [(4,)], "free_weights", where)
@@ -336,8 +373,14 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
     ffd: BirationalFFD | BirationalLattice | BoxLattice
     try:
         if box_units and box is None:
-            ffd = BoxLattice(cp, free, details={"file": meta}, multipliers=mult,
-                             outside=outside, lattice=is_lattice)
+            ffd = BoxLattice(
+                cp,
+                free,
+                details={"file": meta},
+                multipliers=mult,
+                outside=outside,
+                lattice=is_lattice,
+            )
         else:
             if box_units:
                 cp = box[0] + cp * (box[1] - box[0])
@@ -347,12 +390,14 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
                 ffd = solve(cp, free, rest_box=box)
     except NotBirationalError as exc:
         units = " (control points in box units)" if box_units else ""
-        raise NotBirationalError(f"{where}{units}: {exc.message}", hint=exc.hint,
-                                 cli_hint=exc.cli_hint) from None
+        raise NotBirationalError(
+            f"{where}{units}: {exc.message}", hint=exc.hint, cli_hint=exc.cli_hint
+        ) from None
     if "kind" in doc and doc["kind"] != ffd.kind:
         what = "lattice" if is_lattice else "net"
-        raise LatticeFileError(f"{where}: 'kind' says {doc['kind']}, the {what} is of kind "
-                               f"{ffd.kind}")
+        raise LatticeFileError(
+            f"{where}: 'kind' says {doc['kind']}, the {what} is of kind {ffd.kind}"
+        )
     _check_weights(doc, ffd, where)
     if not isinstance(ffd, BoxLattice):
         _with_details(ffd, {**getattr(ffd, "details", {}), "file": meta})
@@ -362,12 +407,15 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
 def _parse_chain(doc: dict, where: str, base: Path, stack: tuple, sources) -> Chain:
     extra = sorted(set(doc) - CHAIN_FIELDS)
     if extra:
-        raise LatticeFileError(f"{where}: a chain document cannot have {', '.join(extra)} "
-                               "(give those to its members)")
+        raise LatticeFileError(
+            f"{where}: a chain document cannot have {', '.join(extra)} (give those to its members)"
+        )
     members = doc["chain"]
     if not isinstance(members, list) or not members:
-        raise LatticeFileError(f"{where}: 'chain' must be a non-empty list of lattice "
-                               "documents, bundled names or paths")
+        raise LatticeFileError(
+            f"{where}: 'chain' must be a non-empty list of lattice "
+            "documents, bundled names or paths"
+        )
     maps = []
     for n, member in enumerate(members):
         at = f"{where}: chain[{n}]"
@@ -380,8 +428,10 @@ def _parse_chain(doc: dict, where: str, base: Path, stack: tuple, sources) -> Ch
                 raise LatticeFileError(f"{at}: {exc}") from None
             maps.append(_load(path, stack, sources))
         else:
-            raise LatticeFileError(f"{at} must be a lattice document (an object) or a "
-                                   f"bundled name or path (a string), got {type(member).__name__}")
+            raise LatticeFileError(
+                f"{at} must be a lattice document (an object) or a "
+                f"bundled name or path (a string), got {type(member).__name__}"
+            )
     return compose(*maps)
 
 
@@ -395,7 +445,6 @@ def _json_int(text: str):
     """JSON integers: Python ints, but floats (possibly inf) past float64's range, so that
     a 5000-digit literal is "not finite" rather than an int-conversion error."""
     return int(text) if len(text) <= 300 else float(text)
-
 
 
 MAX_LATTICE_BYTES = 16 << 20
@@ -418,7 +467,8 @@ def _read(path: Path):
         if path.is_file() and path.stat().st_size > MAX_LATTICE_BYTES:
             raise LatticeFileError(
                 f"{path}: {path.stat().st_size} bytes is too large for a lattice file "
-                f"(limit {MAX_LATTICE_BYTES >> 20} MiB)")
+                f"(limit {MAX_LATTICE_BYTES >> 20} MiB)"
+            )
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise LatticeFileError(f"{path}: no such lattice file") from None
@@ -484,9 +534,15 @@ def lattice_document(ffd: Lattice, **meta) -> dict:
             if meta.get("units") == BOX_UNITS:
                 raise ValueError("units='box' needs a map with a rest box")
             info["units"] = None
-    doc = {**head, "kind": ffd.kind, "control_points": cp.tolist(),
-           "free_weights": ffd.free_weights.tolist(), "weights": ffd.weights.tolist()
-           if not isinstance(ffd, BirationalLattice) else cell_weights(ffd).tolist()}
+    doc = {
+        **head,
+        "kind": ffd.kind,
+        "control_points": cp.tolist(),
+        "free_weights": ffd.free_weights.tolist(),
+        "weights": ffd.weights.tolist()
+        if not isinstance(ffd, BirationalLattice)
+        else cell_weights(ffd).tolist(),
+    }
     lat = ffd.unit if isinstance(ffd, BoxLattice) else ffd
     if isinstance(lat, BirationalLattice):
         mult = lattice_multipliers(lat)
@@ -538,6 +594,7 @@ def example_path(name: str) -> Path:
     p = Path(str(files("birffd_cl.data.lattices") / f"{name}.json"))
     if not p.exists():
         available = sorted(q.stem for q in p.parent.glob("*.json"))
-        raise LatticeFileError(f"no bundled lattice {name!r}",
-                               hint=f"available: {', '.join(available)}")
+        raise LatticeFileError(
+            f"no bundled lattice {name!r}", hint=f"available: {', '.join(available)}"
+        )
     return p

@@ -72,14 +72,16 @@ def _snap_normalised(cpn: np.ndarray, quadric_axis: int | None) -> np.ndarray:
     return out
 
 
-def from_planes(sigma0, sigma1, tau0, tau1, ups0, ups1, free_weights=None, *,
-                tol: float | None = None) -> BirationalFFD:
+def from_planes(
+    sigma0, sigma1, tau0, tau1, ups0, ups1, free_weights=None, *, tol: float | None = None
+) -> BirationalFFD:
     """Hexahedral map from its six boundary planes `(a0, a1, a2, a3)`: a0 + a1 x + a2 y + a3 z = 0.
 
     Vertices are the plane intersections `p_ijk = σ_i ∩ τ_j ∩ υ_k`.
     """
-    planes = [np.asarray(p, dtype=float).reshape(4) for p in (sigma0, sigma1, tau0, tau1,
-                                                             ups0, ups1)]
+    planes = [
+        np.asarray(p, dtype=float).reshape(4) for p in (sigma0, sigma1, tau0, tau1, ups0, ups1)
+    ]
     cp = np.zeros((2, 2, 2, 3))
     for i, j, k in itertools.product(range(2), repeat=3):
         x = wedge(planes[i], planes[2 + j], planes[4 + k])
@@ -89,8 +91,9 @@ def from_planes(sigma0, sigma1, tau0, tau1, ups0, ups1, free_weights=None, *,
     return solve(cp, free_weights, tol=tol)
 
 
-def from_apex(V, directions, distances, free_weights=None, *,
-              tol: float | None = None) -> BirationalFFD:
+def from_apex(
+    V, directions, distances, free_weights=None, *, tol: float | None = None
+) -> BirationalFFD:
     """Type (1,1,2) map from an apex and four lines through it (paper section 5).
 
     `V` `(3,)`; `directions` `(2, 2, 3)`, the line of `p_ij0, p_ij1`; `distances`

@@ -70,8 +70,11 @@ def _as_control_points(control_points) -> np.ndarray:
             f"got {cp.shape}"
         )
     if not np.all(np.isfinite(cp)):
-        bad = [_idx(*ijk) for ijk in itertools.product(range(2), repeat=3)
-               if not np.all(np.isfinite(cp[ijk]))]
+        bad = [
+            _idx(*ijk)
+            for ijk in itertools.product(range(2), repeat=3)
+            if not np.all(np.isfinite(cp[ijk]))
+        ]
         raise NotBirationalError(f"control points {', '.join(bad)} are not finite")
     return cp
 
@@ -174,8 +177,7 @@ def _check_planar_inequalities(cpn, planes, axes, tol, config):
         p = homogeneous(cpn[ijk])
         for axis in axes:
             other = 1 - ijk[axis]
-            _check_side(p @ planes[axis, other], tol, _idx(*ijk),
-                        _face_label(axis, other), config)
+            _check_side(p @ planes[axis, other], tol, _idx(*ijk), _face_label(axis, other), config)
 
 
 def _hexahedral(cpn, planes, w_free, tol):
@@ -198,11 +200,13 @@ def _hexahedral(cpn, planes, w_free, tol):
     weights = np.zeros((2, 2, 2))
     for i, j, k in itertools.product(range(2), repeat=3):
         weights[i, j, k] = alpha**i * beta**j * gamma**k * delta[i, j, k] * r
-    block = np.stack([
-        closed_form.planar_axis(sig[0], -alpha * sig[1]),
-        closed_form.planar_axis(tau[0], -beta * tau[1]),
-        closed_form.planar_axis(ups[0], -gamma * ups[1]),
-    ])
+    block = np.stack(
+        [
+            closed_form.planar_axis(sig[0], -alpha * sig[1]),
+            closed_form.planar_axis(tau[0], -beta * tau[1]),
+            closed_form.planar_axis(ups[0], -gamma * ups[1]),
+        ]
+    )
     return weights, block, None, {"alpha": alpha, "beta": beta, "gamma": gamma}
 
 
@@ -214,7 +218,8 @@ def _property_c(planes, tol):
         sv = np.linalg.svd(m[list(triple)], compute_uv=False)
         if sv[-1] <= tol:
             raise NotBirationalError(
-                "degenerate net: planes " + ", ".join(names[t] for t in triple)
+                "degenerate net: planes "
+                + ", ".join(names[t] for t in triple)
                 + f" pass through one line (smallest singular value {sv[-1]:.3g})"
             )
     u, sv, vt = np.linalg.svd(m)
@@ -274,9 +279,14 @@ def _quadric(cpn, planes, w_free, tol):
         if P[i, 0, 1 - k] @ plane < 0:
             plane = -plane
         for j in range(2):
-            _check_side(P[i, j, 1 - k] @ plane, tol, _idx(i, j, 1 - k),
-                        f"υ{i}{k} (the plane through {_idx(i, 0, k)}, {_idx(i, 1, k)} "
-                        "and the line T0 ∩ T1)", config)
+            _check_side(
+                P[i, j, 1 - k] @ plane,
+                tol,
+                _idx(i, j, 1 - k),
+                f"υ{i}{k} (the plane through {_idx(i, 0, k)}, {_idx(i, 1, k)} "
+                "and the line T0 ∩ T1)",
+                config,
+            )
         ups[i, k] = plane
     delta = np.zeros((2, 2, 2))
     dsmall = np.zeros((2, 2))
@@ -302,20 +312,28 @@ def _quadric(cpn, planes, w_free, tol):
     for i, j, k in itertools.product(range(2), repeat=3):
         weights[i, j, k] = alpha**i * beta**j * gamma**k * (delta[i, j, k] / dsmall[i, k]) * r
     y = ups / dsmall[..., None]
-    u_axis = np.stack([
-        sig[1], sig[0], y[0, 0], -eps * y[1, 0], -gamma * y[0, 1], gamma * eps * y[1, 1],
-    ])
-    block = np.stack([
-        closed_form.planar_axis(sig[0], -alpha * sig[1]),
-        closed_form.planar_axis(tau[0], -beta * tau[1]),
-        u_axis,
-    ])
+    u_axis = np.stack(
+        [
+            sig[1],
+            sig[0],
+            y[0, 0],
+            -eps * y[1, 0],
+            -gamma * y[0, 1],
+            gamma * eps * y[1, 1],
+        ]
+    )
+    block = np.stack(
+        [
+            closed_form.planar_axis(sig[0], -alpha * sig[1]),
+            closed_form.planar_axis(tau[0], -beta * tau[1]),
+            u_axis,
+        ]
+    )
     centre = homogeneous(cpn.mean(axis=(0, 1, 2)))
     n_val, _ = closed_form.numerators(closed_form.plane_values(block.ravel(), centre[None, 1:]))
     if n_val[0, 2] < 0:
         block[2, 2:] *= -1
-    extra = {"alpha": alpha, "beta": beta, "gamma": gamma, "epsilon": eps,
-             "upsilon": ups}
+    extra = {"alpha": alpha, "beta": beta, "gamma": gamma, "epsilon": eps, "upsilon": ups}
     return weights, block, v, extra
 
 
@@ -392,8 +410,10 @@ class BirationalFFD:
 
     def _resolved_box(self) -> tuple[np.ndarray, np.ndarray]:
         if self.rest_box is None:
-            raise ValueError("this map has no rest box: give rest_box= to solve() or call "
-                             "with_rest_box((lo, hi)) (warp() uses the input volume's box)")
+            raise ValueError(
+                "this map has no rest box: give rest_box= to solve() or call "
+                "with_rest_box((lo, hi)) (warp() uses the input volume's box)"
+            )
         return self.rest_box
 
     @classmethod
@@ -488,8 +508,9 @@ def as_box(box, name: str = "rest_box") -> tuple[np.ndarray, np.ndarray]:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be two points (lo, hi) of 3 numbers, got {box!r}") from exc
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or not np.all(hi > lo):
-        raise ValueError(f"{name} needs finite lo < hi on every axis, got lo={lo.tolist()}, "
-                         f"hi={hi.tolist()}")
+        raise ValueError(
+            f"{name} needs finite lo < hi on every axis, got lo={lo.tolist()}, hi={hi.tolist()}"
+        )
     lo.flags.writeable = hi.flags.writeable = False
     return lo, hi
 
@@ -527,8 +548,11 @@ def _verify(ffd: BirationalFFD, tol: float) -> None:
     limit = max(ROUND_TRIP_TOL, 100.0 * tol)
     # Checked on a lattice with a 4x margin, so the guarantee holds between its points too.
     if not err <= limit / 4:
-        miss = (f"misses φ by {err:.3g} in parameter units" if np.isfinite(err)
-                else "is not finite on φ([0,1]³)")
+        miss = (
+            f"misses φ by {err:.3g} in parameter units"
+            if np.isfinite(err)
+            else "is not finite on φ([0,1]³)"
+        )
         raise NotBirationalError(
             f"numerically unusable net: the closed-form inverse {miss} "
             f"(limit {limit / 4:.1g}); the net is too close to degenerate or its "
@@ -543,8 +567,9 @@ def _verify(ffd: BirationalFFD, tol: float) -> None:
         )
 
 
-def solve(control_points, free_weights=None, *, tol: float | None = None,
-          rest_box=None) -> BirationalFFD:
+def solve(
+    control_points, free_weights=None, *, tol: float | None = None, rest_box=None
+) -> BirationalFFD:
     """Classify the net, check the configuration, compute the 8 weights.
 
     `free_weights` are `(w000, w100, w010, w001)`, default all 1, each > 0. `rest_box`
@@ -563,8 +588,8 @@ def solve(control_points, free_weights=None, *, tol: float | None = None,
         with np.errstate(all="ignore"):
             if not np.all(np.isfinite(np.ptp(cp.reshape(8, 3), axis=0))):
                 raise NotBirationalError(
-                    "control points span more than float64 can represent",
-                    hint="rescale the net")
+                    "control points span more than float64 can represent", hint="rescale the net"
+                )
             ffd = _solve(cp, w_free, tol)
             _verify(ffd, tol)
     except (np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as exc:
@@ -606,8 +631,9 @@ def _solve(cp: np.ndarray, w_free: np.ndarray, tol: float) -> BirationalFFD:
         world_planes[_face_label(axis, side)] = unit_plane(frame.plane_to_world(planes[pa, side]))
     apex = None if v is None else frame.point_to_world(v)
     if apex is not None:
-        apex = apex / (apex[0] if abs(apex[0]) > 1e-12 * np.linalg.norm(apex) else
-                       np.linalg.norm(apex[1:]))
+        apex = apex / (
+            apex[0] if abs(apex[0]) > 1e-12 * np.linalg.norm(apex) else np.linalg.norm(apex[1:])
+        )
         apex[np.abs(apex) < 1e-13 * np.abs(apex).max()] = 0.0
     details = {k: val for k, val in extra.items() if k != "upsilon"}
     details["permutation"] = perm

@@ -8,10 +8,14 @@ from . import pool
 from .opencl import Runtime
 
 CL_TYPES = {
-    np.dtype(np.uint8): "uchar", np.dtype(np.int8): "char",
-    np.dtype(np.uint16): "ushort", np.dtype(np.int16): "short",
-    np.dtype(np.uint32): "uint", np.dtype(np.int32): "int",
-    np.dtype(np.float16): "half", np.dtype(np.float32): "float",
+    np.dtype(np.uint8): "uchar",
+    np.dtype(np.int8): "char",
+    np.dtype(np.uint16): "ushort",
+    np.dtype(np.int16): "short",
+    np.dtype(np.uint32): "uint",
+    np.dtype(np.int32): "int",
+    np.dtype(np.float16): "half",
+    np.dtype(np.float32): "float",
     np.dtype(np.float64): "double",
 }
 CUBIC_PAD = 12
@@ -39,8 +43,9 @@ def device_dtype(rt: Runtime, dtype) -> np.dtype:
     if dtype == np.bool_:
         return np.dtype(np.uint8)
     if dtype not in CL_TYPES:
-        raise TypeError(f"unsupported dtype {dtype}; use one of "
-                        + ", ".join(str(d) for d in CL_TYPES))
+        raise TypeError(
+            f"unsupported dtype {dtype}; use one of " + ", ".join(str(d) for d in CL_TYPES)
+        )
     if dtype == np.float64 and not rt.device.double_fp_config:
         return np.dtype(np.float32)
     return dtype
@@ -48,8 +53,10 @@ def device_dtype(rt: Runtime, dtype) -> np.dtype:
 
 def type_defines(src: np.dtype, dst: np.dtype) -> dict:
     return {
-        "SRC_T": CL_TYPES[src], "DST_T": CL_TYPES[dst],
-        "SRC_HALF": int(src == np.float16), "DST_HALF": int(dst == np.float16),
+        "SRC_T": CL_TYPES[src],
+        "DST_T": CL_TYPES[dst],
+        "SRC_HALF": int(src == np.float16),
+        "DST_HALF": int(dst == np.float16),
         "SRC_FLOAT32": int(src == np.float32),
         "DST_FLOAT": int(dst.kind == "f" and dst != np.float16),
         "USE_FP64": int(np.dtype(np.float64) in (src, dst)),
@@ -72,7 +79,7 @@ def host_buffer(rt: Runtime, array: np.ndarray, write: bool):
     """A buffer over a C-contiguous host array, used in place by CPU devices."""
     import pyopencl as cl
 
-    flags = (cl.mem_flags.WRITE_ONLY if write else cl.mem_flags.READ_ONLY)
+    flags = cl.mem_flags.WRITE_ONLY if write else cl.mem_flags.READ_ONLY
     return cl.Buffer(rt.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=array)
 
 
@@ -87,34 +94,70 @@ def sync_to_host(rt: Runtime, buf, array: np.ndarray) -> None:
     """Make a USE_HOST_PTR buffer's contents visible in `array` (a no-copy map on CPUs)."""
     import pyopencl as cl
 
-    mapped, _ = cl.enqueue_map_buffer(rt.queue, buf, cl.map_flags.READ, 0, array.shape,
-                                      array.dtype, is_blocking=True)
+    mapped, _ = cl.enqueue_map_buffer(
+        rt.queue, buf, cl.map_flags.READ, 0, array.shape, array.dtype, is_blocking=True
+    )
     if mapped.ctypes.data != array.ctypes.data:
         array[...] = mapped
     del mapped
 
 
-def warp_kernel(rt: Runtime, *, variant: str, order: int, mode: str, mass_preserving: bool,
-                channels: int, quadric_axis: int, affine_mask: int, wide_index: bool,
-                src_dtype, dst_dtype, chain: int = 0, index_map: bool = False,
-                index_box: bool = False, stage_defines: dict | None = None):
+def warp_kernel(
+    rt: Runtime,
+    *,
+    variant: str,
+    order: int,
+    mode: str,
+    mass_preserving: bool,
+    channels: int,
+    quadric_axis: int,
+    affine_mask: int,
+    wide_index: bool,
+    src_dtype,
+    dst_dtype,
+    chain: int = 0,
+    index_map: bool = False,
+    index_box: bool = False,
+    stage_defines: dict | None = None,
+):
     """The warp kernel for these options; `chain`, `index_map`, `index_box` and
     `stage_defines` come from the `WarpMap` (stages after the first, general index map,
     input-box test, stage 0's kind and cells: `WarpMap.stage_defines()`)."""
     defines = {
-        "AFFINE_MASK": affine_mask, "WIDE_INDEX": int(wide_index),
-        "ORDER": order, "MODE_NEAREST": int(mode == "nearest"),
-        "MASS_PRESERVING": int(mass_preserving), "CHANNELS": channels,
+        "AFFINE_MASK": affine_mask,
+        "WIDE_INDEX": int(wide_index),
+        "ORDER": order,
+        "MODE_NEAREST": int(mode == "nearest"),
+        "MASS_PRESERVING": int(mass_preserving),
+        "CHANNELS": channels,
         "QUADRIC_AXIS": quadric_axis,
-        "CHAIN": int(chain), "INDEX_MAP": int(index_map), "INDEX_BOX": int(index_box),
-        **(stage_defines or {}), **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
+        "CHAIN": int(chain),
+        "INDEX_MAP": int(index_map),
+        "INDEX_BOX": int(index_box),
+        **(stage_defines or {}),
+        **type_defines(np.dtype(src_dtype), np.dtype(dst_dtype)),
     }
     return rt.kernel("warp", f"warp_{variant}", defines)
 
 
-def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, *,
-                src_shape, src_offset, src_full, dst_shape, dst_first=(0, 0, 0), n_in,
-                cval: float, det_scale: float, local_size=None):
+def launch_warp(
+    rt: Runtime,
+    kernel,
+    variant: str,
+    src_buf,
+    dst_buf,
+    block_buf,
+    *,
+    src_shape,
+    src_offset,
+    src_full,
+    dst_shape,
+    dst_first=(0, 0, 0),
+    n_in,
+    cval: float,
+    det_scale: float,
+    local_size=None,
+):
     """Enqueue one warp over an output box of `dst_shape` voxels starting at `dst_first` in
     the block's output-index frame. All shapes and offsets are `(x, y, z)`. `local_size`:
     the voxel variant's work-group along x, or the row variant's `(y, z)` tile of rows (an
@@ -130,25 +173,65 @@ def launch_warp(rt: Runtime, kernel, variant: str, src_buf, dst_buf, block_buf, 
         ly, lz = max(1, min(ly, ny)), max(1, min(lz, nz))
         gsize, lsize = (-(-ny // ly) * ly, -(-nz // lz) * lz), (ly, lz)
     return kernel(
-        rt.queue, gsize, lsize, src_buf, dst_buf, block_buf,
-        _int4(*src_shape), _int4(*src_offset), _int4(*src_full), _int4(*dst_shape[:3]),
-        _int4(*dst_first), _float4(*n_in), np.float32(cval), np.float32(det_scale),
+        rt.queue,
+        gsize,
+        lsize,
+        src_buf,
+        dst_buf,
+        block_buf,
+        _int4(*src_shape),
+        _int4(*src_offset),
+        _int4(*src_full),
+        _int4(*dst_shape[:3]),
+        _int4(*dst_first),
+        _float4(*n_in),
+        np.float32(cval),
+        np.float32(det_scale),
     )
 
 
-def launch_jacobian(rt: Runtime, quadric_axis: int, dst_buf, block_buf, *, dst_shape,
-                    cval: float, det_scale: float, chain: int = 0, affine_mask: int = 0,
-                    stage_defines: dict | None = None):
-    kernel = rt.kernel("warp", "jacobian_voxel", {
-        "QUADRIC_AXIS": quadric_axis, "ORDER": 1, "DST_FLOAT": 1, "MASS_PRESERVING": 1,
-        "CHAIN": int(chain), "AFFINE_MASK": affine_mask, **(stage_defines or {})})
+def launch_jacobian(
+    rt: Runtime,
+    quadric_axis: int,
+    dst_buf,
+    block_buf,
+    *,
+    dst_shape,
+    cval: float,
+    det_scale: float,
+    chain: int = 0,
+    affine_mask: int = 0,
+    stage_defines: dict | None = None,
+):
+    kernel = rt.kernel(
+        "warp",
+        "jacobian_voxel",
+        {
+            "QUADRIC_AXIS": quadric_axis,
+            "ORDER": 1,
+            "DST_FLOAT": 1,
+            "MASS_PRESERVING": 1,
+            "CHAIN": int(chain),
+            "AFFINE_MASK": affine_mask,
+            **(stage_defines or {}),
+        },
+    )
     nx, ny, nz = dst_shape
-    return kernel(rt.queue, (nx, ny, nz), None, dst_buf, block_buf, _int4(*dst_shape),
-                  np.float32(cval), np.float32(det_scale))
+    return kernel(
+        rt.queue,
+        (nx, ny, nz),
+        None,
+        dst_buf,
+        block_buf,
+        _int4(*dst_shape),
+        np.float32(cval),
+        np.float32(det_scale),
+    )
 
 
-def launch_points(rt: Runtime, name: str, quadric_axis: int, src: np.ndarray,
-                  coeffs: np.ndarray) -> np.ndarray:
+def launch_points(
+    rt: Runtime, name: str, quadric_axis: int, src: np.ndarray, coeffs: np.ndarray
+) -> np.ndarray:
     """Run `inverse_points` or `forward_points` on float32 `(n, 3)` points."""
     src = np.ascontiguousarray(src, dtype=np.float32)
     dst = np.empty_like(src)
@@ -164,8 +247,7 @@ def launch_points(rt: Runtime, name: str, quadric_axis: int, src: np.ndarray,
     return dst
 
 
-def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
-                       ) -> tuple[np.ndarray, bool]:
+def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
     x_hi))` as for `numpy.pad`.
@@ -180,16 +262,19 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
     src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
     nz, ny, nx, nc = src.shape
     pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
-    out = pool.empty(tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True))
-                     + (nc,), np.float32)
+    out = pool.empty(
+        tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True)) + (nc,),
+        np.float32,
+    )
     nzp, nyp, nxp = out.shape[:3]
     fp64 = bool(rt.device.double_fp_config)
     defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
     scratch = pool.empty(out.shape, np.float64 if fp64 else np.float32)
-    work = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR,
-                     hostbuf=scratch)
+    work = cl.Buffer(
+        rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR, hostbuf=scratch
+    )
     pad_shape = _int4(nxp, nyp, nzp, nc)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
     ky = rt.kernel("prefilter", "prefilter_y", defines)
@@ -200,14 +285,30 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD
     def up(n):
         return -(-n // lines) * lines
 
-    kz(rt.queue, (groups, up(nyp)), (1, lines), src_buf, work, _int4(nx, ny, nz, nc),
-       pad_shape, _int4(pads[2][0], pads[1][0], pads[0][0]))
+    kz(
+        rt.queue,
+        (groups, up(nyp)),
+        (1, lines),
+        src_buf,
+        work,
+        _int4(nx, ny, nz, nc),
+        pad_shape,
+        _int4(pads[2][0], pads[1][0], pads[0][0]),
+    )
     ky(rt.queue, (groups, up(nzp)), (1, lines), work, pad_shape)
     status = np.zeros(1, np.int32)
-    status_buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
-                           hostbuf=status)
-    kx(rt.queue, (nc, -(-nyp // PREFILTER_LANES), up(nzp)), (1, 1, lines), work, dst_buf,
-       pad_shape, status_buf)
+    status_buf = cl.Buffer(
+        rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=status
+    )
+    kx(
+        rt.queue,
+        (nc, -(-nyp // PREFILTER_LANES), up(nzp)),
+        (1, 1, lines),
+        work,
+        dst_buf,
+        pad_shape,
+        status_buf,
+    )
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)

@@ -38,12 +38,16 @@ def format_bytes(n: float) -> str:
     raise AssertionError("unreachable")
 
 
-def check_allocation(nbytes: int, what: str, hint: str | None = None,
-                     cli_hint: str | None = None) -> None:
+def check_allocation(
+    nbytes: int, what: str, hint: str | None = None, cli_hint: str | None = None
+) -> None:
     """Raise `OutOfMemoryError` naming `what` (with the `HintedError` hints) if `nbytes`
     exceed the memory available now."""
     avail = available_memory()
     if avail is not None and nbytes > avail:
         raise OutOfMemoryError(
             f"{what} needs {format_bytes(nbytes)}, more than the {format_bytes(avail)} of "
-            "memory available", hint=hint, cli_hint=cli_hint)
+            "memory available",
+            hint=hint,
+            cli_hint=cli_hint,
+        )

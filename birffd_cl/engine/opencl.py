@@ -36,8 +36,13 @@ class OpenCLRuntimeError(OpenCLUnavailableError):
     """An OpenCL call failed on a working device (out of resources, allocation failure...)."""
 
 
-_RESOURCE_ERRORS = ("OUT_OF_RESOURCES", "MEM_OBJECT_ALLOCATION_FAILURE", "OUT_OF_HOST_MEMORY",
-                    "INVALID_BUFFER_SIZE", "INVALID_WORK_GROUP_SIZE")
+_RESOURCE_ERRORS = (
+    "OUT_OF_RESOURCES",
+    "MEM_OBJECT_ALLOCATION_FAILURE",
+    "OUT_OF_HOST_MEMORY",
+    "INVALID_BUFFER_SIZE",
+    "INVALID_WORK_GROUP_SIZE",
+)
 
 
 @contextlib.contextmanager
@@ -50,13 +55,17 @@ def reported(rt, what: str) -> Iterator[None]:
         yield
     except cl.Error as exc:
         text = " ".join(str(exc).split())
-        smaller = ("a smaller memory limit (memory_limit, --memory-limit) makes smaller slabs; "
-                   if isinstance(exc, cl.MemoryError) or any(e in text for e in _RESOURCE_ERRORS)
-                   else "")
+        smaller = (
+            "a smaller memory limit (memory_limit, --memory-limit) makes smaller slabs; "
+            if isinstance(exc, cl.MemoryError) or any(e in text for e in _RESOURCE_ERRORS)
+            else ""
+        )
         raise OpenCLRuntimeError(
             f"OpenCL failed on {getattr(rt.device, 'name', 'the device')} while {what} "
-            f"({type(exc).__name__}: {text})", hint=smaller + NUMPY_FALLBACK,
-            cli_hint=smaller + CLI_FALLBACK) from exc
+            f"({type(exc).__name__}: {text})",
+            hint=smaller + NUMPY_FALLBACK,
+            cli_hint=smaller + CLI_FALLBACK,
+        ) from exc
 
 
 def default_cache_dir() -> Path:
@@ -95,11 +104,14 @@ def shared_defines() -> dict[str, int]:
     return {
         "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
         "BLOCK_SIZE": closed_form.BLOCK_SIZE,
-        **{f"PLANE_{name}": getattr(closed_form, f"PLANE_{name}")
-           for name in closed_form.PLANE_NAMES},
+        **{
+            f"PLANE_{name}": getattr(closed_form, f"PLANE_{name}")
+            for name in closed_form.PLANE_NAMES
+        },
         "INDEX_MAP_FLOATS": warpmap.INDEX_MAP_FLOATS,
         "STAGE_HEADER": warpmap.STAGE_HEADER,
-        "LATTICE_SINGLE": stages.SINGLE, "LATTICE_PLANE": stages.PLANE,
+        "LATTICE_SINGLE": stages.SINGLE,
+        "LATTICE_PLANE": stages.PLANE,
         "LATTICE_COLUMN": stages.COLUMN,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
@@ -115,8 +127,10 @@ def build_options(defines: dict | None = None) -> tuple[str, ...]:
     defines = dict(defines or {})
     clash = sorted(k for k, v in defines.items() if k in shared and str(v) != str(shared[k]))
     if clash:
-        raise ValueError(f"{', '.join(clash)} are shared with the host "
-                         "(opencl.shared_defines) and cannot be set per build")
+        raise ValueError(
+            f"{', '.join(clash)} are shared with the host "
+            "(opencl.shared_defines) and cannot be set per build"
+        )
     merged = {**shared, **defines}
     return tuple(DEFAULT_BUILD_OPTIONS) + tuple(f"-D{k}={v}" for k, v in sorted(merged.items()))
 
@@ -152,11 +166,18 @@ class Runtime:
                     prg = cl.Program(self.context, source).build(options=list(options))
                 except cl.RuntimeError as exc:
                     log = str(exc)
-                    first = next((ln.split("error:", 1)[1].strip() for ln in log.splitlines()
-                                  if "error:" in ln), log.splitlines()[0] if log else "")
+                    first = next(
+                        (
+                            ln.split("error:", 1)[1].strip()
+                            for ln in log.splitlines()
+                            if "error:" in ln
+                        ),
+                        log.splitlines()[0] if log else "",
+                    )
                     err = OpenCLUnavailableError(
                         f"OpenCL build of {program} failed on {self.device.name} with "
-                        f"{' '.join(options)}: {first}", hint=NUMPY_FALLBACK
+                        f"{' '.join(options)}: {first}",
+                        hint=NUMPY_FALLBACK,
                     )
                     err.build_log = log
                     raise err from exc
@@ -200,7 +221,8 @@ def list_devices() -> list[tuple[int, int, object]]:
         raise OpenCLUnavailableError(
             f"no OpenCL platform found ({exc})",
             hint=f"install one: {INSTALL_HINT}; or use backend='numpy'",
-            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}") from exc
+            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}",
+        ) from exc
     out = []
     for pi, platform in enumerate(platforms):
         try:
@@ -210,8 +232,10 @@ def list_devices() -> list[tuple[int, int, object]]:
         out.extend((pi, di, dev) for di, dev in enumerate(devices))
     if not out:
         raise OpenCLUnavailableError(
-            "no OpenCL device found", hint=f"install one: {INSTALL_HINT}; or use backend='numpy'",
-            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}")
+            "no OpenCL device found",
+            hint=f"install one: {INSTALL_HINT}; or use backend='numpy'",
+            cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}",
+        )
     return out
 
 
@@ -232,14 +256,19 @@ def _pick_device(device):
         for p, d, dev in devices:
             if p == pi and d == di:
                 return dev
-        raise OpenCLUnavailableError(f"no OpenCL device {spec!r}", hint="see `birffd devices`",
-                                     cli_hint=f"see `birffd devices`; {CLI_FALLBACK}")
+        raise OpenCLUnavailableError(
+            f"no OpenCL device {spec!r}",
+            hint="see `birffd devices`",
+            cli_hint=f"see `birffd devices`; {CLI_FALLBACK}",
+        )
     for _, _, dev in devices:
         if spec.lower() in dev.name.lower() or spec.lower() in dev.platform.name.lower():
             return dev
-    raise OpenCLUnavailableError(f"no OpenCL device matching {spec!r}",
-                                 hint="see `birffd devices`",
-                                 cli_hint=f"see `birffd devices`; {CLI_FALLBACK}")
+    raise OpenCLUnavailableError(
+        f"no OpenCL device matching {spec!r}",
+        hint="see `birffd devices`",
+        cli_hint=f"see `birffd devices`; {CLI_FALLBACK}",
+    )
 
 
 def get_runtime(device=None) -> Runtime:
@@ -258,7 +287,8 @@ def get_runtime(device=None) -> Runtime:
         if rt is None:
             ctx = cl.Context([dev])
             queue = cl.CommandQueue(
-                ctx, dev, properties=cl.command_queue_properties.PROFILING_ENABLE)
+                ctx, dev, properties=cl.command_queue_properties.PROFILING_ENABLE
+            )
             rt = Runtime(context=ctx, device=dev, queue=queue)
             _RUNTIMES[key] = rt
         return rt

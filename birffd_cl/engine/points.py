@@ -37,8 +37,9 @@ def inverse_points(ffd, xyz, *, backend: str = "opencl", device=None) -> np.ndar
     block = closed_form.compose_affine(ffd.inverse_coefficients(), s_inv)
     rt = get_runtime(device)
     with reported(rt, "mapping points through φ⁻¹"):
-        return launch.launch_points(rt, "inverse_points", ffd.quadric_axis, local,
-                                    block).astype(np.float64)
+        return launch.launch_points(rt, "inverse_points", ffd.quadric_axis, local, block).astype(
+            np.float64
+        )
 
 
 def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndarray:

@@ -29,7 +29,9 @@ class _Lease:
     def __init__(self, pool: HostPool, raw: np.ndarray, offset: int, shape, dtype):
         self._pool, self._raw = pool, raw
         self.__array_interface__ = {
-            "shape": tuple(shape), "typestr": dtype.str, "version": 3,
+            "shape": tuple(shape),
+            "typestr": dtype.str,
+            "version": 3,
             "data": (raw.ctypes.data + offset, False),
         }
 

@@ -17,8 +17,9 @@ NUMPY_CHUNK_POINTS = 1 << 19
 def _index_grid(dst_shape, z_range, y0: int = 0, x0: int = 0) -> np.ndarray:
     """Output-index points `(ix, iy, iz)` of planes `z_range` as `(n, 3)`."""
     _, ny, nx = dst_shape
-    iz, iy, ix = np.meshgrid(np.arange(*z_range), np.arange(y0, y0 + ny),
-                             np.arange(x0, x0 + nx), indexing="ij")
+    iz, iy, ix = np.meshgrid(
+        np.arange(*z_range), np.arange(y0, y0 + ny), np.arange(x0, x0 + nx), indexing="ij"
+    )
     return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=-1).astype(float)
 
 
@@ -61,8 +62,10 @@ def sample_linear(src, offset, full, f):
 def bspline_weights(t):
     """Cubic B-spline weights of the taps floor(f)-1 .. floor(f)+2: `(n, 4)`."""
     s = 1.0 - t
-    return np.stack([s**3, 4 - 6 * t**2 + 3 * t**3, 1 + 3 * t + 3 * t**2 - 3 * t**3, t**3],
-                    axis=-1) / 6.0
+    return (
+        np.stack([s**3, 4 - 6 * t**2 + 3 * t**3, 1 + 3 * t + 3 * t**2 - 3 * t**3, t**3], axis=-1)
+        / 6.0
+    )
 
 
 def sample_cubic(src, offset, full, f):
@@ -80,8 +83,22 @@ def sample_cubic(src, offset, full, f):
 SAMPLERS = {0: sample_nearest, 1: sample_linear, 3: sample_cubic}
 
 
-def warp_planes(src, offset, full, wmap, dst_shape, z_range, *, order, mode, cval,
-                mass_preserving=False, cubic_pad=0, y0=0, x0=0) -> np.ndarray:
+def warp_planes(
+    src,
+    offset,
+    full,
+    wmap,
+    dst_shape,
+    z_range,
+    *,
+    order,
+    mode,
+    cval,
+    mass_preserving=False,
+    cubic_pad=0,
+    y0=0,
+    x0=0,
+) -> np.ndarray:
     """Warp output planes `z_range`, rows `y0:y0+ny`, columns `x0:x0+nx` (output indices):
     float64 `(nz', ny, nx, c)`.
 

@@ -29,8 +29,10 @@ def _count_non_finite(data: np.ndarray) -> int:
     if data.dtype.kind not in "fc":
         return 0
     step = max(1, (1 << 24) // max(1, data[0].size))
-    return sum(int(np.count_nonzero(~np.isfinite(data[z0:z0 + step])))
-               for z0 in range(0, data.shape[0], step))
+    return sum(
+        int(np.count_nonzero(~np.isfinite(data[z0 : z0 + step])))
+        for z0 in range(0, data.shape[0], step)
+    )
 
 
 def _non_finite_error(bad: int) -> ValueError:
@@ -64,8 +66,7 @@ def cubic_coefficients(data: np.ndarray, dtype=np.float32, pad=CUBIC_PAD) -> np.
     pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
     padded = np.pad(data.astype(np.float64, copy=False), pads + [(0, 0)], mode="edge")
     for axis in range(3):
-        padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror",
-                                         output=np.float64)
+        padded = ndimage.spline_filter1d(padded, 3, axis=axis, mode="mirror", output=np.float64)
     with np.errstate(over="ignore"):  # overflow to inf is refused by warp()
         return padded.astype(dtype, copy=False)
 
@@ -96,9 +97,20 @@ class NumpyRunner:
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
             values = reference.warp_planes(
-                src, offset, full, spec.map, (nz, ny, nx), (z_first + z0, z_first + z1),
-                order=spec.order, mode=spec.mode, cval=spec.cval,
-                mass_preserving=spec.mass_preserving, cubic_pad=pad, y0=y_first, x0=x_first)
+                src,
+                offset,
+                full,
+                spec.map,
+                (nz, ny, nx),
+                (z_first + z0, z_first + z1),
+                order=spec.order,
+                mode=spec.mode,
+                cval=spec.cval,
+                mass_preserving=spec.mass_preserving,
+                cubic_pad=pad,
+                y0=y_first,
+                x0=x_first,
+            )
             dst[z0:z1] = to_dtype(values, dst.dtype)
 
 
@@ -126,8 +138,10 @@ class OpenCLRunner:
             bad = _count_non_finite(source)
             if bad:
                 raise _non_finite_error(bad)
-            raise ValueError("the cubic B-spline coefficients of this input overflow float32 "
-                             "(values near the float32 limit); use backend='numpy' or order 1")
+            raise ValueError(
+                "the cubic B-spline coefficients of this input overflow float32 "
+                "(values near the float32 limit); use backend='numpy' or order 1"
+            )
         return coeffs
 
     def kernel(self, spec: WarpSpec, src_dtype, dst_dtype, wide: bool = False):
@@ -137,15 +151,27 @@ class OpenCLRunner:
         with np.errstate(over="ignore"):
             finite32 = np.all(np.isfinite(kblock.astype(np.float32)))
         if not finite32:
-            raise ValueError("the map's coefficients on this output grid overflow float32; "
-                             "use backend='numpy' (float64)")
+            raise ValueError(
+                "the map's coefficients on this output grid overflow float32; "
+                "use backend='numpy' (float64)"
+            )
         kernel = launch.warp_kernel(
-            self.rt, variant=self.variant, order=spec.order, mode=spec.mode,
-            mass_preserving=spec.mass_preserving, channels=spec.channels,
-            quadric_axis=wmap.quadric_axis, affine_mask=affine_mask, wide_index=wide,
-            src_dtype=src_dtype, dst_dtype=dst_dtype, chain=wmap.stages - 1,
-            index_map=not wmap.identity_index, index_box=wmap.index_box,
-            stage_defines=wmap.stage_defines())
+            self.rt,
+            variant=self.variant,
+            order=spec.order,
+            mode=spec.mode,
+            mass_preserving=spec.mass_preserving,
+            channels=spec.channels,
+            quadric_axis=wmap.quadric_axis,
+            affine_mask=affine_mask,
+            wide_index=wide,
+            src_dtype=src_dtype,
+            dst_dtype=dst_dtype,
+            chain=wmap.stages - 1,
+            index_map=not wmap.identity_index,
+            index_box=wmap.index_box,
+            stage_defines=wmap.stage_defines(),
+        )
         return kernel, kblock
 
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:
@@ -153,12 +179,17 @@ class OpenCLRunner:
         from `src`, the input block starting at `offset` in the full input `full` (x, y, z)."""
         rt = self.rt
         dst_dtype = launch.device_dtype(rt, dst.dtype)
-        direct = dst.flags.c_contiguous and dst.dtype == dst_dtype and not isinstance(
-            dst, np.memmap) and not isinstance(getattr(dst, "base", None), np.memmap)
+        direct = (
+            dst.flags.c_contiguous
+            and dst.dtype == dst_dtype
+            and not isinstance(dst, np.memmap)
+            and not isinstance(getattr(dst, "base", None), np.memmap)
+        )
         staging = dst if direct else np.empty(dst.shape, dtype=dst_dtype)
         if max(dst.shape[:3] + src.shape[:3]) >= 2**31 - 1:
-            raise ValueError("the OpenCL kernels take fewer than 2**31 - 1 voxels per axis; "
-                             "use backend='numpy'")
+            raise ValueError(
+                "the OpenCL kernels take fewer than 2**31 - 1 voxels per axis; use backend='numpy'"
+            )
         src = np.ascontiguousarray(src)
         z_first = _first_xyz(first)[2]
         with self.reported(rt, f"warping output planes {z_first}..{z_first + dst.shape[0] - 1}"):
@@ -168,17 +199,27 @@ class OpenCLRunner:
             dst_buf = launch.host_buffer(rt, staging, write=True)
             block_buf = launch.constant_buffer(rt, kblock)
             event = launch.launch_warp(
-                rt, kernel, self.variant, src_buf, dst_buf, block_buf,
-                src_shape=src.shape[2::-1], src_offset=offset, src_full=full,
-                dst_shape=staging.shape[2::-1], dst_first=_first_xyz(first),
-                n_in=tuple(spec.map.scale), cval=spec.cval, det_scale=spec.map.det_scale)
+                rt,
+                kernel,
+                self.variant,
+                src_buf,
+                dst_buf,
+                block_buf,
+                src_shape=src.shape[2::-1],
+                src_offset=offset,
+                src_full=full,
+                dst_shape=staging.shape[2::-1],
+                dst_first=_first_xyz(first),
+                n_in=tuple(spec.map.scale),
+                cval=spec.cval,
+                det_scale=spec.map.det_scale,
+            )
             event.wait()
             stats.kernel_seconds += (event.profile.end - event.profile.start) * 1e-9
             launch.sync_to_host(rt, dst_buf, staging)
         if not direct:
             dst[...] = staging if dst.dtype == staging.dtype else staging.astype(dst.dtype)
-        stats.peak_working_bytes = max(stats.peak_working_bytes,
-                                       (0 if direct else staging.nbytes))
+        stats.peak_working_bytes = max(stats.peak_working_bytes, (0 if direct else staging.nbytes))
 
 
 def make_runner(backend: str = "opencl", device=None, variant: str = "row"):

@@ -39,13 +39,17 @@ def resolve(deformation, in_grid: Grid):
         return deformation.with_rest_box(box)
     if isinstance(deformation, MAP_TYPES):
         return deformation if deformation.rest_box is not None else deformation.with_rest_box(box)
-    if callable(getattr(deformation, "with_rest_box", None)) and getattr(
-            deformation, "rest_box", 0) is None:
+    if (
+        callable(getattr(deformation, "with_rest_box", None))
+        and getattr(deformation, "rest_box", 0) is None
+    ):
         resolved = deformation.with_rest_box(box)  # e.g. a net in box units
         if isinstance(resolved, MAP_TYPES + (Chain,)):
             return resolved
-    raise TypeError(f"deformation must be a BirationalFFD, a BirationalLattice or a Chain "
-                    f"(birffd_cl.compose), got {type(deformation).__name__}")
+    raise TypeError(
+        f"deformation must be a BirationalFFD, a BirationalLattice or a Chain "
+        f"(birffd_cl.compose), got {type(deformation).__name__}"
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,10 +67,21 @@ class WarpSpec:
     """Whether arrays carry a channel axis `(z, y, x, c)` (the input's layout, even for c=1)."""
 
     @classmethod
-    def build(cls, deformation, in_grid: Grid, *, order: int = 1, mode: str = "constant",
-              cval: float = 0.0, out_dtype=np.float32, channels: int | None = None,
-              mass_preserving: bool = False, rest_box=None, backend: str = "opencl",
-              **grid_options) -> WarpSpec:
+    def build(
+        cls,
+        deformation,
+        in_grid: Grid,
+        *,
+        order: int = 1,
+        mode: str = "constant",
+        cval: float = 0.0,
+        out_dtype=np.float32,
+        channels: int | None = None,
+        mass_preserving: bool = False,
+        rest_box=None,
+        backend: str = "opencl",
+        **grid_options,
+    ) -> WarpSpec:
         """Check the options, resolve the deformation on `in_grid` (`rest_box` overrides
         its own) and build the output grid from `grid_options` (`output_grid`'s).
         `channels=None`: arrays `(z, y, x)`; a number: arrays `(z, y, x, c)`."""
@@ -75,9 +90,16 @@ class WarpSpec:
             deformation = deformation.with_rest_box(rest_box)
         deformation = resolve(deformation, in_grid)
         out_grid = output_grid(deformation, in_grid, **grid_options)
-        return cls(warpmap.build(deformation, in_grid, out_grid), order, mode, float(cval),
-                   np.dtype(out_dtype), int(channels or 1), bool(mass_preserving),
-                   channels is not None)
+        return cls(
+            warpmap.build(deformation, in_grid, out_grid),
+            order,
+            mode,
+            float(cval),
+            np.dtype(out_dtype),
+            int(channels or 1),
+            bool(mass_preserving),
+            channels is not None,
+        )
 
     @property
     def in_grid(self) -> Grid:

@@ -44,7 +44,8 @@ class Stage:
     def _planes(self, cell, axis: int, plane: int, x: np.ndarray) -> np.ndarray:
         blk = self.blocks[cell]
         coeff = blk.reshape(blk.shape[:-1] + (3, closed_form.PLANES_PER_AXIS, 4))[
-            ..., axis, plane, :]
+            ..., axis, plane, :
+        ]
         return coeff[..., 0] + np.einsum("...k,...k->...", coeff[..., 1:], x)
 
     def _slab(self, axis: int, x: np.ndarray) -> np.ndarray:
@@ -102,8 +103,9 @@ class Stage:
         us = np.stack(us, axis=1)
         with np.errstate(invalid="ignore"):
             inside = (us >= 0) & (us <= 1)
-        first = np.where(inside.any(axis=1), inside.argmax(axis=1),
-                         np.where(us[:, 0] < 0, 0, n_cells - 1))
+        first = np.where(
+            inside.any(axis=1), inside.argmax(axis=1), np.where(us[:, 0] < 0, 0, n_cells - 1)
+        )
         return first, us[np.arange(len(x)), first]
 
     def locate_cells(self, x: np.ndarray) -> np.ndarray:
@@ -111,8 +113,9 @@ class Stage:
         if self.kind == SINGLE:
             return np.zeros(len(x), int)
         p = self.inverse(x)
-        idx = np.clip(np.floor(np.nan_to_num(p) * np.array(self.cells)), 0,
-                      np.array(self.cells) - 1).astype(int)
+        idx = np.clip(
+            np.floor(np.nan_to_num(p) * np.array(self.cells)), 0, np.array(self.cells) - 1
+        ).astype(int)
         return self.cell_index(idx[:, 0], idx[:, 1], idx[:, 2])
 
     def inverse_jacobian_det(self, x: np.ndarray) -> np.ndarray:
@@ -147,8 +150,9 @@ def make_stage(m, h: np.ndarray) -> Stage:
     unit[1:, 1:] = np.diag(1.0 / (hi - lo))
     to_rest = unit @ to_world_inv
     if isinstance(m, BirationalLattice):
-        blocks = np.stack([closed_form.compose_affine(c.inverse_coefficients(), h)
-                           for c in m.cell_maps])
+        blocks = np.stack(
+            [closed_form.compose_affine(c.inverse_coefficients(), h) for c in m.cell_maps]
+        )
         return Stage(KIND_CODES[m.kind], m.cells, blocks, -1, m.outside == "identity", to_rest)
     block = closed_form.compose_affine(m.inverse_coefficients(), h)
     return Stage(SINGLE, (1, 1, 1), block[None], m.quadric_axis, False, to_rest)

@@ -27,9 +27,21 @@ from .launch import CUBIC_PAD
 from .runners import check_finite, make_runner, to_dtype
 from .spec import BACKENDS, MODES, ORDERS, WarpSpec, check_options, resolve
 
-__all__ = ["BACKENDS", "MODES", "ORDERS", "PARAM_ERROR_BOUND", "WarpSpec", "WarpStats",
-           "check_options", "jacobian_map", "jacobian_volume", "resolve", "to_dtype", "warp",
-           "warp_volume"]
+__all__ = [
+    "BACKENDS",
+    "MODES",
+    "ORDERS",
+    "PARAM_ERROR_BOUND",
+    "WarpSpec",
+    "WarpStats",
+    "check_options",
+    "jacobian_map",
+    "jacobian_volume",
+    "resolve",
+    "to_dtype",
+    "warp",
+    "warp_volume",
+]
 
 Deformation = BirationalFFD | Chain
 """What every warp function takes: one map, or a chain from `compose` (lattice files in box
@@ -116,8 +128,9 @@ class RegionFinder:
         if not sel.any():
             return Slab(z0, z1, (0, 0, 0), (0, 0, 0))
         p = self.params[sel]
-        lo, hi = self.wmap.voxel_box(p.min(axis=0) - self.step, p.max(axis=0) + self.step,
-                                     self.stencil)
+        lo, hi = self.wmap.voxel_box(
+            p.min(axis=0) - self.step, p.max(axis=0) + self.step, self.stencil
+        )
         return Slab(z0, z1, lo, hi)
 
 
@@ -139,13 +152,18 @@ def _as_data_and_grid(volume, spacing, origin, direction=None):
         raise ValueError(f"volume must be (z, y, x) or (z, y, x, c), got shape {data.shape}")
     if data.size == 0:
         raise ValueError(f"volume is empty (shape {data.shape})")
-    grid = Grid(data.shape[:3], 1.0 if spacing is None else spacing,
-                0.0 if origin is None else origin, direction)
+    grid = Grid(
+        data.shape[:3],
+        1.0 if spacing is None else spacing,
+        0.0 if origin is None else origin,
+        direction,
+    )
     return data, grid
 
 
-def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool,
-                  cubic_bytes: int = 24) -> None:
+def _check_memory(
+    out_shape, out_dtype, data, order, *, allocate_out: bool, cubic_bytes: int = 24
+) -> None:
     """Fail fast, before allocating, when the output (and cubic coefficients, `cubic_bytes`
     per padded voxel and channel) cannot fit."""
     need, parts = 0, []
@@ -158,11 +176,13 @@ def _check_memory(out_shape, out_dtype, data, order, *, allocate_out: bool,
         need += padded * channels * cubic_bytes
         parts.append("the cubic B-spline coefficients")
     if need:
-        memory.check_allocation(need, " and ".join(parts),
-                                hint="use a smaller output grid (output_shape / output_spacing) "
-                                     "or pass out= (e.g. a numpy.memmap)",
-                                cli_hint="use a smaller output grid "
-                                         "(--output-shape / --output-spacing)")
+        memory.check_allocation(
+            need,
+            " and ".join(parts),
+            hint="use a smaller output grid (output_shape / output_spacing) "
+            "or pass out= (e.g. a numpy.memmap)",
+            cli_hint="use a smaller output grid (--output-shape / --output-spacing)",
+        )
 
 
 def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
@@ -182,8 +202,15 @@ def _progress_callback(progress, total: int) -> Callable[[int], None] | None:
     return lambda done: progress(done, total)
 
 
-def plan_slabs(spec: WarpSpec, data: np.ndarray, *, memory_limit: int | None,
-               slab_depth: int | None, needs_copy: bool, backend: str) -> list[Slab]:
+def plan_slabs(
+    spec: WarpSpec,
+    data: np.ndarray,
+    *,
+    memory_limit: int | None,
+    slab_depth: int | None,
+    needs_copy: bool,
+    backend: str,
+) -> list[Slab]:
     """Split the output into z slabs so the per-slab working set fits `memory_limit`.
 
     The working set counts what a slab allocates besides the caller's arrays: input
@@ -234,8 +261,10 @@ def plan_slabs(spec: WarpSpec, data: np.ndarray, *, memory_limit: int | None,
     if working_set(slabs) > limit:
         raise memory.OutOfMemoryError(
             f"even one output plane needs {working_set(slabs) / 2**20:.0f} MiB, over the "
-            f"memory limit of {limit / 2**20:.0f} MiB", hint="raise memory_limit or reduce "
-            "the grid", cli_hint="raise --memory-limit or reduce the grid")
+            f"memory limit of {limit / 2**20:.0f} MiB",
+            hint="raise memory_limit or reduce the grid",
+            cli_hint="raise --memory-limit or reduce the grid",
+        )
     return slabs
 
 
@@ -251,17 +280,33 @@ def _input_block(data, slab: Slab, needs_copy: bool, dtype) -> tuple[np.ndarray,
     return block, (x0, y0, z0)
 
 
-def warp(volume: ArrayLike | Volume, ffd: Deformation, *, order: int = 1,
-         mode: str = "constant", cval: float = 0.0, output_shape: Shape | None = None,
-         spacing: Vec3 | None = None, origin: Vec3 | None = None,
-         direction: ArrayLike | None = None, output_spacing: Vec3 | None = None,
-         output_origin: Vec3 | None = None, output_direction: ArrayLike | None = None,
-         like: Grid | Volume | None = None, rest_box: Box | None = None,
-         backend: str = "opencl", out: np.ndarray | None = None,
-         output_dtype: DTypeLike | None = None, mass_preserving: bool = False,
-         memory_limit: int | None = None, slab_depth: int | None = None,
-         progress: bool | Callable[[int, int], object] | None = None, device=None,
-         variant: str = "row", stats: WarpStats | None = None) -> np.ndarray:
+def warp(
+    volume: ArrayLike | Volume,
+    ffd: Deformation,
+    *,
+    order: int = 1,
+    mode: str = "constant",
+    cval: float = 0.0,
+    output_shape: Shape | None = None,
+    spacing: Vec3 | None = None,
+    origin: Vec3 | None = None,
+    direction: ArrayLike | None = None,
+    output_spacing: Vec3 | None = None,
+    output_origin: Vec3 | None = None,
+    output_direction: ArrayLike | None = None,
+    like: Grid | Volume | None = None,
+    rest_box: Box | None = None,
+    backend: str = "opencl",
+    out: np.ndarray | None = None,
+    output_dtype: DTypeLike | None = None,
+    mass_preserving: bool = False,
+    memory_limit: int | None = None,
+    slab_depth: int | None = None,
+    progress: bool | Callable[[int, int], object] | None = None,
+    device=None,
+    variant: str = "row",
+    stats: WarpStats | None = None,
+) -> np.ndarray:
     """Warp `volume` `(z, y, x[, c])` through the deformation `ffd` (a `BirationalFFD` or
     a chain from `compose`), a map of world space; returns the output array.
 
@@ -284,42 +329,86 @@ def warp(volume: ArrayLike | Volume, ffd: Deformation, *, order: int = 1,
     t_start = time.perf_counter()
     data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
     spec = WarpSpec.build(
-        ffd, in_grid, order=order, mode=mode, cval=cval, backend=backend,
+        ffd,
+        in_grid,
+        order=order,
+        mode=mode,
+        cval=cval,
+        backend=backend,
         out_dtype=output_dtype if output_dtype is not None else data.dtype,
-        channels=None if data.ndim == 3 else data.shape[3], mass_preserving=mass_preserving,
-        rest_box=rest_box, output_shape=output_shape, output_spacing=output_spacing,
-        output_origin=output_origin, output_direction=output_direction, like=like)
+        channels=None if data.ndim == 3 else data.shape[3],
+        mass_preserving=mass_preserving,
+        rest_box=rest_box,
+        output_shape=output_shape,
+        output_spacing=output_spacing,
+        output_origin=output_origin,
+        output_direction=output_direction,
+        like=like,
+    )
     stats = stats if stats is not None else WarpStats()
-    out = run_warp(spec, data, backend=backend, device=device, variant=variant, out=out,
-                   memory_limit=memory_limit, slab_depth=slab_depth, progress=progress,
-                   stats=stats)
+    out = run_warp(
+        spec,
+        data,
+        backend=backend,
+        device=device,
+        variant=variant,
+        out=out,
+        memory_limit=memory_limit,
+        slab_depth=slab_depth,
+        progress=progress,
+        stats=stats,
+    )
     stats.total_seconds = time.perf_counter() - t_start
     return out
 
 
-def run_warp(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", device=None,
-             variant: str = "row", out: np.ndarray | None = None,
-             memory_limit: int | None = None, slab_depth: int | None = None, progress=None,
-             stats: WarpStats | None = None) -> np.ndarray:
+def run_warp(
+    spec: WarpSpec,
+    data: np.ndarray,
+    *,
+    backend: str = "opencl",
+    device=None,
+    variant: str = "row",
+    out: np.ndarray | None = None,
+    memory_limit: int | None = None,
+    slab_depth: int | None = None,
+    progress=None,
+    stats: WarpStats | None = None,
+) -> np.ndarray:
     """Run a `WarpSpec` over the input array `data` `(z, y, x[, c])` in slabs; returns the
     output (`out` if given). The one entry point of every whole-volume warp."""
     order, mode, out_dtype = spec.order, spec.mode, spec.out_dtype
     if order == 3 and backend == "numpy":
         check_finite(data)
-    _check_memory(spec.out_shape, out_dtype, data, order, allocate_out=out is None,
-                  cubic_bytes=24 if backend == "numpy" else 12)
+    _check_memory(
+        spec.out_shape,
+        out_dtype,
+        data,
+        order,
+        allocate_out=out is None,
+        cubic_bytes=24 if backend == "numpy" else 12,
+    )
     if out is None:
         out = pool.empty(spec.out_shape, out_dtype)
     elif out.shape != spec.out_shape or out.dtype != out_dtype:
-        raise ValueError(f"out must have shape {spec.out_shape} and dtype {out_dtype}, "
-                         f"got {out.shape} {out.dtype}")
+        raise ValueError(
+            f"out must have shape {spec.out_shape} and dtype {out_dtype}, "
+            f"got {out.shape} {out.dtype}"
+        )
     stats = stats if stats is not None else WarpStats()
     runner = make_runner(backend, device, variant)
     src_dtype = runner.src_dtype(data.dtype, order)
-    needs_copy = (isinstance(data, np.memmap) or not data.flags.c_contiguous
-                  or data.dtype != src_dtype)
-    slabs = plan_slabs(spec, data, memory_limit=memory_limit, slab_depth=slab_depth,
-                       needs_copy=needs_copy, backend=backend)
+    needs_copy = (
+        isinstance(data, np.memmap) or not data.flags.c_contiguous or data.dtype != src_dtype
+    )
+    slabs = plan_slabs(
+        spec,
+        data,
+        memory_limit=memory_limit,
+        slab_depth=slab_depth,
+        needs_copy=needs_copy,
+        backend=backend,
+    )
     source = data if data.ndim == 4 else data[..., None]
     if order == 3:
         source = runner.cubic_coefficients(source)
@@ -328,7 +417,7 @@ def run_warp(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", devic
     report = _progress_callback(progress, len(slabs))
     out4 = out if out.ndim == 4 else out[..., None]
     for n_done, slab in enumerate(slabs, start=1):
-        dst = out4[slab.z0:slab.z1]
+        dst = out4[slab.z0 : slab.z1]
         if slab.empty and mode == "constant":
             dst[...] = to_dtype(np.asarray(spec.cval), out_dtype)
         else:
@@ -348,14 +437,24 @@ def run_warp(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", devic
     return out
 
 
-def jacobian_map(volume: ArrayLike | Volume | Shape, ffd: Deformation, *,
-                 spacing: Vec3 | None = None, origin: Vec3 | None = None,
-                 direction: ArrayLike | None = None, output_shape: Shape | None = None,
-                 output_spacing: Vec3 | None = None, output_origin: Vec3 | None = None,
-                 output_direction: ArrayLike | None = None,
-                 like: Grid | Volume | None = None, rest_box: Box | None = None,
-                 cval: float = 0.0, backend: str = "opencl", device=None,
-                 stats: WarpStats | None = None) -> np.ndarray:
+def jacobian_map(
+    volume: ArrayLike | Volume | Shape,
+    ffd: Deformation,
+    *,
+    spacing: Vec3 | None = None,
+    origin: Vec3 | None = None,
+    direction: ArrayLike | None = None,
+    output_shape: Shape | None = None,
+    output_spacing: Vec3 | None = None,
+    output_origin: Vec3 | None = None,
+    output_direction: ArrayLike | None = None,
+    like: Grid | Volume | None = None,
+    rest_box: Box | None = None,
+    cval: float = 0.0,
+    backend: str = "opencl",
+    device=None,
+    stats: WarpStats | None = None,
+) -> np.ndarray:
     """Jacobian determinant of the deformation on the output grid (float32).
 
     The deformation maps its rest box to the deformed region; each value is its local
@@ -363,22 +462,34 @@ def jacobian_map(volume: ArrayLike | Volume | Shape, ffd: Deformation, *,
     where it expands), `cval` where no input maps. `volume` is the input array, a
     `Volume`, or just its shape `(z, y, x)`; the grid options are `warp`'s.
     """
-    if isinstance(volume, tuple | list) and len(volume) == 3 and all(
-            isinstance(v, int | np.integer) for v in volume):
+    if (
+        isinstance(volume, tuple | list)
+        and len(volume) == 3
+        and all(isinstance(v, int | np.integer) for v in volume)
+    ):
         volume = np.broadcast_to(np.zeros((), np.uint8), tuple(volume))
     data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
-    spec = WarpSpec.build(ffd, in_grid, cval=cval, backend=backend, rest_box=rest_box,
-                          output_shape=output_shape, output_spacing=output_spacing,
-                          output_origin=output_origin, output_direction=output_direction,
-                          like=like)
+    spec = WarpSpec.build(
+        ffd,
+        in_grid,
+        cval=cval,
+        backend=backend,
+        rest_box=rest_box,
+        output_shape=output_shape,
+        output_spacing=output_spacing,
+        output_origin=output_origin,
+        output_direction=output_direction,
+        like=like,
+    )
     if stats is not None:
         stats.grid = spec.out_grid
         stats.details.update(output_grid=spec.out_grid, input_grid=in_grid)
     return run_jacobian(spec, data, backend=backend, device=device)
 
 
-def run_jacobian(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl",
-                 device=None) -> np.ndarray:
+def run_jacobian(
+    spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", device=None
+) -> np.ndarray:
     """The Jacobian determinant map of a `WarpSpec` (float32 on its output grid)."""
     wmap, shape = spec.map, spec.out_grid.shape
     _check_memory(shape, np.dtype(np.float32), data, 1, allocate_out=True)
@@ -395,10 +506,18 @@ def run_jacobian(spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl",
     values, mask = wmap.kernel_buffer(unit_scale=True)
     with reported(rt, "computing the Jacobian map"):
         buf = launch.host_buffer(rt, out, write=True)
-        launch.launch_jacobian(rt, wmap.quadric_axis, buf, launch.constant_buffer(rt, values),
-                               dst_shape=out.shape[::-1], cval=spec.cval,
-                               det_scale=wmap.det_scale, chain=wmap.stages - 1,
-                               affine_mask=mask, stage_defines=wmap.stage_defines()).wait()
+        launch.launch_jacobian(
+            rt,
+            wmap.quadric_axis,
+            buf,
+            launch.constant_buffer(rt, values),
+            dst_shape=out.shape[::-1],
+            cval=spec.cval,
+            det_scale=wmap.det_scale,
+            chain=wmap.stages - 1,
+            affine_mask=mask,
+            stage_defines=wmap.stage_defines(),
+        ).wait()
         launch.sync_to_host(rt, buf, out)
     return out
 

@@ -110,8 +110,10 @@ class WarpMap:
     @cached_property
     def identity_index(self) -> bool:
         """`f = q - 1/2` exactly (`INDEX_MAP 0`)."""
-        return bool(np.array_equal(self.index_map[:, :3], np.eye(3))
-                    and np.all(self.index_map[:, 3] == -0.5))
+        return bool(
+            np.array_equal(self.index_map[:, :3], np.eye(3))
+            and np.all(self.index_map[:, 3] == -0.5)
+        )
 
     @cached_property
     def direct_identity(self) -> bool:
@@ -140,8 +142,10 @@ class WarpMap:
         corners = np.array([self.scale * np.array(c) for c in np.ndindex(2, 2, 2)])
         f = corners @ m.T + self.index_map[:, 3]
         n = self.in_grid.size_xyz
-        return not (np.allclose(f.min(axis=0), -0.5, atol=1e-9)
-                    and np.allclose(f.max(axis=0), n - 0.5, atol=1e-9 * n))
+        return not (
+            np.allclose(f.min(axis=0), -0.5, atol=1e-9)
+            and np.allclose(f.max(axis=0), n - 0.5, atol=1e-9 * n)
+        )
 
     def input_index(self, q: np.ndarray) -> np.ndarray:
         """`f = M q + c` of scaled parameters `(n, 3)`."""
@@ -245,17 +249,23 @@ class WarpMap:
         for k, st in enumerate(self.stage_list):
             scale = np.ones(3) if unit_scale else self.stage_scale(k)
             if k == 0 and st.kind == SINGLE:
-                first, mask = closed_form.kernel_block(st.blocks[0], scale,
-                                                       max(self.out_grid.shape),
-                                                       st.quadric_axis)
+                first, mask = closed_form.kernel_block(
+                    st.blocks[0], scale, max(self.out_grid.shape), st.quadric_axis
+                )
                 cells = [first]
             else:
                 cells = [closed_form.fit_float32(b) for b in st.blocks]
             to_rest = st.to_rest[1:] * scale[:, None]  # rows (c, x, y, z) of scale * p
             direct = self.to_index if k == 0 else np.zeros((3, 4))
-            header.append(np.concatenate([[st.kind, *st.cells, start + offset,
-                                           float(st.identity_outside), 0.0, 0.0],
-                                          to_rest.reshape(12), direct.reshape(12)]))
+            header.append(
+                np.concatenate(
+                    [
+                        [st.kind, *st.cells, start + offset, float(st.identity_outside), 0.0, 0.0],
+                        to_rest.reshape(12),
+                        direct.reshape(12),
+                    ]
+                )
+            )
             blocks.extend(cells)
             offset += closed_form.BLOCK_SIZE * len(cells)
         values = np.concatenate([*header, self.index_map.reshape(INDEX_MAP_FLOATS), *blocks])
@@ -266,8 +276,13 @@ class WarpMap:
         whether a later stage needs the general (lattice or identity-outside) path."""
         first = self.stage_list[0]
         later = any(st.kind != SINGLE or st.identity_outside for st in self.stage_list[1:])
-        return {"LATTICE0": first.kind, "LAT0_L": first.cells[0], "LAT0_M": first.cells[1],
-                "LAT0_N": first.cells[2], "LATER_LATTICES": int(later)}
+        return {
+            "LATTICE0": first.kind,
+            "LAT0_L": first.cells[0],
+            "LAT0_M": first.cells[1],
+            "LAT0_N": first.cells[2],
+            "LATER_LATTICES": int(later),
+        }
 
 
 def _stage_ok(p, scale, mode, valid):
@@ -295,6 +310,12 @@ def build(deformation, in_grid: Grid, out_grid: Grid) -> WarpMap:
     c = np.where(np.abs(c - np.rint(2 * c) / 2) <= 1e-9 * (1 + np.abs(c)), np.rint(2 * c) / 2, c)
     lo, hi = first.rest_box
     det_scale = float(np.prod(hi - lo) / np.prod(out_grid.spacing))
-    return WarpMap(chain=chain, in_grid=in_grid, out_grid=out_grid, stage_list=tuple(stages),
-                   scale=k, index_map=np.concatenate([m, c[:, None]], axis=1),
-                   det_scale=det_scale)
+    return WarpMap(
+        chain=chain,
+        in_grid=in_grid,
+        out_grid=out_grid,
+        stage_list=tuple(stages),
+        scale=k,
+        index_map=np.concatenate([m, c[:, None]], axis=1),
+        det_scale=det_scale,
+    )

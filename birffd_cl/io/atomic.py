@@ -27,7 +27,7 @@ def _stem_ext(target: Path, directory: bool) -> tuple[str, str]:
     ext = ""
     if not directory:
         ext = next((s for s in MULTI_SUFFIXES if name.lower().endswith(s)), "")
-        ext = name[-len(ext):] if ext else os.path.splitext(name)[1]
+        ext = name[-len(ext) :] if ext else os.path.splitext(name)[1]
     return (name[: len(name) - len(ext)] if ext else name), ext
 
 
@@ -37,8 +37,9 @@ def temp_sibling(target: Path, *, directory: bool = False) -> Path:
     return target.parent / f".{stem}.tmp-{secrets.token_hex(4)}{ext}"
 
 
-def remove_stale_temps(target: str | os.PathLike, *, directory: bool = False,
-                       max_age: float = STALE_TEMP_SECONDS) -> list[Path]:
+def remove_stale_temps(
+    target: str | os.PathLike, *, directory: bool = False, max_age: float = STALE_TEMP_SECONDS
+) -> list[Path]:
     """Remove `target`'s temporary siblings (see `temp_sibling`) older than `max_age`
     seconds, left by killed writers; returns what was removed. Never raises."""
     target = Path(target)

@@ -23,8 +23,9 @@ class VolumeFileError(HintedError, ValueError):
     `cli_hint` are `HintedError`'s.
     """
 
-    def __init__(self, path: PathArg, problem: str, *, hint: str | None = None,
-                 cli_hint: str | None = None) -> None:
+    def __init__(
+        self, path: PathArg, problem: str, *, hint: str | None = None, cli_hint: str | None = None
+    ) -> None:
         self.path = os.fspath(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}", hint=hint, cli_hint=cli_hint)
@@ -43,8 +44,9 @@ _MAX_COMPRESSION_RATIO = 1100
 """Upper bound on uncompressed / compressed size (deflate cannot exceed about 1032:1)."""
 
 
-def _check_claimed_size(path: PathArg, nbytes: int, what: str, *, stored: int | None = None,
-                        compressed: bool = False) -> None:
+def _check_claimed_size(
+    path: PathArg, nbytes: int, what: str, *, stored: int | None = None, compressed: bool = False
+) -> None:
     """Refuse, before allocating, a header whose data cannot be in the file or in memory.
 
     `stored` is how many bytes of an uncompressed file can hold the data; `compressed`
@@ -54,13 +56,15 @@ def _check_claimed_size(path: PathArg, nbytes: int, what: str, *, stored: int | 
     fmt = memory.format_bytes
     if stored is not None and nbytes > stored:
         raise VolumeFileError(
-            path, f"{what} needs {fmt(nbytes)} of voxel data but the file holds only "
-            f"{fmt(max(stored, 0))}: truncated file or corrupt header"
+            path,
+            f"{what} needs {fmt(nbytes)} of voxel data but the file holds only "
+            f"{fmt(max(stored, 0))}: truncated file or corrupt header",
         )
     if compressed and nbytes > _MAX_COMPRESSION_RATIO * size + (1 << 20):
         raise VolumeFileError(
-            path, f"{what} claims {fmt(nbytes)} of voxel data, more than a compressed file "
-            f"of {fmt(size)} can hold: corrupt header"
+            path,
+            f"{what} claims {fmt(nbytes)} of voxel data, more than a compressed file "
+            f"of {fmt(size)} can hold: corrupt header",
         )
     avail = memory.available_memory()
     if avail is not None and nbytes > avail:

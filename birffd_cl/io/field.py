@@ -42,8 +42,19 @@ OUTSIDE_FACTOR = 3.0
 boxes' and the input's corners: every coordinate of `X + (s, s, s)` (or of its LPS
 mirror) then exceeds `2R`, outside all of them, yet stays small beside the float64 and
 float32 precision of ITK's field interpolation."""
-_GEOMETRY_FIELDS = ("quatern_b", "quatern_c", "quatern_d", "qoffset_x", "qoffset_y",
-                    "qoffset_z", "srow_x", "srow_y", "srow_z", "qform_code", "sform_code")
+_GEOMETRY_FIELDS = (
+    "quatern_b",
+    "quatern_c",
+    "quatern_d",
+    "qoffset_x",
+    "qoffset_y",
+    "qoffset_z",
+    "srow_x",
+    "srow_y",
+    "srow_z",
+    "qform_code",
+    "sform_code",
+)
 
 
 def _corners(lo, hi) -> np.ndarray:
@@ -80,8 +91,10 @@ def displacement_field(deformation, grid, *, input=None) -> Volume:
     g = Grid.of(grid)
     in_grid = None if input is None else Grid.of(input)
     if in_grid is None and any(m.rest_box is None for m in getattr(deformation, "maps", ())):
-        raise ValueError("the deformation has no rest box: give input= (the volume to be "
-                         "warped, whose world box it rests on)")
+        raise ValueError(
+            "the deformation has no rest box: give input= (the volume to be "
+            "warped, whose world box it rests on)"
+        )
     deformation = resolve(deformation, g if in_grid is None else in_grid)  # fills missing boxes
     far = outside_displacement(deformation, g, in_grid)
     nz, ny, nx = g.shape
@@ -96,8 +109,7 @@ def displacement_field(deformation, grid, *, input=None) -> Volume:
         out[z0:z1] = d.reshape(z1 - z0, ny, nx, 3)
     meta = getattr(grid, "metadata", None) or {}
     source = meta.get("source") if meta.get("format") == "nifti" else None
-    return Volume(out, g.spacing, g.origin, g.direction,
-                  {"grid_source": source} if source else {})
+    return Volume(out, g.spacing, g.origin, g.direction, {"grid_source": source} if source else {})
 
 
 def _like_header(like, field: Volume, explicit: bool):
@@ -107,9 +119,9 @@ def _like_header(like, field: Volume, explicit: bool):
 
     try:
         img = nib.load(os.fspath(like))
-        same = (tuple(img.shape[:3]) == field.shape[::-1]
-                and np.allclose(img.affine, field.affine, rtol=0,
-                                atol=1e-6 * (1 + np.abs(field.affine).max())))
+        same = tuple(img.shape[:3]) == field.shape[::-1] and np.allclose(
+            img.affine, field.affine, rtol=0, atol=1e-6 * (1 + np.abs(field.affine).max())
+        )
     except Exception:
         if explicit:
             raise
@@ -119,8 +131,9 @@ def _like_header(like, field: Volume, explicit: bool):
     return img.header if same else None
 
 
-def write_displacement_field(path: str | os.PathLike, field: Volume, *, dtype=np.float64,
-                             like=None, overwrite: bool = True):
+def write_displacement_field(
+    path: str | os.PathLike, field: Volume, *, dtype=np.float64, like=None, overwrite: bool = True
+):
     """Write `field` (`displacement_field`'s `Volume`) as an ITK displacement field: NIfTI
     (`.nii`, `.nii.gz`), intent 1006, shape `(x, y, z, 1, 3)`, `dtype` float64 or float32,
     components as they are (birffd's = the file's RAS frame; ITK reads them as LPS, see
@@ -146,8 +159,9 @@ def write_displacement_field(path: str | os.PathLike, field: Volume, *, dtype=np
     auto = like is None
     like = field.metadata.get("grid_source") if auto else like
     ref = None if like is None else _like_header(like, field, explicit=not auto)
-    img = nib.Nifti1Image(data.astype(dtype, copy=False).transpose(2, 1, 0, 3)[:, :, :, None],
-                          field.affine)
+    img = nib.Nifti1Image(
+        data.astype(dtype, copy=False).transpose(2, 1, 0, 3)[:, :, :, None], field.affine
+    )
     hdr = img.header
     hdr.set_intent(NIFTI_INTENT_DISPVECT, (), "DISPVECT")
     hdr.set_xyzt_units("mm", "sec")

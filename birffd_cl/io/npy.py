@@ -39,9 +39,12 @@ def _check_npy_header(path: str) -> None:
         raise VolumeFileError(path, f"dtype {dtype} is not numeric")
     if len(shape) not in (3, 4):
         raise VolumeFileError(path, f"array has shape {shape}; need (z, y, x[, c])")
-    _check_claimed_size(path, math.prod(shape) * dtype.itemsize,
-                        f".npy header shape {shape} {dtype}",
-                        stored=os.path.getsize(path) - offset)
+    _check_claimed_size(
+        path,
+        math.prod(shape) * dtype.itemsize,
+        f".npy header shape {shape} {dtype}",
+        stored=os.path.getsize(path) - offset,
+    )
 
 
 def _read_npy(path: str) -> Volume:
@@ -71,8 +74,9 @@ def _read_npy(path: str) -> Volume:
         shape = geom.get("shape")
         if shape is not None and tuple(int(s) for s in shape) != arr.shape:
             raise VolumeFileError(
-                side, f"sidecar records shape {tuple(int(s) for s in shape)}, "
-                f"{os.path.basename(path)} has {arr.shape}"
+                side,
+                f"sidecar records shape {tuple(int(s) for s in shape)}, "
+                f"{os.path.basename(path)} has {arr.shape}",
             )
     meta = {"format": "npy", "source": path}
     return _make_volume(_native(arr), geom, path, meta)

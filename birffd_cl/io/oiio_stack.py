@@ -35,7 +35,10 @@ def _read_oiio_stack(path: str) -> Volume:
             if first is None:
                 first = spec
             elif (spec.width, spec.height, spec.nchannels, str(spec.format)) != (
-                first.width, first.height, first.nchannels, str(first.format)
+                first.width,
+                first.height,
+                first.nchannels,
+                str(first.format),
             ):
                 raise VolumeFileError(
                     path,

@@ -39,7 +39,7 @@ def _pattern_files(pattern: str) -> list[Path]:
     if not directory.is_dir():
         raise VolumeFileError(pattern, f"directory {directory} does not exist")
     field = _PATTERN_RE.search(template)
-    head, tail = template[: field.start()], template[field.end():]
+    head, tail = template[: field.start()], template[field.end() :]
     regex = re.compile(
         re.escape(head.replace("%%", "%")) + r"(\d+)" + re.escape(tail.replace("%%", "%"))
     )
@@ -54,8 +54,9 @@ def _pattern_files(pattern: str) -> list[Path]:
     missing = sorted(set(range(indices[0], indices[-1] + 1)) - set(indices))
     if missing:
         raise VolumeFileError(
-            pattern, f"slice index {missing[0]} is missing ({len(missing)} gap(s) in "
-            f"{indices[0]}..{indices[-1]}): {template % missing[0]}"
+            pattern,
+            f"slice index {missing[0]} is missing ({len(missing)} gap(s) in "
+            f"{indices[0]}..{indices[-1]}): {template % missing[0]}",
         )
     return [found[i] for i in indices]
 
@@ -82,9 +83,10 @@ def _read_slices(files: list[Path], label: str, meta: dict) -> Volume:
             first, first_spec = (f, key), spec
         elif key != first[1]:
             raise VolumeFileError(
-                f, f"slice is {key[0]}x{key[1]}, {key[2]} channel(s), {key[3]}, but "
+                f,
+                f"slice is {key[0]}x{key[1]}, {key[2]} channel(s), {key[3]}, but "
                 f"{first[0].name} is {first[1][0]}x{first[1][1]}, {first[1][2]} channel(s), "
-                f"{first[1][3]}; all slices must match"
+                f"{first[1][3]}; all slices must match",
             )
         slabs.append(arr)
     data = np.concatenate(slabs, axis=0)
@@ -152,13 +154,15 @@ def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
         if not overwrite:
             raise VolumeFileError(pattern, f"{directory} already holds files (overwrite=False)")
         field = _PATTERN_RE.search(template)
-        regex = re.compile(re.escape(template[: field.start()]) + r"\d+"
-                           + re.escape(template[field.end():]))
+        regex = re.compile(
+            re.escape(template[: field.start()]) + r"\d+" + re.escape(template[field.end() :])
+        )
         strangers = [e.name for e in existing if not regex.fullmatch(e.name)]
         if strangers:
             raise VolumeFileError(
-                pattern, f"{directory} holds files that are not slices of this pattern "
-                f"(e.g. {strangers[0]}); refusing to replace it"
+                pattern,
+                f"{directory} holds files that are not slices of this pattern "
+                f"(e.g. {strangers[0]}); refusing to replace it",
             )
     data = _channels_last(_native(volume.data))
     tmp = temp_sibling(directory, directory=True)

@@ -104,8 +104,9 @@ def _detect(path: PathArg, *, for_write: bool) -> str:
         ext = os.path.splitext(p)[1].lower()
         if ext not in _oiio_extensions():
             raise VolumeFileError(
-                p, f"slice pattern extension {ext or '(none)'!r} is not an image format "
-                "OpenImageIO knows (e.g. .png, .tif, .exr)"
+                p,
+                f"slice pattern extension {ext or '(none)'!r} is not an image format "
+                "OpenImageIO knows (e.g. .png, .tif, .exr)",
             )
         return "pattern"
     if not for_write and os.path.isdir(p):
@@ -123,8 +124,9 @@ def _detect(path: PathArg, *, for_write: bool) -> str:
         )
     if ext in _oiio_extensions():
         raise VolumeFileError(
-            p, f"{ext} holds a single 2D image, not a volume; use a slice pattern such as "
-            f"DIR/%04d{ext} or a directory of slices ({_supported_text()})"
+            p,
+            f"{ext} holds a single 2D image, not a volume; use a slice pattern such as "
+            f"DIR/%04d{ext} or a directory of slices ({_supported_text()})",
         )
     raise VolumeFileError(p, f"unknown volume extension {ext or '(none)'!r}; {_supported_text()}")
 

@@ -19,8 +19,18 @@ from .common import _make_volume, _native
 from .errors import VolumeFileError, _check_claimed_size
 from .volume import Volume
 
-_VTK_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
-               "float32", "float64")
+_VTK_DTYPES = (
+    "uint8",
+    "int8",
+    "uint16",
+    "int16",
+    "uint32",
+    "int32",
+    "uint64",
+    "int64",
+    "float32",
+    "float64",
+)
 
 
 @contextlib.contextmanager
@@ -67,10 +77,23 @@ def _check_vti_envelope(path: str) -> None:
         raise VolumeFileError(path, "VTK XML file is truncated (no closing </VTKFile>)")
 
 
-_VTK_TYPE_SIZES = {"Int8": 1, "UInt8": 1, "Char": 1, "Int16": 2, "UInt16": 2, "Int32": 4,
-                   "UInt32": 4, "Int64": 8, "UInt64": 8, "Float32": 4, "Float64": 8}
-_VTI_TAG_RE = re.compile(rb"<(VTKFile|ImageData|Piece|PointData|CellData|DataArray|AppendedData)"
-                         rb"\b([^>]*)>")
+_VTK_TYPE_SIZES = {
+    "Int8": 1,
+    "UInt8": 1,
+    "Char": 1,
+    "Int16": 2,
+    "UInt16": 2,
+    "Int32": 4,
+    "UInt32": 4,
+    "Int64": 8,
+    "UInt64": 8,
+    "Float32": 4,
+    "Float64": 8,
+}
+_VTI_TAG_RE = re.compile(
+    rb"<(VTKFile|ImageData|Piece|PointData|CellData|DataArray|AppendedData)"
+    rb"\b([^>]*)>"
+)
 _XML_ATTR_RE = re.compile(rb'([A-Za-z_][\w:.-]*)\s*=\s*"([^"]*)"')
 
 
@@ -94,15 +117,15 @@ def _vti_header_ints(mm, pos: int, count: int, isz: int, order: str, base64: boo
 
     nbytes = count * isz
     if base64:
-        while pos < len(mm) and mm[pos:pos + 1].isspace():
+        while pos < len(mm) and mm[pos : pos + 1].isspace():
             pos += 1
         chars = -(-nbytes // 3) * 4
         try:
-            raw = b64.b64decode(bytes(mm[pos:pos + chars]), validate=True)[:nbytes]
+            raw = b64.b64decode(bytes(mm[pos : pos + chars]), validate=True)[:nbytes]
         except (binascii.Error, ValueError):
             raw = b""
     else:
-        raw = bytes(mm[pos:pos + nbytes])
+        raw = bytes(mm[pos : pos + nbytes])
     if len(raw) != nbytes:
         return []
     return list(np.frombuffer(raw, dtype=f"{order}u{isz}").astype(object))
@@ -132,8 +155,10 @@ def _check_vti_layout(path: str) -> None:  # noqa: C901
                 _vti_extent(attrs.get("WholeExtent"), path, "WholeExtent")
             elif tag == "Piece":
                 dims = _vti_extent(attrs.get("Extent"), path, "piece Extent")
-                count = {"PointData": math.prod(dims),
-                         "CellData": math.prod(max(d - 1, 1) for d in dims)}
+                count = {
+                    "PointData": math.prod(dims),
+                    "CellData": math.prod(max(d - 1, 1) for d in dims),
+                }
             elif tag in count:
                 section = tag
             elif tag == "DataArray" and section is not None and count[section] is not None:
@@ -146,14 +171,29 @@ def _check_vti_layout(path: str) -> None:  # noqa: C901
                 if tsize is None:
                     continue
                 if comps < 1 or offset < 0:
-                    raise VolumeFileError(path, f"VTK DataArray {attrs.get('Name')!r} has "
-                                                f"{comps} components at offset {offset}")
-                arrays.append((attrs.get("Name"), count[section] * comps * tsize,
-                               attrs.get("format", "ascii"), m.end(), offset))
+                    raise VolumeFileError(
+                        path,
+                        f"VTK DataArray {attrs.get('Name')!r} has "
+                        f"{comps} components at offset {offset}",
+                    )
+                arrays.append(
+                    (
+                        attrs.get("Name"),
+                        count[section] * comps * tsize,
+                        attrs.get("format", "ascii"),
+                        m.end(),
+                        offset,
+                    )
+                )
         compressed = bool(top.get("compressor"))
         total = sum(a[1] for a in arrays)
-        _check_claimed_size(path, total, "the VTK header", stored=None if compressed else size,
-                            compressed=compressed)
+        _check_claimed_size(
+            path,
+            total,
+            "the VTK header",
+            stored=None if compressed else size,
+            compressed=compressed,
+        )
         isz = 8 if top.get("header_type") == "UInt64" else 4
         order = ">" if top.get("byte_order") == "BigEndian" else "<"
         data_start, app_base64 = None, False
@@ -183,8 +223,9 @@ def _check_vti_layout(path: str) -> None:  # noqa: C901
             if not ok or got != expected:
                 said = "an inconsistent block layout" if got is None else f"{got} bytes"
                 raise VolumeFileError(
-                    path, f"VTK array {name!r}: its data header gives {said}, the extent and "
-                    f"type need {expected}: corrupt file"
+                    path,
+                    f"VTK array {name!r}: its data header gives {said}, the extent and "
+                    f"type need {expected}: corrupt file",
                 )
 
 
@@ -234,8 +275,9 @@ def _write_vti(tmp: Path, volume: Volume, target: Path) -> None:
     dtype = str(data.dtype)
     if dtype not in _VTK_DTYPES:
         raise VolumeFileError(
-            target, f"VTK image data cannot store dtype {dtype}; supported: "
-            f"{', '.join(_VTK_DTYPES)}, float16 (stored as float32)"
+            target,
+            f"VTK image data cannot store dtype {dtype}; supported: "
+            f"{', '.join(_VTK_DTYPES)}, float16 (stored as float32)",
         )
     nz, ny, nx = data.shape[:3]
     img = pv.ImageData(dimensions=(nx, ny, nz), spacing=volume.spacing, origin=volume.origin)

@@ -14,13 +14,18 @@ def read_geometry(attrs) -> dict:
     Zarr attributes (defaults 1, 0, identity)."""
     attrs = dict(attrs)
     direction = np.asarray(attrs.get("direction", np.eye(3).tolist()), float).reshape(3, 3)
-    return {"spacing": tuple(float(v) for v in attrs.get("spacing", (1.0, 1.0, 1.0))),
-            "origin": tuple(float(v) for v in attrs.get("origin", (0.0, 0.0, 0.0))),
-            "direction": direction}
+    return {
+        "spacing": tuple(float(v) for v in attrs.get("spacing", (1.0, 1.0, 1.0))),
+        "origin": tuple(float(v) for v in attrs.get("origin", (0.0, 0.0, 0.0))),
+        "direction": direction,
+    }
 
 
 def geometry_attrs(spacing, origin, direction=None) -> dict:
     """Zarr attributes for a volume's geometry (the inverse of `read_geometry`)."""
     direction = np.eye(3) if direction is None else np.asarray(direction, float)
-    return {"spacing": [float(v) for v in spacing], "origin": [float(v) for v in origin],
-            "direction": direction.tolist()}
+    return {
+        "spacing": [float(v) for v in spacing],
+        "origin": [float(v) for v in origin],
+        "direction": direction.tolist(),
+    }
