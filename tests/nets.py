@@ -158,3 +158,10 @@ def parallelepiped(rng: np.random.Generator) -> np.ndarray:
     for i, j, k in itertools.product(range(2), repeat=3):
         cp[i, j, k] = origin + edges @ np.array([i, j, k], dtype=float)
     return cp
+
+
+def central_jacobian(f, p: np.ndarray, e: float) -> np.ndarray:
+    """Central differences `(f(p + e) - f(p - e)) / 2e` per axis: `(n, 3, 3)`, column = axis."""
+    return np.stack(
+        [(f(p + e * np.eye(3)[a]) - f(p - e * np.eye(3)[a])) / (2 * e) for a in range(3)], axis=-1
+    )

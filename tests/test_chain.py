@@ -14,6 +14,7 @@ import birffd_cl as bf
 from birffd_cl.core.chain import compose
 from birffd_cl.core.grid import Grid
 from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
+from tests.nets import central_jacobian
 
 GRID = Grid((40, 44, 48), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
 LO, HI = GRID.world_box()
@@ -80,22 +81,10 @@ def test_chain_jacobians_against_finite_differences():
     chain = compose(d1, d2)
     p = np.random.default_rng(1).uniform(0.3, 0.7, (50, 3))
     e = 1e-6
-    fd = np.stack(
-        [
-            (chain.forward(p + e * np.eye(3)[a]) - chain.forward(p - e * np.eye(3)[a])) / (2 * e)
-            for a in range(3)
-        ],
-        axis=-1,
-    )
+    fd = central_jacobian(chain.forward, p, e)
     np.testing.assert_allclose(chain.jacobian(p), fd, rtol=1e-6, atol=1e-6)
     x = chain.forward(p)
-    fd_inv = np.stack(
-        [
-            (chain.inverse(x + e * np.eye(3)[a]) - chain.inverse(x - e * np.eye(3)[a])) / (2 * e)
-            for a in range(3)
-        ],
-        axis=-1,
-    )
+    fd_inv = central_jacobian(chain.inverse, x, e)
     np.testing.assert_allclose(chain.inverse_jacobian(x), fd_inv, rtol=1e-6, atol=1e-8)
 
 

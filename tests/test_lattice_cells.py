@@ -11,6 +11,7 @@ import pytest
 
 import birffd_cl as bf
 from birffd_cl.core.cells import column_lattice, plane_lattice, solve_lattice
+from tests.nets import central_jacobian
 
 LO, HI = np.array([0.0, 0.0, 0.0]), np.array([40.0, 44.0, 48.0])
 
@@ -80,22 +81,10 @@ def test_round_trip_and_jacobians(kind):
     q = np.random.default_rng(2).uniform(0.02, 0.98, (200, 3))
     q = q[np.all(np.abs(q * 4 - np.rint(q * 4)) > 0.02, axis=1)]  # away from cell faces
     e = 1e-7
-    fd = np.stack(
-        [
-            (lat.forward(q + e * np.eye(3)[m]) - lat.forward(q - e * np.eye(3)[m])) / (2 * e)
-            for m in range(3)
-        ],
-        axis=-1,
-    )
+    fd = central_jacobian(lat.forward, q, e)
     np.testing.assert_allclose(lat.jacobian(q), fd, rtol=1e-6, atol=1e-6)
     xq = lat.forward(q)
-    fd_inv = np.stack(
-        [
-            (lat.inverse(xq + e * np.eye(3)[m]) - lat.inverse(xq - e * np.eye(3)[m])) / (2 * e)
-            for m in range(3)
-        ],
-        axis=-1,
-    )
+    fd_inv = central_jacobian(lat.inverse, xq, e)
     np.testing.assert_allclose(lat.inverse_jacobian(xq), fd_inv, rtol=1e-5, atol=1e-8)
 
 

@@ -22,11 +22,6 @@ BOUNDS_FACE_SAMPLES = 129
 """Samples per edge of each cube face used for a chain's `bounds` (a single map's are exact)."""
 
 
-def _in_cube(p: np.ndarray) -> np.ndarray:
-    with np.errstate(invalid="ignore"):
-        return np.all((p >= 0.0) & (p <= 1.0), axis=-1)
-
-
 def _unresolved(m) -> bool:
     """A net that becomes a map on a rest box (`with_rest_box`), such as a `BoxLattice`."""
     return callable(getattr(m, "with_rest_box", None)) and getattr(m, "rest_box", 0) is None
