@@ -531,7 +531,7 @@ def _result_volume(data, grid: Grid, volume: Volume, like=None) -> Volume:
             if key in like.metadata["nifti"]:
                 nifti[key] = like.metadata["nifti"][key]
         meta["nifti"] = nifti
-    return Volume(data, grid.spacing, grid.origin, grid.direction, meta)
+    return Volume(data, grid.spacing, grid.origin, grid.direction, meta, unit=volume.unit)
 
 
 def jacobian_volume(volume: Volume, ffd: Deformation, **kwargs) -> Volume:

@@ -85,6 +85,7 @@ def _make_volume(data: np.ndarray, geom: dict[str, Any], path: PathArg, meta: di
             origin=tuple(geom.get("origin", (0.0, 0.0, 0.0))),
             direction=geom.get("direction", np.eye(3)),
             metadata=meta,
+            unit=geom.get("unit"),
         )
     except ValueError as exc:
         raise VolumeFileError(path, f"invalid geometry: {exc}") from exc

@@ -119,6 +119,7 @@ def _read_nifti(path: str) -> Volume:
         raise VolumeFileError(path, f"NIfTI affine is degenerate:\n{affine}")
     meta = {"format": "nifti", "source": path, "nifti": _nifti_header_info(hdr, slope, inter)}
     geom = {"spacing": spacing, "origin": affine[:3, 3], "direction": lin / spacing[None, :]}
+    geom["unit"] = meta["nifti"]["xyzt_units"][0]
     return _make_volume(data, geom, path, meta)
 
 

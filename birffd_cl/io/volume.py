@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.units import canonical_unit
+
 
 def _vec3(value, name: str) -> tuple[float, float, float]:
     arr = np.broadcast_to(np.asarray(value, dtype=float), (3,))
@@ -22,6 +24,8 @@ class Volume:
     `origin` is the world position of the centre of voxel `[0, 0, 0]`.
     `direction` is a 3x3 matrix whose columns are the world directions of the
     x, y and z index axes (identity for axis-aligned grids).
+    `unit` is the length unit of spacing and origin (canonical spelling of
+    `core.units`, e.g. ``"mm"``, ``"um"``), or None where the file does not say.
     """
 
     data: np.ndarray
@@ -29,6 +33,7 @@ class Volume:
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     direction: np.ndarray = field(default_factory=lambda: np.eye(3))
     metadata: dict = field(default_factory=dict)
+    unit: str | None = None
 
     def __post_init__(self) -> None:
         data = np.asarray(self.data)
@@ -44,6 +49,7 @@ class Volume:
         object.__setattr__(self, "origin", _vec3(self.origin, "origin"))
         direction = np.asarray(self.direction, dtype=float).reshape(3, 3)
         object.__setattr__(self, "direction", direction)
+        object.__setattr__(self, "unit", canonical_unit(self.unit))
 
     @property
     def shape(self) -> tuple[int, int, int]:
