@@ -305,18 +305,9 @@ class _Runner:
         from ..engine.warp import WarpStats, warp_volume
 
         stats = WarpStats()
-        kwargs = dict(
-            order=options.order,
-            mode=options.mode,
-            cval=options.cval,
-            backend=options.backend,
-            device=self.device,
-            output_dtype=options.dtype,
-            mass_preserving=options.mass_preserving,
-            stats=stats,
-            **grid,
+        out = warp_volume(
+            volume, ffd, **options.warp_options(), device=self.device, stats=stats, **grid
         )
-        out = warp_volume(volume, ffd, **kwargs)
         self.count(out, stats)
         return out, stats
 

@@ -3,12 +3,38 @@ the jobs-file runner (`birffd_cl.apps.batch`) and the benchmark (`birffd_cl.benc
 
 from __future__ import annotations
 
-from .cli_common import RAW, UserError, add_quiet, error_text, quiet
+from .cli_common import (
+    UserError,
+    add_command,
+    add_device,
+    add_flag,
+    add_quiet,
+    error_text,
+    quiet,
+)
 
 # ------------------------------------------------------------------------------------ batch
 
 
 def cmd_batch(args) -> int:
+    """run the warp jobs listed in a jobs file
+
+    Run the warp jobs (and keyframed animation) of a JSON or TOML jobs file; relative
+    paths are relative to the file, outputs must stay in its directory, and jobs whose
+    outputs are up to date are skipped. Exit status 1 if any job failed, 2 for a bad
+    jobs file.
+
+    example jobs.toml:
+      [[jobs]]
+      input = "head.nii.gz"
+      lattice = "figure2"
+      output = "out/head_fig2.nii.gz"
+      jacobian = "out/head_fig2_jac.nii.gz"
+
+    examples:
+      birffd batch jobs.toml
+      birffd batch jobs.json --quiet --device 0:0
+    """
     import importlib
 
     try:
@@ -31,38 +57,28 @@ def cmd_batch(args) -> int:
 
 
 def add_batch(sub) -> None:
-    p = sub.add_parser(
-        "batch",
-        formatter_class=RAW,
-        help="run the warp jobs listed in a jobs file",
-        description="Run the warp jobs (and keyframed animation) of a JSON or TOML jobs "
-        "file; relative\npaths are relative to the file, outputs must stay in its "
-        "directory, and jobs whose\noutputs are up to date are skipped. Exit "
-        "status 1 if any job failed, 2 for a bad\njobs file.",
-        epilog="example jobs.toml:\n"
-        "  [[jobs]]\n"
-        '  input = "head.nii.gz"\n'
-        '  lattice = "figure2"\n'
-        '  output = "out/head_fig2.nii.gz"\n'
-        '  jacobian = "out/head_fig2_jac.nii.gz"\n\n'
-        "examples:\n  birffd batch jobs.toml\n  birffd batch jobs.json --quiet "
-        "--device 0:0",
-    )
+    p = add_command(sub, "batch", cmd_batch)
     p.add_argument("jobs", metavar="JOBS", help="jobs file")
-    p.add_argument("--device", metavar="D", help="OpenCL device (see `birffd devices`)")
-    p.add_argument(
-        "--allow-outside",
-        action="store_true",
-        help="allow outputs outside the jobs file's directory",
-    )
+    add_device(p)
+    add_flag(p, "--allow-outside", "allow outputs outside the jobs file's directory")
     add_quiet(p)
-    p.set_defaults(func=cmd_batch)
 
 
 # ------------------------------------------------------------------------------------ bench
 
 
 def cmd_bench(args) -> int:
+    """benchmark the kernels against numpy, scipy, Newton inversion and VTK
+
+    Warp throughput of every method side by side, on the same data and the same output
+    grid: OpenCL (kernel only, end to end, row and voxel variants), the numpy reference,
+    numpy + scipy map_coordinates, per-voxel Newton inversion, VTK's inverted grid
+    transform, and the copy floor.
+
+    examples:
+      birffd bench --sizes 128,256 --orders 1 --dtypes float32
+      birffd bench --json bench.json --plot bench.png
+    """
     from ..bench.bench import bench_main
 
     return bench_main(args)
@@ -71,16 +87,5 @@ def cmd_bench(args) -> int:
 def add_bench(sub) -> None:
     from ..bench.bench import add_bench_arguments
 
-    p = sub.add_parser(
-        "bench",
-        formatter_class=RAW,
-        help="benchmark the kernels against numpy, scipy, Newton inversion and VTK",
-        description="Warp throughput of every method side by side, on the same data and the "
-        "same output\ngrid: OpenCL (kernel only, end to end, row and voxel "
-        "variants), the numpy reference,\nnumpy + scipy map_coordinates, per-voxel "
-        "Newton inversion, VTK's inverted grid\ntransform, and the copy floor.",
-        epilog="examples:\n  birffd bench --sizes 128,256 --orders 1 --dtypes float32\n"
-        "  birffd bench --json bench.json --plot bench.png",
-    )
+    p = add_command(sub, "bench", cmd_bench)
     add_bench_arguments(p)
-    p.set_defaults(func=cmd_bench)

@@ -9,8 +9,10 @@ the one line `main` prints for it or for a library error (`error_text`: an error
 from __future__ import annotations
 
 import argparse
+import inspect
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +173,48 @@ def parse_chunks(text: str) -> tuple[int, ...]:
 # ------------------------------------------------------------------------- common options
 
 
+def add_command(
+    sub: argparse._SubParsersAction, name: str, func: Callable[[argparse.Namespace], int]
+) -> argparse.ArgumentParser:
+    """The subcommand `name`, which runs `func`, its texts `func`'s docstring: the first
+    line is its help, the paragraphs up to the first that starts with "example" its
+    description and the rest its epilog (line breaks kept, `RAW`)."""
+    help_text, _, rest = inspect.cleandoc(func.__doc__).partition("\n\n")
+    paragraphs = rest.split("\n\n")
+    first = next(
+        (n for n, par in enumerate(paragraphs) if par.startswith("example")), len(paragraphs)
+    )
+    p = sub.add_parser(
+        name,
+        formatter_class=RAW,
+        help=help_text,
+        description="\n\n".join(paragraphs[:first]),
+        epilog="\n\n".join(paragraphs[first:]) or None,
+    )
+    p.set_defaults(func=func)
+    return p
+
+
+def add_flag(p: argparse.ArgumentParser | argparse._ActionsContainer, flag: str, help: str) -> None:
+    """An on/off option `flag` (default off)."""
+    p.add_argument(flag, action="store_true", help=help)
+
+
+LATTICE_HELP = "lattice JSON file or a bundled example (figure2, figure3, bump)"
+VOLUME_HELP = "volume file, slice pattern or folder"
+
+
+def add_lattice(p: argparse.ArgumentParser, *flags: str, **options) -> None:
+    """The lattice argument: the positional `LATTICE`, or the option `flags` (such as
+    `-l`, `--lattice`); `options` are `add_argument`'s (default help `LATTICE_HELP`)."""
+    options = {"metavar": "LATTICE", "help": LATTICE_HELP, **options}
+    p.add_argument(*(flags or ("lattice",)), **options)
+
+
+def add_json(p: argparse.ArgumentParser) -> None:
+    add_flag(p, "--json", "machine-readable output")
+
+
 def add_quiet(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-q",
@@ -189,6 +233,10 @@ def add_backend(p: argparse.ArgumentParser) -> None:
         help="opencl (default; PoCL on the CPU) or the float64 numpy reference, "
         "the fallback when OpenCL is unavailable",
     )
+    add_device(p)
+
+
+def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--device",
         metavar="D",

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import closed_form
-from .cli_common import RAW, load_lattice_arg
+from .cli_common import VOLUME_HELP, add_command, add_json, load_lattice_arg
 
 # ------------------------------------------------------------------------------------ solve
 
@@ -115,12 +115,7 @@ def solve_report(ffd) -> dict:
         return lattice_solve_report(ffd, rest_box, box_units)
     report = {
         "kind": ffd.kind,
-        "weights": {
-            f"w{i}{j}{k}": float(ffd.weights[i, j, k])
-            for i in range(2)
-            for j in range(2)
-            for k in range(2)
-        },
+        "weights": _weights_dict(ffd.weights),
         "free_weights": ffd.free_weights.tolist(),
         "planes": {name: plane.tolist() for name, plane in ffd.planes.items()},
         "apex": None if ffd.apex is None else ffd.apex.tolist(),
@@ -134,7 +129,7 @@ def solve_report(ffd) -> dict:
         "inverse_layout": "3 axes (s,t,u) x planes (P,Q,A0,B0,A1,B1) x (c,x,y,z); "
         "N=P*A0+Q*B0, M=P*A1+Q*B1, param=N/(N+M)",
         "inverse": inverse_formulas(ffd),
-        "rest_box": None if rest_box is None else [rest_box[0].tolist(), rest_box[1].tolist()],
+        "rest_box": _box_list(rest_box),
         "box_units": box_units,
     }
     return report
@@ -259,7 +254,7 @@ def add_solve(sub) -> None:
         help="lattice JSON file, or the name of a bundled example "
         "(figure2, figure3, bump); default figure2",
     )
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json(p)
     p.set_defaults(func=cmd_solve)
 
 
@@ -281,9 +276,6 @@ def lattice_info(ffd, source: str | None) -> dict:
     from ..core.chain import Chain
     from ..core.lattice import BOX_UNITS, BoxLattice
 
-    def box_list(box):
-        return None if box is None else [box[0].tolist(), box[1].tolist()]
-
     if isinstance(ffd, Chain):
         maps = [lattice_info(m, None) for m in ffd.maps]
         known = all(m["rest_box"] is not None for m in maps)
@@ -293,7 +285,7 @@ def lattice_info(ffd, source: str | None) -> dict:
             "kind": ffd.kind,
             "chain": maps,
             "rest_box": maps[0]["rest_box"],
-            "bounds": box_list(ffd.bounds()) if known else None,
+            "bounds": _box_list(ffd.bounds()) if known else None,
         }
     meta = getattr(ffd, "details", {}).get("file", {})
     box_units = isinstance(ffd, BoxLattice)
@@ -311,8 +303,8 @@ def lattice_info(ffd, source: str | None) -> dict:
             "box_units": box_units or meta.get("units") == BOX_UNITS,
             "free_weights": lat.free_weights.tolist(),
             "cell_kinds": sorted({lat.cell(*k).kind for k in np.ndindex(*lat.cells)}),
-            "rest_box": box_list(ffd.rest_box),
-            "bounds": None if box_units else box_list(ffd.bounds()),
+            "rest_box": _box_list(ffd.rest_box),
+            "bounds": None if box_units else _box_list(ffd.bounds()),
         }
     return {
         "file": source,
@@ -322,15 +314,10 @@ def lattice_info(ffd, source: str | None) -> dict:
         "description": meta.get("description"),
         "units": meta.get("units"),
         "box_units": box_units or meta.get("units") == BOX_UNITS,
-        "weights": {
-            f"w{i}{j}{k}": float(ffd.weights[i, j, k])
-            for i in range(2)
-            for j in range(2)
-            for k in range(2)
-        },
+        "weights": _weights_dict(ffd.weights),
         "free_weights": ffd.free_weights.tolist(),
-        "rest_box": box_list(ffd.rest_box),
-        "bounds": None if box_units else box_list(ffd.bounds()),
+        "rest_box": _box_list(ffd.rest_box),
+        "bounds": None if box_units else _box_list(ffd.bounds()),
     }
 
 
@@ -381,6 +368,16 @@ def _fmt_vec(values) -> str:
 
 
 def cmd_info(args) -> int:
+    """describe a volume or a lattice file
+
+    Print a volume's shape, dtype, channels, spacing, origin, direction and value range,
+    or a lattice's kind, weights and bounds.
+
+    examples:
+      birffd info head.nii.gz
+      birffd info slices/%04d.png --json
+      birffd info figure2        (a bundled lattice)
+    """
     if _is_lattice_arg(args.file):
         ffd = load_lattice_arg(args.file)
         info = lattice_info(ffd, args.file)
@@ -437,22 +434,11 @@ def cmd_info(args) -> int:
 
 
 def add_info(sub) -> None:
-    p = sub.add_parser(
-        "info",
-        formatter_class=RAW,
-        help="describe a volume or a lattice file",
-        description="Print a volume's shape, dtype, channels, spacing, origin, direction and "
-        "value range,\nor a lattice's kind, weights and bounds.",
-        epilog="examples:\n  birffd info head.nii.gz\n  birffd info slices/%04d.png --json\n"
-        "  birffd info figure2        (a bundled lattice)",
-    )
+    p = add_command(sub, "info", cmd_info)
     p.add_argument(
-        "file",
-        metavar="FILE",
-        help="volume file / slice pattern / folder, or a lattice .json (or bundled name)",
+        "file", metavar="FILE", help=f"{VOLUME_HELP}, or a lattice .json or bundled name"
     )
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-    p.set_defaults(func=cmd_info)
+    add_json(p)
 
 
 # ---------------------------------------------------------------------------------- devices
@@ -491,6 +477,16 @@ def device_report() -> dict:
 
 
 def cmd_devices(args) -> int:
+    """list OpenCL platforms and devices
+
+    List OpenCL platforms and devices (compute units, versions), the default device
+    and PoCL's kernel cache directory.
+
+    examples:
+      birffd devices
+      birffd devices --json
+      BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2
+    """
     report = device_report()
     if args.json:
         print(json.dumps(report, indent=2))
@@ -516,14 +512,5 @@ def cmd_devices(args) -> int:
 
 
 def add_devices(sub) -> None:
-    p = sub.add_parser(
-        "devices",
-        formatter_class=RAW,
-        help="list OpenCL platforms and devices",
-        description="List OpenCL platforms and devices (compute units, versions), the default "
-        "device\nand PoCL's kernel cache directory.",
-        epilog="examples:\n  birffd devices\n  birffd devices --json\n"
-        "  BIRFFD_DEVICE=0:0 birffd warp in.nii.gz out.nii.gz --lattice figure2",
-    )
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-    p.set_defaults(func=cmd_devices)
+    p = add_command(sub, "devices", cmd_devices)
+    add_json(p)

@@ -6,9 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from .cli_common import (
-    RAW,
+    VOLUME_HELP,
     UserError,
     add_backend,
+    add_command,
     add_quiet,
     check_backend,
     error_text,
@@ -24,6 +25,17 @@ from .cli_common import (
 
 
 def cmd_render(args) -> int:
+    """render a volume to an image (off-screen)
+
+    Render VOLUME off-screen: a volume rendering (default), three orthogonal slices
+    (--slices) or a maximum intensity projection (--mip, written as .png or .exr).
+    --lattice draws a control net (not with --mip).
+
+    examples:
+      birffd render warped.nii.gz -o warped.png --lattice figure2
+      birffd render warped.nii.gz -o slices.png --slices --size 1024,768
+      birffd render warped.nii.gz -o mip.png --mip --axis y
+    """
     from ..io.volume_io import read_volume, refuse_overwrite
 
     style = "mip" if args.mip else "slices" if args.slices else "volume"
@@ -75,19 +87,8 @@ def cmd_render(args) -> int:
 
 
 def add_render(sub) -> None:
-    p = sub.add_parser(
-        "render",
-        formatter_class=RAW,
-        help="render a volume to an image (off-screen)",
-        description="Render VOLUME off-screen: a volume rendering (default), three orthogonal "
-        "slices\n(--slices) or a maximum intensity projection (--mip, written "
-        "as .png or .exr).\n--lattice draws a control net (not with --mip).",
-        epilog="examples:\n"
-        "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
-        "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
-        "  birffd render warped.nii.gz -o mip.png --mip --axis y",
-    )
-    p.add_argument("volume", metavar="VOLUME", help="volume file, slice pattern or folder")
+    p = add_command(sub, "render", cmd_render)
+    p.add_argument("volume", metavar="VOLUME", help=VOLUME_HELP)
     p.add_argument(
         "-o",
         "--output",
@@ -124,13 +125,22 @@ def add_render(sub) -> None:
     )
     p.add_argument("--channel", type=int, metavar="C", help="channel of a multi-channel volume")
     add_quiet(p)
-    p.set_defaults(func=cmd_render)
 
 
 # ------------------------------------------------------------------------------------- demo
 
 
 def cmd_demo(args) -> int:
+    """warp a 3D Shepp-Logan phantom through the paper's nets
+
+    Build a 3D Shepp-Logan phantom, warp it through the bundled figure2 and figure3
+    nets, and write the warped volumes (.nii.gz, .vti), Jacobian maps, before/after
+    renders and an index.md into OUTDIR. Re-running overwrites the demo's own files.
+
+    examples:
+      birffd demo
+      birffd demo /tmp/birffd-demo --size 64
+    """
     from .demo import run_demo
 
     check_backend(args)
@@ -149,16 +159,7 @@ def cmd_demo(args) -> int:
 
 
 def add_demo(sub) -> None:
-    p = sub.add_parser(
-        "demo",
-        formatter_class=RAW,
-        help="warp a 3D Shepp-Logan phantom through the paper's nets",
-        description="Build a 3D Shepp-Logan phantom, warp it through the bundled figure2 and "
-        "figure3\nnets, and write the warped volumes (.nii.gz, .vti), Jacobian "
-        "maps, before/after\nrenders and an index.md into OUTDIR. Re-running "
-        "overwrites the demo's own files.",
-        epilog="examples:\n  birffd demo\n  birffd demo /tmp/birffd-demo --size 64",
-    )
+    p = add_command(sub, "demo", cmd_demo)
     p.add_argument(
         "outdir",
         metavar="OUTDIR",
@@ -171,4 +172,3 @@ def add_demo(sub) -> None:
     )
     add_backend(p)
     add_quiet(p)
-    p.set_defaults(func=cmd_demo)

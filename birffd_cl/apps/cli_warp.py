@@ -12,9 +12,12 @@ import numpy as np
 from ..core.errors import HintedError
 from .cli_common import (
     DTYPES,
-    RAW,
+    VOLUME_HELP,
     UserError,
     add_backend,
+    add_command,
+    add_flag,
+    add_lattice,
     add_quiet,
     check_backend,
     check_output_path,
@@ -36,6 +39,25 @@ from .cli_common import (
 
 
 def cmd_warp(args) -> int:
+    """warp a volume through a lattice
+
+    Warp INPUT through the birational FFD of LATTICE and write OUTPUT.
+
+    The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's world box
+    (edge to edge); the control points are in world units (or fractions of the rest
+    box: "units": "box"; --fit maps any lattice onto INPUT's box). The output grid
+    defaults to the deformed region at the input spacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz,
+    .vti, .npy, slice patterns
+    (DIR/%04d.png) and, for input, directories of slices. Writes are atomic; OUTPUT
+    may not be INPUT (or any other input).
+
+    examples:
+      birffd warp head.nii.gz warped.nii.gz --lattice figure2
+      birffd warp stack.tif out.tif --lattice net.json --order 3 --dtype uint16
+      birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 --jacobian jac.nii.gz
+      birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz
+      birffd warp frog.vti bent.vti --lattice figure3 --fit
+    """
     if _is_zarr(args.input) or _is_zarr(args.output):
         return cmd_warp_zarr(args)
     from ..io.volume_io import read_volume
@@ -76,6 +98,8 @@ def cmd_warp(args) -> int:
 
 def warp_job(args):
     """The `WarpJob` of `birffd warp`'s arguments (paths as given)."""
+    from dataclasses import fields
+
     from .jobs import WarpJob, WarpOptions
 
     grid = (args.output_shape, args.output_spacing, args.output_origin, args.output_direction)
@@ -84,28 +108,18 @@ def warp_job(args):
             "--like gives the whole output grid; drop --output-shape, "
             "--output-spacing, --output-origin and --output-direction"
         )
-    direction = args.output_direction
-    if direction is not None:
-        direction = tuple(tuple(row) for row in np.asarray(direction).tolist())
-    options = WarpOptions(
-        order=args.order,
-        mode=args.mode,
-        cval=args.cval,
-        output_shape=args.output_shape,
-        output_spacing=args.output_spacing,
-        backend=args.backend,
-        dtype=args.dtype,
-        mass_preserving=args.mass_preserving,
-        output_origin=args.output_origin,
-        output_direction=direction,
-    )
+    # the options are named as their flags; the direction is kept hashable
+    options = {f.name: getattr(args, f.name) for f in fields(WarpOptions)}
+    if args.output_direction is not None:
+        rows = np.asarray(args.output_direction).tolist()
+        options["output_direction"] = tuple(tuple(row) for row in rows)
     return WarpJob(
         index=0,
         name=args.output,
         input=args.input,
         lattice=args.lattice,
         output=args.output,
-        options=options,
+        options=WarpOptions(**options),
         like=args.like or None,
         jacobian=args.jacobian or None,
         fit=args.fit,
@@ -162,36 +176,10 @@ def _fit(ffd, grid):
 
 
 def add_warp(sub) -> None:
-    p = sub.add_parser(
-        "warp",
-        formatter_class=RAW,
-        help="warp a volume through a lattice",
-        description="Warp INPUT through the birational FFD of LATTICE and write OUTPUT.\n\n"
-        "The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's "
-        "world box\n(edge to edge); the control points are in world units (or "
-        'fractions of the rest\nbox: "units": "box"; --fit maps any '
-        "lattice onto INPUT's box). The output grid\ndefaults to the deformed "
-        "region at the input spacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz, "
-        ".vti, .npy, slice patterns\n(DIR/%04d.png) and, for input, directories "
-        "of slices. Writes are atomic; OUTPUT\nmay not be INPUT (or any other "
-        "input).",
-        epilog="examples:\n"
-        "  birffd warp head.nii.gz warped.nii.gz --lattice figure2\n"
-        "  birffd warp stack.tif out.tif --lattice net.json --order 3 --dtype uint16\n"
-        "  birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 "
-        "--jacobian jac.nii.gz\n"
-        "  birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz\n"
-        "  birffd warp frog.vti bent.vti --lattice figure3 --fit",
-    )
-    p.add_argument("input", metavar="INPUT", help="input volume file, slice pattern or folder")
+    p = add_command(sub, "warp", cmd_warp)
+    p.add_argument("input", metavar="INPUT", help=f"input {VOLUME_HELP}")
     p.add_argument("output", metavar="OUTPUT", help="output volume (format from the extension)")
-    p.add_argument(
-        "-l",
-        "--lattice",
-        required=True,
-        metavar="LATTICE",
-        help="lattice JSON file or a bundled example (figure2, figure3, bump)",
-    )
+    add_lattice(p, "-l", "--lattice", required=True)
     p.add_argument(
         "--order",
         type=int,
@@ -240,15 +228,13 @@ def add_warp(sub) -> None:
         "are the world directions of the x, y, z index axes; default the "
         "input's (negative first value: --output-direction=-1,0,0,...)",
     )
-    p.add_argument(
-        "--like",
-        metavar="REF",
-        help="use the whole grid (shape, spacing, origin, direction) of volume REF for the output",
+    add_like(
+        p, "use the whole grid (shape, spacing, origin, direction) of volume REF for the output"
     )
-    p.add_argument(
+    add_flag(
+        p,
         "--fit",
-        action="store_true",
-        help="scale and shift the lattice per axis so its control points' (a "
+        "scale and shift the lattice per axis so its control points' (a "
         "lattice of cells: its vertices') box is INPUT's world box, which "
         "becomes its rest box: bends the whole volume whatever the lattice's "
         "units",
@@ -258,10 +244,8 @@ def add_warp(sub) -> None:
         metavar="OUT",
         help="also write the Jacobian determinant map (float32) on the output grid",
     )
-    p.add_argument(
-        "--mass-preserving",
-        action="store_true",
-        help="scale by the inverse Jacobian so densities keep their integral",
+    add_flag(
+        p, "--mass-preserving", "scale by the inverse Jacobian so densities keep their integral"
     )
     p.add_argument(
         "--dtype",
@@ -298,14 +282,9 @@ def add_warp(sub) -> None:
         metavar="N",
         help="workers of the LocalCluster (default 2)",
     )
-    z.add_argument(
-        "--resume",
-        action="store_true",
-        help="finish an interrupted run: skip the blocks already written",
-    )
-    z.add_argument("--force", action="store_true", help="replace an existing Zarr output")
+    add_flag(z, "--resume", "finish an interrupted run: skip the blocks already written")
+    add_flag(z, "--force", "replace an existing Zarr output")
     add_quiet(p)
-    p.set_defaults(func=cmd_warp)
 
 
 # ----------------------------------------------------------------------------- Zarr to Zarr
@@ -313,6 +292,16 @@ def add_warp(sub) -> None:
 
 def _is_zarr(path: str) -> bool:
     return str(path).rstrip("/").lower().endswith(".zarr")
+
+
+ZARR_KEYWORDS = {
+    "scheduler": "scheduler",
+    "device": "device",
+    "resume": "resume",
+    "force": "overwrite",
+    "workers": "n_workers",
+}
+"""`warp_zarr`'s keywords (values) of the Zarr warp's own options (keys, their flags)."""
 
 
 def cmd_warp_zarr(args) -> int:
@@ -351,26 +340,18 @@ def cmd_warp_zarr(args) -> int:
             bar.total = total
             bar.update(done - bar.n)
 
+    options = warp_job(args).options
+    sampling = options.warp_options()
+    del sampling["mass_preserving"]  # refused above
     try:
         summary = warp_zarr(
             args.input,
             args.output,
             ffd,
             chunks=chunks,
-            scheduler=args.scheduler,
-            order=args.order,
-            mode=args.mode,
-            cval=args.cval,
-            output_shape=args.output_shape,
-            output_spacing=args.output_spacing,
-            output_origin=args.output_origin,
-            output_direction=args.output_direction,
-            output_dtype=args.dtype,
-            backend=args.backend,
-            device=args.device,
-            resume=args.resume,
-            overwrite=args.force,
-            n_workers=args.workers,
+            **sampling,
+            **options.grid_options(),
+            **{keyword: getattr(args, flag) for flag, keyword in ZARR_KEYWORDS.items()},
             memory_limit=args.memory_limit or "auto",
             progress=progress,
         )
@@ -393,6 +374,20 @@ def cmd_warp_zarr(args) -> int:
 
 
 def cmd_export_field(args) -> int:
+    """write the deformation as an ITK displacement field (NIfTI)
+
+    Write, at every voxel centre X of REF's grid, the displacement D^-1(X) - X to the input
+    point `birffd warp IN OUT --lattice LATTICE --like REF` samples there, as NIfTI
+    (intent 1006, 5D x,y,z,1,3, REF's affine). ITK/SimpleITK read it as a displacement
+    field in LPS; sitk.Resample(IN, REF, sitk.DisplacementFieldTransform(field), ...)
+    then reproduces the warp. Outside the deformed region the field sends the point
+    far away, so ITK writes its default value there. The write is atomic; OUT may not
+    be an input.
+
+    examples:
+      birffd export-field figure2 --like head.nii.gz field.nii.gz
+      birffd export-field net.json --like ref.nii.gz --input head.nii.gz field.nii.gz
+    """
     from ..io.field import displacement_field, write_displacement_field
     from ..io.volume_io import read_volume, refuse_overwrite
 
@@ -420,36 +415,16 @@ def cmd_export_field(args) -> int:
     return 0
 
 
+def add_like(p, help_text: str, required: bool = False) -> None:
+    """`--like REF`, a volume whose whole grid is the output's."""
+    p.add_argument("--like", required=required, metavar="REF", help=help_text)
+
+
 def add_export_field(sub) -> None:
-    p = sub.add_parser(
-        "export-field",
-        formatter_class=RAW,
-        help="write the deformation as an ITK displacement field (NIfTI)",
-        description="Write, at every voxel centre X of REF's grid, the displacement "
-        "D^-1(X) - X to the input\npoint `birffd warp IN OUT --lattice LATTICE "
-        "--like REF` samples there, as NIfTI\n(intent 1006, 5D x,y,z,1,3, REF's "
-        "affine). ITK/SimpleITK read it as a displacement\nfield in LPS; "
-        "sitk.Resample(IN, REF, sitk.DisplacementFieldTransform(field), ...)\n"
-        "then reproduces the warp. Outside the deformed region the field sends "
-        "the point\nfar away, so ITK writes its default value there. The write "
-        "is atomic; OUT may not\nbe an input.",
-        epilog="examples:\n"
-        "  birffd export-field figure2 --like head.nii.gz field.nii.gz\n"
-        "  birffd export-field net.json --like ref.nii.gz --input head.nii.gz "
-        "field.nii.gz",
-    )
-    p.add_argument(
-        "lattice",
-        metavar="LATTICE",
-        help="lattice JSON file or a bundled example (figure2, figure3, bump)",
-    )
+    p = add_command(sub, "export-field", cmd_export_field)
+    add_lattice(p)
     p.add_argument("output", metavar="OUT", help="the field, .nii or .nii.gz")
-    p.add_argument(
-        "--like",
-        required=True,
-        metavar="REF",
-        help="volume whose grid (shape, spacing, origin, direction) the field is on",
-    )
+    add_like(p, "volume whose grid (shape, spacing, origin, direction) the field is on", True)
     p.add_argument(
         "--input",
         metavar="IN",
@@ -462,4 +437,3 @@ def add_export_field(sub) -> None:
         help="stored component type (default float64)",
     )
     add_quiet(p)
-    p.set_defaults(func=cmd_export_field)

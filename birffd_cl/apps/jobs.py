@@ -159,6 +159,17 @@ class WarpOptions:
                 doc[key] = getattr(self, key)
         return doc
 
+    def warp_options(self) -> dict:
+        """The sampling and output keywords of `warp_volume` (not the grid's)."""
+        return {
+            "order": self.order,
+            "mode": self.mode,
+            "cval": self.cval,
+            "backend": self.backend,
+            "output_dtype": self.dtype,
+            "mass_preserving": self.mass_preserving,
+        }
+
     def grid_options(self) -> dict:
         """The output-grid keywords of `warp_volume` that are set (no `like`)."""
         return {
@@ -583,13 +594,8 @@ def run_warp_job(
     out = warp_volume(
         volume,
         ffd,
-        order=opts.order,
-        mode=opts.mode,
-        cval=opts.cval,
-        backend=opts.backend,
+        **opts.warp_options(),
         device=device,
-        output_dtype=opts.dtype,
-        mass_preserving=opts.mass_preserving,
         memory_limit=memory_limit,
         progress=progress,
         stats=stats,

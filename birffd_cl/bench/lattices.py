@@ -211,11 +211,12 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
 
 # --- printing -------------------------------------------------------------------------------
 
-LATTICE_HEADER = (
-    f"{'net':8} {'size':>5} {'lattice':13} {'method':34} {'runs':>4} "
-    f"{'best':>9} {'median':>9} {'%in':>5} {'x single':>8} {'x sng/in':>8} "
-    f"{'x np+sc':>8} {'target':>10}"
-)
+LATTICE_TITLES = "net size lattice method runs best median %in".split() + [
+    *("x single", "x sng/in", "x np+sc", "target")
+]
+LATTICE_WIDTHS = "8 >5 13 34 >4 >9 >9 >5 >8 >8 >8 >10".split()
+"""The lattice table's column titles and widths (format specs), for header and rows."""
+LATTICE_HEADER = " ".join(map(format, LATTICE_TITLES, LATTICE_WIDTHS))
 
 
 LATTICE_NOTE = (
@@ -245,13 +246,12 @@ def format_lattice_row(r: dict) -> str:
     else:
         target = f"{_met(r.get('single_ok'))}/{_met(r.get('scipy_ok'))}"
     inside = r.get("inside_fraction")
-    return (
-        f"{r['net']:8} {r['size']:>5} {r['label']:13} {r['method']:34} {r['runs']:>4} "
-        f"{r['best_mvox_s']:9.2f} {r['median_mvox_s']:9.2f} "
-        f"{_num(None if inside is None else 100 * inside, '5.1f'):>5} "
-        f"{_num(r.get('x_single'), '8.2f'):>8} {_num(r.get('x_single_inside'), '8.2f'):>8} "
-        f"{_num(r.get('x_numpy_scipy'), '8.1f'):>8} {target:>10}"
-    )
+    values = [r[key] for key in ("net", "size", "label", "method", "runs")]
+    values += [format(r["best_mvox_s"], "9.2f"), format(r["median_mvox_s"], "9.2f")]
+    values.append(_num(None if inside is None else 100 * inside, "5.1f"))
+    for key, fmt in (("x_single", "8.2f"), ("x_single_inside", "8.2f"), ("x_numpy_scipy", "8.1f")):
+        values.append(_num(r.get(key), fmt))
+    return " ".join(map(format, values + [target], LATTICE_WIDTHS))
 
 
 def print_lattice_rows(rows: list[dict], out) -> None:

@@ -3,6 +3,8 @@ settings and header text, and the JSON document's encoding."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from ..engine.warp import PARAM_ERROR_BOUND
@@ -60,29 +62,25 @@ def result_row(case: Case, method: str, timing: Timing, clock: str, **extra) -> 
 
 
 def settings_record(
-    sizes,
-    orders,
-    dtypes,
-    nets,
-    output_size,
-    repeats,
-    slow_repeats,
-    slow_seconds,
-    slow_sizes,
-    quick,
-    methods,
+    lists: dict[str, Sequence],
+    *,
+    output_size: int | None,
+    repeats: int,
+    slow_repeats: int,
+    slow_seconds: float,
+    quick: bool,
+    methods: Sequence[str],
 ) -> dict:
-    """The `settings` of the JSON document, with the header's notes on method."""
+    """The `settings` of the JSON document, with the header's notes on method; `lists` are
+    the sizes, orders, dtypes, nets and slow sizes (an empty one: "all")."""
+    listed = {key: list(values) for key, values in lists.items()}
     return {
-        "sizes": list(sizes),
-        "orders": list(orders),
-        "dtypes": list(dtypes),
-        "nets": list(nets),
+        **{key: listed[key] for key in ("sizes", "orders", "dtypes", "nets")},
         "output": f"{output_size}^3" if output_size else "N^3 (= input)",
         "repeats": repeats,
         "slow_repeats": slow_repeats,
         "slow_seconds": slow_seconds,
-        "slow_sizes": list(slow_sizes) or "all",
+        "slow_sizes": listed["slow_sizes"] or "all",
         "quick": quick,
         "methods": list(methods),
         "timing": (

@@ -405,17 +405,13 @@ def run_bench(
     rt = get_runtime() if {"opencl", "copy", "lattices"} & set(methods) else None
     env = environment(rt)
     settings = settings_record(
-        sizes,
-        orders,
-        dtypes,
-        nets,
-        output_size,
-        repeats,
-        slow_repeats,
-        slow_seconds,
-        slow_sizes,
-        quick,
-        methods,
+        dict(sizes=sizes, orders=orders, dtypes=dtypes, nets=nets, slow_sizes=slow_sizes),
+        output_size=output_size,
+        repeats=repeats,
+        slow_repeats=slow_repeats,
+        slow_seconds=slow_seconds,
+        quick=quick,
+        methods=methods,
     )
     settings["slow_max_seconds"] = slow_max_seconds
     print_header(env, settings, out)
@@ -550,6 +546,17 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     return parser
 
 
+PASSED_OPTIONS = (
+    "repeats",
+    "slow_repeats",
+    "quick",
+    "output_size",
+    "slow_sizes",
+    "slow_max_seconds",
+)
+"""The `birffd bench` options that go to `run_bench` as they are, under their own names."""
+
+
 def bench_main(args: argparse.Namespace) -> int:
     """Run `run_bench` from parsed `add_bench_arguments` options; returns the exit status
     (0, or 2 with a one-line message on stderr for bad options)."""
@@ -558,16 +565,11 @@ def bench_main(args: argparse.Namespace) -> int:
             args.sizes,
             args.orders,
             args.dtypes,
-            repeats=args.repeats,
-            slow_repeats=args.slow_repeats,
             json_path=args.json,
             plot_path=args.plot,
-            quick=args.quick,
             nets=_parse_list(args.nets, str),
-            output_size=args.output_size,
             methods=_parse_list(args.methods, str),
-            slow_sizes=args.slow_sizes,
-            slow_max_seconds=args.slow_max_seconds,
+            **{key: getattr(args, key) for key in PASSED_OPTIONS},
         )
     except ValueError as exc:
         print(f"birffd bench: error: {exc}", file=sys.stderr)

@@ -25,8 +25,10 @@ import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .geometry import fit_plane
+from .hints import Box, Points
 from .solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, as_box, solve
 
 GLUE_TOL = 1e-9
@@ -169,7 +171,7 @@ class BirationalLattice:
     def __repr__(self) -> str:
         return f"BirationalLattice(kind={self.kind!r}, cells={self.cells})"
 
-    def with_rest_box(self, rest_box) -> BirationalLattice:
+    def with_rest_box(self, rest_box: Box | None) -> BirationalLattice:
         """The same lattice on another rest box (`None`: the volume's box)."""
         return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
 
@@ -188,7 +190,7 @@ class BirationalLattice:
             out[sel] = value(self.cell(*key), sel)
         return out
 
-    def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
+    def forward(self, stu: Points, *, backend: str = "numpy") -> np.ndarray:
         """φ of global parameters `(n, 3)` (each in its cell)."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
@@ -196,14 +198,14 @@ class BirationalLattice:
             idx, p.shape, lambda cell, sel: cell.forward(local[sel], backend=backend)
         )
 
-    def jacobian(self, stu) -> np.ndarray:
+    def jacobian(self, stu: Points) -> np.ndarray:
         """`dφ/d(global parameters)` `(n, 3, 3)`."""
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
         n = np.array(self.cells, float)
         return self._by_cell(idx, (len(p), 3, 3), lambda cell, sel: cell.jacobian(local[sel]) * n)
 
-    def locate(self, xyz) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, xyz: Points) -> tuple[np.ndarray, np.ndarray]:
         """`(cell index (n, 3), local parameters (n, 3))` of world points: per axis the
         slab whose planes have the point on their inner sides (plane lattice), or `(a, b)`
         that way and `c` along the column (column lattice). Points outside keep the
@@ -253,7 +255,7 @@ class BirationalLattice:
         local = self._by_cell(idx, (len(x), 3), lambda cell, sel: cell.inverse(x[sel]))
         return idx, local
 
-    def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """Global parameters `(n, 3)` of world points, in closed form per cell."""
         if backend != "numpy":
             raise ValueError(
@@ -263,7 +265,7 @@ class BirationalLattice:
         idx, local = self.locate(xyz)
         return (idx + local) / np.array(self.cells, float)
 
-    def inverse_jacobian(self, xyz) -> np.ndarray:
+    def inverse_jacobian(self, xyz: Points) -> np.ndarray:
         """`d(global parameters)/d(x, y, z)` `(n, 3, 3)`."""
         x = np.asarray(xyz, dtype=float)
         idx, _ = self.locate(x)
@@ -272,7 +274,7 @@ class BirationalLattice:
             idx, (len(x), 3, 3), lambda cell, sel: cell.inverse_jacobian(x[sel]) / n
         )
 
-    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, direction: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Box of φ([0,1]³): the box of all vertices (each cell's is exact, see
         `BirationalFFD.bounds`)."""
         pts = self.control_points.reshape(-1, 3)
@@ -289,7 +291,7 @@ class BirationalLattice:
             )
         return self.rest_box
 
-    def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def deform(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """`D(x) = φ(B⁻¹(x))` (NaN outside the rest box; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
@@ -301,7 +303,7 @@ class BirationalLattice:
         out[off] = x[off] if self.outside == "identity" else np.nan
         return out
 
-    def deform_inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def deform_inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """`D⁻¹(x) = B(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
@@ -336,13 +338,13 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
 
 
 def solve_lattice(
-    control_points,
-    free_weights=None,
-    rest=None,
+    control_points: ArrayLike,
+    free_weights: ArrayLike | None = None,
+    rest: ArrayLike | None = None,
     tol: float = DEFAULT_TOL,
     *,
-    rest_box=None,
-    multipliers=None,
+    rest_box: Box | None = None,
+    multipliers: ArrayLike | None = None,
     outside: str = "none",
 ) -> BirationalLattice:
     """Classify, glue and solve a lattice of `(L+1, M+1, N+1, 3)` vertices.
@@ -417,13 +419,13 @@ def solve_lattice(
 
 
 def plane_lattice(
-    s_planes,
-    t_planes,
-    u_planes,
-    multipliers=None,
+    s_planes: ArrayLike,  # (L + 1, 4)
+    t_planes: ArrayLike,  # (M + 1, 4)
+    u_planes: ArrayLike,  # (N + 1, 4)
+    multipliers: ArrayLike | None = None,  # lists of L, M and N numbers
     *,
-    free_weights=None,
-    rest_box=None,
+    free_weights: ArrayLike | None = None,
+    rest_box: Box | None = None,
     outside: str = "none",
     tol: float = DEFAULT_TOL,
 ) -> BirationalLattice:
@@ -444,12 +446,12 @@ def plane_lattice(
 
 
 def column_lattice(
-    rest_box,
-    cells,
+    rest_box: Box,
+    cells: tuple[int, int, int],
     *,
-    direction=None,
-    offsets=None,
-    free_weights=None,
+    direction: ArrayLike | None = None,
+    offsets: ArrayLike | None = None,
+    free_weights: ArrayLike | None = None,
     outside: str | None = None,
     tol: float = DEFAULT_TOL,
 ) -> BirationalLattice:

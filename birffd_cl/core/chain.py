@@ -11,8 +11,10 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .cells import BirationalLattice
+from .hints import Box, Points
 from .solver import BirationalFFD, as_box
 
 MAP_TYPES = (BirationalFFD, BirationalLattice)
@@ -53,7 +55,7 @@ class Chain:
         return "Chain(" + ", ".join(m.kind for m in self.maps) + ")"
 
     @property
-    def rest_box(self):
+    def rest_box(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The first map's rest box: the box the chain's parameters rest on."""
         return self.maps[0].rest_box
 
@@ -61,7 +63,7 @@ class Chain:
     def kind(self) -> str:
         return "chain of " + ", ".join(m.kind for m in self.maps)
 
-    def with_rest_box(self, rest_box) -> Chain:
+    def with_rest_box(self, rest_box: Box) -> Chain:
         """Every map that has no rest box gets `rest_box`."""
         box = as_box(rest_box)
         return Chain(m if m.rest_box is not None else m.with_rest_box(box) for m in self.maps)
@@ -71,7 +73,7 @@ class Chain:
             m._resolved_box()
         return [m.rest_box for m in self.maps]
 
-    def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
+    def forward(self, stu: Points, *, backend: str = "numpy") -> np.ndarray:
         """`dN ∘ … ∘ d2 ∘ φ1` of parameters `(n, 3)` of the first map (NaN where a point
         leaves the rest box of the next map); `backend="opencl"` runs each map's φ on the
         device (float32)."""
@@ -81,7 +83,7 @@ class Chain:
             x = m.deform(x, backend=backend)
         return x
 
-    def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """Parameters `(n, 3)` of the first map at world points: `φ1⁻¹ ∘ d2⁻¹ ∘ … ∘ dN⁻¹`
         (NaN where an intermediate point leaves a deformed region); `backend="opencl"`
         runs each map's closed-form φ⁻¹ on the device (float32)."""
@@ -91,21 +93,21 @@ class Chain:
             x = m.deform_inverse(x, backend=backend)
         return self.maps[0].inverse(x, backend=backend)
 
-    def deform(self, xyz) -> np.ndarray:
+    def deform(self, xyz: Points) -> np.ndarray:
         """`D(x)` of world points (NaN outside the domain)."""
         x = np.asarray(xyz, dtype=float)
         for m in self.maps:
             x = m.deform(x)
         return x
 
-    def deform_inverse(self, xyz) -> np.ndarray:
+    def deform_inverse(self, xyz: Points) -> np.ndarray:
         """`D⁻¹(x)` of world points (NaN outside the deformed region)."""
         x = np.asarray(xyz, dtype=float)
         for m in self.maps[::-1]:
             x = m.deform_inverse(x)
         return x
 
-    def jacobian(self, stu) -> np.ndarray:
+    def jacobian(self, stu: Points) -> np.ndarray:
         """`d forward / d(s, t, u)` `(n, 3, 3)` by the chain rule."""
         stu = np.asarray(stu, dtype=float)
         jac = self.maps[0].jacobian(stu)
@@ -117,7 +119,7 @@ class Chain:
             x = m.forward(p)
         return jac
 
-    def inverse_jacobian(self, xyz) -> np.ndarray:
+    def inverse_jacobian(self, xyz: Points) -> np.ndarray:
         """`d inverse / d(x, y, z)` `(n, 3, 3)` by the chain rule."""
         self._boxes()
         x = np.asarray(xyz, dtype=float)
@@ -128,7 +130,7 @@ class Chain:
             x = lo + m.inverse(x) * (hi - lo)
         return self.maps[0].inverse_jacobian(x) @ jac
 
-    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, direction: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Box `(lo, hi)` of the chain's image (world axes or `direction`'s columns).
 
         The image's boundary is made of the images of the maps' rest-box faces (where the
@@ -179,7 +181,7 @@ def _cube_faces(m: int) -> np.ndarray:
     return np.concatenate(faces)
 
 
-def compose(*maps) -> Chain:
+def compose(*maps: BirationalFFD | BirationalLattice | Chain) -> Chain:
     """The chain `d1`, then `d2`, … (a chain of chains is flattened)."""
     return Chain(maps)
 

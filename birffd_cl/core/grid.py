@@ -11,8 +11,15 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from .hints import Deformation, Shape, Vec3
+
+if TYPE_CHECKING:
+    from ..io.volume import Volume
 
 DIRECTION_TOL = 1e-6
 """Largest deviation of `directionᵀ direction` from the identity accepted as orthonormal."""
@@ -62,7 +69,7 @@ class Grid:
         object.__setattr__(self, "direction", direction)
 
     @classmethod
-    def of(cls, obj) -> Grid:
+    def of(cls, obj: Grid | Volume) -> Grid:
         """The grid of a `Grid` or a `Volume` (shape, spacing, origin and direction)."""
         if isinstance(obj, Grid):
             return obj
@@ -150,7 +157,9 @@ class Grid:
         )
 
     @classmethod
-    def covering(cls, lo, hi, spacing, direction=None) -> Grid:
+    def covering(
+        cls, lo: ArrayLike, hi: ArrayLike, spacing: Vec3, direction: ArrayLike | None = None
+    ) -> Grid:
         """Grid at `spacing` whose box covers `[lo, hi]`, centred on it; `lo`, `hi` are
         along the grid's own axes (the frame `directionᵀ world`)."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
@@ -163,14 +172,14 @@ class Grid:
 
 
 def output_grid(
-    deformation,
+    deformation: Deformation,
     input_grid: Grid,
     *,
-    output_shape=None,
-    output_spacing=None,
-    output_origin=None,
-    output_direction=None,
-    like=None,
+    output_shape: Shape | None = None,
+    output_spacing: Vec3 | None = None,
+    output_origin: Vec3 | None = None,
+    output_direction: ArrayLike | None = None,
+    like: Grid | Volume | None = None,
 ) -> Grid:
     """The output grid.
 

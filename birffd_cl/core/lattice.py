@@ -36,11 +36,13 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..io.atomic import atomic_write_text
 from .cells import BirationalLattice, solve_lattice
 from .chain import Chain, compose
 from .errors import HintedError
+from .hints import Box
 from .solver import BirationalFFD, NotBirationalError, as_box, solve
 
 FORMAT = "birffd-lattice"
@@ -184,11 +186,11 @@ class BoxLattice:
 
     def __init__(
         self,
-        fractions,
-        free_weights=None,
+        fractions: ArrayLike,  # (2, 2, 2, 3), or a lattice's (L + 1, M + 1, N + 1, 3)
+        free_weights: ArrayLike | None = None,
         *,
         details: dict | None = None,
-        multipliers=None,
+        multipliers: ArrayLike | None = None,
         outside: str = "none",
         lattice: bool = False,
     ):
@@ -229,7 +231,7 @@ class BoxLattice:
     def maps(self) -> tuple[BoxLattice, ...]:
         return (self,)
 
-    def on_box(self, box) -> BirationalFFD | BirationalLattice:
+    def on_box(self, box: Box) -> BirationalFFD | BirationalLattice:
         """The map on the rest box `(lo, hi)`: control points `lo + fraction (hi - lo)`."""
         lo, hi = as_box(box)
         cp = lo + self.fractions * (hi - lo)
@@ -239,14 +241,14 @@ class BoxLattice:
             out = solve(cp, self.free_weights, rest_box=(lo, hi))
         return _with_details(out, {**getattr(out, "details", {}), **self.details})
 
-    def with_rest_box(self, rest_box) -> BoxLattice | BirationalFFD | BirationalLattice:
+    def with_rest_box(self, rest_box: Box | None) -> BoxLattice | BirationalFFD | BirationalLattice:
         """`on_box(rest_box)`; `None` keeps the net unresolved."""
         return self if rest_box is None else self.on_box(rest_box)
 
     def _resolved_box(self):
         raise ValueError(UNRESOLVED)
 
-    def bounds(self, direction=None):
+    def bounds(self, direction: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Not known before the rest box is: raises `ValueError`."""
         raise ValueError(UNRESOLVED)
 
@@ -555,13 +557,13 @@ def lattice_document(ffd: Lattice, **meta) -> dict:
     return {**doc, **{k: v for k, v in info.items() if v is not None}}
 
 
-def save_lattice(path: str | os.PathLike, ffd: Lattice, **meta) -> Path:
+def save_lattice(path: str | os.PathLike, ffd: Lattice, **meta: object) -> Path:
     """Write `ffd` (a map, a lattice of cells, a `BoxLattice` or a chain) as a lattice file,
     atomically."""
     return atomic_write_text(path, json.dumps(lattice_document(ffd, **meta), indent=2) + "\n")
 
 
-def fit_to_box(ffd: Lattice, box) -> BirationalFFD | BirationalLattice | Chain:
+def fit_to_box(ffd: Lattice, box: Box) -> BirationalFFD | BirationalLattice | Chain:
     """`ffd`'s net scaled and shifted per axis so that its control points' (a lattice's
     vertices') bounding box is `box` `(lo, hi)`, resting on `box` (`birffd warp --fit`); a
     chain's maps are each fitted so. Birational nets stay birational (the map is affine);

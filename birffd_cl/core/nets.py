@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .geometry import fit_plane, normalising_transform, project_to_planes, wedge
 from .solver import (
@@ -18,7 +19,9 @@ from .solver import (
 )
 
 
-def snap(control_points, kind: str | None = None, *, tol: float | None = None):
+def snap(
+    control_points: ArrayLike, kind: str | None = None, *, tol: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Move a nearly-valid net to the nearest net of class `kind` (or the nearest class).
 
     Hexahedral: fit the six face planes, rebuild the vertices as plane intersections.
@@ -73,7 +76,15 @@ def _snap_normalised(cpn: np.ndarray, quadric_axis: int | None) -> np.ndarray:
 
 
 def from_planes(
-    sigma0, sigma1, tau0, tau1, ups0, ups1, free_weights=None, *, tol: float | None = None
+    sigma0: ArrayLike,  # (4,) each
+    sigma1: ArrayLike,
+    tau0: ArrayLike,
+    tau1: ArrayLike,
+    ups0: ArrayLike,
+    ups1: ArrayLike,
+    free_weights: ArrayLike | None = None,  # (w000, w100, w010, w001)
+    *,
+    tol: float | None = None,
 ) -> BirationalFFD:
     """Hexahedral map from its six boundary planes `(a0, a1, a2, a3)`: a0 + a1 x + a2 y + a3 z = 0.
 
@@ -92,7 +103,12 @@ def from_planes(
 
 
 def from_apex(
-    V, directions, distances, free_weights=None, *, tol: float | None = None
+    V: ArrayLike,  # (3,), or (4,) homogeneous
+    directions: ArrayLike,  # (2, 2, 3)
+    distances: ArrayLike,  # (2, 2, 2)
+    free_weights: ArrayLike | None = None,  # (w000, w100, w010, w001)
+    *,
+    tol: float | None = None,
 ) -> BirationalFFD:
     """Type (1,1,2) map from an apex and four lines through it (paper section 5).
 

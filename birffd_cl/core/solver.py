@@ -13,6 +13,7 @@ import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import closed_form
 from .errors import HintedError
@@ -24,6 +25,7 @@ from .geometry import (
     unit_plane,
     wedge,
 )
+from .hints import Box, Points
 
 DEFAULT_TOL = 1e-8
 """Default relative tolerance: planarity residuals, Property C distances and
@@ -383,7 +385,7 @@ class BirationalFFD:
         if self.rest_box is not None:
             object.__setattr__(self, "rest_box", as_box(self.rest_box, "rest_box"))
 
-    def with_rest_box(self, rest_box) -> BirationalFFD:
+    def with_rest_box(self, rest_box: Box | None) -> BirationalFFD:
         """The same φ on another rest box (`None`: the volume's box)."""
         return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
 
@@ -392,7 +394,7 @@ class BirationalFFD:
         """The maps applied in order: a single map is a chain of one."""
         return (self,)
 
-    def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def deform(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """`D(x) = φ(B⁻¹(x))` of world points `(n, 3)` (NaN outside the rest box)."""
         lo, hi = self._resolved_box()
         p = (np.asarray(xyz, dtype=float) - lo) / (hi - lo)
@@ -400,7 +402,7 @@ class BirationalFFD:
         out[~_in_cube(p)] = np.nan
         return out
 
-    def deform_inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def deform_inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """`D⁻¹(x) = B(φ⁻¹(x))` of world points `(n, 3)` (NaN outside the deformed region)."""
         lo, hi = self._resolved_box()
         p = self.inverse(xyz, backend=backend)
@@ -417,7 +419,7 @@ class BirationalFFD:
         return self.rest_box
 
     @classmethod
-    def identity(cls, box) -> BirationalFFD:
+    def identity(cls, box: Box) -> BirationalFFD:
         """The identity on the box `(lo, hi)`: corners as control points, unit weights."""
         lo, hi = (np.asarray(b, dtype=float).reshape(3) for b in box)
         if not np.all(hi > lo):
@@ -433,7 +435,7 @@ class BirationalFFD:
         q = QUADRIC_AXIS_OF_KIND[self.kind]
         return -1 if q is None else q
 
-    def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
+    def forward(self, stu: Points, *, backend: str = "numpy") -> np.ndarray:
         """φ: parameters `(n, 3)` to world points `(n, 3)`."""
         if backend != "numpy":
             from ..engine.points import forward_points
@@ -445,7 +447,7 @@ class BirationalFFD:
         wp = np.einsum("nijk,ijk,ijkc->nc", basis, self.weights, self.control_points)
         return wp / wsum[:, None]
 
-    def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
+    def inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
         """φ⁻¹ in closed form: world points `(n, 3)` to parameters `(n, 3)`."""
         if backend != "numpy":
             from ..engine.points import inverse_points
@@ -453,7 +455,7 @@ class BirationalFFD:
             return inverse_points(self, xyz, backend=backend)
         return closed_form.inverse_map(self._block, np.asarray(xyz, dtype=float))
 
-    def jacobian(self, stu) -> np.ndarray:
+    def jacobian(self, stu: Points) -> np.ndarray:
         """`dφ/d(s, t, u)` `(n, 3, 3)`: row = world coordinate, column = parameter."""
         stu = np.asarray(stu, dtype=float)
         basis = _bernstein(stu)
@@ -467,11 +469,11 @@ class BirationalFFD:
             wsum[:, None, None] ** 2
         )
 
-    def inverse_jacobian(self, xyz) -> np.ndarray:
+    def inverse_jacobian(self, xyz: Points) -> np.ndarray:
         """`dφ⁻¹/d(x, y, z)` `(n, 3, 3)`: row = parameter, column = world coordinate."""
         return closed_form.inverse_jacobian(self._block, np.asarray(xyz, dtype=float))
 
-    def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, direction: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Box `(lo, hi)` of φ([0,1]³): world axes, or along the columns of `direction`
         (the extremes of `directionᵀ x`).
 
@@ -568,7 +570,11 @@ def _verify(ffd: BirationalFFD, tol: float) -> None:
 
 
 def solve(
-    control_points, free_weights=None, *, tol: float | None = None, rest_box=None
+    control_points: ArrayLike,
+    free_weights: ArrayLike | None = None,
+    *,
+    tol: float | None = None,
+    rest_box: Box | None = None,
 ) -> BirationalFFD:
     """Classify the net, check the configuration, compute the 8 weights.
 

@@ -7,17 +7,69 @@ carries the one frozen spec to a runner (`runners.py`) instead of loose values.
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, ForwardRef, TypedDict, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..core.chain import MAP_TYPES, Chain
 from ..core.grid import Grid, output_grid
+from ..core.hints import Box, Shape, Vec3
 from . import warpmap
+
+if TYPE_CHECKING:
+    from ..io.volume import Volume
 
 ORDERS = (0, 1, 3)
 MODES = ("constant", "nearest")
 BACKENDS = ("opencl", "numpy")
+
+
+class GridKeywords(TypedDict, total=False):
+    """The keywords (each default None) that place a warp's input in world space and choose
+    its output grid: `warp`'s and `jacobian_map`'s, written once."""
+
+    spacing: Vec3 | None
+    origin: Vec3 | None
+    direction: ArrayLike | None
+    output_shape: Shape | None
+    output_spacing: Vec3 | None
+    output_origin: Vec3 | None
+    output_direction: ArrayLike | None
+    like: Grid | Volume | None
+    rest_box: Box | None
+
+
+INPUT_KEYWORDS = ("spacing", "origin", "direction")
+"""The `GridKeywords` that place the input; the others choose the output grid."""
+F = TypeVar("F", bound=Callable)
+
+
+def grid_keywords(fn: F) -> F:
+    """Show `GridKeywords` in `fn`'s signature (`help`, `inspect.signature`) as keyword-only
+    parameters, default None, in place of its `**grid`."""
+    sig = inspect.signature(fn)
+    params = [p for p in sig.parameters.values() if p.kind is not p.VAR_KEYWORD]
+    for name, hint in GridKeywords.__annotations__.items():
+        hint = hint.__forward_arg__ if isinstance(hint, ForwardRef) else hint
+        params.append(
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=hint)
+        )
+    fn.__signature__ = sig.replace(parameters=params)
+    return fn
+
+
+def split_grid_keywords(name: str, grid: dict) -> tuple[dict, dict]:
+    """`(input placement, output grid options)` of `name()`'s `**grid`; refuses any other
+    keyword as Python does."""
+    for key in grid:
+        if key not in GridKeywords.__annotations__:
+            raise TypeError(f"{name}() got an unexpected keyword argument {key!r}")
+    placement = {key: grid.get(key) for key in INPUT_KEYWORDS}
+    return placement, {k: v for k, v in grid.items() if k not in INPUT_KEYWORDS}
 
 
 def check_options(order, mode, backend, cval) -> None:
@@ -119,6 +171,11 @@ class WarpSpec:
     def out_shape(self) -> tuple[int, ...]:
         """The output array's shape: `(z, y, x)`, or `(z, y, x, c)` for channels."""
         return self.out_grid.shape + ((self.channels,) if self.channel_axis else ())
+
+    def sampling(self) -> dict:
+        """How the input is sampled: `order`, `mode` and `mass_preserving` as keywords (of
+        `reference.warp_planes` and `launch.warp_kernel`)."""
+        return {"order": self.order, "mode": self.mode, "mass_preserving": self.mass_preserving}
 
     @property
     def stencil(self) -> int:

@@ -14,18 +14,28 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Unpack
 
 import numpy as np
 from numpy.typing import ArrayLike, DTypeLike
 
-from ..core.chain import Chain
 from ..core.grid import Grid
-from ..core.solver import BirationalFFD
+from ..core.hints import Deformation, DeviceLike, Shape
 from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
 from .launch import CUBIC_PAD
 from .runners import check_finite, make_runner, to_dtype
-from .spec import BACKENDS, MODES, ORDERS, WarpSpec, check_options, resolve
+from .spec import (
+    BACKENDS,
+    MODES,
+    ORDERS,
+    GridKeywords,
+    WarpSpec,
+    check_options,
+    grid_keywords,
+    resolve,
+    split_grid_keywords,
+)
 
 __all__ = [
     "BACKENDS",
@@ -42,13 +52,6 @@ __all__ = [
     "warp",
     "warp_volume",
 ]
-
-Deformation = BirationalFFD | Chain
-"""What every warp function takes: one map, or a chain from `compose` (lattice files in box
-units resolve to one on the input's box)."""
-Vec3 = float | tuple[float, float, float] | ArrayLike
-Shape = tuple[int, int, int]
-Box = tuple[ArrayLike, ArrayLike]
 
 PARAM_ERROR_BOUND = 2e-6
 """Guaranteed error of the float32 kernels' parameters inside the deformed region (about
@@ -93,6 +96,11 @@ class WarpStats:
     grid: Grid | None = None
     """The output grid of the last warp."""
     details: dict = field(default_factory=dict)
+
+    def record_grids(self, spec: WarpSpec) -> None:
+        """Keep the spec's output grid (`grid`) and both grids in `details`."""
+        self.grid = spec.out_grid
+        self.details.update(output_grid=spec.out_grid, input_grid=spec.in_grid)
 
 
 class RegionFinder:
@@ -159,6 +167,20 @@ def _as_data_and_grid(volume, spacing, origin, direction=None):
         direction,
     )
     return data, grid
+
+
+def _input_and_spec(
+    name: str, volume, ffd, grid: dict, *, sampled: bool, output_dtype=None, **options
+) -> tuple[np.ndarray, WarpSpec]:
+    """The input array and the `WarpSpec` of `name()` (`warp` or `jacobian_map`) from its
+    `**grid` keywords and spec `options`; `sampled`: the output's dtype and channels follow
+    the input's."""
+    placement, output = split_grid_keywords(name, grid)
+    data, in_grid = _as_data_and_grid(volume, **placement)
+    if sampled:
+        options["out_dtype"] = output_dtype if output_dtype is not None else data.dtype
+        options["channels"] = None if data.ndim == 3 else data.shape[3]
+    return data, WarpSpec.build(ffd, in_grid, **options, **output)
 
 
 def _check_memory(
@@ -280,6 +302,7 @@ def _input_block(data, slab: Slab, needs_copy: bool, dtype) -> tuple[np.ndarray,
     return block, (x0, y0, z0)
 
 
+@grid_keywords
 def warp(
     volume: ArrayLike | Volume,
     ffd: Deformation,
@@ -287,15 +310,6 @@ def warp(
     order: int = 1,
     mode: str = "constant",
     cval: float = 0.0,
-    output_shape: Shape | None = None,
-    spacing: Vec3 | None = None,
-    origin: Vec3 | None = None,
-    direction: ArrayLike | None = None,
-    output_spacing: Vec3 | None = None,
-    output_origin: Vec3 | None = None,
-    output_direction: ArrayLike | None = None,
-    like: Grid | Volume | None = None,
-    rest_box: Box | None = None,
     backend: str = "opencl",
     out: np.ndarray | None = None,
     output_dtype: DTypeLike | None = None,
@@ -303,9 +317,10 @@ def warp(
     memory_limit: int | None = None,
     slab_depth: int | None = None,
     progress: bool | Callable[[int, int], object] | None = None,
-    device=None,
+    device: DeviceLike | None = None,
     variant: str = "row",
     stats: WarpStats | None = None,
+    **grid: Unpack[GridKeywords],
 ) -> np.ndarray:
     """Warp `volume` `(z, y, x[, c])` through the deformation `ffd` (a `BirationalFFD` or
     a chain from `compose`), a map of world space; returns the output array.
@@ -327,23 +342,18 @@ def warp(
     refuses non-finite input (docs/reliability.md).
     """
     t_start = time.perf_counter()
-    data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
-    spec = WarpSpec.build(
+    data, spec = _input_and_spec(
+        "warp",
+        volume,
         ffd,
-        in_grid,
+        grid,
+        sampled=True,
+        output_dtype=output_dtype,
         order=order,
         mode=mode,
         cval=cval,
         backend=backend,
-        out_dtype=output_dtype if output_dtype is not None else data.dtype,
-        channels=None if data.ndim == 3 else data.shape[3],
         mass_preserving=mass_preserving,
-        rest_box=rest_box,
-        output_shape=output_shape,
-        output_spacing=output_spacing,
-        output_origin=output_origin,
-        output_direction=output_direction,
-        like=like,
     )
     stats = stats if stats is not None else WarpStats()
     out = run_warp(
@@ -367,12 +377,12 @@ def run_warp(
     data: np.ndarray,
     *,
     backend: str = "opencl",
-    device=None,
+    device: DeviceLike | None = None,
     variant: str = "row",
     out: np.ndarray | None = None,
     memory_limit: int | None = None,
     slab_depth: int | None = None,
-    progress=None,
+    progress: bool | Callable[[int, int], object] | None = None,
     stats: WarpStats | None = None,
 ) -> np.ndarray:
     """Run a `WarpSpec` over the input array `data` `(z, y, x[, c])` in slabs; returns the
@@ -432,28 +442,20 @@ def run_warp(
         if report:
             report(n_done)
     stats.slabs = len(slabs)
-    stats.grid = spec.out_grid
-    stats.details.update(output_grid=spec.out_grid, input_grid=spec.in_grid)
+    stats.record_grids(spec)
     return out
 
 
+@grid_keywords
 def jacobian_map(
     volume: ArrayLike | Volume | Shape,
     ffd: Deformation,
     *,
-    spacing: Vec3 | None = None,
-    origin: Vec3 | None = None,
-    direction: ArrayLike | None = None,
-    output_shape: Shape | None = None,
-    output_spacing: Vec3 | None = None,
-    output_origin: Vec3 | None = None,
-    output_direction: ArrayLike | None = None,
-    like: Grid | Volume | None = None,
-    rest_box: Box | None = None,
     cval: float = 0.0,
     backend: str = "opencl",
-    device=None,
+    device: DeviceLike | None = None,
     stats: WarpStats | None = None,
+    **grid: Unpack[GridKeywords],
 ) -> np.ndarray:
     """Jacobian determinant of the deformation on the output grid (float32).
 
@@ -468,27 +470,16 @@ def jacobian_map(
         and all(isinstance(v, int | np.integer) for v in volume)
     ):
         volume = np.broadcast_to(np.zeros((), np.uint8), tuple(volume))
-    data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
-    spec = WarpSpec.build(
-        ffd,
-        in_grid,
-        cval=cval,
-        backend=backend,
-        rest_box=rest_box,
-        output_shape=output_shape,
-        output_spacing=output_spacing,
-        output_origin=output_origin,
-        output_direction=output_direction,
-        like=like,
+    data, spec = _input_and_spec(
+        "jacobian_map", volume, ffd, grid, sampled=False, cval=cval, backend=backend
     )
     if stats is not None:
-        stats.grid = spec.out_grid
-        stats.details.update(output_grid=spec.out_grid, input_grid=in_grid)
+        stats.record_grids(spec)
     return run_jacobian(spec, data, backend=backend, device=device)
 
 
 def run_jacobian(
-    spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", device=None
+    spec: WarpSpec, data: np.ndarray, *, backend: str = "opencl", device: DeviceLike | None = None
 ) -> np.ndarray:
     """The Jacobian determinant map of a `WarpSpec` (float32 on its output grid)."""
     wmap, shape = spec.map, spec.out_grid.shape
@@ -534,14 +525,14 @@ def _result_volume(data, grid: Grid, volume: Volume, like=None) -> Volume:
     return Volume(data, grid.spacing, grid.origin, grid.direction, meta, unit=volume.unit)
 
 
-def jacobian_volume(volume: Volume, ffd: Deformation, **kwargs) -> Volume:
+def jacobian_volume(volume: Volume, ffd: Deformation, **kwargs: Any) -> Volume:
     """`jacobian_map` of a `Volume` (any direction) as a `Volume` on its output grid."""
     stats = kwargs.pop("stats", None) or WarpStats()
     data = jacobian_map(volume, ffd, stats=stats, **kwargs)
     return _result_volume(data, stats.grid, volume, kwargs.get("like"))
 
 
-def warp_volume(volume: Volume, ffd: Deformation, **kwargs) -> Volume:
+def warp_volume(volume: Volume, ffd: Deformation, **kwargs: Any) -> Volume:
     """Warp a `Volume` (any direction matrix) to a `Volume` on the output grid.
 
     The deformation is a map of world space, so the voxel order, flips and direction of

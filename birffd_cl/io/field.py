@@ -26,8 +26,10 @@ from __future__ import annotations
 import os
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from ..core.grid import Grid
+from ..core.hints import Deformation
 from ..engine import memory
 from ..engine.warp import resolve
 from .atomic import atomic_path
@@ -70,7 +72,9 @@ def outside_displacement(deformation, grid: Grid, input_grid: Grid | None = None
     return OUTSIDE_FACTOR * (1.0 + float(np.abs(np.concatenate(pts)).max()))
 
 
-def displacement_field(deformation, grid, *, input=None) -> Volume:
+def displacement_field(
+    deformation: Deformation, grid: Grid | Volume, *, input: Grid | Volume | None = None
+) -> Volume:
     """The displacement `D⁻¹(X) - X` at every voxel centre `X` of `grid` (a `Grid`, or a
     `Volume`'s whole grid, direction included): a float64 `Volume` `(z, y, x, 3)`,
     components `(x, y, z)` in birffd's world frame, on that grid.
@@ -132,8 +136,13 @@ def _like_header(like, field: Volume, explicit: bool):
 
 
 def write_displacement_field(
-    path: str | os.PathLike, field: Volume, *, dtype=np.float64, like=None, overwrite: bool = True
-):
+    path: str | os.PathLike,
+    field: Volume,
+    *,
+    dtype: DTypeLike = np.float64,
+    like: str | os.PathLike | None = None,
+    overwrite: bool = True,
+) -> str:
     """Write `field` (`displacement_field`'s `Volume`) as an ITK displacement field: NIfTI
     (`.nii`, `.nii.gz`), intent 1006, shape `(x, y, z, 1, 3)`, `dtype` float64 or float32,
     components as they are (birffd's = the file's RAS frame; ITK reads them as LPS, see
