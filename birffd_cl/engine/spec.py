@@ -10,14 +10,14 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ForwardRef, TypedDict, TypeVar
+from typing import TYPE_CHECKING, Any, ForwardRef, TypedDict, TypeVar
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, DTypeLike
 
 from ..core.chain import MAP_TYPES, Chain
 from ..core.grid import Grid, output_grid
-from ..core.hints import Box, Shape, Vec3
+from ..core.hints import Box, Deformation, Shape, Vec3
 from . import warpmap
 
 if TYPE_CHECKING:
@@ -121,18 +121,18 @@ class WarpSpec:
     @classmethod
     def build(
         cls,
-        deformation,
+        deformation: Deformation,
         in_grid: Grid,
         *,
         order: int = 1,
         mode: str = "constant",
         cval: float = 0.0,
-        out_dtype=np.float32,
+        out_dtype: DTypeLike = np.float32,
         channels: int | None = None,
         mass_preserving: bool = False,
-        rest_box=None,
+        rest_box: Box | None = None,
         backend: str = "opencl",
-        **grid_options,
+        **grid_options: Any,
     ) -> WarpSpec:
         """Check the options, resolve the deformation on `in_grid` (`rest_box` overrides
         its own) and build the output grid from `grid_options` (`output_grid`'s).
@@ -162,7 +162,7 @@ class WarpSpec:
         return self.map.out_grid
 
     @property
-    def deformation(self):
+    def deformation(self) -> Deformation:
         """The resolved deformation: its single map, or the chain."""
         chain = self.map.chain
         return chain.maps[0] if len(chain) == 1 else chain
