@@ -709,3 +709,28 @@ def test_warp_zarr_to_zarr(tmp_path):
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
     resumed = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0 and "0 blocks computed" in resumed.stdout
+
+
+def test_warp_options_reach_both_engines(tmp_path, capsys, fig2):
+    """`--cval`, `--order`, `--dtype` and the output grid flags reach the in-memory warp
+    and the Zarr warp alike (`WarpOptions.warp_options`, `grid_options`)."""
+    src = write_input(tmp_path, fig2)
+    vol = read_volume(src)
+    lo = np.asarray(vol.origin) - 4 * np.asarray(vol.spacing)  # part of the grid is outside
+    flags = ["--cval", "7", "--order", "0", "--dtype", "float64", "--output-shape", "9,10,11"]
+    flags += [f"--output-origin={','.join(map(str, lo))}", "--backend", "numpy", "-q"]
+    want = warp_volume(
+        vol, fig2, cval=7.0, order=0, output_dtype=np.float64, output_shape=(9, 10, 11),
+        output_origin=lo, backend="numpy",
+    ).data  # fmt: skip
+    assert (want == 7).sum() > 0.05 * want.size and (want != 7).sum() > 0.05 * want.size
+    assert cli(capsys, "warp", src, tmp_path / "out.npy", "-l", "figure2", *flags)[0] == 0
+    np.testing.assert_array_equal(read_volume(tmp_path / "out.npy").data, want)
+    store = zarr.create_array(
+        store=str(tmp_path / "in.zarr"), shape=vol.shape, chunks=(8, 8, 8), dtype=vol.data.dtype
+    )
+    store[...] = vol.data
+    store.attrs["spacing"], store.attrs["origin"] = list(vol.spacing), list(vol.origin)
+    args = [tmp_path / "in.zarr", tmp_path / "out.zarr", "-l", "figure2", *flags]
+    assert cli(capsys, "warp", *args, "--scheduler", "synchronous")[0] == 0
+    np.testing.assert_array_equal(zarr.open_array(str(tmp_path / "out.zarr"), mode="r")[...], want)
