@@ -46,10 +46,9 @@ def cmd_warp(args) -> int:
     The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's world box
     (edge to edge); the control points are in world units (or fractions of the rest
     box: "units": "box"; --fit maps any lattice onto INPUT's box). The output grid
-    defaults to the deformed region at the input spacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz,
-    .vti, .npy, slice patterns
-    (DIR/%04d.png) and, for input, directories of slices. Writes are atomic; OUTPUT
-    may not be INPUT (or any other input).
+    defaults to the deformed region at the input spacing. Formats: .tif/.tiff, .exr,
+    .nii/.nii.gz, .vti, .npy, slice patterns (DIR/%04d.png) and, for input, directories
+    of slices. Writes are atomic; OUTPUT may not be INPUT (or any other input).
 
     examples:
       birffd warp head.nii.gz warped.nii.gz --lattice figure2

@@ -3,6 +3,8 @@
 `WarpSpec.build` checks the options, resolves missing rest boxes, builds the output grid
 and the `WarpMap`; every engine (`warp`, `jacobian_map`, Dask blocks, the benchmark)
 carries the one frozen spec to a runner (`runners.py`) instead of loose values.
+`GridKeywords` are the keywords that place the input and choose the output grid, written
+once for `warp` and `jacobian_map` (`grid_keywords` shows them in their signatures).
 """
 
 from __future__ import annotations
