@@ -111,3 +111,35 @@ def atomic_write_text(target: str | os.PathLike, text: str) -> Path:
     with atomic_path(target) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return target
+
+
+@contextlib.contextmanager
+def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
+    """Yield a new hidden directory beside `target`; on success fsync it and swap it in
+    for `target` (an old `target` is moved aside, then deleted once the new one is in
+    place). On error the temporary is removed and the old `target` is untouched."""
+    target = Path(target)
+    tmp = temp_sibling(target, directory=True)
+    tmp.mkdir()
+    backup = None
+    try:
+        yield tmp
+        fsync_path(tmp)
+        if target.exists():
+            backup = temp_sibling(target, directory=True)
+            os.rename(target, backup)
+        try:
+            os.rename(tmp, target)
+        except BaseException:
+            if backup is not None:
+                os.rename(backup, target)
+                backup = None
+            raise
+        fsync_path(target.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if backup is not None:
+            shutil.rmtree(backup, ignore_errors=True)
+    remove_stale_temps(target, directory=True)

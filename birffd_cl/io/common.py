@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.units import UnitError, canonical_unit
 from .atomic import atomic_path
 from .errors import PathArg, VolumeFileError
 from .volume import Volume
@@ -72,6 +73,13 @@ def _parse_geometry(raw: dict[str, Any], path: PathArg) -> dict[str, Any]:
         if expected is not None and arr.shape != expected:
             raise VolumeFileError(path, f"malformed {key} metadata {raw[key]!r}")
         out[key.split(":", 1)[1]] = arr
+    unit = raw.get("birffd:unit")
+    unit = json.loads(unit) if isinstance(unit, str) and unit[:1] in ('"', "n") else unit
+    if unit is not None:
+        try:
+            out["unit"] = canonical_unit(unit)
+        except UnitError as exc:
+            raise VolumeFileError(path, f"birffd:unit: {exc.message}") from None
     return out
 
 

@@ -71,11 +71,12 @@ def _geometry_json(volume: Volume) -> dict[str, str]:
         "birffd:origin": json.dumps(list(volume.origin)),
         "birffd:direction": json.dumps(np.asarray(volume.direction).tolist()),
         "birffd:shape": json.dumps([int(s) for s in volume.data.shape]),
+        "birffd:unit": json.dumps(volume.unit),
     }
 
 
 def _geometry_from_spec(spec, path: PathArg) -> dict[str, Any]:
-    raw = {k: spec.getattribute(k) for k in _GEOM_KEYS}
+    raw = {k: spec.getattribute(k) for k in _GEOM_KEYS + ("birffd:unit",)}
     raw = {k: v for k, v in raw.items() if v is not None}
     if not raw:
         desc = spec.getattribute("ImageDescription")
@@ -85,7 +86,7 @@ def _geometry_from_spec(spec, path: PathArg) -> dict[str, Any]:
             except ValueError:
                 parsed = None
             if isinstance(parsed, dict):
-                raw = {k: parsed[k] for k in _GEOM_KEYS if k in parsed}
+                raw = {k: parsed[k] for k in _GEOM_KEYS + ("birffd:unit",) if k in parsed}
     geom = _parse_geometry(raw, path)
     if "spacing" not in geom and spec.getattribute("ResolutionUnit") == "cm":
         xres, yres = spec.getattribute("XResolution"), spec.getattribute("YResolution")

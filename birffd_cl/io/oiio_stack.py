@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import _channels_last, _make_volume, _native
+from .common import _channels_last, _make_volume, _native, _parse_geometry
 from .errors import PathArg, VolumeFileError, _check_claimed_size
 from .oiio_common import (
     _check_opened_spec,
@@ -19,11 +19,36 @@ from .oiio_common import (
     _open_input,
     _read_subimage,
 )
+from .tiff_geometry import read_tiff_geometry, tiff_tags
 from .volume import Volume
+
+
+def _tiff_geometry(path: str) -> dict:
+    """A TIFF's geometry: the project's JSON, else OME, ImageJ or resolution tags."""
+    doc, geom = read_tiff_geometry(path)
+    return _parse_geometry(doc, path) if doc is not None else geom
+
+
+def _set_tiff_tags(specs, tags: dict) -> None:
+    """Page 0 carries the description (JSON, ImageJ or OME-XML); every page the resolution."""
+    for z, spec in enumerate(specs):
+        if z == 0:
+            spec.attribute("ImageDescription", tags["ImageDescription"])
+        elif not tags["ImageDescription"].startswith("{"):
+            spec.erase_attribute("ImageDescription")
+        for key in ("XResolution", "YResolution", "ResolutionUnit", "PixelAspectRatio"):
+            spec.erase_attribute(key)
+        if "res" in tags:
+            xres, yres, unit = tags["res"]
+            spec.attribute("XResolution", float(xres))
+            spec.attribute("YResolution", float(yres))
+            spec.attribute("ResolutionUnit", unit)
+            spec.attribute("PixelAspectRatio", float(yres / xres))
 
 
 def _read_oiio_stack(path: str) -> Volume:
     inp = _open_input(path)
+    is_tiff = inp.format_name() == "tiff"  # by content: OpenImageIO reads an EXR named .tif
     try:
         slabs, first = [], None
         index = 0
@@ -54,9 +79,9 @@ def _read_oiio_stack(path: str) -> Volume:
     data = np.concatenate(slabs, axis=0)
     if data.shape[3] == 1:
         data = data[..., 0]
-    geom = _geometry_from_spec(first, path)
-    _check_recorded_shape(data, geom, path)
     kind = "exr" if path.lower().endswith(".exr") else "tiff"
+    geom = _tiff_geometry(path) if is_tiff else _geometry_from_spec(first, path)
+    _check_recorded_shape(data, geom, path)
     return _make_volume(data, geom, path, {"format": kind, "source": path})
 
 
@@ -66,6 +91,8 @@ def _write_oiio_stack(tmp: Path, volume: Volume, target: Path) -> None:
     dtype = str(data.dtype)
     out, fmt_name = _oiio_output(tmp, target, dtype, nz)
     specs = [_oiio_spec(nx, ny, nc, dtype, fmt_name, volume, z) for z in range(nz)]
+    if fmt_name == "tiff":
+        _set_tiff_tags(specs, tiff_tags(volume, target, dtype))
     opened, closed = False, False
     try:
         _oiio_ok(out, out.open(str(tmp), specs), target, "opening output")

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import fsync_path, remove_stale_temps, temp_sibling
+from .atomic import atomic_directory, fsync_path
 from .common import _channels_last, _make_volume, _native
 from .errors import VolumeFileError, _check_claimed_size, _check_readable_file
 from .oiio_common import (
@@ -165,29 +164,7 @@ def _write_pattern(pattern: str, volume: Volume, *, overwrite: bool) -> Path:
                 f"(e.g. {strangers[0]}); refusing to replace it",
             )
     data = _channels_last(_native(volume.data))
-    tmp = temp_sibling(directory, directory=True)
-    tmp.mkdir()
-    backup = None
-    try:
+    with atomic_directory(directory) as tmp:
         for z in range(data.shape[0]):
             _write_slice(tmp / (template % z), data[z], volume, z, pattern)
-        fsync_path(tmp)
-        if directory.exists():
-            backup = temp_sibling(directory, directory=True)
-            os.rename(directory, backup)
-        try:
-            os.rename(tmp, directory)
-        except BaseException:
-            if backup is not None:
-                os.rename(backup, directory)
-                backup = None
-            raise
-        fsync_path(directory.parent)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        if backup is not None:
-            shutil.rmtree(backup, ignore_errors=True)
-    remove_stale_temps(directory, directory=True)
     return directory

@@ -10,6 +10,9 @@ Formats (chosen by extension, see :data:`SUPPORTED_FORMATS`):
 * ``.nii`` / ``.nii.gz`` -- NIfTI through nibabel; the affine is kept exactly.
 * ``.vti`` -- VTK XML image data through pyvista.
 * ``.npy`` -- NumPy array plus an optional JSON sidecar ``<name>.npy.json``.
+* ``.zarr`` -- read: an OME-NGFF image group (0.4/0.5, any level) or the project's own
+  Zarr array; write: an OME-NGFF 0.4 image group with an optional pyramid
+  (:mod:`.ome_zarr`, through ``ome-zarr``).
 
 Geometry conventions for OpenImageIO files: every page/part/slice carries the string
 attributes ``birffd:spacing``, ``birffd:origin``, ``birffd:direction`` and
@@ -57,6 +60,7 @@ from .nifti import _read_nifti, _write_nifti
 from .npy import SIDECAR_SUFFIX, _read_npy, _write_npy
 from .oiio_common import _oiio_extensions
 from .oiio_stack import _read_oiio_stack, _write_oiio_stack
+from .ome_zarr import _read_zarr, _write_zarr
 from .slices import _PATTERN_RE, _read_directory, _read_pattern, _write_pattern
 from .volume import Volume
 from .vti import _read_vti, _write_vti
@@ -79,6 +83,7 @@ SUPPORTED_FORMATS = (
     ".nii.gz",
     ".vti",
     ".npy",
+    ".zarr (OME-NGFF)",
     "slice pattern such as slices/%04d.png",
     "directory of 2D images (read only)",
 )
@@ -109,6 +114,8 @@ def _detect(path: PathArg, *, for_write: bool) -> str:
                 "OpenImageIO knows (e.g. .png, .tif, .exr)",
             )
         return "pattern"
+    if os.path.basename(p.rstrip("/" + os.sep)).lower().endswith(".zarr"):
+        return "zarr"
     if not for_write and os.path.isdir(p):
         return "directory"
     name = os.path.basename(p).lower()
@@ -134,9 +141,10 @@ def _detect(path: PathArg, *, for_write: bool) -> str:
 # --------------------------------------------------------------------------- public API
 
 
-def read_volume(path: PathArg) -> Volume:
+def read_volume(path: PathArg, *, level: int = 0) -> Volume:
     """Read a volume, dispatching on the extension (or pattern / directory).
 
+    `level`: the pyramid level of an OME-Zarr image (0, the default, is the finest).
     Raises :class:`VolumeFileError` naming the file for any problem.
     """
     kind = _detect(path, for_write=False)
@@ -150,10 +158,12 @@ def read_volume(path: PathArg) -> Volume:
         "npy": _read_npy,
     }
     p = os.fspath(path)
-    if kind not in ("pattern", "directory"):
+    if level != 0 and kind != "zarr":
+        raise VolumeFileError(p, f"level={level}: only OME-Zarr images have pyramid levels")
+    if kind not in ("pattern", "directory", "zarr"):
         _check_readable_file(Path(p))
     try:
-        return readers[kind](p)
+        return _read_zarr(p, level) if kind == "zarr" else readers[kind](p)
     except VolumeFileError:
         raise
     except MemoryError:
@@ -162,8 +172,13 @@ def read_volume(path: PathArg) -> Volume:
         raise VolumeFileError(p, f"cannot read volume ({type(exc).__name__}: {exc})") from exc
 
 
-def write_volume(path: PathArg, volume: Volume, *, overwrite: bool = True) -> Path:
+def write_volume(
+    path: PathArg, volume: Volume, *, overwrite: bool = True, pyramid: int = 0
+) -> Path:
     """Write `volume` to `path` atomically and return the path written.
+
+    `pyramid`: for ``.zarr`` (OME-NGFF), how many coarser levels to add (each half the
+    size of the one before, with its physical voxel size in the metadata).
 
     With ``overwrite=False`` an existing target raises :class:`VolumeFileError`.
     For a slice pattern the returned path is the directory holding the slices (indices
@@ -176,9 +191,13 @@ def write_volume(path: PathArg, volume: Volume, *, overwrite: bool = True) -> Pa
     p = os.fspath(path)
     if volume.data.size == 0:
         raise VolumeFileError(p, f"refusing to write an empty volume (shape {volume.data.shape})")
+    if pyramid and kind != "zarr":
+        raise VolumeFileError(p, "pyramid levels are written to OME-Zarr (.zarr) only")
     try:
         if kind == "pattern":
             return _write_pattern(p, volume, overwrite=overwrite)
+        if kind == "zarr":
+            return _write_zarr(Path(p), volume, overwrite=overwrite, pyramid=pyramid)
         target = Path(p)
         if kind == "npy":
             return _write_npy(target, volume, overwrite=overwrite)
@@ -262,6 +281,7 @@ def describe_volume(volume: Volume) -> dict[str, Any]:
         "channels": int(volume.channels),
         "dtype": str(data.dtype),
         "spacing": list(volume.spacing),
+        "unit": volume.unit,
         "origin": list(volume.origin),
         "direction": np.asarray(volume.direction).tolist(),
         "affine": volume.affine.tolist(),
