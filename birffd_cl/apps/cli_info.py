@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import closed_form
-from .cli_common import RAW, load_lattice_arg
+from .cli_common import RAW, UserError, load_lattice_arg
 
 # ------------------------------------------------------------------------------------ solve
 
@@ -402,19 +402,51 @@ def cmd_info(args) -> int:
         if info["bounds"] is not None:
             print(f"  bounds (x, y, z): {_box_text(info['bounds'])}")
         return 0
-    from ..io.volume_io import read_volume
+    from ..io.volume_io import _detect, read_volume
 
-    volume = read_volume(args.file)
-    info = volume_info(volume, args.file)
+    if _detect(args.file, for_write=False) == "zarr":
+        info = zarr_info(args.file, args.level)
+    else:
+        if args.level:
+            raise UserError("--level needs an OME-Zarr FILE (.zarr)")
+        info = volume_info(read_volume(args.file), args.file)
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
+    _print_volume(args.file, info)
+    return 0
+
+
+def zarr_info(path: str, level: int = 0) -> dict:
+    """`birffd info` of a Zarr store (OME-NGFF or the project's array), voxels unread."""
+    from ..core.grid import Grid
+    from ..io.ome_zarr import describe_zarr
+
+    info = {"file": path, "type": "volume", **describe_zarr(path, level)}
+    grid = Grid(info["shape"], info["spacing"], info["origin"], info["direction"])
+    if np.allclose(grid.direction, np.eye(3)):
+        lo, hi = Grid(grid.shape, grid.spacing, grid.origin).box()
+        info["box"] = [lo.tolist(), hi.tolist()]
+    lo, hi = grid.world_box()
+    info["rest_box"] = [lo.tolist(), hi.tolist()]
+    return info
+
+
+def _print_volume(name: str, info: dict) -> None:
     fmt = f" ({info['format']})" if info.get("format") else ""
-    print(f"{args.file}: volume{fmt}")
+    print(f"{name}: volume{fmt}")
     print(f"  shape (z, y, x): {' x '.join(str(n) for n in info['shape'])}")
     print(f"  channels: {info['channels']}")
     print(f"  dtype: {info['dtype']} ({info['nbytes'] / 2**20:.2f} MiB)")
+    if "levels" in info:
+        print(f"  level: {info['level']} of {info['levels']}; chunks: {info['chunks']}")
+    for k, (shape, spacing) in enumerate(
+        zip(info.get("level_shapes", []), info.get("level_spacings", []), strict=True)
+    ):
+        dims = " x ".join(map(str, shape))
+        print(f"    level {k}: {dims}, spacing {_fmt_vec(spacing)}")
     print(f"  spacing (x, y, z): {_fmt_vec(info['spacing'])}")
+    print(f"  unit: {info['unit'] or 'unknown (not stated by the file)'}")
     print(f"  origin (x, y, z): {_fmt_vec(info['origin'])}  (centre of voxel 0)")
     direction = np.asarray(info["direction"])
     if np.allclose(direction, np.eye(3)):
@@ -428,12 +460,15 @@ def cmd_info(args) -> int:
             f"  rest box (x, y, z): {_box_text(info['rest_box'])}  (where a lattice without "
             "one rests: the world bounding box, edge to edge)"
         )
-    if info["min"] is None:
+    if "written_by" in info:
+        print(f"  written by: {info['written_by']}")
+    if "min" not in info:
+        print("  value range: (not read: a Zarr store is described from its metadata)")
+    elif info["min"] is None:
         print("  value range: (no finite values)")
     else:
         nan = f", {info['nan_count']} NaN" if info["nan_count"] else ""
         print(f"  value range: {info['min']:.6g} .. {info['max']:.6g}{nan}")
-    return 0
 
 
 def add_info(sub) -> None:
@@ -444,12 +479,20 @@ def add_info(sub) -> None:
         description="Print a volume's shape, dtype, channels, spacing, origin, direction and "
         "value range,\nor a lattice's kind, weights and bounds.",
         epilog="examples:\n  birffd info head.nii.gz\n  birffd info slices/%04d.png --json\n"
-        "  birffd info figure2        (a bundled lattice)",
+        "  birffd info figure2        (a bundled lattice)\n"
+        "  birffd info cells.ome.zarr --level 2",
     )
     p.add_argument(
         "file",
         metavar="FILE",
         help="volume file / slice pattern / folder, or a lattice .json (or bundled name)",
+    )
+    p.add_argument(
+        "--level",
+        type=int,
+        default=0,
+        metavar="K",
+        help="describe level K of an OME-Zarr pyramid (default 0)",
     )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_info)

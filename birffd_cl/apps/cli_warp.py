@@ -36,10 +36,15 @@ from .cli_common import (
 
 
 def cmd_warp(args) -> int:
-    if _is_zarr(args.input) or _is_zarr(args.output):
+    if _is_zarr(args.input) and _is_zarr(args.output):
         return cmd_warp_zarr(args)
-    from ..io.volume_io import read_volume
+    from ..io.volume_io import read_volume, write_volume
     from .jobs import FitError, run_warp_job
+
+    if args.pyramid and not _is_zarr(args.output):
+        raise UserError("--pyramid needs an OME-Zarr OUTPUT (.zarr)")
+    if args.level and not _is_zarr(args.input):
+        raise UserError("--level needs an OME-Zarr INPUT (.zarr)")
 
     t_start = time.perf_counter()
     check_backend(args)
@@ -48,14 +53,18 @@ def cmd_warp(args) -> int:
     volumes = []
 
     def read(path):  # the input, kept to name its dtype in an error
-        volumes.append(read_volume(path))
+        volumes.append(read_volume(path, level=args.level))
         return volumes[-1]
+
+    def write(path, volume):
+        return write_volume(path, volume, pyramid=args.pyramid)
 
     try:
         result = run_warp_job(
             job,
             device=args.device,
             read=read,
+            write=write,
             memory_limit=args.memory_limit,
             progress=True if show_progress(args) else None,
         )
@@ -168,20 +177,22 @@ def add_warp(sub) -> None:
         help="warp a volume through a lattice",
         description="Warp INPUT through the birational FFD of LATTICE and write OUTPUT.\n\n"
         "The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's "
-        "world box\n(edge to edge); the control points are in world units (or "
-        'fractions of the rest\nbox: "units": "box"; --fit maps any '
-        "lattice onto INPUT's box). The output grid\ndefaults to the deformed "
-        "region at the input spacing. Formats: .tif/.tiff, .exr, .nii/.nii.gz, "
-        ".vti, .npy, slice patterns\n(DIR/%04d.png) and, for input, directories "
-        "of slices. Writes are atomic; OUTPUT\nmay not be INPUT (or any other "
-        "input).",
+        "world box\n(edge to edge); the control points are in world units (a lattice "
+        'whose "units" is a\nlength, e.g. "mm", is converted to INPUT\'s unit when that is '
+        'known), or fractions of\nthe rest box ("units": "box"); --fit maps any lattice '
+        "onto INPUT's box. The output\ngrid defaults to the deformed region at the input "
+        "spacing. Formats: .tif/.tiff (ImageJ\nand OME-TIFF voxel sizes kept), .exr, "
+        ".nii/.nii.gz, .vti, .npy, .zarr (OME-NGFF or the\nproject's array; Zarr to Zarr "
+        "runs on Dask), slice patterns (DIR/%04d.png) and, for\ninput, directories of "
+        "slices. Writes are atomic; OUTPUT may not be INPUT (or any\nother input).",
         epilog="examples:\n"
         "  birffd warp head.nii.gz warped.nii.gz --lattice figure2\n"
         "  birffd warp stack.tif out.tif --lattice net.json --order 3 --dtype uint16\n"
         "  birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 "
         "--jacobian jac.nii.gz\n"
         "  birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz\n"
-        "  birffd warp frog.vti bent.vti --lattice figure3 --fit",
+        "  birffd warp frog.vti bent.vti --lattice figure3 --fit\n"
+        "  birffd warp cells.ome.zarr bent.ome.zarr --lattice net.json --pyramid 3",
     )
     p.add_argument("input", metavar="INPUT", help="input volume file, slice pattern or folder")
     p.add_argument("output", metavar="OUTPUT", help="output volume (format from the extension)")
@@ -304,11 +315,39 @@ def add_warp(sub) -> None:
         help="finish an interrupted run: skip the blocks already written",
     )
     z.add_argument("--force", action="store_true", help="replace an existing Zarr output")
+    z.add_argument(
+        "--level",
+        type=_level,
+        default=0,
+        metavar="K",
+        help="read level K of an OME-Zarr INPUT's pyramid (default 0, the finest)",
+    )
+    z.add_argument(
+        "--pyramid",
+        type=_level,
+        default=0,
+        metavar="N",
+        help="write OUTPUT as OME-Zarr with N coarser levels (2x block means, each with its "
+        "voxel size in the metadata); a .ome.zarr name or an OME-Zarr INPUT also give "
+        "OME-Zarr",
+    )
     add_quiet(p)
     p.set_defaults(func=cmd_warp)
 
 
 # ----------------------------------------------------------------------------- Zarr to Zarr
+
+
+def _level(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
 
 
 def _is_zarr(path: str) -> bool:
@@ -319,8 +358,6 @@ def cmd_warp_zarr(args) -> int:
     """`birffd warp in.zarr out.zarr`: chunked, out-of-core, on Dask."""
     from .distributed import warp_zarr
 
-    if not (_is_zarr(args.input) and _is_zarr(args.output)):
-        raise UserError("Zarr warps need a .zarr INPUT and a .zarr OUTPUT")
     for flag, value in (
         ("--jacobian", args.jacobian),
         ("--mass-preserving", args.mass_preserving),
@@ -332,13 +369,11 @@ def cmd_warp_zarr(args) -> int:
         raise UserError(f"{args.input}: no such Zarr array")
     ffd = load_lattice_arg(args.lattice)
     if args.fit:
-        import zarr
-
         from ..core.grid import Grid
-        from ..io.zarr_geometry import read_geometry
+        from ..io.zarr_store import open_input
 
-        src = zarr.open_array(args.input, mode="r")
-        ffd = _fit(ffd, Grid(src.shape[:3], **read_geometry(src.attrs)))
+        src, geom, _ = open_input(args.input, args.level)
+        ffd = _fit(ffd, Grid(src.shape[:3], **geom))
     chunks = args.chunks[0] if len(args.chunks) == 1 else args.chunks
     bar = None
     if show_progress(args):
@@ -373,6 +408,8 @@ def cmd_warp_zarr(args) -> int:
             n_workers=args.workers,
             memory_limit=args.memory_limit or "auto",
             progress=progress,
+            level=args.level,
+            pyramid=args.pyramid,
         )
     except (FileExistsError, RuntimeError, ValueError) as exc:
         raise UserError(error_text(exc)) from None

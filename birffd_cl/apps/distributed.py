@@ -581,8 +581,17 @@ def warp_zarr(
     memory_limit="auto",
     max_region_bytes: int | None = None,
     progress=None,
+    level: int = 0,
+    pyramid: int = 0,
+    ome: bool | None = None,
 ) -> dict:
     """Warp a Zarr array into a new Zarr array, one task per output chunk.
+
+    The input is the project's Zarr array or an OME-NGFF image (level `level`); the output
+    is an OME-NGFF 0.4 image (with `pyramid` coarser levels) when `ome` is True or, by
+    default, when the input is OME-Zarr, the name ends in ``.ome.zarr`` or a pyramid is
+    asked, else the project's array (`birffd_cl.io.zarr_store`). A lattice in another
+    length unit than the input's is converted (`core.lattice_units`).
 
     Geometry (`spacing`, `origin`, `direction`) comes from the input's attributes and
     is written to the output's, with the lattice and options under `"birffd"`. Each
@@ -599,9 +608,13 @@ def warp_zarr(
     """
     import zarr
 
+    from ..core.lattice_units import in_unit
+    from ..io import zarr_store
+
     t_start = time.perf_counter()
-    src = zarr.open_array(str(input_path), mode="r")
-    geom = read_geometry(src.attrs)
+    src, geom, unit = zarr_store.open_input(input_path, level)
+    ffd = in_unit(ffd, unit)
+    ome = zarr_store.wants_ome(input_path, output_path, pyramid, ome)
     settings = _make_settings(
         src.shape,
         src.dtype,
@@ -637,8 +650,8 @@ def warp_zarr(
     grid = settings.out_grid
     attrs = {**geometry_attrs(grid.spacing, grid.origin, grid.direction), ATTRS_KEY: config}
     out_dtype = np.dtype(settings.out_dtype)
-    output_path = str(output_path)
-    exists = Path(output_path).exists()
+    root, output_path = str(output_path), zarr_store.output_array(output_path, ome)
+    exists = Path(root).exists()
     done: set = set()
     if exists and resume:
         out = zarr.open_array(output_path, mode="r")
@@ -659,10 +672,13 @@ def warp_zarr(
         import shutil
 
         if exists:
-            shutil.rmtree(output_path)
+            shutil.rmtree(root)
         fill = to_dtype(np.asarray(float(cval)), out_dtype).item()
-        zarr.create_array(
-            store=output_path,
+        zarr_store.create_output(
+            root,
+            ome=ome,
+            grid=grid,
+            unit=unit,
             shape=out_shape,
             chunks=chunk_shape + out_shape[3:],
             dtype=out_dtype,
@@ -702,6 +718,7 @@ def warp_zarr(
         total - len(plans),
         total,
     )
+    zarr_store.finish_output(root, ome=ome, grid=grid, unit=unit, pyramid=pyramid)
     voxels = sum(r["voxels"] for r in results)
     summary.update({k: sum(r[k] for r in results) for k in ("read", "warp", "write")})
     summary.update(

@@ -552,10 +552,17 @@ class WarpJobResult:
 
 
 def run_warp_job(
-    job: WarpJob, *, device=None, read=None, memory_limit: int | None = None, progress=None
+    job: WarpJob,
+    *,
+    device=None,
+    read=None,
+    memory_limit: int | None = None,
+    progress=None,
+    write=None,
 ) -> WarpJobResult:
     """Run one warp job: load its lattice, read its input (with `read`, default
-    `read_volume`; a batch passes its cache), fit the lattice onto the input's world box
+    `read_volume`; a batch passes its cache; `write`, default `write_volume`, writes the
+    output), fit the lattice onto the input's world box
     (`job.fit`), read `like`, warp, compute the Jacobian map (`job.jacobian`, on the
     warp's output grid), then write the output and the Jacobian map.
 
@@ -600,7 +607,7 @@ def run_warp_job(
         jacobian = jacobian_volume(
             volume, ffd, like=grid.get("like", stats.grid), backend=opts.backend, device=device
         )
-    write_volume(job.output, out)
+    (write or write_volume)(job.output, out)
     if jacobian is not None:
         write_volume(job.jacobian, jacobian)
     return WarpJobResult(out, jacobian, stats)

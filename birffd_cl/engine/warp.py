@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, DTypeLike
 
 from ..core.chain import Chain
 from ..core.grid import Grid
+from ..core.lattice_units import in_unit
 from ..core.solver import BirationalFFD
 from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
@@ -328,6 +329,7 @@ def warp(
     """
     t_start = time.perf_counter()
     data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
+    ffd = in_unit(ffd, getattr(volume, "unit", None))
     spec = WarpSpec.build(
         ffd,
         in_grid,
@@ -469,6 +471,7 @@ def jacobian_map(
     ):
         volume = np.broadcast_to(np.zeros((), np.uint8), tuple(volume))
     data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
+    ffd = in_unit(ffd, getattr(volume, "unit", None))
     spec = WarpSpec.build(
         ffd,
         in_grid,

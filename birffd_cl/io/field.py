@@ -28,6 +28,7 @@ import os
 import numpy as np
 
 from ..core.grid import Grid
+from ..core.lattice_units import in_unit
 from ..engine import memory
 from ..engine.warp import resolve
 from .atomic import atomic_path
@@ -90,6 +91,7 @@ def displacement_field(deformation, grid, *, input=None) -> Volume:
     """
     g = Grid.of(grid)
     in_grid = None if input is None else Grid.of(input)
+    deformation = in_unit(deformation, getattr(input if input is not None else grid, "unit", None))
     if in_grid is None and any(m.rest_box is None for m in getattr(deformation, "maps", ())):
         raise ValueError(
             "the deformation has no rest box: give input= (the volume to be "

@@ -390,9 +390,10 @@ def write_ome_zarr_into(directory: Path, volume: Volume, pyramid: int = 0) -> No
         raise VolumeFileError(directory, f"unit {volume.unit!r} has no NGFF name")
 
 
-def describe_zarr(path: PathArg) -> dict:
-    """What ``birffd info`` reports about a Zarr store without reading its voxels."""
-    img = open_zarr(path)
+def describe_zarr(path: PathArg, level: int = 0) -> dict:
+    """What ``birffd info`` reports about a Zarr store (at `level`) without reading its
+    voxels."""
+    img = open_zarr(path, level)
     info = {
         "format": img.kind,
         "shape": list(img.shape[:3]),
@@ -403,7 +404,9 @@ def describe_zarr(path: PathArg) -> dict:
         "origin": list(img.origin),
         "direction": np.asarray(img.direction).tolist(),
         "unit": img.unit,
+        "level": img.level,
         "levels": img.levels,
+        "nbytes": int(np.prod(img.array.shape)) * np.dtype(img.array.dtype).itemsize,
     }
     if img.kind == "ome-zarr":
         info["ngff_version"] = img.version

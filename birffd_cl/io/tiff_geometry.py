@@ -104,9 +104,7 @@ def _imagej_geometry(meta: dict, page) -> tuple[dict | None, dict]:
 def _tag_geometry(page) -> dict:
     unit_tag = page.tags.get("ResolutionUnit")
     res = _resolution(page)
-    per = {2: MM_PER_UNIT["in"], 3: MM_PER_UNIT["cm"]}.get(
-        int(unit_tag.value) if unit_tag else 1
-    )
+    per = {2: MM_PER_UNIT["in"], 3: MM_PER_UNIT["cm"]}.get(int(unit_tag.value) if unit_tag else 1)
     if res is None or per is None:
         return {}
     return {"spacing": np.array([per / res[0], per / res[1], 1.0]), "unit": "mm"}

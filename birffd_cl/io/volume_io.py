@@ -91,6 +91,8 @@ SUPPORTED_FORMATS = (
 
 # --------------------------------------------------------------------------- format dispatch
 
+_ZARR_MARKERS = ("zarr.json", ".zgroup", ".zarray")  # a Zarr v3 or v2 store, whatever its name
+
 
 def _is_pattern(path: PathArg) -> bool:
     return bool(_PATTERN_RE.search(os.path.basename(os.fspath(path))))
@@ -114,7 +116,9 @@ def _detect(path: PathArg, *, for_write: bool) -> str:
                 "OpenImageIO knows (e.g. .png, .tif, .exr)",
             )
         return "pattern"
-    if os.path.basename(p.rstrip("/" + os.sep)).lower().endswith(".zarr"):
+    if os.path.basename(p.rstrip("/" + os.sep)).lower().endswith(".zarr") or (
+        os.path.isdir(p) and any(os.path.exists(os.path.join(p, m)) for m in _ZARR_MARKERS)
+    ):
         return "zarr"
     if not for_write and os.path.isdir(p):
         return "directory"
