@@ -74,7 +74,8 @@ def _parse_geometry(raw: dict[str, Any], path: PathArg) -> dict[str, Any]:
             raise VolumeFileError(path, f"malformed {key} metadata {raw[key]!r}")
         out[key.split(":", 1)[1]] = arr
     unit = raw.get("birffd:unit")
-    unit = json.loads(unit) if isinstance(unit, str) and unit[:1] in ('"', "n") else unit
+    if isinstance(unit, str) and (unit.startswith('"') or unit == "null"):  # JSON-encoded
+        unit = json.loads(unit)
     if unit is not None:
         try:
             out["unit"] = canonical_unit(unit)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.units import unit_scale
 from .common import _make_volume, _native
 from .errors import VolumeFileError, _check_claimed_size
 from .volume import Volume
@@ -158,6 +159,25 @@ def _set_nifti_header_info(hdr: Any, info: dict[str, Any], shape: tuple[int, ...
                 hdr[key] = info[key]
 
 
+_NIFTI_UNITS = {"m": "meter", "mm": "mm", "um": "micron"}
+_NIFTI_NEAREST = {"km": "m", "cm": "mm", "in": "mm", "nm": "um", "pm": "um"}
+
+
+def _nifti_affine_and_unit(volume: Volume) -> tuple[np.ndarray, str | None]:
+    """The affine and NIfTI unit name for `volume.unit` (None: unknown, header unchanged);
+    units NIfTI has no code for are converted to the nearest one (nm -> micron, cm -> mm)."""
+    unit = volume.unit
+    if unit is None:
+        return volume.affine, None
+    affine = volume.affine
+    if unit in _NIFTI_NEAREST:
+        target = _NIFTI_NEAREST[unit]
+        affine = affine.copy()
+        affine[:3, :] *= unit_scale(unit, target)
+        unit = target
+    return affine, _NIFTI_UNITS[unit]
+
+
 def _write_nifti(tmp: Path, volume: Volume, target: Path) -> None:
     """Write NIfTI with the Volume's own affine as sform and qform (codes from metadata).
 
@@ -189,7 +209,7 @@ def _write_nifti(tmp: Path, volume: Volume, target: Path) -> None:
     dim = list(info.get("dim", []))
     if arr.ndim == 4 and len(dim) == 5 and dim[3] == 1:
         arr = arr[:, :, :, None, :]
-    affine = volume.affine
+    affine, unit = _nifti_affine_and_unit(volume)
     cls = nib.Nifti2Image if max(arr.shape) > 32767 else nib.Nifti1Image
     img = cls(arr, affine)
     hdr = img.header
@@ -202,4 +222,6 @@ def _write_nifti(tmp: Path, volume: Volume, target: Path) -> None:
     img.set_sform(affine, code=scode)
     img.set_qform(affine, code=qcode)
     _set_nifti_header_info(hdr, info, arr.shape)
+    if unit is not None:  # the volume's own unit wins over the one it was read with
+        hdr.set_xyzt_units(unit, (info.get("xyzt_units") or [None, "sec"])[1] or "sec")
     nib.save(img, str(tmp))

@@ -93,6 +93,7 @@ def _write_npy(target: Path, volume: Volume, *, overwrite: bool) -> Path:
         "direction": np.asarray(volume.direction).tolist(),
         "shape": [int(s) for s in data.shape],
         "dtype": str(data.dtype),
+        "unit": volume.unit,
     }
     _check_target(side, overwrite=overwrite)
     with _atomic_file(target, overwrite=overwrite) as tmp:

@@ -377,15 +377,16 @@ def write_ome_zarr_into(directory: Path, volume: Volume, pyramid: int = 0) -> No
     meta = ngff_metadata(volume, pyramid + 1)
     group = zarr.open_group(str(directory), mode="w", zarr_format=2)
     chunks = [tuple(min(s, 128) for s in _chw(lv).shape) for lv in levels]
-    write_multiscale(
+    write_multiscale(  # the arrays, and metadata without translations (ome-zarr's API) ...
         [_chw(lv) for lv in levels],
         group,
         fmt=FormatV04(),
         axes=meta["axes"],
-        coordinate_transformations=meta["coordinate_transformations"],
         storage_options=[{"chunks": c} for c in chunks],
         name="image",
     )
+    paths = [d["path"] for d in _multiscales(dict(group.attrs))[0][0]["datasets"]]
+    write_ngff_metadata(group, volume, pyramid + 1, paths)  # ... then the whole geometry
     if volume.unit and volume.unit not in NGFF_UNITS:  # pragma: no cover - tables agree
         raise VolumeFileError(directory, f"unit {volume.unit!r} has no NGFF name")
 
