@@ -19,7 +19,7 @@ from ome_zarr.writer import write_image
 import birffd_cl as bf
 from birffd_cl.apps.cli import main
 from birffd_cl.core.grid import Grid
-from tests.microscopy import ORIGIN, SPACING, box_um, bump_document, bump_um, ramp, tolerance
+from tests.microscopy import ORIGIN, SHAPE, SPACING, box_um, bump_document, bump_um, ramp, tolerance
 from tests.microscopy import truth as world_truth
 
 logging.getLogger("ome_zarr").setLevel(logging.ERROR)  # "version mismatch" chatter
@@ -87,6 +87,13 @@ def test_image_written_by_ngff_zarr(tmp_path):
     assert vol.origin == pytest.approx((ORIGIN[0], ORIGIN[1] * 1e3, ORIGIN[2] * 1e3))
 
 
+def block_mean(data: np.ndarray) -> np.ndarray:
+    """2x2x2 means (numpy, float64), an odd length's last voxel dropped."""
+    z, y, x = (n // 2 * 2 for n in data.shape)
+    blocks = data[:z, :y, :x].reshape(z // 2, 2, y // 2, 2, x // 2, 2).astype(float)
+    return blocks.mean(axis=(1, 3, 5))
+
+
 def test_written_pyramid_read_by_ome_zarr(tmp_path):
     data = (ramp() * 10).astype(np.uint16)
     vol = bf.Volume(data, SPACING, ORIGIN, unit="um")
@@ -96,9 +103,7 @@ def test_written_pyramid_read_by_ome_zarr(tmp_path):
     assert len(arrays) == 3
     np.testing.assert_array_equal(arrays[0], data)
     # level 1 = 2x2x2 block means of level 0 (numpy here, independently)
-    z, y, x = (n // 2 * 2 for n in data.shape)
-    blocks = data[:z, :y, :x].reshape(z // 2, 2, y // 2, 2, x // 2, 2).astype(float)
-    np.testing.assert_array_equal(arrays[1], np.rint(blocks.mean(axis=(1, 3, 5))))
+    np.testing.assert_array_equal(arrays[1], np.rint(block_mean(data)))
     for k, t in enumerate(transforms):
         scale = next(v["scale"] for v in t if v["type"] == "scale")
         shift = next(v["translation"] for v in t if v["type"] == "translation")
@@ -152,6 +157,7 @@ def test_dask_warp_of_ome_zarr_in_world_space(tmp_path, capsys):
     assert mask.sum() > arrays[0].size // 2
     err = np.abs(arrays[0][mask] - want[mask]).max()
     assert err <= tolerance(in_grid, want), err
+    np.testing.assert_allclose(arrays[1], block_mean(arrays[0]), rtol=1e-6)
     for k in (1, 2):
         scale = next(v["scale"] for v in transforms[k] if v["type"] == "scale")
         assert scale == pytest.approx(np.array(scale0) * 2**k)
@@ -205,3 +211,36 @@ def test_bad_level_is_a_clean_cli_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "level 3 asked" in err and "Traceback" not in err
     assert not (tmp_path / "o.zarr").exists()
+
+
+@pytest.mark.parametrize("lead", ["t", "c"])
+def test_dask_warp_of_tczyx_input(tmp_path, lead):
+    """ome-zarr images with a leading time (length 1) or channel axis: the Dask path reads
+    them as (z, y, x[, c]) and gives warp()'s voxels."""
+    from birffd_cl.apps.distributed import warp_zarr
+
+    base = ramp(origin=ZERO)
+    data = np.stack([base, 2 * base]) if lead == "c" else base[None]
+    group = zarr.open_group(str(tmp_path / "in.zarr"), mode="w", zarr_format=2)
+    sx, sy, sz = SPACING
+    write_image(
+        data,
+        group,
+        axes=[lead, "z", "y", "x"],
+        fmt=FormatV04(),
+        scale={lead: 1.0, "z": sz, "y": sy, "x": sx},
+        axes_units=UM,
+        scale_factors=[],
+    )
+    vol = bf.read_volume(tmp_path / "in.zarr")
+    assert vol.data.shape == SHAPE + ((2,) if lead == "c" else ())
+    ffd = bf.load_lattice("bump")
+    out = tmp_path / "out.zarr"
+    warp_zarr(tmp_path / "in.zarr", out, ffd, chunks=8, scheduler="synchronous", ome=lead == "t")
+    got = bf.read_volume(out)
+    np.testing.assert_array_equal(got.data, bf.warp(vol, ffd))
+    assert got.spacing == pytest.approx(SPACING) and got.unit == "um"
+    if lead == "c":  # NGFF wants c before z: the Dask path refuses to write it
+        with pytest.raises(ValueError, match="2-channel"):
+            warp_zarr(tmp_path / "in.zarr", tmp_path / "o2.zarr", ffd, scheduler="synchronous")
+        assert not (tmp_path / "o2.zarr").exists()
