@@ -244,3 +244,19 @@ def test_dask_warp_of_tczyx_input(tmp_path, lead):
         with pytest.raises(ValueError, match="2-channel"):
             warp_zarr(tmp_path / "in.zarr", tmp_path / "o2.zarr", ffd, scheduler="synchronous")
         assert not (tmp_path / "o2.zarr").exists()
+
+
+def test_multiscale_wide_transformations_apply_after_the_dataset_ones(tmp_path):
+    """NGFF 0.4: `multiscales[0].coordinateTransformations` act after each dataset's."""
+    bf.write_volume(tmp_path / "m.zarr", bf.Volume(ramp(), SPACING, ORIGIN, unit="um"))
+    group = zarr.open_group(str(tmp_path / "m.zarr"), mode="r+")
+    attrs = dict(group.attrs)
+    attrs["multiscales"][0]["coordinateTransformations"] = [
+        {"type": "scale", "scale": [2.0, 3.0, 4.0]},
+        {"type": "translation", "translation": [1.0, -1.0, 0.5]},
+    ]
+    group.attrs.put(attrs)
+    vol = bf.read_volume(tmp_path / "m.zarr")
+    factor = np.array([4.0, 3.0, 2.0])  # x, y, z
+    assert vol.spacing == pytest.approx(np.array(SPACING) * factor)
+    assert vol.origin == pytest.approx(np.array(ORIGIN) * factor + [0.5, -1.0, 1.0])
