@@ -43,7 +43,7 @@ NGFF_UNITS = {
     "km": "kilometer",
     "in": "inch",
 }
-assert set(NGFF_UNITS) == set(MM_PER_UNIT)
+assert set(NGFF_UNITS) == set(MM_PER_UNIT), "every unit birffd knows has an NGFF name"
 _SPATIAL = ("z", "y", "x")
 
 
@@ -387,8 +387,6 @@ def write_ome_zarr_into(directory: Path, volume: Volume, pyramid: int = 0) -> No
     )
     paths = [d["path"] for d in _multiscales(dict(group.attrs))[0][0]["datasets"]]
     write_ngff_metadata(group, volume, pyramid + 1, paths)  # ... then the whole geometry
-    if volume.unit and volume.unit not in NGFF_UNITS:  # pragma: no cover - tables agree
-        raise VolumeFileError(directory, f"unit {volume.unit!r} has no NGFF name")
 
 
 def describe_zarr(path: PathArg, level: int = 0) -> dict:
