@@ -45,10 +45,13 @@ def cmd_warp(args) -> int:
 
     The parameter cube [0,1]^3 is the lattice's rest box, by default INPUT's world box
     (edge to edge); the control points are in world units (or fractions of the rest
-    box: "units": "box"; --fit maps any lattice onto INPUT's box). The output grid
-    defaults to the deformed region at the input spacing. Formats: .tif/.tiff, .exr,
-    .nii/.nii.gz, .vti, .npy, slice patterns (DIR/%04d.png) and, for input, directories
-    of slices. Writes are atomic; OUTPUT may not be INPUT (or any other input).
+    box: "units": "box"; a lattice whose "units" is a length, e.g. "mm", is converted to
+    INPUT's unit when that is known; --fit maps any lattice onto INPUT's box). The output
+    grid defaults to the deformed region at the input spacing. Formats: .tif/.tiff
+    (ImageJ and OME-TIFF voxel sizes kept), .exr, .nii/.nii.gz, .vti, .npy, .zarr
+    (OME-NGFF or the project's array; Zarr to Zarr runs on Dask), slice patterns
+    (DIR/%04d.png) and, for input, directories of slices. Writes are atomic; OUTPUT may
+    not be INPUT (or any other input).
 
     examples:
       birffd warp head.nii.gz warped.nii.gz --lattice figure2
@@ -56,11 +59,17 @@ def cmd_warp(args) -> int:
       birffd warp in.npy out.vti --lattice figure3 --output-shape 64,64,64 --jacobian jac.nii.gz
       birffd warp in.nii.gz out.nii.gz --lattice net.json --like reference.nii.gz
       birffd warp frog.vti bent.vti --lattice figure3 --fit
+      birffd warp cells.ome.zarr bent.ome.zarr --lattice net.json --pyramid 3
     """
-    if _is_zarr(args.input) or _is_zarr(args.output):
+    if _is_zarr(args.input) and _is_zarr(args.output):
         return cmd_warp_zarr(args)
-    from ..io.volume_io import read_volume
+    from ..io.volume_io import read_volume, write_volume
     from .jobs import FitError, run_warp_job
+
+    if args.pyramid and not _is_zarr(args.output):
+        raise UserError("--pyramid needs an OME-Zarr OUTPUT (.zarr)")
+    if args.level and not _is_zarr(args.input):
+        raise UserError("--level needs an OME-Zarr INPUT (.zarr)")
 
     t_start = time.perf_counter()
     check_backend(args)
@@ -69,14 +78,18 @@ def cmd_warp(args) -> int:
     volumes = []
 
     def read(path):  # the input, kept to name its dtype in an error
-        volumes.append(read_volume(path))
+        volumes.append(read_volume(path, level=args.level))
         return volumes[-1]
+
+    def write(path, volume):
+        return write_volume(path, volume, pyramid=args.pyramid)
 
     try:
         result = run_warp_job(
             job,
             device=args.device,
             read=read,
+            write=write,
             memory_limit=args.memory_limit,
             progress=True if show_progress(args) else None,
         )
@@ -283,10 +296,38 @@ def add_warp(sub) -> None:
     )
     add_flag(z, "--resume", "finish an interrupted run: skip the blocks already written")
     add_flag(z, "--force", "replace an existing Zarr output")
+    z.add_argument(
+        "--level",
+        type=_level,
+        default=0,
+        metavar="K",
+        help="read level K of an OME-Zarr INPUT's pyramid (default 0, the finest)",
+    )
+    z.add_argument(
+        "--pyramid",
+        type=_level,
+        default=0,
+        metavar="N",
+        help="write OUTPUT as OME-Zarr with N coarser levels (2x block means, each with its "
+        "voxel size in the metadata); a .ome.zarr name or an OME-Zarr INPUT also give "
+        "OME-Zarr",
+    )
     add_quiet(p)
 
 
 # ----------------------------------------------------------------------------- Zarr to Zarr
+
+
+def _level(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
 
 
 def _is_zarr(path: str) -> bool:
@@ -307,8 +348,6 @@ def cmd_warp_zarr(args) -> int:
     """`birffd warp in.zarr out.zarr`: chunked, out-of-core, on Dask."""
     from .distributed import warp_zarr
 
-    if not (_is_zarr(args.input) and _is_zarr(args.output)):
-        raise UserError("Zarr warps need a .zarr INPUT and a .zarr OUTPUT")
     for flag, value in (
         ("--jacobian", args.jacobian),
         ("--mass-preserving", args.mass_preserving),
@@ -320,13 +359,11 @@ def cmd_warp_zarr(args) -> int:
         raise UserError(f"{args.input}: no such Zarr array")
     ffd = load_lattice_arg(args.lattice)
     if args.fit:
-        import zarr
-
         from ..core.grid import Grid
-        from ..io.zarr_geometry import read_geometry
+        from ..io.zarr_store import open_input
 
-        src = zarr.open_array(args.input, mode="r")
-        ffd = _fit(ffd, Grid(src.shape[:3], **read_geometry(src.attrs)))
+        src, geom, _ = open_input(args.input, args.level)
+        ffd = _fit(ffd, Grid(src.shape[:3], **geom))
     chunks = args.chunks[0] if len(args.chunks) == 1 else args.chunks
     bar = None
     if show_progress(args):
@@ -353,6 +390,8 @@ def cmd_warp_zarr(args) -> int:
             **{keyword: getattr(args, flag) for flag, keyword in ZARR_KEYWORDS.items()},
             memory_limit=args.memory_limit or "auto",
             progress=progress,
+            level=args.level,
+            pyramid=args.pyramid,
         )
     except (FileExistsError, RuntimeError, ValueError) as exc:
         raise UserError(error_text(exc)) from None

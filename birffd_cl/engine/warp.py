@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, DTypeLike
 
 from ..core.grid import Grid
 from ..core.hints import Deformation, DeviceLike, Shape
+from ..core.lattice_units import in_unit
 from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
 from .launch import CUBIC_PAD
@@ -177,6 +178,7 @@ def _input_and_spec(
     the input's."""
     placement, output = split_grid_keywords(name, grid)
     data, in_grid = _as_data_and_grid(volume, **placement)
+    ffd = in_unit(ffd, getattr(volume, "unit", None))
     if sampled:
         options["out_dtype"] = output_dtype if output_dtype is not None else data.dtype
         options["channels"] = None if data.ndim == 3 else data.shape[3]
