@@ -4,6 +4,7 @@ volume larger than the workers' memory limit.
     python benchmarks/dask_scaling.py                    # 256^3 float32, chunks 64
     python benchmarks/dask_scaling.py --big              # + 1024^3 (4 GiB) under 1 GiB/worker
     python benchmarks/dask_scaling.py --size 192 --json out.json
+    python benchmarks/dask_scaling.py --external --codecs   # external scheduler; codecs
 
 The input (float32, a smooth phantom plus noise) is generated chunk by chunk into a Zarr
 array whose box is the net's bounds, and warped through the paper's Figure 3 net onto
@@ -15,6 +16,16 @@ the block phase (best run). Two thread set-ups: PoCL threads split between the w
 worker (so 2 workers use twice the cores). The big run samples each worker's RSS
 (psutil, every 50 ms) and the scheduler's view of worker memory, and checks that no
 worker was restarted.
+
+`--external` runs against an external cluster as users start one (a `dask scheduler`
+process and `dask worker --nworkers N` processes, N = 1 and 2, PoCL threads split between
+them) and reports the share of the block tasks' time spent on I/O and (de)compression
+(`read` + `write` of `warp_zarr`'s summary) against the warp itself. `--codecs` warps,
+on the 2-worker external cluster, an input and into an output both stored with each of
+zarr's default (zstd level 0, no shuffle), blosc-lz4 and blosc-zstd with byte shuffle,
+and no compression, and times reading the output back as a next stage would; the
+decompression share of a whole-array read is that read less reading the chunk files'
+bytes alone.
 """
 
 from __future__ import annotations
@@ -35,7 +46,7 @@ from birffd_cl.core.lattice import example_path, load_lattice
 from birffd_cl.engine.warp import PARAM_ERROR_BOUND, warp
 
 
-def make_input(path: str, n: int, chunk: int, ffd, seed: int = 0) -> tuple:
+def make_input(path: str, n: int, chunk: int, ffd, seed: int = 0, compressors="auto") -> tuple:
     """Write an n^3 float32 Zarr array chunk by chunk (never whole in memory)."""
     import zarr
 
@@ -49,6 +60,7 @@ def make_input(path: str, n: int, chunk: int, ffd, seed: int = 0) -> tuple:
         dtype="float32",
         overwrite=True,
         attributes=geometry_attrs(spacing, origin),
+        compressors=compressors,
     )
     rng = np.random.default_rng(seed)
     for k0 in range(0, n, chunk):
@@ -200,6 +212,122 @@ def scaling(args, ffd, tmp: str) -> dict:
     return result
 
 
+def io_share(summary: dict) -> float:
+    """Share of the block tasks' seconds spent reading (I/O + decompression) and writing
+    (compression + I/O), against warping."""
+    parts = [summary[k] for k in ("read", "warp", "write")]
+    return (parts[0] + parts[2]) / sum(parts)
+
+
+def external_env(workers: int) -> dict:
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    return {"POCL_MAX_PTHREAD_COUNT": threads, "POCL_CPU_MAX_CU_COUNT": threads}
+
+
+def external(args, ffd, tmp: str) -> dict:
+    """1 and 2 `dask worker` processes on an external `dask scheduler`."""
+    from birffd_cl.bench.cluster import process_cluster
+
+    src, dst = os.path.join(tmp, "ext-in.zarr"), os.path.join(tmp, "ext-out.zarr")
+    make_input(src, args.size, args.chunks, ffd)
+    table = {}
+    for workers in (1, 2):
+        with process_cluster(
+            os.path.join(tmp, f"cluster{workers}"), workers, external_env(workers)
+        ) as (
+            cl,
+            _,
+        ):
+            runs = [
+                warp_zarr(src, dst, ffd, chunks=args.chunks, scheduler=cl.address, overwrite=True)
+                for _ in range(1 + args.repeats)
+            ]
+        best = max(runs[1:], key=lambda r: r["mvoxel_per_s"])
+        table[str(workers)] = {
+            "best_mvoxel_s": best["mvoxel_per_s"],
+            "warmup_mvoxel_s": runs[0]["mvoxel_per_s"],
+            "task_seconds": {k: round(best[k], 3) for k in ("read", "warp", "write")},
+            "io_share": io_share(best),
+        }
+        print(
+            f"external  workers={workers}: {best['mvoxel_per_s']:7.1f} Mvoxel/s; I/O and "
+            f"(de)compression {100 * io_share(best):.0f}% of task time "
+            f"{table[str(workers)]['task_seconds']}",
+            flush=True,
+        )
+    table["ratio"] = table["2"]["best_mvoxel_s"] / table["1"]["best_mvoxel_s"]
+    print(f"external  2-worker / 1-worker ratio: {table['ratio']:.2f}", flush=True)
+    shutil.rmtree(src)
+    shutil.rmtree(dst, ignore_errors=True)
+    return table
+
+
+def codec_choices() -> dict:
+    from zarr.codecs import BloscCodec
+
+    return {
+        "zarr default (zstd-0)": "auto",
+        "blosc-lz4 shuffle": BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
+        "blosc-zstd shuffle": BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
+        "none": None,
+    }
+
+
+def _read_files(path: str) -> float:
+    t0 = time.perf_counter()
+    for root, _, names in os.walk(path):
+        for name in names:
+            with open(os.path.join(root, name), "rb") as fh:
+                fh.read()
+    return time.perf_counter() - t0
+
+
+def codecs(args, ffd, tmp: str) -> dict:
+    """Each codec for the input and the (intermediate) output, on 2 external workers."""
+    import zarr
+
+    from birffd_cl.bench.cluster import process_cluster
+
+    table = {}
+    with process_cluster(os.path.join(tmp, "cluster-codecs"), 2, external_env(2)) as (cl, _):
+        for name, codec in codec_choices().items():
+            src, dst = os.path.join(tmp, "c-in.zarr"), os.path.join(tmp, "c-out.zarr")
+            make_input(src, args.size, args.chunks, ffd, compressors=codec)
+            runs = [
+                warp_zarr(
+                    src, dst, ffd, chunks=args.chunks, scheduler=cl.address, overwrite=True,
+                    compressors=codec,
+                )
+                for _ in range(1 + args.repeats)
+            ]  # fmt: skip
+            best = max(runs[1:], key=lambda r: r["mvoxel_per_s"])
+            files = _read_files(dst)
+            t0 = time.perf_counter()
+            out = zarr.open_array(dst, mode="r")[...]
+            whole = time.perf_counter() - t0
+            disk = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(dst) for f in fs)
+            row = {
+                "mvoxel_s": best["mvoxel_per_s"],
+                "seconds": best["seconds"],
+                "task_seconds": {k: round(best[k], 3) for k in ("read", "warp", "write")},
+                "io_share": io_share(best),
+                "read_back_s": whole,
+                "read_back_decompress_s": max(0.0, whole - files),
+                "output_bytes_ratio": disk / out.nbytes,
+            }
+            table[name] = row
+            print(
+                f"codec {name:22s}: {row['mvoxel_s']:6.1f} Mvoxel/s, I/O+codec "
+                f"{100 * row['io_share']:3.0f}% of task time {row['task_seconds']}; output "
+                f"{100 * row['output_bytes_ratio']:.0f}% of raw, read back {whole:.2f} s "
+                f"({row['read_back_decompress_s']:.2f} s decompressing)",
+                flush=True,
+            )
+            shutil.rmtree(src)
+            shutil.rmtree(dst, ignore_errors=True)
+    return table
+
+
 def big(args, ffd, tmp: str) -> dict:
     from dask.utils import parse_bytes
 
@@ -275,6 +403,8 @@ def main(argv=None) -> int:
     ap.add_argument("--big-chunks", type=int, default=128)
     ap.add_argument("--memory-limit", default="1GiB", help="per-worker limit of the big run")
     ap.add_argument("--skip-scaling", action="store_true")
+    ap.add_argument("--external", action="store_true", help="external scheduler, 1 and 2 workers")
+    ap.add_argument("--codecs", action="store_true", help="input/output codecs, 2 external workers")
     ap.add_argument("--tmp", default=None, help="folder for the Zarr arrays")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -291,6 +421,10 @@ def main(argv=None) -> int:
     try:
         if not args.skip_scaling:
             record["scaling"] = scaling(args, ffd, tmp)
+        if args.external:
+            record["external"] = external(args, ffd, tmp)
+        if args.codecs:
+            record["codecs"] = codecs(args, ffd, tmp)
         if args.big:
             record["big"] = big(args, ffd, tmp)
     finally:

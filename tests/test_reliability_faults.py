@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -205,7 +206,7 @@ def test_build_failure_through_the_cli(monkeypatch, capsys, tmp_path, small_inpu
         lambda name: "this is not OpenCL C;" if name == "warp.cl" else real(name),
     )
     monkeypatch.setattr(rt, "_programs", {})
-    monkeypatch.setattr(rt, "_kernels", {})
+    monkeypatch.setattr(rt, "_local", threading.local())
     out = tmp_path / "out.nii.gz"
     err = one_line_exit_2(capsys, "warp", small_input, out, "-l", "figure2")
     assert "OpenCL build of warp failed" in err and "--backend numpy is the fallback" in err

@@ -332,13 +332,11 @@ def cmd_warp_zarr(args) -> int:
         raise UserError(f"{args.input}: no such Zarr array")
     ffd = load_lattice_arg(args.lattice)
     if args.fit:
-        import zarr
-
         from ..core.grid import Grid
-        from ..io.zarr_geometry import read_geometry
+        from .dask_store import open_input_array
 
-        src = zarr.open_array(args.input, mode="r")
-        ffd = _fit(ffd, Grid(src.shape[:3], **read_geometry(src.attrs)))
+        src, geom = open_input_array(args.input)
+        ffd = _fit(ffd, Grid(src.shape[:3], **geom))
     chunks = args.chunks[0] if len(args.chunks) == 1 else args.chunks
     bar = None
     if show_progress(args):

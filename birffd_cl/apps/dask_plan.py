@@ -43,41 +43,24 @@ class Settings:
     backend: str
     device: str | None
 
-    @property
-    def ffd(self):
-        return self.spec.deformation
-
-    @property
-    def wmap(self) -> WarpMap:
-        return self.spec.map
-
-    @property
-    def in_grid(self) -> Grid:
-        return self.spec.in_grid
-
-    @property
-    def out_grid(self) -> Grid:
-        return self.spec.out_grid
-
-    @property
-    def order(self) -> int:
-        return self.spec.order
-
-    @property
-    def mode(self) -> str:
-        return self.spec.mode
-
-    @property
-    def cval(self) -> float:
-        return self.spec.cval
+    def __getattr__(self, name):
+        """`ffd`, `wmap`, `in_grid`, `out_grid`, `order`, `mode`, `cval`, `channels`: the
+        spec's (`deformation`, `map` and the same names)."""
+        attr = _FROM_SPEC.get(name)  # before `self.spec`: unpickling asks for names first
+        if attr is None:
+            raise AttributeError(name)
+        return getattr(self.spec, attr)
 
     @property
     def out_dtype(self) -> str:
         return self.spec.out_dtype.str
 
-    @property
-    def channels(self) -> int:
-        return self.spec.channels
+
+_FROM_SPEC = {
+    "ffd": "deformation",
+    "wmap": "map",
+    **{k: k for k in ("in_grid", "out_grid", "order", "mode", "cval", "channels")},
+}
 
 
 @dataclass(frozen=True)
@@ -287,25 +270,10 @@ def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None)
 
 
 def _make_settings(
-    shape,
-    dtype,
-    ffd,
-    *,
-    order,
-    mode,
-    cval,
-    spacing,
-    origin,
-    output_shape,
-    output_spacing,
-    output_origin,
-    like,
-    output_dtype,
-    backend,
-    device,
-    direction=None,
-    output_direction=None,
-):
+    shape, dtype, ffd, *, spacing, origin, backend, device, direction=None, **options
+) -> Settings:
+    """The `Settings` of a warp of an input of `shape`/`dtype`; `options` are
+    `WarpSpec.for_array`'s (order, mode, cval, output grid, output_dtype)."""
     if device is not None and not isinstance(device, str):
         raise TypeError(
             "device must be a device spec string such as '0:0' (a pyopencl "
@@ -316,21 +284,7 @@ def _make_settings(
     in_grid = Grid(
         shape[:3], 1.0 if spacing is None else spacing, 0.0 if origin is None else origin, direction
     )
-    spec = WarpSpec.build(
-        ffd,
-        in_grid,
-        order=order,
-        mode=mode,
-        cval=cval,
-        backend=backend,
-        out_dtype=output_dtype if output_dtype is not None else dtype,
-        channels=None if len(shape) == 3 else int(shape[3]),
-        output_shape=output_shape,
-        output_spacing=output_spacing,
-        output_origin=output_origin,
-        output_direction=output_direction,
-        like=like,
-    )
+    spec = WarpSpec.for_array(ffd, in_grid, shape, dtype, backend=backend, **options)
     return Settings(spec=spec, in_dtype=np.dtype(dtype).str, backend=backend, device=device)
 
 

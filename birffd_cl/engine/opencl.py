@@ -1,4 +1,14 @@
-"""OpenCL runtime: device choice, PoCL's compile cache, programs built once, kernels kept."""
+"""OpenCL runtime: device choice, PoCL's compile cache, programs built once, kernels kept.
+
+Programs are built once per (source, options, device) and shared by the threads of a
+process; `Kernel` objects are per thread (a kernel's arguments are state: two threads
+setting them at once would launch each other's). Fork: PoCL's CPU driver runs kernels on
+threads it starts when its devices are first listed, and `fork()` copies only the calling
+thread, so in a child forked after that a new context's kernels never finish (measured,
+PoCL 3.0: `event.wait()` hangs, whether the pthread or the basic device). The child drops
+the parent's runtimes without releasing them and refuses OpenCL with `OpenCLForkError`;
+a child forked before any device use, or started by spawn/forkserver, builds its own.
+"""
 
 from __future__ import annotations
 
@@ -30,6 +40,16 @@ class OpenCLUnavailableError(HintedError, RuntimeError):
     hint names the numpy backend, the fallback."""
 
     cli_hint = CLI_FALLBACK
+
+
+class OpenCLForkError(OpenCLUnavailableError):
+    """This process was forked from one that had started OpenCL: PoCL cannot run here."""
+
+    hint = (
+        "start the worker processes with multiprocessing.get_context('forkserver') or "
+        "'spawn' (or fork before the first warp), or use backend='numpy'"
+    )
+    cli_hint = hint
 
 
 class OpenCLRuntimeError(OpenCLUnavailableError):
@@ -148,12 +168,13 @@ class Runtime:
     device: object
     queue: object
     _programs: dict = field(default_factory=dict)
-    _kernels: dict = field(default_factory=dict)
+    _local: threading.local = field(default_factory=threading.local)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def kernel(self, program: str, name: str, defines: dict | None = None):
         """The `Kernel` object `name` of `program` built with `defines` and the shared
-        constants (`build_options`; built once, kept)."""
+        constants (`build_options`; the program built once per runtime, the kernel made
+        once per thread, both kept)."""
         import pyopencl as cl
 
         options = build_options(defines)
@@ -182,12 +203,12 @@ class Runtime:
                     err.build_log = log
                     raise err from exc
                 self._programs[key] = prg
-            kkey = (key, name)
-            kern = self._kernels.get(kkey)
-            if kern is None:
-                kern = getattr(prg, name)
-                self._kernels[kkey] = kern
-            return kern
+        kernels = self._local.__dict__.setdefault("kernels", {})
+        kern = kernels.get((key, name))
+        if kern is None:
+            kern = cl.Kernel(prg, name)
+            kernels[(key, name)] = kern
+        return kern
 
     @property
     def description(self) -> dict:
@@ -206,10 +227,41 @@ class Runtime:
 
 _RUNTIMES: dict = {}
 _RUNTIMES_LOCK = threading.Lock()
+_FORK = {"devices_pid": None, "forked_from": None}
+"""`devices_pid`: the process that first listed the devices (PoCL started its threads
+there); `forked_from`: set in a child forked after that."""
+
+
+def _after_fork_in_child() -> None:
+    """Drop the parent's runtimes (never released here: that would call into PoCL state
+    whose threads are gone) and refuse OpenCL if the parent had started PoCL."""
+    global _RUNTIMES_LOCK
+    import ctypes
+
+    for rt in _RUNTIMES.values():
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(rt))  # kept for good: never released
+    _RUNTIMES.clear()
+    _RUNTIMES_LOCK = threading.Lock()
+    if _FORK["devices_pid"] is not None and _FORK["forked_from"] is None:
+        _FORK["forked_from"] = _FORK["devices_pid"]
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def _refuse_after_fork() -> None:
+    if _FORK["forked_from"] is not None:
+        raise OpenCLForkError(
+            f"OpenCL cannot run in this process (pid {os.getpid()}): it was forked from "
+            f"process {_FORK['forked_from']} after that one had started OpenCL, and PoCL's "
+            "device threads do not survive fork() (its kernels would never finish)"
+        )
 
 
 def list_devices() -> list[tuple[int, int, object]]:
     """All OpenCL devices as `(platform index, device index, device)`."""
+    _refuse_after_fork()
     ensure_pocl_cache_dir()
     try:
         import pyopencl as cl
@@ -224,6 +276,8 @@ def list_devices() -> list[tuple[int, int, object]]:
             cli_hint=f"install one: {INSTALL_HINT}; {CLI_FALLBACK}",
         ) from exc
     out = []
+    if _FORK["devices_pid"] is None:
+        _FORK["devices_pid"] = os.getpid()
     for pi, platform in enumerate(platforms):
         try:
             devices = platform.get_devices()

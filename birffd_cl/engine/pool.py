@@ -107,8 +107,17 @@ class HostPool:
             self._idle.clear()
             self._idle_bytes = 0
 
+    def _after_fork_in_child(self) -> None:
+        """A new lock (another thread may have held the old one at the fork) and no idle
+        buffers (the child's copies of the parent's)."""
+        self._lock = threading.Lock()
+        self._idle = OrderedDict()
+        self._idle_bytes = 0
+
 
 POOL = HostPool()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=POOL._after_fork_in_child)
 
 
 def empty(shape, dtype) -> np.ndarray:

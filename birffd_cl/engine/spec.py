@@ -101,6 +101,20 @@ class WarpSpec:
             channels is not None,
         )
 
+    @classmethod
+    def for_array(
+        cls, deformation, in_grid: Grid, shape, dtype, *, output_dtype=None, **options
+    ) -> WarpSpec:
+        """`build` for an input array of `shape` `(z, y, x[, c])` and `dtype`: the output
+        dtype defaults to the input's, a 4th axis is the channels."""
+        return cls.build(
+            deformation,
+            in_grid,
+            out_dtype=output_dtype if output_dtype is not None else dtype,
+            channels=None if len(shape) == 3 else int(shape[3]),
+            **options,
+        )
+
     @property
     def in_grid(self) -> Grid:
         return self.map.in_grid
