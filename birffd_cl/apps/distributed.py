@@ -284,10 +284,11 @@ def warp_zarr(
     t_start = time.perf_counter()
     src, geom = open_input_array(input_path)
     options = _with_defaults(options)
-    given = [k for k in geom if options[k] is not None]
+    placed = {k: geom[k] for k in ("spacing", "origin", "direction")}
+    given = [k for k in placed if options[k] is not None]
     if given:
         raise TypeError(f"warp_zarr takes {', '.join(given)} from the input's attributes")
-    settings = _make_settings(src.shape, src.dtype, ffd, **{**options, **geom})
+    settings = _make_settings(src.shape, src.dtype, ffd, **{**options, **placed})
     if isinstance(chunks, int):
         chunks = (chunks,) * 3
     chunk_shape = tuple(
