@@ -207,9 +207,13 @@ def scaling(args, ffd, tmp: str) -> dict:
         result[f"ratio_{setup}"] = ratio
         print(f"{setup:10s} 2-worker / 1-worker ratio: {ratio:.2f}", flush=True)
     print(f"in-memory warp() on one process: {in_memory:.1f} Mvoxel/s", flush=True)
-    shutil.rmtree(src)
-    shutil.rmtree(dst, ignore_errors=True)
+    remove(src, dst)
     return result
+
+
+def remove(*paths: str) -> None:
+    for path in paths:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def io_share(summary: dict) -> float:
@@ -257,8 +261,7 @@ def external(args, ffd, tmp: str) -> dict:
         )
     table["ratio"] = table["2"]["best_mvoxel_s"] / table["1"]["best_mvoxel_s"]
     print(f"external  2-worker / 1-worker ratio: {table['ratio']:.2f}", flush=True)
-    shutil.rmtree(src)
-    shutil.rmtree(dst, ignore_errors=True)
+    remove(src, dst)
     return table
 
 
@@ -323,8 +326,7 @@ def codecs(args, ffd, tmp: str) -> dict:
                 f"({row['read_back_decompress_s']:.2f} s decompressing)",
                 flush=True,
             )
-            shutil.rmtree(src)
-            shutil.rmtree(dst, ignore_errors=True)
+            remove(src, dst)
     return table
 
 
@@ -387,8 +389,7 @@ def big(args, ffd, tmp: str) -> dict:
         f"restarted={restarted}",
         flush=True,
     )
-    shutil.rmtree(src)
-    shutil.rmtree(dst, ignore_errors=True)
+    remove(src, dst)
     return result
 
 

@@ -328,16 +328,15 @@ def warp(
     """
     t_start = time.perf_counter()
     data, in_grid = _as_data_and_grid(volume, spacing, origin, direction)
-    spec = WarpSpec.for_array(
+    spec = WarpSpec.build(
         ffd,
         in_grid,
-        data.shape,
-        data.dtype,
-        output_dtype=output_dtype,
         order=order,
         mode=mode,
         cval=cval,
         backend=backend,
+        out_dtype=output_dtype if output_dtype is not None else data.dtype,
+        channels=None if data.ndim == 3 else data.shape[3],
         mass_preserving=mass_preserving,
         rest_box=rest_box,
         output_shape=output_shape,
