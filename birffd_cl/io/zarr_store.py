@@ -113,9 +113,11 @@ def _grid_like(grid, shape, unit) -> SimpleNamespace:
     )
 
 
-def create_output(root, *, ome: bool, grid, unit, shape, chunks, dtype, fill_value, attributes):
+def create_output(
+    root, *, ome: bool, grid, unit, shape, chunks, dtype, fill_value, attributes, compressors="auto"
+):
     """Create `warp_zarr`'s empty output (level 0 of an NGFF group, with its metadata, or
-    the project's array with ``unit`` beside its geometry)."""
+    the project's array with ``unit`` beside its geometry); `compressors` as zarr's."""
     import zarr
 
     attributes = {**attributes, "unit": unit}
@@ -127,6 +129,7 @@ def create_output(root, *, ome: bool, grid, unit, shape, chunks, dtype, fill_val
             dtype=dtype,
             fill_value=fill_value,
             attributes=attributes,
+            compressors=compressors,
         )
     like = _grid_like(grid, shape, unit)
     if like.channels > 1:
@@ -145,6 +148,7 @@ def create_output(root, *, ome: bool, grid, unit, shape, chunks, dtype, fill_val
         fill_value=fill_value,
         attributes=attributes,
         chunk_key_encoding={"name": "v2", "separator": "/"},
+        compressors=compressors,
     )
     write_ngff_metadata(group, like, 1, [LEVEL_PATH.format(0)])
     return arr
