@@ -8,10 +8,18 @@
 // column lattice's u cell is the first along the point's column whose quadric u parameter
 // is in [0, 1] (the two ends extrapolate). The global parameter is (slab + local) / count.
 //
+// A lattice whose rest positions are not the regular grid of its rest box (a finite apex's
+// frustum, or rest positions given) has a rest lattice phi_rest: its header's float 6 is 1
+// and its L * M * N rest cells of REST_BLOCK floats follow the cell blocks, each the 8
+// homogeneous control points (w q, w) in rest-box parameters q, [i][j][k] in C order. The
+// stage's output is then phi_rest of the global parameters (lattice_rest_v, after the
+// stage rule: identity lanes keep the identity, nearest clamps the global parameters).
+//
 // Defines, shared with the host, which passes them to every build (birffd_cl/engine/
 // opencl.py, shared_defines; the fallbacks below carry the same values): the stage kinds
 // LATTICE_SINGLE (one map), LATTICE_PLANE, LATTICE_COLUMN (birffd_cl/engine/stages.py),
-// plus those of closed_form.cl (BLOCK_SIZE, PLANES_PER_AXIS, PLANE_*).
+// REST_BLOCK (floats of a rest cell, stages.REST_BLOCK), plus those of closed_form.cl
+// (BLOCK_SIZE, PLANES_PER_AXIS, PLANE_*).
 
 #ifndef LATTICE_SINGLE
 #define LATTICE_SINGLE 0
@@ -21,6 +29,9 @@
 #endif
 #ifndef LATTICE_COLUMN
 #define LATTICE_COLUMN 2
+#endif
+#ifndef REST_BLOCK
+#define REST_BLOCK 32
 #endif
 
 
@@ -151,4 +162,110 @@ inline void lattice_inverse_v(constant const float *cells, int kind, int l, int 
     *s = (convert_float8(sa) + ls) * (scale.x / (float)l);
     *t = (convert_float8(sb) + lt) * (scale.y / (float)m);
     *u = (convert_float8(sc) + lu) * (scale.z / (float)n);
+}
+
+// A rest cell (REST_BLOCK floats) at local parameters on 8 lanes: the rest-box parameters.
+inline void rest_point_v(constant const float *r, float8 s, float8 t, float8 u, float8 *qx,
+                         float8 *qy, float8 *qz)
+{
+    float8 hx = (float8)(0.0f), hy = (float8)(0.0f), hz = (float8)(0.0f);
+    float8 hw = (float8)(0.0f);
+    for (int i = 0; i < 2; ++i) {
+        float8 bi = i ? s : 1.0f - s;
+        for (int j = 0; j < 2; ++j) {
+            float8 bij = bi * (j ? t : 1.0f - t);
+            for (int k = 0; k < 2; ++k) {
+                float8 b = bij * (k ? u : 1.0f - u);
+                constant const float *c = r + 4 * (4 * i + 2 * j + k);
+                hx += b * c[0];
+                hy += b * c[1];
+                hz += b * c[2];
+                hw += b * c[3];
+            }
+        }
+    }
+    *qx = hx / hw;
+    *qy = hy / hw;
+    *qz = hz / hw;
+}
+
+// Cell index of global parameters g along an axis of `count` cells (NaN: cell 0).
+inline int8 rest_cell(float8 g, int count)
+{
+    return clamp(convert_int8_sat(floor(g * (float)count)), 0, count - 1);
+}
+
+// A stage with a rest lattice (header float 6): its lanes not mapped by the identity
+// (`ident`) go from the global parameters p = g * scale to phi_rest(g) * scale, in place,
+// each lane through the rest cell floor(g * count) (clamped: off the cube the outer cells
+// extrapolate). The lanes' cells are taken one distinct cell at a time.
+inline void lattice_rest_v(constant const float *cells, constant const float *hdr, int8 ident,
+                           float3 scale, float8 *s, float8 *t, float8 *u)
+{
+    if (hdr[6] == 0.0f)
+        return;
+    int l = (int)hdr[1], m = (int)hdr[2], n = (int)hdr[3];
+    constant const float *rest = cells + l * m * n * BLOCK_SIZE;
+    float8 gs = *s / scale.x, gt = *t / scale.y, gu = *u / scale.z;
+    int8 ca = rest_cell(gs, l), cb = rest_cell(gt, m), cc = rest_cell(gu, n);
+    float8 ls = gs * (float)l - convert_float8(ca), lt = gt * (float)m - convert_float8(cb);
+    float8 lu = gu * (float)n - convert_float8(cc);
+    int8 todo = ~ident;
+    int as[8], bs[8], cs[8], todos[8];
+    vstore8(ca, 0, as);
+    vstore8(cb, 0, bs);
+    vstore8(cc, 0, cs);
+    for (int lane = 0; lane < 8; ++lane) {
+        vstore8(todo, 0, todos);
+        if (!todos[lane])
+            continue;
+        int a = as[lane], b = bs[lane], c = cs[lane];
+        int8 mine = todo & (ca == a) & (cb == b) & (cc == c);
+        float8 qx, qy, qz;
+        rest_point_v(rest + ((a * m + b) * n + c) * REST_BLOCK, ls, lt, lu, &qx, &qy, &qz);
+        *s = select(*s, qx * scale.x, mine);
+        *t = select(*t, qy * scale.y, mine);
+        *u = select(*u, qz * scale.z, mine);
+        todo &= ~mine;
+    }
+}
+
+// det d phi_rest / d g (rest-box over global parameters) at g clamped to the cube.
+inline float lattice_rest_det(constant const float *cells, int l, int m, int n, float3 g)
+{
+    g = clamp(g, 0.0f, 1.0f);
+    int a = clamp((int)floor(g.x * (float)l), 0, l - 1);
+    int b = clamp((int)floor(g.y * (float)m), 0, m - 1);
+    int c = clamp((int)floor(g.z * (float)n), 0, n - 1);
+    float3 p = (float3)(g.x * (float)l - (float)a, g.y * (float)m - (float)b,
+                        g.z * (float)n - (float)c);
+    constant const float *r = cells + l * m * n * BLOCK_SIZE + ((a * m + b) * n + c) * REST_BLOCK;
+    float4 h = (float4)(0.0f), ds = (float4)(0.0f), dt = (float4)(0.0f), du = (float4)(0.0f);
+    for (int i = 0; i < 2; ++i)
+        for (int j = 0; j < 2; ++j)
+            for (int k = 0; k < 2; ++k) {
+                float bs = i ? p.x : 1.0f - p.x, bt = j ? p.y : 1.0f - p.y;
+                float bu = k ? p.z : 1.0f - p.z;
+                float es = i ? 1.0f : -1.0f, et = j ? 1.0f : -1.0f, eu = k ? 1.0f : -1.0f;
+                float4 cv = vload4(4 * i + 2 * j + k, r);
+                h += bs * bt * bu * cv;
+                ds += es * bt * bu * cv;
+                dt += bs * et * bu * cv;
+                du += bs * bt * eu * cv;
+            }
+    float3 q = h.xyz / h.w;
+    float3 js = (ds.xyz - ds.w * q) / h.w, jt = (dt.xyz - dt.w * q) / h.w;
+    float3 ju = (du.xyz - du.w * q) / h.w;
+    return dot(js, cross(jt, ju)) * (float)(l * m * n);
+}
+
+// The global parameters (unscaled) of a lattice stage at one point x of its input.
+inline float3 lattice_global(constant const float *cells, constant const float *hdr, float3 x,
+                             float3 scale)
+{
+    float8 s, t, u;
+    lattice_inverse_v(cells, (int)hdr[0], (int)hdr[1], (int)hdr[2], (int)hdr[3],
+                      (float8)(x.x), (float8)(x.y), (float8)(x.z), (float3)(1.0f),
+                      PLANE_AT(hdr + 16, x.x, x.y, x.z) / scale.z, &s, &t, &u);
+    return (float3)(s.s0, t.s0, u.s0);
 }

@@ -3,7 +3,8 @@
 // interpolation.cl. Mirrored by birffd_cl/reference.py and birffd_cl/warpmap.py.
 //
 // The constant buffer holds a header of STAGE_HEADER floats per stage (kind, L, M, N, offset
-// of the stage's cell blocks, identity outside its cube, 2 spare, the rows (c, x, y, z) of
+// of the stage's cell blocks, identity outside its cube, rest cells follow (lattice.cl),
+// 1 spare, the rows (c, x, y, z) of
 // its scaled rest-box parameters, and for stage 0 the rows of output index -> input
 // index, used where it is the identity), the index map [M | c] (INDEX_MAP_FLOATS = 12 floats,
 // row-major 3 x 4), then the blocks of stage 0 (at STAGE_BASE), stage 1, ...: one block
@@ -92,7 +93,7 @@
 #define VECTOR_SAMPLING 1
 #endif
 #if STAGE_HEADER != 32
-#error "a stage header is kind, L, M, N, offset, identity, 2 spare and two 3 x 4 blocks"
+#error "a stage header is kind, L, M, N, offset, identity, rest, 1 spare and two 3 x 4 blocks"
 #endif
 // Stage 0 alone and the identity outside its cube: those voxels take the input index of
 // their own point (the header's output-index -> input-index rows), exactly.
@@ -363,7 +364,9 @@ inline void stage_v(constant const float *blk, int k, floatV x, floatV y, floatV
         lattice_inverse_v(cells, kind, (int)hdr[1], (int)hdr[2], (int)hdr[3], x, y, z, n,
                           rest_u, s, t, u);
     }
-    stage_rule_v(hdr, x, y, z, s, t, u, n, ok);
+    int8 ident = stage_rule_v(hdr, x, y, z, s, t, u, n, ok);
+    if (kind != LATTICE_SINGLE)
+        lattice_rest_v(cells, hdr, ident, n, s, t, u);
 }
 
 // det d(param)/d(input) of stage k at its input point x, whose parameters (unscaled) are p:
@@ -376,6 +379,8 @@ inline float stage_det(constant const float *blk, int k, float3 x, float3 p, flo
     if (kind == LATTICE_SINGLE)
         return k == 0 ? inverse_jacobian_det(cells, x) : inverse_jacobian_det_q(cells, x, 1);
     int l = (int)hdr[1], m = (int)hdr[2], n = (int)hdr[3];
+    if (hdr[6] != 0.0f)  // p is phi_rest's: the cell needs the global parameters
+        p = lattice_global(cells, hdr, x, scale);
     int off = p.x < 0.0f || p.x > 1.0f || p.y < 0.0f || p.y > 1.0f || p.z < 0.0f
               || p.z > 1.0f;
     if (off && hdr[5] != 0.0f) {
@@ -385,7 +390,8 @@ inline float stage_det(constant const float *blk, int k, float3 x, float3 p, flo
     int a = clamp((int)floor(p.x * (float)l), 0, l - 1);
     int b = clamp((int)floor(p.y * (float)m), 0, m - 1);
     int c = clamp((int)floor(p.z * (float)n), 0, n - 1);
-    return inverse_jacobian_det_q(lat_cell(cells, a, b, c, m, n), x, 1) / (float)(l * m * n);
+    float det = inverse_jacobian_det_q(lat_cell(cells, a, b, c, m, n), x, 1) / (float)(l * m * n);
+    return hdr[6] != 0.0f ? det * lattice_rest_det(cells, l, m, n, p) : det;
 }
 
 #if LATTICE0 || LATER_LATTICES
@@ -403,6 +409,7 @@ inline int map_point(constant const float *blk, float3 x, float3 n, float3 *pn, 
                       PLANE_AT(STAGE_HDR(blk, 0) + 16, x.x, x.y, x.z) / first_n.z, &s, &t,
                       &u);
     ident = stage_rule_v(STAGE_HDR(blk, 0), px, py, pz, &s, &t, &u, first_n, &ok);
+    lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, &s, &t, &u);
 #else
     float3 p0 = scaled_inverse(STAGE0(blk), x, first_n);
     s = (floatV)(p0.x);
@@ -506,6 +513,7 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
                           &u);
         int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), &s, &t, &u,
                                   first_n, &ok);
+        lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, &s, &t, &u);
 #else
         floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
         floatV u = row_param(&ru, 2, x, first_n.z);

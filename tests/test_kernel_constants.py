@@ -70,6 +70,7 @@ def test_shared_defines_are_the_python_constants():
         "LATTICE_SINGLE": stages.SINGLE,
         "LATTICE_PLANE": stages.PLANE,
         "LATTICE_COLUMN": stages.COLUMN,
+        "REST_BLOCK": stages.REST_BLOCK,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,

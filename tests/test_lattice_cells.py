@@ -128,7 +128,7 @@ def test_invalid_lattices_are_refused_with_the_cell():
     lat = bumped_column()
     cp = lat.control_points.copy()
     cp[2, 2, 2, 0] += 1.0  # a vertex off its column line
-    with pytest.raises(bf.NotBirationalError, match="cell"):
+    with pytest.raises(bf.NotBirationalError, match=r"vertex \(2, 2, 2\) is off the line"):
         solve_lattice(cp)
     with pytest.raises(bf.NotBirationalError, match="outer faces at rest"):
         off = np.zeros((5, 5, 5))

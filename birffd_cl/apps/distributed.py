@@ -406,7 +406,7 @@ def warp_dask(
     wmap = settings.wmap
     name = "birffd-warp-" + tokenize(
         src_token,
-        [st.blocks for st in wmap.stage_list],
+        [(st.blocks, st.rest_blocks) for st in wmap.stage_list],
         wmap.index_map,
         wmap.scale,
         wmap.det_scale,

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .columns import check_apex, check_order, column_rest, find_apex
 from .geometry import fit_plane
 from .solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, as_box, solve
 
@@ -152,6 +153,11 @@ class BirationalLattice:
     rest: np.ndarray | None = field(default=None, repr=False)
     rest_box: tuple[np.ndarray, np.ndarray] | None = None
     outside: str = "none"
+    rest_lattice: BirationalLattice | None = field(default=None, repr=False)
+    """The lattice of the rest positions where they are not the regular grid of the rest
+    box (`D = φ ∘ φ_rest⁻¹`); `None`: `φ_rest` is the rest box's affine map."""
+    apex: np.ndarray | None = None
+    """A column lattice's finite apex `V` (`None`: at infinity, or a plane lattice)."""
 
     @property
     def cells(self) -> tuple[int, int, int]:
@@ -170,7 +176,12 @@ class BirationalLattice:
         return f"BirationalLattice(kind={self.kind!r}, cells={self.cells})"
 
     def with_rest_box(self, rest_box) -> BirationalLattice:
-        """The same lattice on another rest box (`None`: the volume's box)."""
+        """The same lattice on another rest box (`None`: the volume's box; a lattice with
+        rest positions keeps them, and the box must hold them)."""
+        if self.rest_lattice is not None:
+            if rest_box is None:
+                return self
+            _check_rest_in_box(self.rest, as_box(rest_box), DEFAULT_TOL)
         return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
 
     # -- parameters <-> cells
@@ -290,11 +301,15 @@ class BirationalLattice:
         return self.rest_box
 
     def deform(self, xyz, *, backend: str = "numpy") -> np.ndarray:
-        """`D(x) = φ(B⁻¹(x))` (NaN outside the rest box; the identity there with
+        """`D(x) = φ(φ_rest⁻¹(x))`, `φ_rest = B` the rest box's map unless the rest positions
+        are not its regular grid (NaN outside the rest lattice; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
         x = np.asarray(xyz, dtype=float)
-        p = (x - lo) / (hi - lo)
+        if self.rest_lattice is None:
+            p = (x - lo) / (hi - lo)
+        else:
+            p = self.rest_lattice.inverse(x, backend=backend)
         out = self.forward(p, backend=backend)
         with np.errstate(invalid="ignore"):
             off = ~np.all((p >= 0) & (p <= 1), axis=1)
@@ -302,12 +317,15 @@ class BirationalLattice:
         return out
 
     def deform_inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
-        """`D⁻¹(x) = B(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
+        """`D⁻¹(x) = φ_rest(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
         x = np.asarray(xyz, dtype=float)
         p = self.inverse(x, backend=backend)
-        out = lo + p * (hi - lo)
+        if self.rest_lattice is None:
+            out = lo + p * (hi - lo)
+        else:
+            out = self.rest_lattice.forward(p, backend=backend)
         with np.errstate(invalid="ignore"):
             off = ~np.all((p >= 0) & (p <= 1), axis=1)
         out[off] = x[off] if self.outside == "identity" else np.nan
@@ -325,7 +343,8 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
             p = np.empty((a.size, 3))
             p[:, axis] = side
             p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
-            moved = float(np.abs(lat.forward(p) - (lo + p * (hi - lo))).max())
+            at_rest = lo + p * (hi - lo) if lat.rest_lattice is None else lat.rest_lattice.forward(p)
+            moved = float(np.abs(lat.forward(p) - at_rest).max())
             if moved > tol * diameter:
                 face = f"{'stu'[axis]} = {int(side)}"
                 raise NotBirationalError(
@@ -333,6 +352,45 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
                     f"{face} moves by up to {moved:.3g} (tolerance {tol * diameter:.3g}); "
                     "move only interior vertices"
                 )
+
+
+def _check_rest_in_box(rest: np.ndarray, box, tol: float) -> None:
+    lo, hi = box
+    pts = rest.reshape(-1, 3)
+    slack = tol * float(np.linalg.norm(hi - lo))
+    out = np.maximum(lo - pts, pts - hi).max(axis=1)
+    if out.max() > slack:
+        n = int(np.argmax(out))
+        vertex = tuple(int(i) for i in np.unravel_index(n, rest.shape[:3]))
+        raise NotBirationalError(
+            f"rest vertex {vertex} at {pts[n].tolist()} lies outside the rest box "
+            f"{lo.tolist()}..{hi.tolist()} by {out[n]:.3g}: the rest box must hold the rest "
+            "lattice"
+        )
+
+
+def _rest_lattice(rest, cp, rest_box, free0, multipliers, tol):
+    """`(rest vertices, rest box, rest lattice or None)`: `None` where the rest positions
+    are the regular grid of the rest box (`φ_rest` is then the box's affine map)."""
+    shape = cp.shape[:3]
+    if rest is None:
+        return (None if rest_box is None else _regular_grid(rest_box, shape)), rest_box, None
+    rest = _as_vertices(rest)
+    if rest.shape != cp.shape:
+        raise NotBirationalError(f"rest positions have shape {rest.shape}, the lattice {cp.shape}")
+    if rest_box is None:
+        pts = rest.reshape(-1, 3)
+        rest_box = (pts.min(axis=0), pts.max(axis=0))
+    box = as_box(rest_box)
+    diameter = float(np.ptp(rest.reshape(-1, 3), axis=0).max())
+    if np.allclose(rest, _regular_grid(box, shape), atol=tol * diameter, rtol=0):
+        return rest, box, None
+    _check_rest_in_box(rest, box, tol)
+    try:
+        lat = solve_lattice(rest, free0, tol=tol, rest_box=box, multipliers=multipliers)
+    except NotBirationalError as exc:
+        raise NotBirationalError(f"the rest lattice: {exc.message}") from None
+    return rest, box, lat
 
 
 def solve_lattice(
@@ -344,42 +402,33 @@ def solve_lattice(
     rest_box=None,
     multipliers=None,
     outside: str = "none",
+    apex=None,
 ) -> BirationalLattice:
     """Classify, glue and solve a lattice of `(L+1, M+1, N+1, 3)` vertices.
 
     `free_weights` are cell `(0, 0, 0)`'s `(w000, w100, w010, w001)`; `multipliers` (three
     lists of `L`, `M`, `N` numbers) the ratio a new slab's first free weight takes where
     no neighbour fixes it (default 1). `rest` are the rest positions of the vertices
-    (default: the regular grid of `rest_box`); `outside="identity"` makes the deformation
-    the identity outside the lattice, and is refused unless the outer faces stay at rest.
-    Raises `NotBirationalError` naming the cell, the face and the property that fails.
+    (default: the regular grid of `rest_box`; other positions make a rest lattice of the
+    same free weights, `D = φ ∘ φ_rest⁻¹`, inside `rest_box`, default their box);
+    `outside="identity"` makes the deformation the identity outside the lattice, and is
+    refused unless the outer faces stay at rest. `apex` (a point) checks that every s- and
+    t-plane passes through it (a column lattice's apex; found from the vertices when not
+    given). Raises `NotBirationalError` naming the cell, the face and the property that
+    fails.
     """
     cp = _as_vertices(control_points)
     if outside not in ("none", "identity"):
         raise ValueError(f'outside must be "none" or "identity", got {outside!r}')
     shape = cp.shape[:3]
-    if rest_box is None and rest is not None:
-        r = np.asarray(rest, dtype=float).reshape(-1, 3)
-        rest_box = (r.min(axis=0), r.max(axis=0))
-    if rest is None and rest_box is not None:
-        rest = _regular_grid(rest_box, shape)
-    if rest is not None:
-        rest = _as_vertices(rest)
-        if rest.shape != cp.shape:
-            raise NotBirationalError(
-                f"rest positions have shape {rest.shape}, the lattice {cp.shape}"
-            )
-        if not np.allclose(
-            rest,
-            _regular_grid(as_box(rest_box), shape),
-            atol=tol * float(np.ptp(rest.reshape(-1, 3), axis=0).max()),
-        ):
-            raise NotBirationalError(
-                "rest positions other than the regular grid of the rest box are not "
-                "supported yet: the warp samples the input at B(φ⁻¹(X)), B the rest box"
-            )
-    kind = _kind_of(cp, tol)
     free0 = np.ones(4) if free_weights is None else np.asarray(free_weights, dtype=float)
+    rest, rest_box, rest_lat = _rest_lattice(rest, cp, rest_box, free0, multipliers, tol)
+    kind = _kind_of(cp, tol)
+    if apex is not None:
+        apex = np.asarray(apex, dtype=float).reshape(3)
+        check_apex(cp, apex, tol)
+    elif kind == "column" and shape != (2, 2, 2):
+        apex = find_apex(cp, tol)
     cells: dict = {}
     for a, b, c in itertools.product(*(range(n - 1) for n in shape)):
         free = _free_from_neighbours(cells, a, b, c, free0, multipliers)
@@ -408,6 +457,8 @@ def solve_lattice(
         rest,
         None if rest_box is None else as_box(rest_box),
         outside,
+        rest_lat,
+        apex,
     )
     if outside == "identity":
         if lat.rest_box is None:
@@ -448,37 +499,45 @@ def column_lattice(
     cells,
     *,
     direction=None,
+    apex=None,
     offsets=None,
     free_weights=None,
     outside: str | None = None,
     tol: float = DEFAULT_TOL,
 ) -> BirationalLattice:
-    """A column lattice on `rest_box` with `cells` `(L, M, N)` (`V` at infinity).
+    """A column lattice on `rest_box` with `cells` `(L, M, N)`.
 
-    The vertices start on the regular grid of the rest box and each slides along its
-    column, parallel to `direction` (±z, the `u` axis; default +z), by `offsets`
-    `(L+1, M+1, N+1)` world distances (default 0): a displacement along one direction,
-    e.g. to flatten a curved layer. With only interior vertices moved the outer faces stay
-    fixed, and `outside` defaults to "identity" (the deformation is the identity outside
-    the lattice: a local deformation).
+    `V` at infinity (default): the vertices start on the regular grid of the rest box and
+    each slides along its column, parallel to `direction` (±z, the `u` axis; default +z),
+    by `offsets` `(L+1, M+1, N+1)` world distances (default 0): a displacement along one
+    direction, e.g. to flatten a curved layer. A finite `apex` `V` (below or above the
+    box along z): the rest lattice is the frustum of lines from `V` through the regular
+    grid of the box's face farther from `V`, cut by the regular `z` planes
+    (`columns.column_rest`), and each vertex slides along its line by `offsets`, positive
+    away from `V`: a radial deformation, growing or shrinking a region about `V`. With
+    only interior vertices moved the outer faces stay fixed, and `outside` defaults to
+    "identity" (the deformation is the identity outside the lattice: a local
+    deformation).
     """
     lo, hi = as_box(rest_box)
     shape = tuple(int(n) + 1 for n in np.broadcast_to(cells, (3,)))
-    grid = _regular_grid((lo, hi), shape)
+    if apex is not None and direction is not None:
+        raise NotBirationalError(
+            "give a column lattice's direction (apex at infinity) or its apex, not both"
+        )
+    grid, dirs = column_rest(lo, hi, shape, apex=apex, direction=direction)
     off = np.zeros(shape) if offsets is None else np.asarray(offsets, dtype=float)
     if off.shape != shape:
         raise NotBirationalError(f"offsets must have shape {shape}, got {off.shape}")
-    d = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, float)
-    d = d / np.linalg.norm(d)
-    if not np.allclose(d[:2], 0.0, atol=1e-12):
-        raise NotBirationalError(
-            "a column lattice on a rest box slides its vertices along its columns, the u (z) "
-            f"axis: direction must be ±z, got {d.tolist()}"
-        )
-    cp = grid + off[..., None] * d
+    if not np.all(np.isfinite(off)):
+        raise NotBirationalError("offsets must be finite")
+    cp = grid + off[..., None] * dirs[:, :, None, :]
+    check_order(grid, cp, dirs, apex, tol)
     interior_only = not (
         np.any(off[[0, -1]]) or np.any(off[:, [0, -1]]) or np.any(off[:, :, [0, -1]])
     )
     if outside is None:
         outside = "identity" if interior_only else "none"
-    return solve_lattice(cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside)
+    return solve_lattice(
+        cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside, apex=apex
+    )

@@ -113,6 +113,7 @@ def shared_defines() -> dict[str, int]:
         "LATTICE_SINGLE": stages.SINGLE,
         "LATTICE_PLANE": stages.PLANE,
         "LATTICE_COLUMN": stages.COLUMN,
+        "REST_BLOCK": stages.REST_BLOCK,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,

@@ -129,6 +129,7 @@ def jacobian_planes(wmap, z_range, *, cval) -> np.ndarray:
         p, ident = st.inverse(p, with_identity=True)
         with np.errstate(invalid="ignore"):
             inside &= ident | np.all((p >= 0.0) & (p <= 1.0), axis=1)
+        p = st.rest_forward(p, ident, np.ones(3))
     out = np.full(len(x), float(cval))
     if inside.any():
         det = wmap.inverse_jacobian_det(x[inside])

@@ -22,6 +22,9 @@ from ..core.cells import BirationalLattice
 SINGLE, PLANE, COLUMN = 0, 1, 2
 A0, A1 = closed_form.PLANE_NAMES.index("A0"), closed_form.PLANE_NAMES.index("A1")
 KIND_CODES = {"plane": PLANE, "column": COLUMN}
+REST_BLOCK = 32
+"""Floats of a rest cell: 8 homogeneous control points `(w q, w)` (lattice.cl's
+REST_BLOCK, passed to every build by `opencl.shared_defines`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +39,11 @@ class Stage:
     identity_outside: bool
     to_rest: np.ndarray
     """4x4: stage input coordinates to rest-box parameters, `(1, p) = to_rest @ (1, x)`."""
+    rest_blocks: np.ndarray | None = None
+    """`(L*M*N, REST_BLOCK)` for a lattice with a rest lattice (`φ_rest`, not the rest
+    box's map): each rest cell's homogeneous control points `(w q, w)` in rest-box
+    parameters `q`, `[i][j][k]` in C order. `rest_forward` takes the stage's global
+    parameters there."""
 
     def cell_index(self, a, b, c):
         _, m, n = self.cells
@@ -108,6 +116,33 @@ class Stage:
         )
         return first, us[np.arange(len(x)), first]
 
+    def rest_forward(self, p: np.ndarray, ident: np.ndarray, scale) -> np.ndarray:
+        """Rest-box parameters `φ_rest(g)` (scaled) of the global parameters `p = g scale`
+        (scaled) of the points not mapped by the identity (`ident`); unchanged without a
+        rest lattice. The cell is `floor(g n)` clamped (NaN: cell 0), so points off the
+        cube extrapolate its outer cells, as the kernels' `lattice_rest_v`."""
+        if self.rest_blocks is None:
+            return p
+        g = p / scale
+        q, _ = self._rest_eval(g)
+        return np.where(ident[:, None], p, q * scale)
+
+    def _rest_eval(self, g: np.ndarray):
+        n = np.array(self.cells, float)
+        scaled = g * n
+        idx = np.clip(np.floor(np.nan_to_num(scaled)), 0, n - 1).astype(int)
+        blk = self.rest_blocks[self.cell_index(idx[:, 0], idx[:, 1], idx[:, 2])]
+        q, jac = rational_trilinear(blk.reshape(len(g), 8, 4), scaled - idx)
+        return q, jac * n[None, None, :]
+
+    def rest_det(self, g: np.ndarray) -> np.ndarray:
+        """`det d φ_rest / d g` (rest-box over global parameters) at `g` clamped to the
+        cube; 1 without a rest lattice."""
+        if self.rest_blocks is None:
+            return np.ones(len(g))
+        _, jac = self._rest_eval(np.clip(g, 0.0, 1.0))
+        return np.linalg.det(jac)
+
     def locate_cells(self, x: np.ndarray) -> np.ndarray:
         """Flat cell index of each point (0 for a single map)."""
         if self.kind == SINGLE:
@@ -127,18 +162,52 @@ class Stage:
             sel = cells == cell
             det[sel] = np.linalg.det(closed_form.inverse_jacobian(self.blocks[cell], x[sel]))
         det /= float(np.prod(self.cells))
+        if self.rest_blocks is not None:
+            det *= self.rest_det(self.inverse(x))
         if self.identity_outside:
-            p = self.inverse(x)
-            with np.errstate(invalid="ignore"):
-                off = ~np.all((p >= 0) & (p <= 1), axis=1)
+            _, off = self.inverse(x, with_identity=True)
             det[off] = np.linalg.det(self.to_rest[1:, 1:])
         return det
+
+
+def rational_trilinear(blocks: np.ndarray, local: np.ndarray):
+    """Rational trilinear maps `(n, 8, 4)` (homogeneous `(w q, w)`, `[i][j][k]` in C
+    order) at local parameters `(n, 3)`: the points `(n, 3)` and `d q / d local`
+    `(n, 3, 3)`."""
+    b = np.stack([1.0 - local, local], axis=1)  # (n, 2, 3): B_i of each axis
+    db = np.array([-1.0, 1.0])
+    h = np.zeros((len(local), 4))
+    dh = np.zeros((len(local), 3, 4))
+    for n, (i, j, k) in enumerate(np.ndindex(2, 2, 2)):
+        bi, bj, bk = b[:, i, 0], b[:, j, 1], b[:, k, 2]
+        c = blocks[:, n]
+        h += (bi * bj * bk)[:, None] * c
+        dh[:, 0] += (db[i] * bj * bk)[:, None] * c
+        dh[:, 1] += (bi * db[j] * bk)[:, None] * c
+        dh[:, 2] += (bi * bj * db[k])[:, None] * c
+    w = h[:, 3:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = h[:, :3] / w
+        jac = (dh[:, :, :3] - dh[:, :, 3:] * q[:, None, :]) / w[:, None, :]
+    return q, np.swapaxes(jac, 1, 2)
 
 
 def _values(blocks: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Plane values `(n, 3, 6)` of per-point blocks `(n, BLOCK_SIZE)` at points `(n, 3)`."""
     pl = blocks.reshape(len(blocks), 3, closed_form.PLANES_PER_AXIS, 4)
     return pl[..., 0] + np.einsum("napk,nk->nap", pl[..., 1:], x)
+
+
+def rest_blocks(rest: BirationalLattice, box) -> np.ndarray:
+    """`(L*M*N, REST_BLOCK)`: each cell of `rest` as homogeneous `(w q, w)` with `q` its
+    control points in the parameters of `box`."""
+    lo, hi = box
+    out = []
+    for cell in rest.cell_maps:
+        w = cell.weights[..., None] / np.abs(cell.weights).max()  # float32's range
+        q = (cell.control_points - lo) / (hi - lo)
+        out.append(np.concatenate([w * q, w], axis=-1).reshape(REST_BLOCK))
+    return np.stack(out)
 
 
 def make_stage(m, h: np.ndarray) -> Stage:
@@ -153,6 +222,9 @@ def make_stage(m, h: np.ndarray) -> Stage:
         blocks = np.stack(
             [closed_form.compose_affine(c.inverse_coefficients(), h) for c in m.cell_maps]
         )
-        return Stage(KIND_CODES[m.kind], m.cells, blocks, -1, m.outside == "identity", to_rest)
+        rest = None if m.rest_lattice is None else rest_blocks(m.rest_lattice, (lo, hi))
+        return Stage(
+            KIND_CODES[m.kind], m.cells, blocks, -1, m.outside == "identity", to_rest, rest
+        )
     block = closed_form.compose_affine(m.inverse_coefficients(), h)
     return Stage(SINGLE, (1, 1, 1), block[None], m.quadric_axis, False, to_rest)

@@ -32,7 +32,7 @@ from .stages import SINGLE, Stage, make_stage
 
 STAGE_HEADER = 32
 """Floats of each stage's header at the start of the kernels' constant buffer: kind, L, M,
-N, offset of its blocks, identity outside, 2 spare, its scaled `to_rest` rows (3x4), and
+N, offset of its blocks, identity outside, rest cells follow the blocks (1/0), 1 spare, its scaled `to_rest` rows (3x4), and
 for stage 0 the output-index -> input-index rows (3x4) its identity voxels use."""
 INDEX_MAP_FLOATS = 12
 """Floats of the index map `[M | c]` after the stage blocks (every kernel build's
@@ -164,11 +164,11 @@ class WarpMap:
         planning input regions only: a sample outside the chain's domain can only widen a
         region, and a domain thinner than the samples' spacing is not lost."""
         maps = self.chain.maps
-        x = maps[0].forward(np.asarray(p, dtype=float))
+        x = _rest_box_forward(maps[0], np.asarray(p, dtype=float))
         for m in maps[1:]:
             lo, hi = m.rest_box
             with np.errstate(all="ignore"):
-                x = m.forward((x - lo) / (hi - lo))
+                x = _rest_box_forward(m, (x - lo) / (hi - lo))
         return x
 
     def voxel_box(self, plo, phi, stencil: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -198,6 +198,7 @@ class WarpMap:
             ok, clamped = _stage_ok(p, scale, mode, valid)
             p = np.where(ident[:, None], p, clamped)
             valid = np.where(ident, valid, ok)
+            p = st.rest_forward(p, ident, scale)
         f = self.input_index(p)
         if self.direct_identity:
             direct = x @ self.to_index[:, 1:].T + self.to_index[:, 0]
@@ -224,6 +225,7 @@ class WarpMap:
                     with np.errstate(invalid="ignore"):
                         q[~np.all((q >= 0.0) & (q <= 1.0), axis=1)] = np.nan
                 p = np.where(ident[:, None], p, q)
+            p = st.rest_forward(p, ident, np.ones(3))
         return p
 
     def inverse_jacobian_det(self, x: np.ndarray, mode: str = "constant") -> np.ndarray:
@@ -235,13 +237,15 @@ class WarpMap:
             p, ident = st.inverse(p, with_identity=True)
             if mode == "nearest":
                 p = np.where(ident[:, None], p, np.clip(p, 0.0, 1.0))
+            p = st.rest_forward(p, ident, np.ones(3))
         return det
 
     def kernel_buffer(self, unit_scale: bool = False) -> tuple[np.ndarray, int]:
         """The kernels' constant buffer and stage 0's `AFFINE_MASK`.
 
         Layout: a header of `STAGE_HEADER` floats per stage, the index map `[M | c]`, then
-        each stage's cell blocks. Stage 0 of one map is normalised by `kernel_block` (its
+        each stage's cell blocks (and after them its rest cells, `Stage.rest_blocks`, where
+        header float 6 is 1). Stage 0 of one map is normalised by `kernel_block` (its
         affine axes exact); every other block only rescaled into float32's range.
         `unit_scale`: the last stage's parameters unscaled (the Jacobian kernel)."""
         header, blocks, offset, mask = [], [], 0, 0
@@ -257,10 +261,11 @@ class WarpMap:
                 cells = [closed_form.fit_float32(b) for b in st.blocks]
             to_rest = st.to_rest[1:] * scale[:, None]  # rows (c, x, y, z) of scale * p
             direct = self.to_index if k == 0 else np.zeros((3, 4))
+            rest = 0.0 if st.rest_blocks is None else 1.0
             header.append(
                 np.concatenate(
                     [
-                        [st.kind, *st.cells, start + offset, float(st.identity_outside), 0.0, 0.0],
+                        [st.kind, *st.cells, start + offset, float(st.identity_outside), rest, 0.0],
                         to_rest.reshape(12),
                         direct.reshape(12),
                     ]
@@ -268,6 +273,9 @@ class WarpMap:
             )
             blocks.extend(cells)
             offset += closed_form.BLOCK_SIZE * len(cells)
+            if st.rest_blocks is not None:  # lattice.cl's rest cells, after the inverse's
+                blocks.extend(st.rest_blocks)
+                offset += st.rest_blocks.size
         values = np.concatenate([*header, self.index_map.reshape(INDEX_MAP_FLOATS), *blocks])
         return values, mask
 
@@ -283,6 +291,19 @@ class WarpMap:
             "LAT0_N": first.cells[2],
             "LATER_LATTICES": int(later),
         }
+
+
+def _rest_box_forward(m, p: np.ndarray) -> np.ndarray:
+    """`D(B(p))` of rest-box parameters: `φ(p)`, or for a lattice with a rest lattice
+    `φ(φ_rest⁻¹(B p))` (the identity off it where the lattice is; else both extrapolated)."""
+    rest = getattr(m, "rest_lattice", None)
+    if rest is None:
+        return m.forward(p)
+    lo, hi = m.rest_box
+    x = lo + p * (hi - lo)
+    if m.outside == "identity":
+        return m.deform(x)
+    return m.forward(rest.inverse(x))
 
 
 def _stage_ok(p, scale, mode, valid):
