@@ -22,6 +22,16 @@ def bumped_column(seed=0, amount=3.0):
     return column_lattice((LO, HI), (4, 4, 4), offsets=off)
 
 
+APEX = np.array([15.0, 25.0, -30.0])
+
+
+def radial_column(seed=0, amount=3.0):
+    """Interior vertices slid along their lines through a finite apex below the box."""
+    off = np.zeros((5, 5, 5))
+    off[1:4, 1:4, 1:4] = np.random.default_rng(seed).uniform(-amount, amount, (3, 3, 3))
+    return column_lattice((LO, HI), (4, 4, 4), apex=APEX, offsets=off)
+
+
 def tilted_planes():
     sp = [(-x0, 1, 0.02 * i, 0) for i, x0 in enumerate([0, 10, 20, 30, 40])]
     tp = [(-y0, 0.01 * i, 1, 0) for i, y0 in enumerate([0, 11, 22, 33, 44])]
@@ -29,7 +39,8 @@ def tilted_planes():
     return plane_lattice(sp, tp, up, free_weights=(1, 1.2, 0.9, 1.1))
 
 
-LATTICES = {"plane": tilted_planes, "column": bumped_column}
+LATTICES = {"plane": tilted_planes, "column": bumped_column, "apex": radial_column}
+KINDS = {"plane": "plane", "column": "column", "apex": "column"}
 
 
 @pytest.mark.parametrize("kind", LATTICES)
@@ -37,7 +48,7 @@ def test_cells_glue_continuously(kind):
     """On every shared face the two cells' forward maps agree (measured 1e-14 of the size;
     stated 1e-11)."""
     lat = LATTICES[kind]()
-    assert lat.kind == kind and lat.cells == (4, 4, 4)
+    assert lat.kind == KINDS[kind] and lat.cells == (4, 4, 4)
     g = np.linspace(0, 1, 7)
     a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
     worst = 0.0
@@ -70,6 +81,13 @@ def test_each_cell_is_the_papers_map(kind):
         alone = bf.solve(lat.control_points[a : a + 2, b : b + 2, c : c + 2], cell.free_weights)
         np.testing.assert_allclose(alone.weights, cell.weights, rtol=1e-12)
         assert cell.kind in (("111",) if kind == "plane" else ("111", "112"))
+    if kind == "apex":  # and so is each cell of the rest frustum
+        for idx in itertools.product(range(4), repeat=3):
+            cell = lat.rest_lattice.cell(*idx)
+            a, b, c = idx
+            net = lat.rest[a : a + 2, b : b + 2, c : c + 2]
+            alone = bf.solve(net, cell.free_weights)
+            np.testing.assert_allclose(alone.weights, cell.weights, rtol=1e-12)
 
 
 @pytest.mark.parametrize("kind", LATTICES)

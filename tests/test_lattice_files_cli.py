@@ -424,7 +424,7 @@ def test_keyframe_failure_names_the_time():
 
     a, b = apex_lattice((20, 22, 200), 0.24), apex_lattice((60, -30, 100), 0.4)
     assert a.kind == b.kind == "column"
-    with pytest.raises(KeyframeError, match=r"time 1 .*cell \("):
+    with pytest.raises(KeyframeError, match=r"time 1 .*(cell|vertex) \("):
         frame_at([(0, a), (2, b)], 1.0)
     with pytest.raises(KeyframeError, match="different sizes"):
         frame_at([(0, a), (1, column_lattice((LO, HI), (3, 2, 2)))], 0.5)

@@ -18,12 +18,12 @@ from birffd_cl.core.chain import compose
 from birffd_cl.core.grid import Grid
 from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, jacobian_map, warp
 from tests.test_chain import h
-from tests.test_lattice_cells import HI, LO, bumped_column, tilted_planes
+from tests.test_lattice_cells import HI, LO, bumped_column, radial_column, tilted_planes
 
 GRID = Grid((48, 44, 40), (1, 1, 1), (0.5, 0.5, 0.5))  # its world box is the lattices' (LO, HI)
 BIG = Grid((60, 56, 52), (1, 1, 1), (-5.5, -5.5, -5.5))  # 6 voxels around it
 TRILINEAR_H = (1 / 1.7**2 + 1 / 1.3**2 + 1 / 1.1**2) / 8
-LATTICES = {"plane": tilted_planes, "column": bumped_column}
+LATTICES = {"plane": tilted_planes, "column": bumped_column, "apex": radial_column}
 
 
 def volume(grid=GRID):

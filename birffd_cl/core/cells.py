@@ -142,6 +142,21 @@ def _check_orientation(cells: dict) -> None:
             )
 
 
+def _pick(vs: np.ndarray) -> np.ndarray:
+    """The slab of each point from its local parameter in every slab `(n, count)`: the
+    first that holds it (the first slab also below 0, the last also above 1), else the
+    nearest (a point on a shared face may round just outside both slabs)."""
+    count = vs.shape[1]
+    with np.errstate(invalid="ignore"):
+        hold = (vs >= 0) & (vs <= 1)
+        hold[:, 0] |= vs[:, 0] < 0
+        hold[:, -1] |= vs[:, -1] > 1
+        dist = np.maximum(np.maximum(-vs, vs - 1), 0.0)
+    nearest = np.argmin(np.where(np.isnan(dist), np.inf, dist), axis=1)
+    first = hold.argmax(axis=1)
+    return np.clip(np.where(hold.any(axis=1), first, nearest), 0, count - 1)
+
+
 @dataclass(frozen=True, eq=False)
 class BirationalLattice:
     """`L x M x N` glued birational cells; `forward`/`inverse` act on global parameters."""
@@ -222,45 +237,18 @@ class BirationalLattice:
         x = np.asarray(xyz, dtype=float)
         nl, nm, nn = self.cells
         idx = np.zeros((len(x), 3), int)
-        for axis, count in ((0, nl), (1, nm)):
-            best = np.full(len(x), -1)
-            for a in range(count):
+        for axis in (0, 1) if self.kind == "column" else (0, 1, 2):
+            vs = []
+            for a in range(self.cells[axis]):
                 key = [0, 0, 0]
                 key[axis] = a
-                v = self.cell(*key).inverse(x)[:, axis]
-                with np.errstate(invalid="ignore"):
-                    hit = (best < 0) & (v >= 0) & (v <= 1)
-                    if a == 0:
-                        hit |= (best < 0) & (v < 0)
-                    if a == count - 1:
-                        hit |= (best < 0) & (v > 1)
-                best[hit] = a
-            idx[:, axis] = np.maximum(best, 0)
-        if self.kind == "plane":
-            best = np.full(len(x), -1)
-            for c in range(nn):
-                v = self.cell(0, 0, c).inverse(x)[:, 2]
-                with np.errstate(invalid="ignore"):
-                    hit = (best < 0) & (
-                        ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
-                    )
-                best[hit] = c
-            idx[:, 2] = np.maximum(best, 0)
-        else:
-            best = np.full(len(x), -1)
-            for c in range(nn):
-                for ab in {tuple(r) for r in idx[:, :2]}:
-                    sel = np.all(idx[:, :2] == ab, axis=1) & (best < 0)
-                    if not sel.any():
-                        continue
-                    v = self.cell(*ab, c).inverse(x[sel])[:, 2]
-                    with np.errstate(invalid="ignore"):
-                        hit = (
-                            ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
-                        )
-                    where = np.flatnonzero(sel)[hit]
-                    best[where] = c
-            idx[:, 2] = np.maximum(best, 0)
+                vs.append(self.cell(*key).inverse(x)[:, axis])
+            idx[:, axis] = _pick(np.stack(vs, axis=1))
+        if self.kind == "column":
+            for ab in {tuple(r) for r in idx[:, :2]}:
+                sel = np.all(idx[:, :2] == ab, axis=1)
+                vs = [self.cell(*ab, c).inverse(x[sel])[:, 2] for c in range(nn)]
+                idx[sel, 2] = _pick(np.stack(vs, axis=1))
         local = self._by_cell(idx, (len(x), 3), lambda cell, sel: cell.inverse(x[sel]))
         return idx, local
 
@@ -343,7 +331,9 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
             p = np.empty((a.size, 3))
             p[:, axis] = side
             p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
-            at_rest = lo + p * (hi - lo) if lat.rest_lattice is None else lat.rest_lattice.forward(p)
+            at_rest = (
+                lo + p * (hi - lo) if lat.rest_lattice is None else lat.rest_lattice.forward(p)
+            )
             moved = float(np.abs(lat.forward(p) - at_rest).max())
             if moved > tol * diameter:
                 face = f"{'stu'[axis]} = {int(side)}"

@@ -20,6 +20,10 @@ from .solver import NotBirationalError
 UP = np.array([0.0, 0.0, 1.0])
 
 
+def _point(v) -> str:
+    return "(" + ", ".join(f"{float(c):.6g}" for c in v) + ")"
+
+
 def _diameter(pts: np.ndarray) -> float:
     return float(np.ptp(pts.reshape(-1, 3), axis=0).max()) or 1.0
 
@@ -50,7 +54,7 @@ def column_rest(lo, hi, shape, apex=None, direction=None) -> tuple[np.ndarray, n
         raise NotBirationalError(f"apex must be a finite point (x, y, z), got {apex!r}")
     if lo[2] <= v[2] <= hi[2]:
         raise NotBirationalError(
-            f"the apex {v.tolist()} lies inside the lattice's u range (z from {lo[2]:g} to "
+            f"the apex {_point(v)} lies inside the lattice's u range (z from {lo[2]:g} to "
             f"{hi[2]:g}): its lines would cross inside the lattice; put the apex below the "
             "u = 0 face or above the u = 1 face of the rest box"
         )
@@ -156,13 +160,13 @@ def check_apex(cp: np.ndarray, apex, tol: float) -> None:
         miss = abs(plane[0] + plane[1:] @ v) / np.linalg.norm(plane[1:])
         if miss > tol * diameter:
             raise NotBirationalError(
-                f"the {'st'[axis]}-plane {a} misses the apex {v.tolist()} by {miss:.3g}: "
+                f"the {'st'[axis]}-plane {a} misses the apex {_point(v)} by {miss:.3g}: "
                 "every s- and t-plane of a column lattice passes through its apex"
             )
     pts, dirs = _lines(cp, tol)
     along = np.einsum("abck,abk->abc", cp - v, dirs)
     if not (np.all(along > tol * diameter) or np.all(along < -tol * diameter)):
         raise NotBirationalError(
-            f"the apex {v.tolist()} lies inside the lattice (between the vertices of a "
+            f"the apex {_point(v)} lies inside the lattice (between the vertices of a "
             "column): every vertex must lie on the same side of it"
         )

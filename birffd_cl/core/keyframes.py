@@ -20,8 +20,9 @@ Lattices of cells (same cells and `outside`): two plane lattices through their s
 boundaries (each fitted from its vertices, oriented towards the next slab, taken with a unit
 normal in the common frame as above, rebuilt with `plane_lattice`); any other pair (a column
 lattice, or a column lattice at rest, which is also a plane lattice) through its vertices,
-linearly: vertices that slide along common columns stay on them. Multipliers interpolate
-geometrically like free weights.
+linearly: vertices that slide along common columns stay on them (their offsets along the
+lines interpolate linearly). Lattices with rest positions or a finite apex keep them (both
+keyframes must have the same). Multipliers interpolate geometrically like free weights.
 
 Free weights interpolate geometrically (log-linear) and rest boxes linearly (both keyframes
 have one, or neither). Chains interpolate map by map (same length, same kinds), and nets in
@@ -89,10 +90,27 @@ def _mismatch(a: Keyframe, b: Keyframe) -> str | None:
             return f"they are lattices of different sizes ({a.cells} and {b.cells} cells)"
         if a.outside != b.outside:
             return f'one is outside="{a.outside}" and the other outside="{b.outside}"'
+        why = _rest_mismatch(a, b)
+        if why:
+            return why
     elif a.kind != b.kind:
         return f"they are of different kinds ({a.kind} and {b.kind})"
     if (a.rest_box is None) != (b.rest_box is None):
         return "one has a rest box and the other has none"
+    return None
+
+
+def _rest_mismatch(a: BirationalLattice, b: BirationalLattice) -> str | None:
+    """Frames slide the vertices along common lines over one rest lattice: the keyframes'
+    apexes and rest positions must agree."""
+    if (a.apex is None) != (b.apex is None) or (
+        a.apex is not None and not np.allclose(a.apex, b.apex, rtol=1e-12, atol=1e-12)
+    ):
+        return "their column lattices have different apexes"
+    if (a.rest_lattice is None) != (b.rest_lattice is None) or (
+        a.rest_lattice is not None and not np.allclose(a.rest, b.rest, rtol=1e-12, atol=1e-9)
+    ):
+        return "their rest positions differ"
     return None
 
 
@@ -247,9 +265,16 @@ def _lattice(
                     )
                 fam.append(s.T @ (p / norm))
             fams.append(fam)
-        return plane_lattice(*fams, mult, free_weights=free, rest_box=box, outside=a.outside)
-    cp = (1.0 - t) * a.control_points + t * b.control_points
-    return solve_lattice(cp, free, rest_box=box, multipliers=mult, outside=a.outside)
+        planes = plane_lattice(*fams, mult, free_weights=free, rest_box=box, outside=a.outside)
+        if a.rest_lattice is None and a.apex is None:
+            return planes
+        cp = planes.control_points
+    else:
+        cp = (1.0 - t) * a.control_points + t * b.control_points
+    rest = None if a.rest_lattice is None else a.rest
+    return solve_lattice(
+        cp, free, rest, rest_box=box, multipliers=mult, outside=a.outside, apex=a.apex
+    )
 
 
 def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Keyframe:
@@ -279,6 +304,8 @@ def _interpolate(a: Keyframe, b: Keyframe, t: float, pair: str, when: str) -> Ke
                 lattice=True,
                 multipliers=lattice_multipliers(unit),
                 outside=unit.outside,
+                rest=None if unit.rest_lattice is None else unit.rest,
+                apex=unit.apex,
             )
         return BoxLattice(unit.control_points, unit.free_weights)
     s, s_inv = _frame(a, b)

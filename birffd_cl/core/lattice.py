@@ -14,7 +14,11 @@
 Control points `(L+1, M+1, N+1, 3)` larger than `(2, 2, 2)` (or `"kind"` "plane" or
 "column") are a lattice of `L x M x N` glued cells (`solve_lattice`): `free_weights` are
 cell (0, 0, 0)'s, and it may have `"multipliers"` (three lists of L, M, N numbers),
-`"outside": "identity" | "none"` and `"weights"` per cell `(L, M, N, 2, 2, 2)`.
+`"outside": "identity" | "none"`, `"weights"` per cell `(L, M, N, 2, 2, 2)`, `"apex"`
+(`[x, y, z]`: a column lattice's finite apex, checked: every s- and t-plane passes through
+it) and `"rest"` (rest positions `(L+1, M+1, N+1, 3)` other than the regular grid of the
+rest box, e.g. a finite apex's frustum: `D = φ ∘ φ_rest⁻¹`; in box units with the control
+points).
 
 or a chain, `{"format": "birffd-lattice", "version": 1, "chain": [member, ...]}`, whose
 members (applied first to last) are such documents, bundled names or paths relative to the
@@ -58,6 +62,8 @@ KNOWN_FIELDS = {
     "chain",
     "multipliers",
     "outside",
+    "apex",
+    "rest",
     *META_FIELDS,
 }
 LATTICE_KINDS = ("plane", "column")
@@ -153,14 +159,19 @@ def lattice_multipliers(lat: BirationalLattice) -> list[list[float]]:
     return out
 
 
-def relattice(lat: BirationalLattice, control_points, rest_box) -> BirationalLattice:
-    """`lat`'s free weights, multipliers and `outside` on other vertices and rest box."""
+def relattice(lat: BirationalLattice, control_points, rest_box, moved=None) -> BirationalLattice:
+    """`lat`'s free weights, multipliers and `outside` on other vertices and rest box; its
+    rest positions and apex, where it has them, go through `moved` (the affine map that
+    took its vertices to `control_points`)."""
+    rest = None if lat.rest_lattice is None else moved(lat.rest)
     return solve_lattice(
         control_points,
         lat.free_weights,
+        rest,
         rest_box=rest_box,
         multipliers=lattice_multipliers(lat),
         outside=lat.outside,
+        apex=None if lat.apex is None else moved(lat.apex),
     )
 
 
@@ -191,12 +202,20 @@ class BoxLattice:
         multipliers=None,
         outside: str = "none",
         lattice: bool = False,
+        rest=None,
+        apex=None,
     ):
         cp = np.asarray(fractions, dtype=float)
         self.unit: BirationalFFD | BirationalLattice
         if lattice or cp.shape != (2, 2, 2, 3):
             self.unit = solve_lattice(
-                cp, free_weights, rest_box=UNIT_BOX, multipliers=multipliers, outside=outside
+                cp,
+                free_weights,
+                rest,
+                rest_box=UNIT_BOX,
+                multipliers=multipliers,
+                outside=outside,
+                apex=apex,
             )
         else:
             self.unit = solve(cp, free_weights)
@@ -234,7 +253,7 @@ class BoxLattice:
         lo, hi = as_box(box)
         cp = lo + self.fractions * (hi - lo)
         if isinstance(self.unit, BirationalLattice):
-            out = relattice(self.unit, cp, (lo, hi))
+            out = relattice(self.unit, cp, (lo, hi), lambda x: lo + x * (hi - lo))
         else:
             out = solve(cp, self.free_weights, rest_box=(lo, hi))
         return _with_details(out, {**getattr(out, "details", {}), **self.details})
@@ -351,7 +370,7 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
     is_lattice = cp.shape != (2, 2, 2, 3) or doc.get("kind") in LATTICE_KINDS
     cells = tuple(n - 1 for n in cp.shape[:3])
     if not is_lattice:
-        extra = [k for k in ("multipliers", "outside") if k in doc]
+        extra = [k for k in ("multipliers", "outside", "apex", "rest") if k in doc]
         if extra:
             raise LatticeFileError(
                 f"{where}: {', '.join(map(repr, extra))} belong to lattices of cells "
@@ -370,6 +389,8 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
         free = _array(doc["free_weights"], [(4,)], "free_weights", where)
     box = None if doc.get("rest_box") is None else _rest_box(doc["rest_box"], where)
     box_units = doc.get("units") == BOX_UNITS
+    apex = None if doc.get("apex") is None else _array(doc["apex"], [(3,)], "apex", where)
+    rest = None if doc.get("rest") is None else _array(doc["rest"], [cp.shape], "rest", where)
     ffd: BirationalFFD | BirationalLattice | BoxLattice
     try:
         if box_units and box is None:
@@ -380,12 +401,18 @@ def _parse(doc, where: str, base: Path, stack: tuple, sources: list | None) -> L
                 multipliers=mult,
                 outside=outside,
                 lattice=is_lattice,
+                rest=rest,
+                apex=apex,
             )
         else:
             if box_units:
-                cp = box[0] + cp * (box[1] - box[0])
+                cp, rest, apex = (
+                    None if v is None else box[0] + v * (box[1] - box[0]) for v in (cp, rest, apex)
+                )
             if is_lattice:
-                ffd = solve_lattice(cp, free, rest_box=box, multipliers=mult, outside=outside)
+                ffd = solve_lattice(
+                    cp, free, rest, rest_box=box, multipliers=mult, outside=outside, apex=apex
+                )
             else:
                 ffd = solve(cp, free, rest_box=box)
     except NotBirationalError as exc:
@@ -524,12 +551,18 @@ def lattice_document(ffd: Lattice, **meta) -> dict:
     stored = getattr(ffd, "details", {}).get("file", {})
     info = {k: meta.get(k, stored.get(k)) for k in META_FIELDS}
     box = ffd.rest_box
+    lat = ffd.unit if isinstance(ffd, BoxLattice) else ffd
+    points = {}
+    if isinstance(lat, BirationalLattice):
+        points = {"apex": lat.apex, "rest": None if lat.rest_lattice is None else lat.rest}
+    points = {k: v for k, v in points.items() if v is not None}
     if isinstance(ffd, BoxLattice):
         cp, info["units"] = ffd.fractions, BOX_UNITS
     else:
         cp = ffd.control_points
         if info["units"] == BOX_UNITS and box is not None:
             cp = (cp - box[0]) / (box[1] - box[0])
+            points = {k: (v - box[0]) / (box[1] - box[0]) for k, v in points.items()}
         elif info["units"] == BOX_UNITS:
             if meta.get("units") == BOX_UNITS:
                 raise ValueError("units='box' needs a map with a rest box")
@@ -543,7 +576,7 @@ def lattice_document(ffd: Lattice, **meta) -> dict:
         if not isinstance(ffd, BirationalLattice)
         else cell_weights(ffd).tolist(),
     }
-    lat = ffd.unit if isinstance(ffd, BoxLattice) else ffd
+    doc.update({k: v.tolist() for k, v in points.items()})
     if isinstance(lat, BirationalLattice):
         mult = lattice_multipliers(lat)
         if any(v != 1.0 for row in mult for v in row):
@@ -579,7 +612,7 @@ def fit_to_box(ffd: Lattice, box) -> BirationalFFD | BirationalLattice | Chain:
     fitted = lo + (cp - nlo) * ((hi - lo) / extent)
     out: BirationalFFD | BirationalLattice
     if isinstance(unit, BirationalLattice):
-        out = relattice(unit, fitted, (lo, hi))
+        out = relattice(unit, fitted, (lo, hi), lambda x: lo + (x - nlo) * ((hi - lo) / extent))
     else:
         out = solve(fitted, ffd.free_weights, rest_box=(lo, hi))
     details = getattr(ffd, "details", {})

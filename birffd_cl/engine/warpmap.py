@@ -32,8 +32,9 @@ from .stages import SINGLE, Stage, make_stage
 
 STAGE_HEADER = 32
 """Floats of each stage's header at the start of the kernels' constant buffer: kind, L, M,
-N, offset of its blocks, identity outside, rest cells follow the blocks (1/0), 1 spare, its scaled `to_rest` rows (3x4), and
-for stage 0 the output-index -> input-index rows (3x4) its identity voxels use."""
+N, offset of its blocks, identity outside, rest cells follow the blocks (1/0), 1 spare, its
+scaled `to_rest` rows (3x4), and for stage 0 the output-index -> input-index rows (3x4) its
+identity voxels use."""
 INDEX_MAP_FLOATS = 12
 """Floats of the index map `[M | c]` after the stage blocks (every kernel build's
 `INDEX_MAP_FLOATS`, `opencl.shared_defines`; warp.cl holds the same value as a fallback)."""
