@@ -195,22 +195,18 @@ inline int8 rest_cell(float8 g, int count)
     return clamp(convert_int8_sat(floor(g * (float)count)), 0, count - 1);
 }
 
-// A stage with a rest lattice (header float 6): its lanes not mapped by the identity
-// (`ident`) go from the global parameters p = g * scale to phi_rest(g) * scale, in place,
-// each lane through the rest cell floor(g * count) (clamped: off the cube the outer cells
-// extrapolate). The lanes' cells are taken one distinct cell at a time.
-inline void lattice_rest_v(constant const float *cells, constant const float *hdr, int8 ident,
-                           float3 scale, float8 *s, float8 *t, float8 *u)
+// Rational trilinear cells (REST_BLOCK floats each, L * M * N of them from `rest`) at the
+// global parameters g = p / scale of the lanes in `todo`: p becomes the cell's point times
+// scale, in place, each lane through the cell floor(g * count) (clamped: off the cube the
+// outer cells extrapolate; NaN: cell 0). The lanes' cells are taken one distinct cell at a
+// time.
+inline void lattice_cells_forward_v(constant const float *rest, int l, int m, int n, int8 todo,
+                                    float3 scale, float8 *s, float8 *t, float8 *u)
 {
-    if (hdr[6] == 0.0f)
-        return;
-    int l = (int)hdr[1], m = (int)hdr[2], n = (int)hdr[3];
-    constant const float *rest = cells + l * m * n * BLOCK_SIZE;
     float8 gs = *s / scale.x, gt = *t / scale.y, gu = *u / scale.z;
     int8 ca = rest_cell(gs, l), cb = rest_cell(gt, m), cc = rest_cell(gu, n);
     float8 ls = gs * (float)l - convert_float8(ca), lt = gt * (float)m - convert_float8(cb);
     float8 lu = gu * (float)n - convert_float8(cc);
-    int8 todo = ~ident;
     int as[8], bs[8], cs[8], todos[8];
     vstore8(ca, 0, as);
     vstore8(cb, 0, bs);
@@ -228,6 +224,17 @@ inline void lattice_rest_v(constant const float *cells, constant const float *hd
         *u = select(*u, qz * scale.z, mine);
         todo &= ~mine;
     }
+}
+
+// A stage with a rest lattice (header float 6): its lanes not mapped by the identity
+// (`ident`) go from the global parameters p = g * scale to phi_rest(g) * scale, in place.
+inline void lattice_rest_v(constant const float *cells, constant const float *hdr, int8 ident,
+                           float3 scale, float8 *s, float8 *t, float8 *u)
+{
+    if (hdr[6] == 0.0f)
+        return;
+    int l = (int)hdr[1], m = (int)hdr[2], n = (int)hdr[3];
+    lattice_cells_forward_v(cells + l * m * n * BLOCK_SIZE, l, m, n, ~ident, scale, s, t, u);
 }
 
 // det d phi_rest / d g (rest-box over global parameters) at g clamped to the cube.

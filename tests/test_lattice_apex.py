@@ -246,3 +246,28 @@ def test_apex_keyframes_slide_along_the_lines():
     other = column_lattice((LO, HI), (4, 4, 4), apex=APEX + (1.0, 0, 0))
     with pytest.raises(KeyframeError, match="different apexes"):
         interpolate(a, other, 0.5)
+
+
+@pytest.mark.parametrize("kind", ["plane", "column", "apex"])
+def test_lattice_points_on_the_device(kind):
+    """φ and φ⁻¹ of a lattice on the device (one launch, lattice.cl's cell search) against
+    the float64 reference: inside within PARAM_ERROR_BOUND (measured 1.1e-7 of the
+    parameters, 1e-7 of the diameter for φ); points off the lattice off its cube there
+    too, and `deform_inverse` the identity on them."""
+    from tests.test_lattice_cells import LATTICES
+
+    lat = LATTICES[kind]()
+    p = np.random.default_rng(1).random((20001, 3))
+    x = lat.forward(p)
+    diameter = float(np.linalg.norm(HI - LO))
+    assert np.abs(lat.forward(p, backend="opencl") - x).max() < PARAM_ERROR_BOUND * diameter
+    assert np.abs(lat.inverse(x, backend="opencl") - p).max() < PARAM_ERROR_BOUND
+    y = np.random.default_rng(2).uniform(LO - 5, HI + 5, (5000, 3))
+    off = outside_mask(lat, y)
+    q = lat.inverse(y[off], backend="opencl")
+    assert not np.all((q > 1e-5) & (q < 1 - 1e-5), axis=1).any()
+    if lat.outside == "identity":
+        np.testing.assert_array_equal(lat.deform_inverse(y[off], backend="opencl"), y[off])
+    assert len(lat.inverse(np.zeros((0, 3)), backend="opencl")) == 0
+    with pytest.raises(ValueError, match="backend"):
+        lat.inverse(x, backend="cuda")

@@ -216,11 +216,13 @@ class BirationalLattice:
 
     def forward(self, stu, *, backend: str = "numpy") -> np.ndarray:
         """φ of global parameters `(n, 3)` (each in its cell)."""
+        if backend != "numpy":
+            from ..engine.points import lattice_forward_points
+
+            return lattice_forward_points(self, stu, backend=backend)
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
-        return self._by_cell(
-            idx, p.shape, lambda cell, sel: cell.forward(local[sel], backend=backend)
-        )
+        return self._by_cell(idx, p.shape, lambda cell, sel: cell.forward(local[sel]))
 
     def jacobian(self, stu) -> np.ndarray:
         """`dφ/d(global parameters)` `(n, 3, 3)`."""
@@ -253,12 +255,12 @@ class BirationalLattice:
         return idx, local
 
     def inverse(self, xyz, *, backend: str = "numpy") -> np.ndarray:
-        """Global parameters `(n, 3)` of world points, in closed form per cell."""
+        """Global parameters `(n, 3)` of world points, in closed form per cell
+        (`backend="opencl"`: float32 on the device, lattice.cl's cell search)."""
         if backend != "numpy":
-            raise ValueError(
-                "lattice points are evaluated on the host (backend='numpy'); "
-                "warps of lattices run in the OpenCL kernels"
-            )
+            from ..engine.points import lattice_inverse_points
+
+            return lattice_inverse_points(self, xyz, backend=backend)
         idx, local = self.locate(xyz)
         return (idx + local) / np.array(self.cells, float)
 

@@ -247,6 +247,27 @@ def launch_points(
     return dst
 
 
+def launch_lattice_points(
+    rt: Runtime, name: str, src: np.ndarray, coeffs: np.ndarray, cells, kind: int | None = None
+) -> np.ndarray:
+    """Run `lattice_inverse_points` (`kind` given) or `lattice_forward_points` on float32
+    `(n, 3)` points, 8 a work-item."""
+    src = np.ascontiguousarray(src, dtype=np.float32)
+    dst = np.empty_like(src)
+    n = len(src)
+    if n == 0:
+        return dst
+    kernel = rt.kernel("points", name, {})
+    src_buf = host_buffer(rt, src, write=False)
+    dst_buf = host_buffer(rt, dst, write=True)
+    coeff_buf = constant_buffer(rt, coeffs)
+    head = () if kind is None else (np.int32(kind),)
+    sizes = tuple(np.int32(c) for c in cells)
+    kernel(rt.queue, ((n + 7) // 8,), None, src_buf, dst_buf, coeff_buf, *head, *sizes, np.int32(n))
+    sync_to_host(rt, dst_buf, dst)
+    return dst
+
+
 def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,

@@ -16,7 +16,7 @@ from ..core.errors import HintedError
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
     "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
-    "points": ("closed_form.cl", "points.cl"),
+    "points": ("closed_form.cl", "lattice.cl", "points.cl"),
     "copy": ("copy.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
 }

@@ -1,7 +1,9 @@
-"""φ and φ⁻¹ on large `(n, 3)` point arrays through the OpenCL point kernels.
+"""φ and φ⁻¹ on large `(n, 3)` point arrays through the OpenCL point kernels, of one map
+or of a lattice of cells (one launch for all its cells: `lattice_inverse_points` finds each
+point's cell as the warp kernels do, lattice.cl).
 
-Points travel in the net's normalised frame (centred, unit diameter) so that float32
-keeps its relative precision whatever the world coordinates are.
+Points travel in the net's (lattice's) normalised frame (centred, unit diameter) so that
+float32 keeps its relative precision whatever the world coordinates are.
 """
 
 from __future__ import annotations
@@ -58,3 +60,46 @@ def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndar
     with reported(rt, "mapping points through φ"):
         local = launch.launch_points(rt, "forward_points", -1, stu, coeffs).astype(np.float64)
     return local * s_inv[1, 1] + s_inv[1:, 0]
+
+
+def lattice_inverse_points(lat, xyz, *, backend: str = "opencl", device=None) -> np.ndarray:
+    """A lattice's global parameters of world points `(n, 3)` (float32 on the device)."""
+    from . import launch
+    from .opencl import get_runtime, reported
+    from .stages import KIND_CODES
+
+    if backend != "opencl":
+        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
+    xyz = _check_points(xyz, "xyz")
+    s, s_inv = _frame(lat)
+    local = (xyz - s_inv[1:, 0]) * s[1, 1]
+    blocks = np.concatenate(
+        [
+            closed_form.fit_float32(closed_form.compose_affine(c.inverse_coefficients(), s_inv))
+            for c in lat.cell_maps
+        ]
+    )
+    rt = get_runtime(device)
+    with reported(rt, "mapping points through the lattice's φ⁻¹"):
+        out = launch.launch_lattice_points(
+            rt, "lattice_inverse_points", local, blocks, lat.cells, KIND_CODES[lat.kind]
+        )
+    return out.astype(np.float64)
+
+
+def lattice_forward_points(lat, stu, *, backend: str = "opencl", device=None) -> np.ndarray:
+    """A lattice's φ of global parameters `(n, 3)` (float32 on the device)."""
+    from . import launch
+    from .opencl import get_runtime, reported
+    from .stages import rest_blocks
+
+    if backend != "opencl":
+        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
+    stu = _check_points(stu, "stu")
+    s, s_inv = _frame(lat)
+    centre = s_inv[1:, 0]
+    fwd = rest_blocks(lat, (centre, centre + s_inv[1, 1])).reshape(-1)
+    rt = get_runtime(device)
+    with reported(rt, "mapping points through the lattice's φ"):
+        local = launch.launch_lattice_points(rt, "lattice_forward_points", stu, fwd, lat.cells)
+    return local.astype(np.float64) * s_inv[1, 1] + centre
