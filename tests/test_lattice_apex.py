@@ -177,12 +177,16 @@ def test_invalid_apex_lattices_are_refused():
         column_lattice(box, (4, 4, 4), apex=APEX, offsets=off, outside="identity")
 
 
-def tilted(dx=0.0, dy=0.0, dz=0.0):
-    """Vertices of a plane lattice of tilted planes; `dx`, `dy`, `dz` move interior planes."""
+def tilted_planes(dx=0.0, dy=0.0, dz=0.0):
+    """Three families of tilted planes; `dx`, `dy`, `dz` move interior planes."""
     sp = [(-x0, 1, 0.01 * i, 0) for i, x0 in enumerate([0, 9, 20 + dx, 31, 40])]
     tp = [(-y0, 0, 1, 0.01 * i) for i, y0 in enumerate([0, 12 + dy, 22, 32, 44])]
     up = [(-z0, 0.005 * i, 0, 1) for i, z0 in enumerate([0, 13, 24, 35 + dz, 48])]
-    return plane_lattice(sp, tp, up).control_points
+    return sp, tp, up
+
+
+def tilted(dx=0.0, dy=0.0, dz=0.0):
+    return plane_lattice(*tilted_planes(dx, dy, dz)).control_points
 
 
 def test_plane_lattice_on_given_rest_positions():
@@ -210,6 +214,9 @@ def test_plane_lattice_on_given_rest_positions():
         assert np.quantile(np.abs(out - ref), 0.999) <= 6 * PARAM_ERROR_BOUND * 48 * 1.5
     with pytest.raises(bf.NotBirationalError, match=r"rest vertex \(0, 0, 0\).*outside .* by 1"):
         solve_lattice(cp, rest=rest, rest_box=(box[0] + 1, box[1]))
+    # the same from the planes
+    planes = plane_lattice(*tilted_planes(2.0, -1.5, 2.5), rest_planes=tilted_planes())
+    np.testing.assert_array_equal(planes.deform_inverse(x), lat.deform_inverse(x))
     # the regular grid given as rest positions is the rest box's map: no rest lattice
     regular = column_lattice((LO, HI), (4, 4, 4)).control_points
     assert solve_lattice(regular, rest=regular).rest_lattice is None
@@ -271,3 +278,29 @@ def test_lattice_points_on_the_device(kind):
     assert len(lat.inverse(np.zeros((0, 3)), backend="opencl")) == 0
     with pytest.raises(ValueError, match="backend"):
         lat.inverse(x, backend="cuda")
+
+
+def test_column_lattice_on_rest_offsets():
+    """`rest_offsets`: rest vertices off the regular grid along the same columns; `D`
+    takes each to its vertex, is the identity outside (outer vertices kept), and the
+    device follows the reference."""
+    rng = np.random.default_rng(10)
+    rest_off, off = np.zeros((5, 5, 5)), np.zeros((5, 5, 5))
+    rest_off[1:4, 1:4, 1:4] = rng.uniform(-2, 2, (3, 3, 3))
+    off[1:4, 1:4, 1:4] = rng.uniform(-2, 2, (3, 3, 3))
+    lat = column_lattice((LO, HI), (4, 4, 4), offsets=off, rest_offsets=rest_off)
+    assert lat.outside == "identity" and lat.rest_lattice is not None
+    inner = (slice(1, 4),) * 3
+    np.testing.assert_allclose(
+        lat.deform(lat.rest[inner].reshape(-1, 3)),
+        lat.control_points[inner].reshape(-1, 3),
+        atol=1e-10,
+    )
+    np.testing.assert_allclose(lat.rest[..., 2] - lat.control_points[..., 2], rest_off - off)
+    vol = volume(BIG)
+    ref = warp(vol, lat, like=BIG, backend="numpy")
+    out = warp(vol, lat, like=BIG)
+    x = BIG.world_points()
+    outside = ~np.all((x >= LO) & (x <= HI), axis=-1)
+    np.testing.assert_array_equal(out[outside], vol.data[outside])
+    assert np.abs(out - ref).max() <= 2e-5

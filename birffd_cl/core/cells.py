@@ -469,9 +469,31 @@ def plane_lattice(
     rest_box=None,
     outside: str = "none",
     tol: float = DEFAULT_TOL,
+    rest_planes=None,
 ) -> BirationalLattice:
     """A plane lattice from its three families of planes `(a0, a1, a2, a3)`:
-    `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`."""
+    `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`.
+    `rest_planes` (three families of the same sizes) give the rest positions (default:
+    the regular grid of `rest_box`): `D` takes the rest lattice onto this one."""
+    cp = _plane_vertices(s_planes, t_planes, u_planes)
+    rest = None if rest_planes is None else _plane_vertices(*rest_planes)
+    if rest is not None and rest.shape != cp.shape:
+        raise NotBirationalError(
+            f"rest_planes make {rest.shape[:3]} vertices, the planes {cp.shape[:3]}"
+        )
+    return solve_lattice(
+        cp,
+        free_weights,
+        rest,
+        tol=tol,
+        rest_box=rest_box,
+        multipliers=multipliers,
+        outside=outside,
+    )
+
+
+def _plane_vertices(s_planes, t_planes, u_planes) -> np.ndarray:
+    """Vertex `(a, b, c)` = `σ^a ∩ τ^b ∩ υ^c` of three families of planes."""
     fam = [np.asarray(f, dtype=float).reshape(-1, 4) for f in (s_planes, t_planes, u_planes)]
     shape = tuple(len(f) for f in fam)
     cp = np.zeros(shape + (3,))
@@ -481,9 +503,7 @@ def plane_lattice(
             cp[a, b, c] = np.linalg.solve(m[:, 1:], -m[:, 0])
         except np.linalg.LinAlgError:
             raise NotBirationalError(f"planes σ{a}, τ{b}, υ{c} do not meet in one point") from None
-    return solve_lattice(
-        cp, free_weights, tol=tol, rest_box=rest_box, multipliers=multipliers, outside=outside
-    )
+    return cp
 
 
 def column_lattice(
@@ -496,6 +516,7 @@ def column_lattice(
     free_weights=None,
     outside: str | None = None,
     tol: float = DEFAULT_TOL,
+    rest_offsets=None,
 ) -> BirationalLattice:
     """A column lattice on `rest_box` with `cells` `(L, M, N)`.
 
@@ -509,7 +530,8 @@ def column_lattice(
     away from `V`: a radial deformation, growing or shrinking a region about `V`. With
     only interior vertices moved the outer faces stay fixed, and `outside` defaults to
     "identity" (the deformation is the identity outside the lattice: a local
-    deformation).
+    deformation). `rest_offsets` `(L+1, M+1, N+1)` put the rest vertices themselves off
+    that grid, along the same lines (`D` takes each rest vertex to its vertex).
     """
     lo, hi = as_box(rest_box)
     shape = tuple(int(n) + 1 for n in np.broadcast_to(cells, (3,)))
@@ -517,19 +539,30 @@ def column_lattice(
         raise NotBirationalError(
             "give a column lattice's direction (apex at infinity) or its apex, not both"
         )
-    grid, dirs = column_rest(lo, hi, shape, apex=apex, direction=direction)
-    off = np.zeros(shape) if offsets is None else np.asarray(offsets, dtype=float)
-    if off.shape != shape:
-        raise NotBirationalError(f"offsets must have shape {shape}, got {off.shape}")
-    if not np.all(np.isfinite(off)):
-        raise NotBirationalError("offsets must be finite")
-    cp = grid + off[..., None] * dirs[:, :, None, :]
-    check_order(grid, cp, dirs, apex, tol)
+    base, dirs = column_rest(lo, hi, shape, apex=apex, direction=direction)
+    off, rest_off = (
+        _offsets(v, name, shape)
+        for v, name in ((offsets, "offsets"), (rest_offsets, "rest_offsets"))
+    )
+    grid = base + rest_off[..., None] * dirs[:, :, None, :]
+    cp = base + off[..., None] * dirs[:, :, None, :]
+    check_order(base, grid, dirs, apex, tol)
+    check_order(base, cp, dirs, apex, tol)
+    moved = off - rest_off
     interior_only = not (
-        np.any(off[[0, -1]]) or np.any(off[:, [0, -1]]) or np.any(off[:, :, [0, -1]])
+        np.any(moved[[0, -1]]) or np.any(moved[:, [0, -1]]) or np.any(moved[:, :, [0, -1]])
     )
     if outside is None:
         outside = "identity" if interior_only else "none"
     return solve_lattice(
         cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside, apex=apex
     )
+
+
+def _offsets(value, name: str, shape) -> np.ndarray:
+    off = np.zeros(shape) if value is None else np.asarray(value, dtype=float)
+    if off.shape != shape:
+        raise NotBirationalError(f"{name} must have shape {shape}, got {off.shape}")
+    if not np.all(np.isfinite(off)):
+        raise NotBirationalError(f"{name} must be finite")
+    return off
