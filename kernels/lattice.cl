@@ -88,6 +88,16 @@ inline float8 lat_quadric_u(constant const float *blk, float8 x, float8 y, float
     return nn / (nn + mm);
 }
 
+// The same at one point.
+inline float lat_quadric_u1(constant const float *blk, float x, float y, float z)
+{
+    constant const float *pl = blk + 4 * PLANES_PER_AXIS * 2;
+    float p = PLANE_AT(pl + 4 * PLANE_P, x, y, z), q = PLANE_AT(pl + 4 * PLANE_Q, x, y, z);
+    float nn = p * PLANE_AT(pl + 4 * PLANE_A0, x, y, z) + q * PLANE_AT(pl + 4 * PLANE_B0, x, y, z);
+    float mm = p * PLANE_AT(pl + 4 * PLANE_A1, x, y, z) + q * PLANE_AT(pl + 4 * PLANE_B1, x, y, z);
+    return nn / (nn + mm);
+}
+
 // (c, local u) along each point's column (a, b). The cells are tried from `start` (the
 // cell of the first lane's rest position, where it most likely is) outwards, alternately
 // up and down, until every lane has its cell.
@@ -140,24 +150,81 @@ inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 
     return u;
 }
 
+// Slab and planar parameter along `axis` of 8 points. Fast path: the slab of the first lane
+// (scalar sign count), kept when every lane is on its inner side of both of that slab's
+// planes (the outer slabs also beyond their outer plane): then all lanes share it, which is
+// what the slab count gives them (up to rounding on the planes themselves, where the two
+// slabs' parameters agree). Otherwise each lane's own count (lat_slab, lat_planar).
+inline int8 lat_axis(constant const float *cells, int axis, int count, int m, int n, float8 x,
+                     float8 y, float8 z, float8 *param)
+{
+    int a = 0;
+    for (int k = 1; k < count; ++k) {
+        int ia = axis == 0 ? k : 0, ib = axis == 1 ? k : 0, ic = axis == 2 ? k : 0;
+        constant const float *pl = lat_cell(cells, ia, ib, ic, m, n)
+                                   + 4 * (PLANES_PER_AXIS * axis + PLANE_A0);
+        a += PLANE_AT(pl, x.s0, y.s0, z.s0) >= 0.0f;
+    }
+    int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
+    constant const float *pl = lat_cell(cells, ia, ib, ic, m, n) + 4 * PLANES_PER_AXIS * axis;
+    float8 a0 = PLANE_AT(pl + 4 * PLANE_A0, x, y, z);
+    float8 a1 = PLANE_AT(pl + 4 * PLANE_A1, x, y, z);
+    int8 in = ((a0 >= 0.0f) | (int8)(a == 0 ? -1 : 0)) & ((a1 >= 0.0f) | (int8)(a == count - 1 ? -1 : 0));
+    if (all(in)) {
+        *param = a0 / (a0 + a1);
+        return (int8)(a);
+    }
+    int8 slab = lat_slab(cells, axis, count, m, n, x, y, z);
+    *param = lat_planar(cells, axis, m, n, slab, x, y, z);
+    return slab;
+}
+
+// (c, local u) along the column (a, b) shared by all 8 lanes, fast path: the cell of the
+// first lane (scalar search from `start`), kept when every lane's u there is in [0, 1]
+// (the end cells also beyond their ends). Returns 0 where that fails (the caller then
+// searches lane by lane, lat_column).
+inline int lat_column_uniform(constant const float *cells, int a, int b, int m, int n,
+                              float8 x, float8 y, float8 z, int start, int8 *slab_c,
+                              float8 *u)
+{
+    int c = start;
+    for (int i = 0; i < n; ++i) {  // the first lane's cell: u is monotone along the column
+        float u0 = lat_quadric_u1(lat_cell(cells, a, b, c, m, n), x.s0, y.s0, z.s0);
+        if (u0 < 0.0f && c > 0)
+            --c;
+        else if (u0 > 1.0f && c < n - 1)
+            ++c;
+        else
+            break;
+    }
+    float8 uc = lat_quadric_u(lat_cell(cells, a, b, c, m, n), x, y, z);
+    int8 in = ((uc >= 0.0f) | (int8)(c == 0 ? -1 : 0)) & ((uc <= 1.0f) | (int8)(c == n - 1 ? -1 : 0));
+    if (!all(in))
+        return 0;
+    *slab_c = (int8)(c);
+    *u = uc;
+    return 1;
+}
+
 // Global parameters (s, t, u) in [0, 1]^3 of a lattice stage at 8 points, times `scale`;
 // `rest_u` (the first lane's rest-box u in [0, 1]) is where a column's search starts.
 inline void lattice_inverse_v(constant const float *cells, int kind, int l, int m, int n,
                               float8 x, float8 y, float8 z, float3 scale, float rest_u,
                               float8 *s, float8 *t, float8 *u)
 {
-    int8 sa = lat_slab(cells, 0, l, m, n, x, y, z);
-    int8 sb = lat_slab(cells, 1, m, m, n, x, y, z);
-    float8 ls = lat_planar(cells, 0, m, n, sa, x, y, z);
-    float8 lt = lat_planar(cells, 1, m, n, sb, x, y, z);
+    float8 ls, lt;
+    int8 sa = lat_axis(cells, 0, l, m, n, x, y, z, &ls);
+    int8 sb = lat_axis(cells, 1, m, m, n, x, y, z, &lt);
     int8 sc;
     float8 lu;
     if (kind == LATTICE_COLUMN) {
         int start = clamp((int)floor(rest_u * (float)n), 0, n - 1);
-        lu = lat_column(cells, l, m, n, sa, sb, x, y, z, start, &sc);
+        int uniform = all((sa == sa.s0) & (sb == sb.s0))
+                      && lat_column_uniform(cells, sa.s0, sb.s0, m, n, x, y, z, start, &sc, &lu);
+        if (!uniform)
+            lu = lat_column(cells, l, m, n, sa, sb, x, y, z, start, &sc);
     } else {
-        sc = lat_slab(cells, 2, n, m, n, x, y, z);
-        lu = lat_planar(cells, 2, m, n, sc, x, y, z);
+        sc = lat_axis(cells, 2, n, m, n, x, y, z, &lu);
     }
     *s = (convert_float8(sa) + ls) * (scale.x / (float)l);
     *t = (convert_float8(sb) + lt) * (scale.y / (float)m);
@@ -211,10 +278,11 @@ inline void lattice_cells_forward_v(constant const float *rest, int l, int m, in
     vstore8(ca, 0, as);
     vstore8(cb, 0, bs);
     vstore8(cc, 0, cs);
-    for (int lane = 0; lane < 8; ++lane) {
+    while (any(todo)) {  // mostly once: a row's 8 lanes share a cell
         vstore8(todo, 0, todos);
-        if (!todos[lane])
-            continue;
+        int lane = 0;
+        while (!todos[lane])
+            ++lane;
         int a = as[lane], b = bs[lane], c = cs[lane];
         int8 mine = todo & (ca == a) & (cb == b) & (cc == c);
         float8 qx, qy, qz;
