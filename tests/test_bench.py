@@ -442,8 +442,9 @@ def test_run_bench_lattices_only(tmp_path):
     )
     assert res["rows"] == []
     rows = res["lattices"]
-    assert {r["lattice"] for r in rows} == {"single", "plane", "column"}
-    timed_rows = [r for r in rows if r["lattice"] != "single" and r["method"].startswith("opencl")]
+    assert {r["lattice"] for r in rows} == {"single", "single-fill", "plane", "column"}
+    refs = ("single", "single-fill")
+    timed_rows = [r for r in rows if r["lattice"] not in refs and r["method"].startswith("opencl")]
     assert {(r["lattice"], r["method"]) for r in timed_rows} == {
         (k, f"opencl {v} {c}")
         for k in ("plane", "column")
@@ -452,12 +453,15 @@ def test_run_bench_lattices_only(tmp_path):
     }
     for r in timed_rows:
         assert np.isfinite(r["x_single"]) and r["x_single"] > 0
+        assert np.isfinite(r["x_fill"]) and r["x_fill"] > 0
+        assert r["single_ok"] == (r["x_fill"] >= 0.5)
         assert np.isfinite(r["x_numpy_scipy"]) and r["x_numpy_scipy"] > 0
         assert isinstance(r["single_ok"], bool) and isinstance(r["scipy_ok"], bool)
         assert r["inside_fraction"] == 1.0 and r["max_abs_error"] < 1e-4
     targets = res["lattice_targets"]
     assert [t["lattice"] for t in targets] == ["plane", "column"]
     assert all(np.isfinite(t["x_single"]) and np.isfinite(t["x_numpy_scipy"]) for t in targets)
+    assert all(np.isfinite(t["x_fill"]) and t["fill_variant"] in ("row", "voxel") for t in targets)
     text = "\n".join(lines)
     assert "x single" in text and "lattice targets" in text and "numpy+scipy" in text
     loaded = json.loads((tmp_path / "lat.json").read_text())

@@ -304,3 +304,27 @@ def test_column_lattice_on_rest_offsets():
     outside = ~np.all((x >= LO) & (x <= HI), axis=-1)
     np.testing.assert_array_equal(out[outside], vol.data[outside])
     assert np.abs(out - ref).max() <= 2e-5
+
+
+def test_chain_jacobians_through_a_rest_lattice():
+    """A chain whose later map has a rest lattice: `Chain.jacobian` and
+    `Chain.inverse_jacobian` against central differences of `forward` and `inverse`."""
+    from birffd_cl.core.chain import compose
+    from tests.test_chain import bends
+
+    d1, _ = bends()
+    chain = compose(d1.with_rest_box((LO, HI)), radial_column())
+    p = np.random.default_rng(11).uniform(0.2, 0.8, (300, 3))
+    x = chain.forward(p)
+    keep = np.all(np.isfinite(x), axis=1)
+    p, x = p[keep], x[keep]
+    q = radial_column().inverse(x)
+    keep = np.all(np.abs(q * 4 - np.rint(q * 4)) > 0.02, axis=1)  # away from cell faces
+    p, x = p[keep], x[keep]
+    assert len(p) > 50
+    np.testing.assert_allclose(
+        chain.jacobian(p), central_jacobian(chain.forward, p, 1e-6), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        chain.inverse_jacobian(x), central_jacobian(chain.inverse, x, 1e-6), atol=1e-7
+    )

@@ -38,6 +38,10 @@ of axis `b` (its offset across the box is 1.5% of `ext[a]`, a slab being 25%).""
 COLUMN_BUMP = 0.08
 """Largest z displacement of the column lattice's vertices, as a fraction of the box's
 height (at the centre vertex; a product of sines, zero on the outer faces)."""
+FILL_TILT = 0.03
+"""The grid-filling single cell's top face drops by this fraction of the box height along x
+(a hexahedral map that samples the input at about 98.5% of the output voxels, as the
+lattices do at 100%, where the paper nets fill about 26% of their grid)."""
 SINGLE_TARGET = 0.5
 SCIPY_TARGET = 10.0
 LATTICE_KINDS = ("plane", "column")
@@ -85,7 +89,22 @@ def bumped_column_lattice(box, bump: float = COLUMN_BUMP, cells=CELLS) -> Birati
     return column_lattice((lo, hi), cells, offsets=off)
 
 
+def filling_cell(box, tilt: float = FILL_TILT):
+    """A single-cell map on `box` that fills it: the box with its top face tilted by `tilt`
+    of its height (a hexahedral net: the fair single-cell reference for the lattices)."""
+    from ..core.solver import solve
+
+    lo, hi = _box(box)
+    corners = np.array(
+        [[[lo + (hi - lo) * np.array([i, j, k]) for k in (0, 1)] for j in (0, 1)] for i in (0, 1)]
+    )
+    corners[1, :, 1, 2] -= tilt * (hi - lo)[2]
+    return solve(corners, rest_box=(lo, hi))
+
+
 BUILDERS = {"plane": tilted_plane_lattice, "column": bumped_column_lattice}
+REFERENCES = ("single", "single-fill")
+"""The single-cell rows: the case's net, and `filling_cell` on its box."""
 
 
 def build_lattices(case: Case) -> dict[str, BirationalLattice]:
@@ -154,12 +173,17 @@ def inside_fraction(out) -> float | None:
 def add_lattice_ratios(rows: list[dict]) -> None:
     """Per lattice row of one case: `x_single` (to the single-cell map's row of the same
     variant and clock), `x_single_inside` (the same per voxel that samples the input),
-    `x_numpy_scipy` (to numpy + scipy on the same lattice), and the targets."""
+    `x_fill` (to the grid-filling single cell's row, `filling_cell`), `x_numpy_scipy` (to
+    numpy + scipy on the same lattice), and the targets (`single_ok`: `x_fill`, where
+    there is that row, else `x_single`, against `SINGLE_TARGET`)."""
     single = {(r["variant"], r["clock"]): r for r in rows if r["lattice"] == "single"}
+    fill = {(r["variant"], r["clock"]): r for r in rows if r["lattice"] == "single-fill"}
     scipy = {r["lattice"]: r for r in rows if r["method"] == SCIPY_METHOD}
     for r in rows:
-        if r["lattice"] == "single" or r["method"] == SCIPY_METHOD:
+        if r["lattice"] in REFERENCES or r["method"] == SCIPY_METHOD:
             continue
+        ref_fill = fill.get((r["variant"], r["clock"]))
+        r["x_fill"] = r["best_mvox_s"] / ref_fill["best_mvox_s"] if ref_fill else None
         ref = single.get((r["variant"], r["clock"]))
         r["x_single"] = r["best_mvox_s"] / ref["best_mvox_s"] if ref else None
         if ref and r.get("inside_fraction") and ref.get("inside_fraction"):
@@ -168,7 +192,8 @@ def add_lattice_ratios(rows: list[dict]) -> None:
             r["x_single_inside"] = None
         sp = scipy.get(r["lattice"])
         r["x_numpy_scipy"] = r["best_mvox_s"] / sp["best_mvox_s"] if sp else None
-        r["single_ok"] = None if r["x_single"] is None else r["x_single"] >= SINGLE_TARGET
+        fair = r["x_fill"] if r["x_fill"] is not None else r["x_single"]
+        r["single_ok"] = None if fair is None else fair >= SINGLE_TARGET
         r["scipy_ok"] = None if r["x_numpy_scipy"] is None else r["x_numpy_scipy"] >= SCIPY_TARGET
 
 
@@ -176,7 +201,7 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
     """Per net, size and lattice: the best OpenCL variant end to end against the best
     single-cell variant end to end, and against numpy + scipy."""
     found = []
-    keys = {(r["net"], r["size"], r["lattice"]) for r in rows if r["lattice"] != "single"}
+    keys = {(r["net"], r["size"], r["lattice"]) for r in rows if r["lattice"] not in REFERENCES}
     for net, size, kind in sorted(keys, key=lambda k: (k[0], k[1], LATTICE_KINDS.index(k[2]))):
         sel = [r for r in rows if r["net"] == net and r["size"] == size]
         lat = [
@@ -185,11 +210,13 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
             if r["lattice"] == kind and r["clock"] == "e2e" and r["method"].startswith("opencl")
         ]
         one = [r for r in sel if r["lattice"] == "single" and r["clock"] == "e2e"]
+        filled = [r for r in sel if r["lattice"] == "single-fill" and r["clock"] == "e2e"]
         sp = next((r for r in sel if r["lattice"] == kind and r["method"] == SCIPY_METHOD), None)
         if not lat:
             continue
         top = max(lat, key=lambda r: r["best_mvox_s"])
         ref = max(one, key=lambda r: r["best_mvox_s"]) if one else None
+        ref_fill = max(filled, key=lambda r: r["best_mvox_s"]) if filled else None
         t = {
             "net": net,
             "size": size,
@@ -200,10 +227,14 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
             "single_variant": ref["variant"] if ref else None,
             "single_mvox_s": ref["best_mvox_s"] if ref else None,
             "scipy_mvox_s": sp["best_mvox_s"] if sp else None,
+            "fill_variant": ref_fill["variant"] if ref_fill else None,
+            "fill_mvox_s": ref_fill["best_mvox_s"] if ref_fill else None,
         }
         t["x_single"] = t["mvox_s"] / t["single_mvox_s"] if ref else None
+        t["x_fill"] = t["mvox_s"] / t["fill_mvox_s"] if ref_fill else None
         t["x_numpy_scipy"] = t["mvox_s"] / t["scipy_mvox_s"] if sp else None
-        t["single_ok"] = None if t["x_single"] is None else t["x_single"] >= SINGLE_TARGET
+        fair = t["x_fill"] if t["x_fill"] is not None else t["x_single"]
+        t["single_ok"] = None if fair is None else fair >= SINGLE_TARGET
         t["scipy_ok"] = None if t["x_numpy_scipy"] is None else t["x_numpy_scipy"] >= SCIPY_TARGET
         found.append(t)
     return found
@@ -213,7 +244,7 @@ def lattice_targets(rows: list[dict]) -> list[dict]:
 
 LATTICE_HEADER = (
     f"{'net':8} {'size':>5} {'lattice':13} {'method':34} {'runs':>4} "
-    f"{'best':>9} {'median':>9} {'%in':>5} {'x single':>8} {'x sng/in':>8} "
+    f"{'best':>9} {'median':>9} {'%in':>5} {'x single':>8} {'x sng/in':>8} {'x fill':>6} "
     f"{'x np+sc':>8} {'target':>10}"
 )
 
@@ -225,8 +256,10 @@ LATTICE_NOTE = (
     "input box and output grid, order 1 float32, the single-cell map timed next to them. "
     "'%in': voxels that sample the input; 'x single': to the single-cell map's OpenCL row of "
     "the same variant and clock; 'x sng/in': the same per voxel that samples the input; "
+    f"'x fill': to a single cell that fills the grid (the box, its top face tilted by "
+    f"{FILL_TILT:g} of its height: the fair reference, which the target uses); "
     "'x np+sc': to numpy closed form (WarpMap.params, float64, spec built in the timed call) "
-    f"+ map_coordinates(order=1) on the same lattice; target: x single >= {SINGLE_TARGET:g} / "
+    f"+ map_coordinates(order=1) on the same lattice; target: x fill >= {SINGLE_TARGET:g} / "
     f"x np+sc >= {SCIPY_TARGET:g}; errors (JSON): OpenCL against numpy + scipy, no face band"
 )
 
@@ -240,7 +273,7 @@ def _met(ok) -> str:
 
 
 def format_lattice_row(r: dict) -> str:
-    if r["lattice"] == "single" or r["method"] == SCIPY_METHOD:
+    if r["lattice"] in REFERENCES or r["method"] == SCIPY_METHOD:
         target = "(ref)"
     else:
         target = f"{_met(r.get('single_ok'))}/{_met(r.get('scipy_ok'))}"
@@ -250,6 +283,7 @@ def format_lattice_row(r: dict) -> str:
         f"{r['best_mvox_s']:9.2f} {r['median_mvox_s']:9.2f} "
         f"{_num(None if inside is None else 100 * inside, '5.1f'):>5} "
         f"{_num(r.get('x_single'), '8.2f'):>8} {_num(r.get('x_single_inside'), '8.2f'):>8} "
+        f"{_num(r.get('x_fill'), '6.2f'):>6} "
         f"{_num(r.get('x_numpy_scipy'), '8.1f'):>8} {target:>10}"
     )
 
@@ -270,15 +304,21 @@ def print_lattice_targets(rows: list[dict], out) -> list[dict]:
         return found
     out(
         f"\n# lattice targets, end to end (best OpenCL variant each): >= {SINGLE_TARGET:g}x "
-        f"the single-cell map on the same grid, >= {SCIPY_TARGET:g}x numpy + scipy"
+        f"a single cell filling the same grid, >= {SCIPY_TARGET:g}x numpy + scipy "
+        "(the paper net's ratio alongside)"
     )
     for t in found:
         single = (
             "-"
             if t["x_single"] is None
-            else f"{t['x_single']:5.2f}x of {t['single_variant']} {t['single_mvox_s']:.1f} "
-            f"({'met' if t['single_ok'] else 'NOT met'})"
+            else f"{t['x_single']:5.2f}x of {t['single_variant']} {t['single_mvox_s']:.1f}"
         )
+        if t.get("x_fill") is not None:
+            single = (
+                f"{single}; filling cell {t['x_fill']:5.2f}x of {t['fill_variant']} "
+                f"{t['fill_mvox_s']:.1f}"
+            )
+        single += f" ({'met' if t['single_ok'] else 'NOT met'})"
         scipy = (
             "-"
             if t["x_numpy_scipy"] is None

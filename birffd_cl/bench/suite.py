@@ -42,6 +42,7 @@ from .lattices import (
     SCIPY_METHOD,
     add_lattice_ratios,
     build_lattices,
+    filling_cell,
     inside_fraction,
     lattice_label,
     print_lattice_rows,
@@ -203,6 +204,7 @@ class _Run:
         (a slow baseline: `slow_sizes` and `slow_max_seconds` apply), with their ratios."""
         rows = []
         self.opencl_f32(case, case.ffd, "single", rows)
+        self.opencl_f32(case, filling_cell(case), "single-fill", rows)
         for kind, lattice in build_lattices(case).items():
             label = lattice_label(kind)
             ref = None
@@ -240,7 +242,9 @@ class _Run:
     def opencl_f32(self, case: Case, deformation, kind: str, rows: list, ref=None) -> None:
         """OpenCL `warp` of `deformation` on the case, order 1 float32, both variants; the
         errors against `ref` (numpy + scipy on the same deformation), if given."""
-        label = "single cell" if kind == "single" else lattice_label(kind)
+        label = {"single": "single cell", "single-fill": "filling cell"}.get(kind) or (
+            lattice_label(kind)
+        )
         for variant in launch.VARIANTS:
             tm = self.timed(
                 run_opencl(case, 1, "float32", variant, deformation=deformation),

@@ -112,9 +112,16 @@ class Chain:
         x = self.maps[0].forward(stu)
         for m in self.maps[1:]:
             lo, hi = m.rest_box
-            p = (x - lo) / (hi - lo)
-            jac = (m.jacobian(p) / (hi - lo)[None, None, :]) @ jac
-            x = m.forward(p)
+            rest = getattr(m, "rest_lattice", None)
+            if rest is None:
+                p = (x - lo) / (hi - lo)
+                step = m.jacobian(p) / (hi - lo)[None, None, :]
+            else:  # D = φ ∘ φ_rest⁻¹
+                p = rest.inverse(x)
+                step = m.jacobian(p) @ rest.inverse_jacobian(x)
+            y = m.forward(p)
+            x, step = _identity_off(m, p, x, y, step)
+            jac = step @ jac
         return jac
 
     def inverse_jacobian(self, xyz) -> np.ndarray:
@@ -124,8 +131,16 @@ class Chain:
         jac = np.broadcast_to(np.eye(3), (len(x), 3, 3))
         for m in self.maps[:0:-1]:
             lo, hi = m.rest_box
-            jac = ((hi - lo)[None, :, None] * m.inverse_jacobian(x)) @ jac
-            x = lo + m.inverse(x) * (hi - lo)
+            p = m.inverse(x)
+            rest = getattr(m, "rest_lattice", None)
+            if rest is None:
+                step = (hi - lo)[None, :, None] * m.inverse_jacobian(x)
+                y = lo + p * (hi - lo)
+            else:  # D⁻¹ = φ_rest ∘ φ⁻¹
+                step = rest.jacobian(p) @ m.inverse_jacobian(x)
+                y = rest.forward(p)
+            x, step = _identity_off(m, p, x, y, step)
+            jac = step @ jac
         return self.maps[0].inverse_jacobian(x) @ jac
 
     def bounds(self, direction=None) -> tuple[np.ndarray, np.ndarray]:
@@ -163,6 +178,19 @@ class Chain:
         if direction is not None:
             pts = pts @ np.asarray(direction, dtype=float)
         return pts.min(axis=0), pts.max(axis=0)
+
+
+def _identity_off(m, p, x, y, step):
+    """`(y, step)` with the identity where `m` is the identity outside its cube and `p`
+    leaves it (a lattice with `outside="identity"`)."""
+    if getattr(m, "outside", "none") != "identity":
+        return y, step
+    with np.errstate(invalid="ignore"):
+        off = ~np.all((p >= 0) & (p <= 1), axis=1)
+    y, step = np.array(y), np.array(step)
+    y[off] = x[off]
+    step[off] = np.eye(3)
+    return y, step
 
 
 def _cube_faces(m: int) -> np.ndarray:
