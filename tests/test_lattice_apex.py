@@ -214,6 +214,25 @@ def test_plane_lattice_on_given_rest_positions():
         assert np.quantile(np.abs(out - ref), 0.999) <= 6 * PARAM_ERROR_BOUND * 48 * 1.5
     with pytest.raises(bf.NotBirationalError, match=r"rest vertex \(0, 0, 0\).*outside .* by 1"):
         solve_lattice(cp, rest=rest, rest_box=(box[0] + 1, box[1]))
+    # the Jacobian map through a rest lattice of rational cells (tilted faces: the
+    # weights vary in each cell) against central differences of D⁻¹
+    jac = {
+        b: jacobian_map(GRID.shape, lat, spacing=GRID.spacing, origin=GRID.origin, backend=b)
+        for b in ("numpy", "opencl")
+    }
+    pts = GRID.world_points().reshape(-1, 3)
+    sel = np.random.default_rng(12).choice(len(pts), 3000, replace=False)
+    g = lat.inverse(pts[sel])
+    ok = np.all((g > 0.01) & (g < 0.99), axis=1) & np.all(
+        np.abs(g * 4 - np.rint(g * 4)) > 1e-3, axis=1
+    )
+    sel = sel[ok]
+    want = 1.0 / np.linalg.det(central_jacobian(lat.deform_inverse, pts[sel], 1e-5))
+    assert np.abs(want - 1).max() > 0.05
+    assert np.abs(jac["numpy"].reshape(-1)[sel] - want).max() < 1e-6
+    # float32: measured 1.4e-6 (the rest cells' weights vary by 2e-5 only, so this bound
+    # is what catches a wrong weight term in the kernels' rest Jacobian: 6e-5)
+    assert np.abs(jac["opencl"].reshape(-1)[sel] - want).max() < 1e-5
     # the same from the planes
     planes = plane_lattice(*tilted_planes(2.0, -1.5, 2.5), rest_planes=tilted_planes())
     np.testing.assert_array_equal(planes.deform_inverse(x), lat.deform_inverse(x))
