@@ -347,3 +347,18 @@ def test_chain_jacobians_through_a_rest_lattice():
     np.testing.assert_allclose(
         chain.inverse_jacobian(x), central_jacobian(chain.inverse, x, 1e-6), atol=1e-7
     )
+
+
+def test_apex_lattice_cli_info(tmp_path):
+    """`birffd info` of an apex lattice file names its apex and its rest lattice."""
+    import subprocess
+    import sys
+
+    from birffd_cl.core.lattice import save_lattice
+
+    path = save_lattice(tmp_path / "apex.json", radial_column())
+    out = subprocess.run(
+        [sys.executable, "-m", "birffd_cl", "info", str(path)], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert "apex (x, y, z): (15, 25, -30)" in out.stdout and "rest lattice" in out.stdout

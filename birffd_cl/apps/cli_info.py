@@ -91,6 +91,8 @@ def lattice_solve_report(lat, rest_box, box_units: bool) -> dict:
         "outside": lat.outside,
         "free_weights": lat.free_weights.tolist(),
         "multipliers": lattice_multipliers(lat),
+        "apex": None if lat.apex is None else lat.apex.tolist(),
+        "rest": None if lat.rest_lattice is None else lat.rest.tolist(),
         "rest_box": _box_list(rest_box),
         "bounds": None if box_units else _box_list(lat.bounds()),
         "box_units": box_units,
@@ -311,6 +313,8 @@ def lattice_info(ffd, source: str | None) -> dict:
             "box_units": box_units or meta.get("units") == BOX_UNITS,
             "free_weights": lat.free_weights.tolist(),
             "cell_kinds": sorted({lat.cell(*k).kind for k in np.ndindex(*lat.cells)}),
+            "apex": None if lat.apex is None else lat.apex.tolist(),
+            "rest_lattice": lat.rest_lattice is not None,
             "rest_box": box_list(ffd.rest_box),
             "bounds": None if box_units else box_list(ffd.bounds()),
         }
@@ -347,6 +351,10 @@ def _print_lattice(info: dict, pad: str) -> None:
             f"{pad}cells: {' x '.join(map(str, info['cells']))} (of kind "
             f"{', '.join(info['cell_kinds'])}); outside: {info['outside']}"
         )
+        if info.get("apex") is not None:
+            print(f"{pad}apex (x, y, z): {_fmt_vec(info['apex'])}")
+        if info.get("rest_lattice"):
+            print(f"{pad}rest positions: a rest lattice of its own (not the rest box's grid)")
     else:
         print(f"{pad}weights: " + ", ".join(f"{k} = {v:.9g}" for k, v in info["weights"].items()))
     print(f"{pad}free weights (w000, w100, w010, w001): {_fmt_vec(info['free_weights'])}")
