@@ -16,6 +16,7 @@ import pytest
 
 import birffd_cl as bf
 from birffd_cl.core.cells import column_lattice, plane_lattice, solve_lattice
+from birffd_cl.core.chain import _cube_faces
 from birffd_cl.core.lattice import lattice_document, parse_lattice
 from birffd_cl.engine.warp import PARAM_ERROR_BOUND, jacobian_map, warp
 from tests.nets import central_jacobian
@@ -71,14 +72,9 @@ def test_outer_faces_at_rest_and_identity_outside():
     frustum (bitwise) and continuous across its faces."""
     lat = radial_column()
     assert lat.outside == "identity"
-    g = np.linspace(0, 1, 11)
-    a, b = (v.ravel() for v in np.meshgrid(g, g, indexing="ij"))
-    for axis, side in itertools.product(range(3), (0.0, 1.0)):
-        p = np.empty((a.size, 3))
-        p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
-        p[:, axis] = side
-        gap = np.abs(lat.forward(p) - lat.rest_lattice.forward(p)).max()
-        assert gap < 1e-11 * np.linalg.norm(HI - LO), gap
+    p = _cube_faces(11)
+    gap = np.abs(lat.forward(p) - lat.rest_lattice.forward(p)).max()
+    assert gap < 1e-11 * np.linalg.norm(HI - LO), gap
     x = np.random.default_rng(6).uniform(LO - 10, HI + 10, (6000, 3))
     off = outside_mask(lat, x)
     assert 0.3 < off.mean() < 0.95

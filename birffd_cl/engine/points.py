@@ -26,15 +26,20 @@ def _check_points(points, name):
     return arr
 
 
+def _prepared(m, points, name: str, backend: str):
+    """`(points (n, 3), S, S⁻¹)`: the checked points and `m`'s normalised frame."""
+    if backend != "opencl":
+        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
+    s, s_inv = _frame(m)
+    return _check_points(points, name), s, s_inv
+
+
 def inverse_points(ffd, xyz, *, backend: str = "opencl", device=None) -> np.ndarray:
     """φ⁻¹ of world points `(n, 3)` (float32 on the device, returned as float64)."""
     from . import launch
     from .opencl import get_runtime, reported
 
-    if backend != "opencl":
-        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
-    xyz = _check_points(xyz, "xyz")
-    s, s_inv = _frame(ffd)
+    xyz, s, s_inv = _prepared(ffd, xyz, "xyz", backend)
     local = (xyz - s_inv[1:, 0]) * s[1, 1]
     block = closed_form.compose_affine(ffd.inverse_coefficients(), s_inv)
     rt = get_runtime(device)
@@ -49,10 +54,7 @@ def forward_points(ffd, stu, *, backend: str = "opencl", device=None) -> np.ndar
     from . import launch
     from .opencl import get_runtime, reported
 
-    if backend != "opencl":
-        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
-    stu = _check_points(stu, "stu")
-    s, s_inv = _frame(ffd)
+    stu, s, s_inv = _prepared(ffd, stu, "stu", backend)
     cp_local = (ffd.control_points - s_inv[1:, 0]) * s[1, 1]
     w = ffd.weights[..., None]
     coeffs = np.concatenate([w * cp_local, w], axis=-1).reshape(32)
@@ -68,10 +70,7 @@ def lattice_inverse_points(lat, xyz, *, backend: str = "opencl", device=None) ->
     from .opencl import get_runtime, reported
     from .stages import KIND_CODES
 
-    if backend != "opencl":
-        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
-    xyz = _check_points(xyz, "xyz")
-    s, s_inv = _frame(lat)
+    xyz, s, s_inv = _prepared(lat, xyz, "xyz", backend)
     local = (xyz - s_inv[1:, 0]) * s[1, 1]
     blocks = np.concatenate(
         [
@@ -93,10 +92,7 @@ def lattice_forward_points(lat, stu, *, backend: str = "opencl", device=None) ->
     from .opencl import get_runtime, reported
     from .stages import rest_blocks
 
-    if backend != "opencl":
-        raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
-    stu = _check_points(stu, "stu")
-    s, s_inv = _frame(lat)
+    stu, s, s_inv = _prepared(lat, stu, "stu", backend)
     centre = s_inv[1:, 0]
     fwd = rest_blocks(lat, (centre, centre + s_inv[1, 1])).reshape(-1)
     rt = get_runtime(device)
