@@ -21,8 +21,9 @@ boundaries (each fitted from its vertices, oriented towards the next slab, taken
 normal in the common frame as above, rebuilt with `plane_lattice`); any other pair (a column
 lattice, or a column lattice at rest, which is also a plane lattice) through its vertices,
 linearly: vertices that slide along common columns stay on them (their offsets along the
-lines interpolate linearly). Lattices with rest positions or a finite apex keep them (both
-keyframes must have the same). Multipliers interpolate geometrically like free weights.
+lines interpolate linearly). Lattices with a rest lattice (a finite apex's frustum, rest
+positions) keep it and the apex (both keyframes must have the same). Multipliers
+interpolate geometrically like free weights.
 
 Free weights interpolate geometrically (log-linear) and rest boxes linearly (both keyframes
 have one, or neither). Chains interpolate map by map (same length, same kinds), and nets in
@@ -101,8 +102,11 @@ def _mismatch(a: Keyframe, b: Keyframe) -> str | None:
 
 
 def _rest_mismatch(a: BirationalLattice, b: BirationalLattice) -> str | None:
-    """Frames slide the vertices along common lines over one rest lattice: the keyframes'
-    apexes and rest positions must agree."""
+    """Frames over a rest lattice (a finite apex's frustum, rest positions) slide the
+    vertices along its lines: the keyframes' apexes and rest positions must agree. (Other
+    lattices' frames are solved on their own; one that is no lattice fails at its time.)"""
+    if a.rest_lattice is None and b.rest_lattice is None:
+        return None
     if (a.apex is None) != (b.apex is None) or (
         a.apex is not None and not np.allclose(a.apex, b.apex, rtol=1e-12, atol=1e-12)
     ):
@@ -266,14 +270,14 @@ def _lattice(
                 fam.append(s.T @ (p / norm))
             fams.append(fam)
         planes = plane_lattice(*fams, mult, free_weights=free, rest_box=box, outside=a.outside)
-        if a.rest_lattice is None and a.apex is None:
+        if a.rest_lattice is None:
             return planes
         cp = planes.control_points
     else:
         cp = (1.0 - t) * a.control_points + t * b.control_points
-    rest = None if a.rest_lattice is None else a.rest
+    rest, apex = (None, None) if a.rest_lattice is None else (a.rest, a.apex)
     return solve_lattice(
-        cp, free, rest, rest_box=box, multipliers=mult, outside=a.outside, apex=a.apex
+        cp, free, rest, rest_box=box, multipliers=mult, outside=a.outside, apex=apex
     )
 
 
