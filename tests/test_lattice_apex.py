@@ -246,6 +246,14 @@ def test_apex_lattice_files_round_trip(tmp_path):
     back = parse_lattice(doc)
     x = np.random.default_rng(9).uniform(LO, HI, (500, 3))
     np.testing.assert_array_equal(back.deform_inverse(x), lat.deform_inverse(x))
+    # in box units, without a rest box: apex and rest positions are fractions of the box
+    frac = lattice_document(lat, units="box")
+    frac.pop("rest_box")
+    unresolved = parse_lattice(frac)
+    assert isinstance(unresolved, bf.BoxLattice)
+    on_box = unresolved.on_box((LO, HI))
+    np.testing.assert_allclose(on_box.apex, APEX, atol=1e-12)
+    np.testing.assert_allclose(on_box.deform_inverse(x), lat.deform_inverse(x), atol=1e-10)
     bad = dict(doc, apex=(APEX + (0, 0, 3.0)).tolist())
     with pytest.raises(bf.NotBirationalError, match="misses the apex"):
         parse_lattice(bad)
