@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .columns import check_apex, check_order, column_rest, find_apex
 from .geometry import fit_plane
 from .hints import Box, Points
 from .solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, as_box, solve
@@ -143,6 +144,21 @@ def _check_orientation(cells: dict) -> None:
             )
 
 
+def _pick(vs: np.ndarray) -> np.ndarray:
+    """The slab of each point from its local parameter in every slab `(n, count)`: the
+    first that holds it (the first slab also below 0, the last also above 1), else the
+    nearest (a point on a shared face may round just outside both slabs)."""
+    count = vs.shape[1]
+    with np.errstate(invalid="ignore"):
+        hold = (vs >= 0) & (vs <= 1)
+        hold[:, 0] |= vs[:, 0] < 0
+        hold[:, -1] |= vs[:, -1] > 1
+        dist = np.maximum(np.maximum(-vs, vs - 1), 0.0)
+    nearest = np.argmin(np.where(np.isnan(dist), np.inf, dist), axis=1)
+    first = hold.argmax(axis=1)
+    return np.clip(np.where(hold.any(axis=1), first, nearest), 0, count - 1)
+
+
 @dataclass(frozen=True, eq=False)
 class BirationalLattice:
     """`L x M x N` glued birational cells; `forward`/`inverse` act on global parameters."""
@@ -154,6 +170,11 @@ class BirationalLattice:
     rest: np.ndarray | None = field(default=None, repr=False)
     rest_box: tuple[np.ndarray, np.ndarray] | None = None
     outside: str = "none"
+    rest_lattice: BirationalLattice | None = field(default=None, repr=False)
+    """The lattice of the rest positions where they are not the regular grid of the rest
+    box (`D = φ ∘ φ_rest⁻¹`); `None`: `φ_rest` is the rest box's affine map."""
+    apex: np.ndarray | None = None
+    """A column lattice's finite apex `V` (`None`: at infinity, or a plane lattice)."""
 
     @property
     def cells(self) -> tuple[int, int, int]:
@@ -172,7 +193,12 @@ class BirationalLattice:
         return f"BirationalLattice(kind={self.kind!r}, cells={self.cells})"
 
     def with_rest_box(self, rest_box: Box | None) -> BirationalLattice:
-        """The same lattice on another rest box (`None`: the volume's box)."""
+        """The same lattice on another rest box (`None`: the volume's box; a lattice with
+        rest positions keeps them, and the box must hold them)."""
+        if self.rest_lattice is not None:
+            if rest_box is None:
+                return self
+            _check_rest_in_box(self.rest, as_box(rest_box), DEFAULT_TOL)
         return replace(self, rest_box=None if rest_box is None else as_box(rest_box))
 
     # -- parameters <-> cells
@@ -192,11 +218,13 @@ class BirationalLattice:
 
     def forward(self, stu: Points, *, backend: str = "numpy") -> np.ndarray:
         """φ of global parameters `(n, 3)` (each in its cell)."""
+        if backend != "numpy":
+            from ..engine.points import lattice_forward_points
+
+            return lattice_forward_points(self, stu, backend=backend)
         p = np.asarray(stu, dtype=float)
         idx, local = self._split(p)
-        return self._by_cell(
-            idx, p.shape, lambda cell, sel: cell.forward(local[sel], backend=backend)
-        )
+        return self._by_cell(idx, p.shape, lambda cell, sel: cell.forward(local[sel]))
 
     def jacobian(self, stu: Points) -> np.ndarray:
         """`dφ/d(global parameters)` `(n, 3, 3)`."""
@@ -213,55 +241,28 @@ class BirationalLattice:
         x = np.asarray(xyz, dtype=float)
         nl, nm, nn = self.cells
         idx = np.zeros((len(x), 3), int)
-        for axis, count in ((0, nl), (1, nm)):
-            best = np.full(len(x), -1)
-            for a in range(count):
+        for axis in (0, 1) if self.kind == "column" else (0, 1, 2):
+            vs = []
+            for a in range(self.cells[axis]):
                 key = [0, 0, 0]
                 key[axis] = a
-                v = self.cell(*key).inverse(x)[:, axis]
-                with np.errstate(invalid="ignore"):
-                    hit = (best < 0) & (v >= 0) & (v <= 1)
-                    if a == 0:
-                        hit |= (best < 0) & (v < 0)
-                    if a == count - 1:
-                        hit |= (best < 0) & (v > 1)
-                best[hit] = a
-            idx[:, axis] = np.maximum(best, 0)
-        if self.kind == "plane":
-            best = np.full(len(x), -1)
-            for c in range(nn):
-                v = self.cell(0, 0, c).inverse(x)[:, 2]
-                with np.errstate(invalid="ignore"):
-                    hit = (best < 0) & (
-                        ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
-                    )
-                best[hit] = c
-            idx[:, 2] = np.maximum(best, 0)
-        else:
-            best = np.full(len(x), -1)
-            for c in range(nn):
-                for ab in {tuple(r) for r in idx[:, :2]}:
-                    sel = np.all(idx[:, :2] == ab, axis=1) & (best < 0)
-                    if not sel.any():
-                        continue
-                    v = self.cell(*ab, c).inverse(x[sel])[:, 2]
-                    with np.errstate(invalid="ignore"):
-                        hit = (
-                            ((v >= 0) & (v <= 1)) | ((c == 0) & (v < 0)) | ((c == nn - 1) & (v > 1))
-                        )
-                    where = np.flatnonzero(sel)[hit]
-                    best[where] = c
-            idx[:, 2] = np.maximum(best, 0)
+                vs.append(self.cell(*key).inverse(x)[:, axis])
+            idx[:, axis] = _pick(np.stack(vs, axis=1))
+        if self.kind == "column":
+            for ab in {tuple(r) for r in idx[:, :2]}:
+                sel = np.all(idx[:, :2] == ab, axis=1)
+                vs = [self.cell(*ab, c).inverse(x[sel])[:, 2] for c in range(nn)]
+                idx[sel, 2] = _pick(np.stack(vs, axis=1))
         local = self._by_cell(idx, (len(x), 3), lambda cell, sel: cell.inverse(x[sel]))
         return idx, local
 
     def inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
-        """Global parameters `(n, 3)` of world points, in closed form per cell."""
+        """Global parameters `(n, 3)` of world points, in closed form per cell
+        (`backend="opencl"`: float32 on the device, lattice.cl's cell search)."""
         if backend != "numpy":
-            raise ValueError(
-                "lattice points are evaluated on the host (backend='numpy'); "
-                "warps of lattices run in the OpenCL kernels"
-            )
+            from ..engine.points import lattice_inverse_points
+
+            return lattice_inverse_points(self, xyz, backend=backend)
         idx, local = self.locate(xyz)
         return (idx + local) / np.array(self.cells, float)
 
@@ -292,11 +293,15 @@ class BirationalLattice:
         return self.rest_box
 
     def deform(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
-        """`D(x) = φ(B⁻¹(x))` (NaN outside the rest box; the identity there with
+        """`D(x) = φ(φ_rest⁻¹(x))`, `φ_rest = B` the rest box's map unless the rest positions
+        are not its regular grid (NaN outside the rest lattice; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
         x = np.asarray(xyz, dtype=float)
-        p = (x - lo) / (hi - lo)
+        if self.rest_lattice is None:
+            p = (x - lo) / (hi - lo)
+        else:
+            p = self.rest_lattice.inverse(x, backend=backend)
         out = self.forward(p, backend=backend)
         with np.errstate(invalid="ignore"):
             off = ~np.all((p >= 0) & (p <= 1), axis=1)
@@ -304,12 +309,15 @@ class BirationalLattice:
         return out
 
     def deform_inverse(self, xyz: Points, *, backend: str = "numpy") -> np.ndarray:
-        """`D⁻¹(x) = B(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
+        """`D⁻¹(x) = φ_rest(φ⁻¹(x))` (NaN outside the deformed region; the identity there with
         `outside="identity"`)."""
         lo, hi = self._resolved_box()
         x = np.asarray(xyz, dtype=float)
         p = self.inverse(x, backend=backend)
-        out = lo + p * (hi - lo)
+        if self.rest_lattice is None:
+            out = lo + p * (hi - lo)
+        else:
+            out = self.rest_lattice.forward(p, backend=backend)
         with np.errstate(invalid="ignore"):
             off = ~np.all((p >= 0) & (p <= 1), axis=1)
         out[off] = x[off] if self.outside == "identity" else np.nan
@@ -327,7 +335,10 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
             p = np.empty((a.size, 3))
             p[:, axis] = side
             p[:, [m for m in range(3) if m != axis]] = np.stack([a, b], axis=-1)
-            moved = float(np.abs(lat.forward(p) - (lo + p * (hi - lo))).max())
+            at_rest = (
+                lo + p * (hi - lo) if lat.rest_lattice is None else lat.rest_lattice.forward(p)
+            )
+            moved = float(np.abs(lat.forward(p) - at_rest).max())
             if moved > tol * diameter:
                 face = f"{'stu'[axis]} = {int(side)}"
                 raise NotBirationalError(
@@ -335,6 +346,45 @@ def _check_identity_outside(lat: BirationalLattice, tol: float) -> None:
                     f"{face} moves by up to {moved:.3g} (tolerance {tol * diameter:.3g}); "
                     "move only interior vertices"
                 )
+
+
+def _check_rest_in_box(rest: np.ndarray, box, tol: float) -> None:
+    lo, hi = box
+    pts = rest.reshape(-1, 3)
+    slack = tol * float(np.linalg.norm(hi - lo))
+    out = np.maximum(lo - pts, pts - hi).max(axis=1)
+    if out.max() > slack:
+        n = int(np.argmax(out))
+        vertex = tuple(int(i) for i in np.unravel_index(n, rest.shape[:3]))
+        raise NotBirationalError(
+            f"rest vertex {vertex} at {pts[n].tolist()} lies outside the rest box "
+            f"{lo.tolist()}..{hi.tolist()} by {out[n]:.3g}: the rest box must hold the rest "
+            "lattice"
+        )
+
+
+def _rest_lattice(rest, cp, rest_box, free0, multipliers, tol):
+    """`(rest vertices, rest box, rest lattice or None)`: `None` where the rest positions
+    are the regular grid of the rest box (`φ_rest` is then the box's affine map)."""
+    shape = cp.shape[:3]
+    if rest is None:
+        return (None if rest_box is None else _regular_grid(rest_box, shape)), rest_box, None
+    rest = _as_vertices(rest)
+    if rest.shape != cp.shape:
+        raise NotBirationalError(f"rest positions have shape {rest.shape}, the lattice {cp.shape}")
+    if rest_box is None:
+        pts = rest.reshape(-1, 3)
+        rest_box = (pts.min(axis=0), pts.max(axis=0))
+    box = as_box(rest_box)
+    diameter = float(np.ptp(rest.reshape(-1, 3), axis=0).max())
+    if np.allclose(rest, _regular_grid(box, shape), atol=tol * diameter, rtol=0):
+        return rest, box, None
+    _check_rest_in_box(rest, box, tol)
+    try:
+        lat = solve_lattice(rest, free0, tol=tol, rest_box=box, multipliers=multipliers)
+    except NotBirationalError as exc:
+        raise NotBirationalError(f"the rest lattice: {exc.message}") from None
+    return rest, box, lat
 
 
 def solve_lattice(
@@ -346,42 +396,33 @@ def solve_lattice(
     rest_box: Box | None = None,
     multipliers: ArrayLike | None = None,
     outside: str = "none",
+    apex: ArrayLike | None = None,
 ) -> BirationalLattice:
     """Classify, glue and solve a lattice of `(L+1, M+1, N+1, 3)` vertices.
 
     `free_weights` are cell `(0, 0, 0)`'s `(w000, w100, w010, w001)`; `multipliers` (three
     lists of `L`, `M`, `N` numbers) the ratio a new slab's first free weight takes where
     no neighbour fixes it (default 1). `rest` are the rest positions of the vertices
-    (default: the regular grid of `rest_box`); `outside="identity"` makes the deformation
-    the identity outside the lattice, and is refused unless the outer faces stay at rest.
-    Raises `NotBirationalError` naming the cell, the face and the property that fails.
+    (default: the regular grid of `rest_box`; other positions make a rest lattice of the
+    same free weights, `D = φ ∘ φ_rest⁻¹`, inside `rest_box`, default their box);
+    `outside="identity"` makes the deformation the identity outside the lattice, and is
+    refused unless the outer faces stay at rest. `apex` (a point) checks that every s- and
+    t-plane passes through it (a column lattice's apex; found from the vertices when not
+    given). Raises `NotBirationalError` naming the cell, the face and the property that
+    fails.
     """
     cp = _as_vertices(control_points)
     if outside not in ("none", "identity"):
         raise ValueError(f'outside must be "none" or "identity", got {outside!r}')
     shape = cp.shape[:3]
-    if rest_box is None and rest is not None:
-        r = np.asarray(rest, dtype=float).reshape(-1, 3)
-        rest_box = (r.min(axis=0), r.max(axis=0))
-    if rest is None and rest_box is not None:
-        rest = _regular_grid(rest_box, shape)
-    if rest is not None:
-        rest = _as_vertices(rest)
-        if rest.shape != cp.shape:
-            raise NotBirationalError(
-                f"rest positions have shape {rest.shape}, the lattice {cp.shape}"
-            )
-        if not np.allclose(
-            rest,
-            _regular_grid(as_box(rest_box), shape),
-            atol=tol * float(np.ptp(rest.reshape(-1, 3), axis=0).max()),
-        ):
-            raise NotBirationalError(
-                "rest positions other than the regular grid of the rest box are not "
-                "supported yet: the warp samples the input at B(φ⁻¹(X)), B the rest box"
-            )
-    kind = _kind_of(cp, tol)
     free0 = np.ones(4) if free_weights is None else np.asarray(free_weights, dtype=float)
+    rest, rest_box, rest_lat = _rest_lattice(rest, cp, rest_box, free0, multipliers, tol)
+    kind = _kind_of(cp, tol)
+    if apex is not None:
+        apex = np.asarray(apex, dtype=float).reshape(3)
+        check_apex(cp, apex, tol)
+    elif kind == "column" and shape != (2, 2, 2):
+        apex = find_apex(cp, tol)
     cells: dict = {}
     for a, b, c in itertools.product(*(range(n - 1) for n in shape)):
         free = _free_from_neighbours(cells, a, b, c, free0, multipliers)
@@ -410,6 +451,8 @@ def solve_lattice(
         rest,
         None if rest_box is None else as_box(rest_box),
         outside,
+        rest_lat,
+        apex,
     )
     if outside == "identity":
         if lat.rest_box is None:
@@ -428,9 +471,31 @@ def plane_lattice(
     rest_box: Box | None = None,
     outside: str = "none",
     tol: float = DEFAULT_TOL,
+    rest_planes: tuple[ArrayLike, ArrayLike, ArrayLike] | None = None,
 ) -> BirationalLattice:
     """A plane lattice from its three families of planes `(a0, a1, a2, a3)`:
-    `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`."""
+    `a0 + a1 x + a2 y + a3 z = 0`; vertex `(a, b, c)` is `σ^a ∩ τ^b ∩ υ^c`.
+    `rest_planes` (three families of the same sizes) give the rest positions (default:
+    the regular grid of `rest_box`): `D` takes the rest lattice onto this one."""
+    cp = _plane_vertices(s_planes, t_planes, u_planes)
+    rest = None if rest_planes is None else _plane_vertices(*rest_planes)
+    if rest is not None and rest.shape != cp.shape:
+        raise NotBirationalError(
+            f"rest_planes make {rest.shape[:3]} vertices, the planes {cp.shape[:3]}"
+        )
+    return solve_lattice(
+        cp,
+        free_weights,
+        rest,
+        tol=tol,
+        rest_box=rest_box,
+        multipliers=multipliers,
+        outside=outside,
+    )
+
+
+def _plane_vertices(s_planes, t_planes, u_planes) -> np.ndarray:
+    """Vertex `(a, b, c)` = `σ^a ∩ τ^b ∩ υ^c` of three families of planes."""
     fam = [np.asarray(f, dtype=float).reshape(-1, 4) for f in (s_planes, t_planes, u_planes)]
     shape = tuple(len(f) for f in fam)
     cp = np.zeros(shape + (3,))
@@ -440,9 +505,7 @@ def plane_lattice(
             cp[a, b, c] = np.linalg.solve(m[:, 1:], -m[:, 0])
         except np.linalg.LinAlgError:
             raise NotBirationalError(f"planes σ{a}, τ{b}, υ{c} do not meet in one point") from None
-    return solve_lattice(
-        cp, free_weights, tol=tol, rest_box=rest_box, multipliers=multipliers, outside=outside
-    )
+    return cp
 
 
 def column_lattice(
@@ -450,37 +513,58 @@ def column_lattice(
     cells: tuple[int, int, int],
     *,
     direction: ArrayLike | None = None,
+    apex: ArrayLike | None = None,
     offsets: ArrayLike | None = None,
     free_weights: ArrayLike | None = None,
     outside: str | None = None,
     tol: float = DEFAULT_TOL,
+    rest_offsets: ArrayLike | None = None,
 ) -> BirationalLattice:
-    """A column lattice on `rest_box` with `cells` `(L, M, N)` (`V` at infinity).
+    """A column lattice on `rest_box` with `cells` `(L, M, N)`.
 
-    The vertices start on the regular grid of the rest box and each slides along its
-    column, parallel to `direction` (±z, the `u` axis; default +z), by `offsets`
-    `(L+1, M+1, N+1)` world distances (default 0): a displacement along one direction,
-    e.g. to flatten a curved layer. With only interior vertices moved the outer faces stay
-    fixed, and `outside` defaults to "identity" (the deformation is the identity outside
-    the lattice: a local deformation).
+    `V` at infinity (default): the vertices start on the regular grid of the rest box and
+    each slides along its column, parallel to `direction` (±z, the `u` axis; default +z),
+    by `offsets` `(L+1, M+1, N+1)` world distances (default 0): a displacement along one
+    direction, e.g. to flatten a curved layer. A finite `apex` `V` (below or above the
+    box along z): the rest lattice is the frustum of lines from `V` through the regular
+    grid of the box's face farther from `V`, cut by the regular `z` planes
+    (`columns.column_rest`), and each vertex slides along its line by `offsets`, positive
+    away from `V`: a radial deformation, growing or shrinking a region about `V`. With
+    only interior vertices moved the outer faces stay fixed, and `outside` defaults to
+    "identity" (the deformation is the identity outside the lattice: a local
+    deformation). `rest_offsets` `(L+1, M+1, N+1)` put the rest vertices themselves off
+    that grid, along the same lines (`D` takes each rest vertex to its vertex).
     """
     lo, hi = as_box(rest_box)
     shape = tuple(int(n) + 1 for n in np.broadcast_to(cells, (3,)))
-    grid = _regular_grid((lo, hi), shape)
-    off = np.zeros(shape) if offsets is None else np.asarray(offsets, dtype=float)
-    if off.shape != shape:
-        raise NotBirationalError(f"offsets must have shape {shape}, got {off.shape}")
-    d = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, float)
-    d = d / np.linalg.norm(d)
-    if not np.allclose(d[:2], 0.0, atol=1e-12):
+    if apex is not None and direction is not None:
         raise NotBirationalError(
-            "a column lattice on a rest box slides its vertices along its columns, the u (z) "
-            f"axis: direction must be ±z, got {d.tolist()}"
+            "give a column lattice's direction (apex at infinity) or its apex, not both"
         )
-    cp = grid + off[..., None] * d
+    base, dirs = column_rest(lo, hi, shape, apex=apex, direction=direction)
+    off, rest_off = (
+        _offsets(v, name, shape)
+        for v, name in ((offsets, "offsets"), (rest_offsets, "rest_offsets"))
+    )
+    grid = base + rest_off[..., None] * dirs[:, :, None, :]
+    cp = base + off[..., None] * dirs[:, :, None, :]
+    check_order(base, grid, dirs, apex, tol)
+    check_order(base, cp, dirs, apex, tol)
+    moved = off - rest_off
     interior_only = not (
-        np.any(off[[0, -1]]) or np.any(off[:, [0, -1]]) or np.any(off[:, :, [0, -1]])
+        np.any(moved[[0, -1]]) or np.any(moved[:, [0, -1]]) or np.any(moved[:, :, [0, -1]])
     )
     if outside is None:
         outside = "identity" if interior_only else "none"
-    return solve_lattice(cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside)
+    return solve_lattice(
+        cp, free_weights, rest=grid, tol=tol, rest_box=(lo, hi), outside=outside, apex=apex
+    )
+
+
+def _offsets(value, name: str, shape) -> np.ndarray:
+    off = np.zeros(shape) if value is None else np.asarray(value, dtype=float)
+    if off.shape != shape:
+        raise NotBirationalError(f"{name} must have shape {shape}, got {off.shape}")
+    if not np.all(np.isfinite(off)):
+        raise NotBirationalError(f"{name} must be finite")
+    return off

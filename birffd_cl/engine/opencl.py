@@ -26,7 +26,7 @@ from ..core.errors import HintedError
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
     "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
-    "points": ("closed_form.cl", "points.cl"),
+    "points": ("closed_form.cl", "lattice.cl", "points.cl"),
     "copy": ("copy.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
 }
@@ -133,6 +133,7 @@ def shared_defines() -> dict[str, int]:
         "LATTICE_SINGLE": stages.SINGLE,
         "LATTICE_PLANE": stages.PLANE,
         "LATTICE_COLUMN": stages.COLUMN,
+        "REST_BLOCK": stages.REST_BLOCK,
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,

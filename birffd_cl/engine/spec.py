@@ -157,7 +157,14 @@ class WarpSpec:
 
     @classmethod
     def for_array(
-        cls, deformation, in_grid: Grid, shape, dtype, *, output_dtype=None, **options
+        cls,
+        deformation: Deformation,
+        in_grid: Grid,
+        shape: tuple[int, ...],
+        dtype: DTypeLike,
+        *,
+        output_dtype: DTypeLike | None = None,
+        **options: Any,
     ) -> WarpSpec:
         """`build` for an input array of `shape` `(z, y, x[, c])` and `dtype`: the output
         dtype defaults to the input's, a 4th axis is the channels."""
