@@ -19,10 +19,24 @@
 #if USE_FP64
 typedef double ACC_T;
 typedef double16 accV;
+typedef double8 accV8;
 #else
 typedef float ACC_T;
 typedef float16 accV;
+typedef float8 accV8;
 #endif
+
+// Element-aligned vector views: PoCL's vloadn/vstoren are out-of-line calls, which cost
+// more than the filter itself; a dereference of these is one vector load or store.
+typedef accV __attribute__((aligned(sizeof(ACC_T)))) accV_u;
+typedef accV8 __attribute__((aligned(sizeof(ACC_T)))) accV8_u;
+typedef float16 __attribute__((aligned(4))) float16_u;
+typedef float8 __attribute__((aligned(4))) float8_u;
+#define GVEC(T, p) (*(global T *)(p))
+#define PVEC(T, p) (*(T *)(p))
+// Integer min and clamp as plain comparisons (PoCL's min, max, clamp are calls too).
+#define IMIN(a, b) ((a) < (b) ? (a) : (b))
+#define ICLAMP(v, lo, hi) ((v) < (lo) ? (lo) : (v) > (hi) ? (hi) : (v))
 
 #define POLE ((ACC_T)-0.26794919243112270647)  // sqrt(3) - 2
 #define GAIN ((ACC_T)6.0)                      // (1 - z)(1 - 1/z)
@@ -36,6 +50,10 @@ typedef float16 accV;
 #error "the prefilter's lanes are 16-wide vectors"
 #endif
 #define LANES PREFILTER_LANES
+// Adjacent lines per work-item of the z pass.
+#ifndef PREFILTER_RUN
+#define PREFILTER_RUN 64
+#endif
 
 // Lane l of a line element at p is p[l * lane]; only the first nl lanes are real (the
 // others repeat the last one and are not stored).
@@ -53,22 +71,23 @@ typedef float16 accV;
 inline accV load_lanes(global const ACC_T *p, size_t lane, int nl)
 {
     if (nl == LANES)
-        return lane == 1 ? vload16(0, p) : (accV)(LANE_VALUES(p, lane));
+        return lane == 1 ? GVEC(accV_u, p) : (accV)(LANE_VALUES(p, lane));
     ACC_T v[LANES];
     for (int l = 0; l < LANES; ++l)
-        v[l] = p[(size_t)min(l, nl - 1) * lane];
-    return vload16(0, v);
+        v[l] = p[(size_t)IMIN(l, nl - 1) * lane];
+    return PVEC(accV_u, v);
 }
 
-// Store lanes v (element type T) at p: one vector store, a scatter, or the first nl lanes.
-#define STORE_LANES(T, p, lane, nl, v) do { \
+// Store lanes v (element type T, vector view VT) at p: one vector store, a scatter, or
+// the first nl lanes.
+#define STORE_LANES(T, VT, p, lane, nl, v) do { \
         if ((nl) == LANES && (lane) == 1) { \
-            vstore16((v), 0, (p)); \
+            GVEC(VT, p) = (v); \
         } else if ((nl) == LANES) { \
             SCATTER_LANES(p, lane, v); \
         } else { \
             T t_[LANES]; \
-            vstore16((v), 0, t_); \
+            PVEC(VT, t_) = (v); \
             for (int l_ = 0; l_ < (nl); ++l_) \
                 (p)[(size_t)l_ * (lane)] = t_[l_]; \
         } \
@@ -76,7 +95,20 @@ inline accV load_lanes(global const ACC_T *p, size_t lane, int nl)
 
 inline void store_lanes(global ACC_T *p, size_t lane, int nl, accV v)
 {
-    STORE_LANES(ACC_T, p, lane, nl, v);
+    STORE_LANES(ACC_T, accV_u, p, lane, nl, v);
+}
+
+// All-ones exponent field: inf or NaN (an integer test; PoCL's vector isinf, isnan and
+// any are out-of-line calls).
+#define EXPONENT_MASK 0x7f800000
+
+
+// Non-zero when a lane of e (a comparison's 0 / -1 lanes, OR-ed) is set.
+inline int any8(int8 e)
+{
+    int4 m = e.lo | e.hi;
+    int2 n = m.lo | m.hi;
+    return n.x | n.y;
 }
 
 // Stores float32 lanes; returns non-zero when one is not finite (NaN or inf input, or a
@@ -84,8 +116,9 @@ inline void store_lanes(global ACC_T *p, size_t lane, int nl, accV v)
 inline int store_lanes_float(global float *p, size_t lane, int nl, accV v)
 {
     float16 f = convert_float16(v);
-    STORE_LANES(float, p, lane, nl, f);
-    return any(isinf(f) | isnan(f));
+    STORE_LANES(float, float16_u, p, lane, nl, f);
+    int16 e = as_int16(f) & EXPONENT_MASK;
+    return any8((e.lo == EXPONENT_MASK) | (e.hi == EXPONENT_MASK));
 }
 
 // Filter n elements (stride apart) of nl lines in place in p; with out, the final values
@@ -148,56 +181,289 @@ inline int filter_lines(global ACC_T *p, global float *out, int n, size_t stride
     return bad;
 }
 
-// One work-item per LANES adjacent (x*c + ch) columns at one y of the padded volume: copy
-// the edge-padded input columns into the work volume, then filter along z.
+// Filtering `width` adjacent lines in place, line j's element k at p[k * stride + j]:
+// the same arithmetic per line as filter_lines, with every recursion step swept over the
+// whole run before the next one, so that each step reads and writes contiguous memory
+// (a plane's rows for the z and y passes) and the recursion state stays in the volume.
+// filter_run is run_start, run_causal for k = 1 .. n - 1, then run_anticausal (n >= 2);
+// prefilter_z fills each plane just before its causal step.
+#define AT(k, j) (p + (size_t)(k) * stride + (j))
+#define NL(j) IMIN(LANES, width - (j))
+
+// The causal initial values (into element 0); reads elements 0 .. min(n, HORIZON) - 1.
+inline void run_start(global ACC_T *p, int n, size_t stride, int width)
+{
+    const ACC_T z = POLE;
+    for (int j = 0; j < width; j += LANES) {
+        int nl = NL(j);
+        accV c0;
+        if (n <= HORIZON) {
+            ACC_T zn1 = pown(z, n - 1), zi = z;
+            c0 = load_lanes(AT(0, j), 1, nl) + zn1 * load_lanes(AT(n - 1, j), 1, nl);
+            for (int i = 1; i < n - 1; ++i) {
+                c0 += zi * (load_lanes(AT(i, j), 1, nl) +
+                            zn1 * load_lanes(AT(n - 1 - i, j), 1, nl));
+                zi *= z;
+            }
+            c0 /= (ACC_T)1.0 - zn1 * zn1;
+        } else {
+            ACC_T zi = (ACC_T)1.0;
+            c0 = (accV)(0.0);
+            for (int i = 0; i < HORIZON; ++i) {
+                c0 += zi * load_lanes(AT(i, j), 1, nl);
+                zi *= z;
+            }
+        }
+        store_lanes(AT(0, j), 1, nl, GAIN * c0);
+    }
+}
+
+inline void run_causal(global ACC_T *p, int k, size_t stride, int width)
+{
+    const ACC_T z = POLE;
+    for (int j = 0; j < width; j += LANES) {
+        int nl = NL(j);
+        accV prev = load_lanes(AT(k - 1, j), 1, nl);
+        prev = GAIN * load_lanes(AT(k, j), 1, nl) + z * prev;
+        store_lanes(AT(k, j), 1, nl, prev);
+    }
+}
+
+inline void run_anticausal(global ACC_T *p, int n, size_t stride, int width)
+{
+    const ACC_T z = POLE;
+    for (int j = 0; j < width; j += LANES) {
+        int nl = NL(j);
+        accV before_last = load_lanes(AT(n - 2, j), 1, nl), prev = load_lanes(AT(n - 1, j), 1, nl);
+        accV next = (z / (z * z - (ACC_T)1.0)) * (z * before_last + prev);
+        store_lanes(AT(n - 1, j), 1, nl, next);
+    }
+    for (int k = n - 2; k >= 0; --k)
+        for (int j = 0; j < width; j += LANES) {
+            int nl = NL(j);
+            accV next = load_lanes(AT(k + 1, j), 1, nl);
+            next = z * (next - load_lanes(AT(k, j), 1, nl));
+            store_lanes(AT(k, j), 1, nl, next);
+        }
+}
+#undef NL
+#undef AT
+
+inline void filter_run(global ACC_T *p, int n, size_t stride, int width)
+{
+    if (n < 2)
+        return;  // one element: the filter is the identity
+    run_start(p, n, stride, width);
+    for (int k = 1; k < n; ++k)
+        run_causal(p, k, stride, width);
+    run_anticausal(p, n, stride, width);
+}
+
+// Transpose the 8 x 8 block a[0..7] (a[r] is row r) in place: three stages of lane
+// shuffles (unpack pairs, then pairs of pairs, then halves).
+#define SHUF __builtin_shufflevector
+inline void transpose8(accV8 *a)
+{
+    accV8 t0 = SHUF(a[0], a[1], 0, 8, 2, 10, 4, 12, 6, 14);
+    accV8 t1 = SHUF(a[0], a[1], 1, 9, 3, 11, 5, 13, 7, 15);
+    accV8 t2 = SHUF(a[2], a[3], 0, 8, 2, 10, 4, 12, 6, 14);
+    accV8 t3 = SHUF(a[2], a[3], 1, 9, 3, 11, 5, 13, 7, 15);
+    accV8 t4 = SHUF(a[4], a[5], 0, 8, 2, 10, 4, 12, 6, 14);
+    accV8 t5 = SHUF(a[4], a[5], 1, 9, 3, 11, 5, 13, 7, 15);
+    accV8 t6 = SHUF(a[6], a[7], 0, 8, 2, 10, 4, 12, 6, 14);
+    accV8 t7 = SHUF(a[6], a[7], 1, 9, 3, 11, 5, 13, 7, 15);
+    accV8 u0 = SHUF(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13);
+    accV8 u2 = SHUF(t0, t2, 2, 3, 10, 11, 6, 7, 14, 15);
+    accV8 u1 = SHUF(t1, t3, 0, 1, 8, 9, 4, 5, 12, 13);
+    accV8 u3 = SHUF(t1, t3, 2, 3, 10, 11, 6, 7, 14, 15);
+    accV8 u4 = SHUF(t4, t6, 0, 1, 8, 9, 4, 5, 12, 13);
+    accV8 u6 = SHUF(t4, t6, 2, 3, 10, 11, 6, 7, 14, 15);
+    accV8 u5 = SHUF(t5, t7, 0, 1, 8, 9, 4, 5, 12, 13);
+    accV8 u7 = SHUF(t5, t7, 2, 3, 10, 11, 6, 7, 14, 15);
+    a[0] = SHUF(u0, u4, 0, 1, 2, 3, 8, 9, 10, 11);
+    a[4] = SHUF(u0, u4, 4, 5, 6, 7, 12, 13, 14, 15);
+    a[1] = SHUF(u1, u5, 0, 1, 2, 3, 8, 9, 10, 11);
+    a[5] = SHUF(u1, u5, 4, 5, 6, 7, 12, 13, 14, 15);
+    a[2] = SHUF(u2, u6, 0, 1, 2, 3, 8, 9, 10, 11);
+    a[6] = SHUF(u2, u6, 4, 5, 6, 7, 12, 13, 14, 15);
+    a[3] = SHUF(u3, u7, 0, 1, 2, 3, 8, 9, 10, 11);
+    a[7] = SHUF(u3, u7, 4, 5, 6, 7, 12, 13, 14, 15);
+}
+#undef SHUF
+
+// The first w (<= 8) values of 8 rows `rows` apart from p into a[0..7] (zeros beyond w).
+inline void load_block(global const ACC_T *p, size_t rows, int w, accV8 *a)
+{
+    for (int r = 0; r < 8; ++r) {
+        if (w == 8) {
+            a[r] = GVEC(accV8_u, p + r * rows);
+        } else {
+            ACC_T v[8] = {0};
+            for (int j = 0; j < w; ++j)
+                v[j] = p[r * rows + j];
+            a[r] = PVEC(accV8_u, v);
+        }
+    }
+}
+
+// Rows a[0..7] rounded to float32, their first w values to out (rows `rows` apart; the
+// lanes beyond w are zero); returns bad with the lanes of a non-finite value set.
+inline int8 store_block(global float *out, size_t rows, int w, const accV8 *a, int8 bad)
+{
+    for (int r = 0; r < 8; ++r) {
+        float8 f = convert_float8(a[r]);
+        if (w == 8) {
+            GVEC(float8_u, out + r * rows) = f;
+        } else {
+            float v[8];
+            PVEC(float8_u, v) = f;
+            for (int j = 0; j < w; ++j)
+                out[r * rows + j] = v[j];
+        }
+        bad |= (as_int8(f) & EXPONENT_MASK) == EXPONENT_MASK;
+    }
+    return bad;
+}
+
+// Filter LANES (16) full rows of n > HORIZON elements (one channel, rows `rows` apart)
+// along x into out, 8 columns at a time: each 16 x 8 tile is transposed in registers
+// (transpose8), so that the recursion runs on the 16 rows in vector lanes, and the causal
+// values go back into the tile's place in p, transposed (column j's rows 0-7 where row j
+// was, rows 8-15 where row 8 + j was). The same arithmetic per line as filter_lines.
+// Returns non-zero when an output value is not finite.
+inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
+{
+    const ACC_T z = POLE;
+    accV8 lo[8], hi[8];
+    accV tail[8];
+    ACC_T zi = (ACC_T)1.0;
+    accV c0 = (accV)(0.0);
+    for (int i = 0; i < HORIZON; ++i) {
+        c0 += zi * load_lanes(p + i, rows, LANES);
+        zi *= z;
+    }
+    accV prev = GAIN * c0, before_last = prev;
+    int last = (n - 1) / 8 * 8;  // first column of the last (maybe partial) tile
+    tail[0] = prev;
+    for (int x0 = 0; x0 < n; x0 += 8) {
+        int w = IMIN(8, n - x0);
+        global ACC_T *q = p + x0;
+        load_block(q, rows, w, lo);
+        load_block(q + 8 * rows, rows, w, hi);
+        transpose8(lo);
+        transpose8(hi);
+        for (int j = 0; j < w; ++j) {
+            if (x0 + j > 0) {
+                before_last = prev;
+                prev = GAIN * (accV)(lo[j], hi[j]) + z * prev;
+            }
+            if (x0 == last) {
+                tail[j] = prev;
+            } else {
+                GVEC(accV8_u, q + j * rows) = prev.lo;
+                GVEC(accV8_u, q + (8 + j) * rows) = prev.hi;
+            }
+        }
+    }
+    accV next = (z / (z * z - (ACC_T)1.0)) * (z * before_last + prev);
+    int8 bad = 0;
+    for (int x0 = last; x0 >= 0; x0 -= 8) {
+        int w = IMIN(8, n - x0);
+        global ACC_T *q = p + x0;
+        for (int j = 7; j >= 0; --j) {
+            if (j < w && x0 + j != n - 1) {
+                accV c = x0 == last ? tail[j]
+                                    : (accV)(GVEC(accV8_u, q + j * rows),
+                                              GVEC(accV8_u, q + (8 + j) * rows));
+                next = z * (next - c);
+            }
+            lo[j] = j < w ? next.lo : (accV8)(0.0);
+            hi[j] = j < w ? next.hi : (accV8)(0.0);
+        }
+        transpose8(lo);
+        transpose8(hi);
+        bad = store_block(out + x0, rows, w, lo, bad);
+        bad = store_block(out + x0 + 8 * rows, rows, w, hi, bad);
+    }
+    return any8(bad);
+}
+
+// One work-item per PREFILTER_RUN adjacent (x*c + ch) columns at one y of the padded
+// volume: copy the edge-padded input columns into the work volume, then filter along z.
 kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_shape,
                         int4 pad_shape, int4 pad)
 {
-    int xc0 = get_global_id(0) * LANES, yp = get_global_id(1);
+    int xc0 = get_global_id(0) * PREFILTER_RUN, yp = get_global_id(1);
     int nc = pad_shape.w, row = pad_shape.x * nc, nyp = pad_shape.y, nzp = pad_shape.z;
     if (xc0 >= row || yp >= nyp)
         return;
-    int nl = min(LANES, row - xc0);
-    int y = clamp(yp - pad.y, 0, src_shape.y - 1);
+    int width = IMIN(PREFILTER_RUN, row - xc0);
+    int y = ICLAMP(yp - pad.y, 0, src_shape.y - 1);
     size_t stride = (size_t)row * nyp, plane = (size_t)src_shape.y * src_shape.x * nc;
     global ACC_T *p = work + (size_t)yp * row + xc0;
-    size_t from[LANES];
-    for (int l = 0; l < nl; ++l) {
-        int xp = (xc0 + l) / nc, ch = xc0 + l - xp * nc;
-        from[l] = ((size_t)y * src_shape.x + clamp(xp - pad.x, 0, src_shape.x - 1)) * nc + ch;
+    // the run's inner columns read contiguous input; columns in the x padding, the edge's
+    int lo = 0, hi = width;
+    while (lo < width && (xc0 + lo) / nc < pad.x)
+        ++lo;
+    while (hi > lo && (xc0 + hi - 1) / nc >= pad.x + src_shape.x)
+        --hi;
+    size_t row0 = (size_t)y * src_shape.x * nc - (size_t)pad.x * nc + xc0;
+    size_t left = (size_t)y * src_shape.x * nc, right = left + (size_t)(src_shape.x - 1) * nc;
+    // fill plane zp (edge padding in z by the clamp)
+#define FILL(zp) do { \
+        size_t base_ = (size_t)ICLAMP((zp) - pad.z, 0, src_shape.z - 1) * plane; \
+        global ACC_T *q_ = p + (size_t)(zp) * stride; \
+        for (int l = 0; l < lo; ++l) \
+            q_[l] = (ACC_T)LOAD(src, base_ + left + (xc0 + l) % nc); \
+        for (int l = lo; l < hi; ++l) \
+            q_[l] = (ACC_T)LOAD(src, base_ + row0 + l); \
+        for (int l = hi; l < width; ++l) \
+            q_[l] = (ACC_T)LOAD(src, base_ + right + (xc0 + l) % nc); \
+    } while (0)
+    if (nzp < 2) {
+        if (nzp == 1)
+            FILL(0);
+        return;
     }
-    for (int zp = 0; zp < nzp; ++zp) {
-        size_t base = (size_t)clamp(zp - pad.z, 0, src_shape.z - 1) * plane;
-        for (int l = 0; l < nl; ++l)
-            p[(size_t)zp * stride + l] = (ACC_T)LOAD(src, base + from[l]);
+    // the planes the initial values read first, then each plane just before its causal step
+    int filled = nzp <= HORIZON ? nzp : HORIZON;
+    for (int zp = 0; zp < filled; ++zp)
+        FILL(zp);
+    run_start(p, nzp, stride, width);
+    for (int zp = 1; zp < nzp; ++zp) {
+        if (zp >= filled)
+            FILL(zp);
+        run_causal(p, zp, stride, width);
     }
-    filter_lines(p, 0, nzp, stride, 1, nl);
+#undef FILL
+    run_anticausal(p, nzp, stride, width);
 }
 
-// One work-item per LANES adjacent (x*c + ch) columns at one z: filter along y in place.
-kernel void prefilter_y(global ACC_T *work, int4 pad_shape)
+// One work-item per z plane: filter it along y in place, then along x into the output,
+// while the plane is in the cache. status[0] is set to 1 when an output value is not
+// finite (the input held NaN or inf, which the linear passes carry to every line through
+// it, or a coefficient overflowed float32).
+kernel void prefilter_yx(global ACC_T *work, global float *dst, int4 pad_shape,
+                         global int *status)
 {
-    int xc0 = get_global_id(0) * LANES, zp = get_global_id(1);
-    int row = pad_shape.x * pad_shape.w, nyp = pad_shape.y;
-    if (xc0 >= row || zp >= pad_shape.z)
+    int zp = get_global_id(0);
+    int nc = pad_shape.w, nxp = pad_shape.x, nyp = pad_shape.y, row = nxp * nc;
+    if (zp >= pad_shape.z)
         return;
-    filter_lines(work + (size_t)zp * nyp * row + xc0, 0, nyp, (size_t)row, 1,
-                 min(LANES, row - xc0));
-}
-
-// One work-item per LANES adjacent rows (y) of one channel at one z: filter along x into
-// the output; status[0] is set to 1 when an output value is not finite (the input held
-// NaN or inf, which the linear passes carry to every line through it, or a coefficient
-// overflowed float32).
-kernel void prefilter_x(global ACC_T *work, global float *dst, int4 pad_shape,
-                        global int *status)
-{
-    int ch = get_global_id(0), yp0 = get_global_id(1) * LANES, zp = get_global_id(2);
-    int nc = pad_shape.w, nxp = pad_shape.x, nyp = pad_shape.y;
-    if (ch >= nc || yp0 >= nyp || zp >= pad_shape.z)
-        return;
-    size_t first = (((size_t)zp * nyp + yp0) * nxp) * nc + ch;
-    if (filter_lines(work + first, dst + first, nxp, (size_t)nc, (size_t)nxp * nc,
-                     min(LANES, nyp - yp0)))
+    size_t first = (size_t)zp * nyp * row;
+    global ACC_T *plane = work + first;
+    filter_run(plane, nyp, (size_t)row, row);
+    int bad = 0;
+    for (int yp0 = 0; yp0 < nyp; yp0 += LANES) {
+        int nl = IMIN(LANES, nyp - yp0);
+        size_t at = (size_t)yp0 * row;
+        if (nc == 1 && nl == LANES && nxp > HORIZON)
+            bad |= filter_rows(plane + at, dst + first + at, nxp, (size_t)row);
+        else
+            for (int ch = 0; ch < nc; ++ch)
+                bad |= filter_lines(plane + at + ch, dst + first + at + ch, nxp, (size_t)nc,
+                                    (size_t)row, nl);
+    }
+    if (bad)
         status[0] = 1;
 }

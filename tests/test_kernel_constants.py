@@ -73,6 +73,7 @@ def test_shared_defines_are_the_python_constants():
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
+        "PREFILTER_RUN": launch.PREFILTER_RUN,
     }
     for i, name in enumerate(closed_form.PLANE_NAMES):
         assert shared[f"PLANE_{name}"] == i

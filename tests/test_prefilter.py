@@ -110,3 +110,37 @@ def test_float32_overflow_is_reported(rt):
     assert not finite
     _, finite = launch.cubic_coefficients(rt, data / 1e3)
     assert finite
+
+
+@pytest.mark.parametrize(
+    "shape, pad",
+    [
+        ((6, 37, 90, 1), CUBIC_PAD),  # rows of 114: two z-pass runs, tiles with a tail of 2
+        ((4, 20, 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),  # a run starting in the input
+        ((5, 18, 30, 2), CUBIC_PAD),  # two channels: interleaved runs, the lane fallback
+        ((3, 40, 20, 1), ((0, 0), (0, 0), (2, 2))),  # x lines of 24 (exact initial sum)
+    ],
+)
+def test_runs_tiles_and_fallbacks(rt, shape, pad):
+    """The z pass's runs of PREFILTER_RUN columns (boundaries inside the input and in the
+    padding), the x pass's transposed 16 x 8 tiles (with partial last tiles) and its
+    line fallback (channels, the last rows of a plane, short lines)."""
+    data = np.random.default_rng(len(shape) + shape[2]).normal(size=shape).astype(np.float32)
+    assert_rounded_from(coefficients(rt, data, pad), cubic_coefficients(data, np.float64, pad))
+
+
+def test_non_finite_reported_from_the_tiles(rt):
+    """A plane of exactly 16 rows: the tiled x pass alone filters it, and must report a
+    NaN (and an overflow) in it."""
+    data = np.zeros((1, 16, 40, 1), np.float32)
+    data[0, 3, 5] = np.nan
+    pad = ((0, 0), (0, 0), (CUBIC_PAD, CUBIC_PAD))
+    _, finite = launch.cubic_coefficients(rt, data, pad)
+    assert not finite
+    data[0, 3, 5] = 0
+    data[0, 9, 38] = 3e38  # the last tile (a tail of 64 % 8 = 0: full) and its row
+    data[0, 10, 38] = -3e38
+    _, finite = launch.cubic_coefficients(rt, data, pad)
+    assert not finite
+    _, finite = launch.cubic_coefficients(rt, data / 1e3, pad)
+    assert finite

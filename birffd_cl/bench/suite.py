@@ -12,6 +12,9 @@ One run measures, on the same input data and the same output grid per net and si
   `PARAM_ERROR_BOUND` in parameter space) + the same `map_coordinates` sampling;
 - VTK: `vtkImageReslice` through the inverse of a `vtkGridTransform` sampled from φ;
 - a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor);
+- the limits of this machine (`birffd_cl.bench.limits`): the locality floor (the
+  identity net on the same grid as a bend), the gather probe, and (`--methods cores`)
+  the speed-up from 1 compute unit to all;
 - 4x4x4 lattices of birational cells (a plane and a column lattice) on each case's box,
   against the single-cell map on the same grid and numpy + scipy on the same lattice
   (`birffd_cl.bench.lattices`; `--methods lattices` runs only them).
@@ -47,6 +50,7 @@ from .lattices import (
     print_lattice_rows,
     run_lattice_scipy,
 )
+from .limits import PROBE_EDGE, cu_scaling, locality, probe_rows
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, SLOW_SECONDS, Timing, environment, timed
 from .plot import plot_results
 from .report import (
@@ -75,7 +79,9 @@ DEFAULT_ORDERS = (0, 1, 3)
 DEFAULT_DTYPES = ("uint8", "float32")
 NETS = ("figure2", "figure3")
 QUICK_SIZES = (12, 20)
-METHODS = ("opencl", "numpy", "scipy", "newton", "vtk", "copy", "lattices")
+METHODS = ("opencl", "numpy", "scipy", "newton", "vtk", "copy", "lattices", "limits", "cores")
+DEFAULT_METHODS = METHODS[:-1]
+"""All but "cores" (compute-unit scaling in child processes: `--methods cores` asks for it)."""
 F32 = {"order": 1, "dtype": "float32"}
 """The row fields of the methods that all run at order 1 on the float32 input."""
 SLOW_MAX_SECONDS = 300.0
@@ -367,7 +373,7 @@ def run_bench(
     out: Callable[[str], object] = print,
     nets: Sequence[str] = NETS,
     output_size: int | None = None,
-    methods: Sequence[str] | str = METHODS,
+    methods: Sequence[str] | str = DEFAULT_METHODS,
     slow_sizes: Sequence[int] | str | None = None,
     slow_seconds: float = SLOW_SECONDS,
     slow_max_seconds: float = SLOW_MAX_SECONDS,
@@ -392,7 +398,7 @@ def run_bench(
         sizes = QUICK_SIZES
     orders = _parse_list(orders or DEFAULT_ORDERS, int)
     dtypes = _parse_list(dtypes or DEFAULT_DTYPES, str)
-    methods = _parse_list(methods or METHODS, str)
+    methods = _parse_list(methods or DEFAULT_METHODS, str)
     slow_sizes = _parse_list(slow_sizes or (), int)
     nets = _parse_list(nets or NETS, str)
     bad = [m for m in methods if m not in METHODS]
@@ -402,7 +408,7 @@ def run_bench(
         raise ValueError("need repeats >= 1, slow_repeats >= 1 and sizes >= 2")
     from ..engine.opencl import get_runtime
 
-    rt = get_runtime() if {"opencl", "copy", "lattices"} & set(methods) else None
+    rt = get_runtime() if {"opencl", "copy", "lattices", "limits"} & set(methods) else None
     env = environment(rt)
     settings = settings_record(
         sizes,
@@ -429,6 +435,9 @@ def run_bench(
         "vtk_calibration": [],
         "workgroup_sweep": [],
         "lattices": [],
+        "gather_probe": [],
+        "locality": [],
+        "cu_scaling": [],
         "skipped": [],
     }
     run = _Run(
@@ -449,6 +458,8 @@ def run_bench(
     for size in sizes:
         edge = output_size or size
         floor = run.floors(size, edge**3, out) if "copy" in methods else None
+        if "limits" in methods and not results["gather_probe"]:
+            results["gather_probe"] = probe_rows(run, min(PROBE_EDGE, 32 if quick else 256))
         for net in nets:
             case = Case(net, load_lattice(example_path(net)), size, edge)
             rows = run.case(case)
@@ -458,11 +469,17 @@ def run_bench(
                 for row in rows:
                     out(format_row(row))
             results["rows"].extend(rows)
+            if "limits" in methods:
+                results["locality"].append(locality(run, case))
             if "lattices" in methods:
                 lattice_rows = run.lattices(case)
                 print_lattice_rows(lattice_rows, out)
                 results["lattices"].extend(lattice_rows)
             del case, rows
+    if "cores" in methods:
+        results["cu_scaling"] = [
+            cu_scaling(run.sweep_size, orders=[o for o in orders if o in (1, 3)] or [1], out=out)
+        ]
     print_tail(results, sizes, out)
     for note in results["skipped"]:
         out(f"# {note}")
@@ -507,10 +524,11 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     )
     parser.add_argument(
         "--methods",
-        default=",".join(METHODS),
-        help=f"subset of {','.join(METHODS)} (lattices: the 4x4x4 plane and "
-        "column lattices against the single-cell map and numpy + "
-        "scipy; --methods lattices runs only them)",
+        default=",".join(DEFAULT_METHODS),
+        help=f"subset of {','.join(METHODS)} (default all but cores; lattices: the 4x4x4 "
+        "plane and column lattices against the single-cell map and numpy + scipy, "
+        "--methods lattices runs only them; limits: the locality floor and the gather "
+        "probe; cores: order 1 and 3 with 1 compute unit against all)",
     )
     parser.add_argument(
         "--slow-sizes",

@@ -27,6 +27,9 @@ PREFILTER_LANES = 16
 """Lines per prefilter work-item, its 16-wide vectors (`PREFILTER_LANES` in prefilter.cl).
 `CUBIC_PAD`, `ROW_LANES` and `PREFILTER_LANES` reach every kernel build as `-D` defines
 (`opencl.shared_defines`); the .cl files hold the same values as fallbacks."""
+PREFILTER_RUN = 64
+"""Adjacent lines per work-item of the prefilter's z pass (`PREFILTER_RUN` in prefilter.cl):
+each recursion step reads and writes 64 contiguous values of a plane."""
 PREFILTER_GROUP = 4
 """Prefilter work-items per work-group: PoCL's default puts a 128³ volume's 1,520 lines in
 one group, run by one core (37 ms; with 4: 19 ms)."""
@@ -277,9 +280,7 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
     )
     pad_shape = _int4(nxp, nyp, nzp, nc)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
-    ky = rt.kernel("prefilter", "prefilter_y", defines)
-    kx = rt.kernel("prefilter", "prefilter_x", defines)
-    groups = -(-nxp * nc // PREFILTER_LANES)
+    kyx = rt.kernel("prefilter", "prefilter_yx", defines)
     lines = PREFILTER_GROUP  # work-items per work-group, along the last axis
 
     def up(n):
@@ -287,7 +288,7 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
 
     kz(
         rt.queue,
-        (groups, up(nyp)),
+        (-(-nxp * nc // PREFILTER_RUN), up(nyp)),
         (1, lines),
         src_buf,
         work,
@@ -295,20 +296,11 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
         pad_shape,
         _int4(pads[2][0], pads[1][0], pads[0][0]),
     )
-    ky(rt.queue, (groups, up(nzp)), (1, lines), work, pad_shape)
     status = np.zeros(1, np.int32)
     status_buf = cl.Buffer(
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=status
     )
-    kx(
-        rt.queue,
-        (nc, -(-nyp // PREFILTER_LANES), up(nzp)),
-        (1, 1, lines),
-        work,
-        dst_buf,
-        pad_shape,
-        status_buf,
-    )
+    kyx(rt.queue, (nzp,), (1,), work, dst_buf, pad_shape, status_buf)
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
@@ -318,3 +310,25 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
 def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
     kernel = rt.kernel("copy", "copy_elements")
     return kernel(rt.queue, (n,), None, src_buf, dst_buf)
+
+
+def launch_gather_probe(rt: Runtime, src_buf, dst_buf, n: int, m: np.ndarray, scatter: bool):
+    """The gather probe (kernels/probe.cl) over an `n`³ float32 volume, `n` a power of
+    two; `m` the 16 floats of its affine map (see the kernel)."""
+    import pyopencl.cltypes as clt
+
+    if n < 8 or n & (n - 1):
+        raise ValueError(f"the gather probe needs a power of two >= 8, got {n}")
+    kernel = rt.kernel("probe", "gather_probe")
+    vec = clt.make_float16(*[float(v) for v in np.asarray(m, np.float32).ravel()])
+    lz = 4
+    return kernel(
+        rt.queue,
+        (n, n),
+        (1, lz),
+        src_buf,
+        dst_buf,
+        np.int32(n.bit_length() - 1),
+        vec,
+        np.int32(bool(scatter)),
+    )

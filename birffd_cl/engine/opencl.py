@@ -18,6 +18,7 @@ PROGRAM_FILES = {
     "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
     "points": ("closed_form.cl", "points.cl"),
     "copy": ("copy.cl",),
+    "probe": ("probe.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
@@ -116,6 +117,7 @@ def shared_defines() -> dict[str, int]:
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
+        "PREFILTER_RUN": launch.PREFILTER_RUN,
     }
 
 

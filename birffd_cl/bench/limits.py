@@ -1,0 +1,230 @@
+"""How close the warp gets to this machine's own limits (`birffd bench --methods limits,cores`).
+
+- The locality floor: the identity net (control points on the corners of the case's box)
+  warped by the same `warp()`, order 1, float32, onto the same grid as a bending net (the
+  case's, and `tilted_net`, which fills the box). The identity's gathers have perfect
+  input locality; a bend's ratio to it per output voxel is what its locality costs.
+- The gather probe (kernels/probe.cl): the 8 trilinear gathers per voxel alone, without
+  the closed-form inverse, at the identity's locality, at a rotation's (input rows and
+  planes crossed every voxel or two, as in a bend) and scattered (every gather a cache
+  miss): Mvoxel/s and gathers/s of this CPU.
+- Compute-unit scaling: order 1 and 3 end to end in child processes with
+  `POCL_CPU_MAX_CU_COUNT` (and `POCL_MAX_PTHREAD_COUNT`) 1 and all, interleaved.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..core.nets import from_planes
+from ..core.solver import BirationalFFD, solve
+from ..engine import launch
+from .runs import Case, run_opencl
+
+PROBE_EDGE = 256
+"""Edge of the gather probe's volume (a power of two; 64 MiB of float32 at 256)."""
+ROTATION_DEG = 30.0
+ROTATION_AXIS = (1.0, 2.0, 3.0)
+"""The probe's rotated pattern: 30 degrees about (1, 2, 3), so an output row crosses
+input rows and planes every one to three voxels."""
+PATTERNS = ("identity", "rotated", "scattered")
+GATHERS_PER_VOXEL = 8
+SCALING_NET = "figure3"
+TILT = 0.25
+"""Face tilt (radians, about) of `tilted_net`."""
+
+
+def identity_net(case: Case) -> BirationalFFD:
+    """The identity map of the case's box: control points on the box's corners (the rest
+    box `warp()` takes from the case's input is the same box)."""
+    ijk = np.indices((2, 2, 2)).transpose(1, 2, 3, 0).astype(float)
+    return solve(case.lo + ijk * (case.hi - case.lo))
+
+
+def tilted_net(case: Case, tilt: float = TILT) -> BirationalFFD:
+    """A bending hexahedral net on the case's box: each face plane through its face's
+    centre, its normal tilted by `tilt` (far faces) and -tilt/2 (near faces) towards the
+    other two axes, so that output rows curve through the input and most output voxels
+    sample it (unlike the paper's nets, whose box is mostly outside the deformed region)."""
+    centre, planes = (case.lo + case.hi) / 2, []
+    for axis in range(3):
+        a, b = [k for k in range(3) if k != axis]
+        for side in (0, 1):
+            normal = np.zeros(3)
+            normal[axis] = 1.0
+            normal[a] += tilt if side else -tilt / 2
+            normal[b] += 0.6 * tilt if side else -0.3 * tilt
+            normal /= np.linalg.norm(normal)
+            point = centre.copy()
+            point[axis] = case.hi[axis] if side else case.lo[axis]
+            planes.append(np.concatenate([[-normal @ point], normal]))
+    return from_planes(*planes)
+
+
+def _rotation(deg: float, axis) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.radians(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def probe_map(pattern: str, n: int) -> tuple[np.ndarray, bool]:
+    """The 16 floats of the probe's affine map (columns dx, dy, dz, origin; see
+    kernels/probe.cl) and its scatter flag for `pattern`."""
+    if pattern not in PATTERNS:
+        raise ValueError(f"unknown probe pattern {pattern!r}; choose from {', '.join(PATTERNS)}")
+    r = np.eye(3) if pattern != "rotated" else _rotation(ROTATION_DEG, ROTATION_AXIS)
+    m = np.zeros(16, np.float32)
+    for col in range(3):
+        m[4 * col : 4 * col + 3] = r[:, col]
+    m[12:15] = 4 * n + 0.25  # positive positions (wrapped into the volume), off the grid
+    return m, pattern == "scattered"
+
+
+def gather_probe(rt, pattern: str, n: int = PROBE_EDGE) -> Callable[[bool], tuple]:
+    """A timed-run function of the gather probe over an `n`³ volume in `pattern`; its
+    output is the probe's result volume."""
+    src = np.random.default_rng(n).random((n, n, n), dtype=np.float32)
+    dst = np.empty_like(src)
+    sbuf = launch.host_buffer(rt, src, write=False)
+    dbuf = launch.host_buffer(rt, dst, write=True)
+    m, scatter = probe_map(pattern, n)
+
+    def run(first=False):
+        t = time.perf_counter()
+        ev = launch.launch_gather_probe(rt, sbuf, dbuf, n, m, scatter)
+        ev.wait()
+        total = time.perf_counter() - t
+        launch.sync_to_host(rt, dbuf, dst)
+        return dst, {"kernel": (ev.profile.end - ev.profile.start) * 1e-9, "e2e": total}
+
+    return run
+
+
+def probe_rows(run, n: int = PROBE_EDGE) -> list[dict]:
+    """The gather probe in every pattern (`run` a `suite._Run`); prints one line each."""
+    rows = []
+    for pattern in PATTERNS:
+        fig = run.timed(gather_probe(run.rt, pattern, n)).figures("kernel", n**3)
+        fig.update(
+            pattern=pattern,
+            edge=n,
+            gathers_per_s=fig["best_mvox_s"] * 1e6 * GATHERS_PER_VOXEL,
+        )
+        rows.append(fig)
+    base = rows[0]["best_mvox_s"]
+    for r in rows:
+        r["x_identity"] = r["best_mvox_s"] / base
+        run.out(
+            f"# gather probe {n}^3, {r['pattern']:9s}: best {r['best_mvox_s']:.0f} Mvoxel/s "
+            f"({r['gathers_per_s'] / 1e9:.2f} G gathers/s), median {r['median_mvox_s']:.0f}; "
+            f"{r['x_identity']:.2f}x the identity pattern"
+        )
+    return rows
+
+
+def _inside(out: np.ndarray) -> float:
+    return float(np.count_nonzero(out)) / out.size
+
+
+def locality(run, case: Case) -> dict:
+    """The locality floor for `case` (`run` a `suite._Run`): the identity net, the case's
+    net and `tilted_net`, order 1, float32, row variant, both clocks, measured side by
+    side on the same grid, with each bend's ratio to the identity per output voxel and
+    the share of output voxels that sample the input."""
+    nets = {"identity": identity_net(case), case.net: case.ffd, "tilted": tilted_net(case)}
+    times = {
+        name: run.timed(
+            run_opencl(case, 1, "float32", "row", deformation=ffd),
+            run_opencl(case, 1, "float32", "row", warm=True, deformation=ffd),
+        )
+        for name, ffd in nets.items()
+    }
+    rec = {"net": case.net, "size": case.size, "output_edge": case.out_size, "nets": {}}
+    base = {c: times["identity"].figures(c, case.n_out) for c in ("e2e", "kernel")}
+    for name, tm in times.items():
+        entry = {"inside": _inside(tm.output)}
+        for clock in ("e2e", "kernel"):
+            fig = tm.figures(clock, case.n_out)
+            entry[clock] = {**fig, "x_identity": base[clock]["median_s"] / fig["median_s"]}
+        rec["nets"][name] = entry
+        if name != "identity":
+            run.out(
+                f"# locality floor {case.size}^3, {name} net against the identity net, "
+                f"end to end: {entry['e2e']['median_mvox_s']:.0f} / "
+                f"{base['e2e']['median_mvox_s']:.0f} Mvoxel/s = "
+                f"{entry['e2e']['x_identity']:.2f}x (kernel only "
+                f"{entry['kernel']['x_identity']:.2f}x; {100 * entry['inside']:.0f}% of its "
+                "output voxels sample the input)"
+            )
+    return rec
+
+
+# --- compute-unit scaling --------------------------------------------------------------------
+
+
+def _child(size: int, orders: list[int], repeats: int) -> dict:
+    """In a child process: end-to-end seconds per order (median of `repeats`)."""
+    from ..core.lattice import example_path, load_lattice
+    from ..engine.opencl import get_runtime
+
+    case = Case(SCALING_NET, load_lattice(example_path(SCALING_NET)), size, size)
+    result = {"compute_units": int(get_runtime().device.max_compute_units)}
+    for order in orders:
+        run = run_opencl(case, order, "float32", "row")
+        run()
+        result[str(order)] = statistics.median(run()[1]["e2e"] for _ in range(repeats))
+    return result
+
+
+def cu_scaling(size: int, orders=(1, 3), repeats: int = 5, rounds: int = 3, out=print) -> dict:
+    """Order 1 and 3 end to end on `SCALING_NET` at `size`³ with 1 compute unit and with
+    all of them, each in child processes (`rounds` of each, interleaved); the speed-up
+    is the ratio of the medians. Reports the load average beside it."""
+    counts = (1, os.cpu_count() or 1)
+    times = {c: {str(o): [] for o in orders} for c in counts}
+    seen = {}
+    load0 = os.getloadavg()
+    for _ in range(rounds):
+        for cu in counts:
+            env = dict(os.environ, POCL_CPU_MAX_CU_COUNT=str(cu), POCL_MAX_PTHREAD_COUNT=str(cu))
+            args = [sys.executable, "-m", __name__, str(size), ",".join(map(str, orders))]
+            proc = subprocess.run(
+                args + [str(repeats)], env=env, capture_output=True, text=True, check=True
+            )
+            got = json.loads(proc.stdout.strip().splitlines()[-1])
+            seen[cu] = got["compute_units"]
+            for o in orders:
+                times[cu][str(o)].append(got[str(o)])
+    rec = {
+        "net": SCALING_NET,
+        "size": size,
+        "compute_units": seen,
+        "load_before": load0,
+        "load_after": os.getloadavg(),
+        "seconds": times,
+        "speedup": {},
+    }
+    lo, hi = counts
+    for o in orders:
+        s = statistics.median(times[lo][str(o)]) / statistics.median(times[hi][str(o)])
+        rec["speedup"][str(o)] = s
+        out(
+            f"# compute units {seen[lo]} -> {seen[hi]}, order {o}, {SCALING_NET} {size}^3 end "
+            f"to end: {s:.2f}x (load average {load0[0]:.2f} before, "
+            f"{rec['load_after'][0]:.2f} after)"
+        )
+    return rec
+
+
+if __name__ == "__main__":
+    _size, _orders, _repeats = sys.argv[1:4]
+    print(json.dumps(_child(int(_size), [int(o) for o in _orders.split(",")], int(_repeats))))
