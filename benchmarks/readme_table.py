@@ -1,7 +1,7 @@
 """Markdown tables for the README from a `birffd bench` / `benchmarks/warp.py` JSON file.
 
 python benchmarks/readme_table.py bench.json [--orders 1] [--dtypes float32]
-python benchmarks/readme_table.py bench.json --targets   # or --scaling
+python benchmarks/readme_table.py bench.json --targets   # or --scaling, --limits
 """
 
 from __future__ import annotations
@@ -105,6 +105,42 @@ def scaling(doc: dict, methods=("opencl row end to end", "opencl row kernel only
     return "\n".join(lines)
 
 
+def limits(doc: dict) -> str:
+    """The machine-limit tables (`birffd bench --methods ...,limits,cores`): the locality
+    floor, the gather probe and the compute-unit scaling."""
+    lines = [
+        "| input | output | net | inside | end to end, median Mvoxel/s | × identity | "
+        "kernel only × identity |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rec in doc.get("locality", []):
+        for name, v in rec["nets"].items():
+            lines.append(
+                f"| {rec['size']}³ | {rec['output_edge']}³ | {name} | {100 * v['inside']:.0f}% | "
+                f"{_fmt(v['e2e']['median_mvox_s'], 0)} | {v['e2e']['x_identity']:.2f} | "
+                f"{v['kernel']['x_identity']:.2f} |"
+            )
+    probe = [
+        f"| {r['pattern']} | {r['edge']}³ | {_fmt(r['best_mvox_s'], 0)} | "
+        f"{r['gathers_per_s'] / 1e9:.2f} | {r['x_identity']:.2f} |"
+        for r in doc.get("gather_probe", [])
+    ]
+    cores = [
+        f"| {rec['net']} | {rec['size']}³ | {order} | "
+        + " → ".join(str(v) for v in rec["compute_units"].values())
+        + f" | {s:.2f}× | {rec['load_before'][0]:.2f} |"
+        for rec in doc.get("cu_scaling", [])
+        for order, s in rec["speedup"].items()
+    ]
+    for header, rows in (
+        ("| gather probe pattern | edge | best Mvoxel/s | G gathers/s | × identity |", probe),
+        ("| net | size | order | compute units | speed-up | load average |", cores),
+    ):
+        if rows:
+            lines += ["", header, "|" + "---|" * header.count(" |")] + rows
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("json")
@@ -116,9 +152,15 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--scaling", action="store_true", help="the cost-per-voxel table of the row kernel instead"
     )
+    parser.add_argument(
+        "--limits", action="store_true", help="the locality, gather-probe and core tables instead"
+    )
     args = parser.parse_args(argv)
     with open(args.json) as fh:
         doc = json.load(fh)
+    if args.limits:
+        print(limits(doc))
+        return 0
     if args.targets or args.scaling:
         print(targets(doc) if args.targets else scaling(doc))
         return 0

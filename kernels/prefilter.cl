@@ -121,6 +121,34 @@ inline int store_lanes_float(global float *p, size_t lane, int nl, accV v)
     return any8((e.lo == EXPONENT_MASK) | (e.hi == EXPONENT_MASK));
 }
 
+// Causal initial value of nl lines (n elements stride apart, lanes `lane` apart) for a
+// mirror-symmetric extension: exact (scipy's sum) for short lines, the truncated
+// geometric sum for long ones.
+inline accV causal_start(global const ACC_T *p, int n, size_t stride, size_t lane, int nl)
+{
+    const ACC_T z = POLE;
+    accV c0;
+#define AT(k) (p + (size_t)(k) * stride)
+    if (n <= HORIZON) {
+        ACC_T zn1 = pown(z, n - 1), zi = z;
+        c0 = load_lanes(AT(0), lane, nl) + zn1 * load_lanes(AT(n - 1), lane, nl);
+        for (int i = 1; i < n - 1; ++i) {
+            c0 += zi * (load_lanes(AT(i), lane, nl) + zn1 * load_lanes(AT(n - 1 - i), lane, nl));
+            zi *= z;
+        }
+        c0 /= (ACC_T)1.0 - zn1 * zn1;
+    } else {
+        ACC_T zi = (ACC_T)1.0;
+        c0 = (accV)(0.0);
+        for (int i = 0; i < HORIZON; ++i) {
+            c0 += zi * load_lanes(AT(i), lane, nl);
+            zi *= z;
+        }
+    }
+#undef AT
+    return c0;
+}
+
 // Filter n elements (stride apart) of nl lines in place in p; with out, the final values
 // go to out (float32, same layout) instead, and the result is non-zero when one of them
 // is not finite.
@@ -143,25 +171,7 @@ inline int filter_lines(global ACC_T *p, global float *out, int n, size_t stride
         }
         return bad;
     }
-    // Causal initial value for a mirror-symmetric extension: exact (scipy's sum) for short
-    // lines, the truncated geometric sum for long ones.
-    accV c0;
-    if (n <= HORIZON) {
-        ACC_T zn1 = pown(z, n - 1), zi = z;
-        c0 = load_lanes(AT(0), lane, nl) + zn1 * load_lanes(AT(n - 1), lane, nl);
-        for (int i = 1; i < n - 1; ++i) {
-            c0 += zi * (load_lanes(AT(i), lane, nl) + zn1 * load_lanes(AT(n - 1 - i), lane, nl));
-            zi *= z;
-        }
-        c0 /= (ACC_T)1.0 - zn1 * zn1;
-    } else {
-        ACC_T zi = (ACC_T)1.0;
-        c0 = (accV)(0.0);
-        for (int i = 0; i < HORIZON; ++i) {
-            c0 += zi * load_lanes(AT(i), lane, nl);
-            zi *= z;
-        }
-    }
+    accV c0 = causal_start(p, n, stride, lane, nl);
     accV prev = GAIN * c0, before_last = prev;
     store_lanes(AT(0), lane, nl, prev);
     for (int k = 1; k < n; ++k) {
@@ -193,28 +203,9 @@ inline int filter_lines(global ACC_T *p, global float *out, int n, size_t stride
 // The causal initial values (into element 0); reads elements 0 .. min(n, HORIZON) - 1.
 inline void run_start(global ACC_T *p, int n, size_t stride, int width)
 {
-    const ACC_T z = POLE;
     for (int j = 0; j < width; j += LANES) {
         int nl = NL(j);
-        accV c0;
-        if (n <= HORIZON) {
-            ACC_T zn1 = pown(z, n - 1), zi = z;
-            c0 = load_lanes(AT(0, j), 1, nl) + zn1 * load_lanes(AT(n - 1, j), 1, nl);
-            for (int i = 1; i < n - 1; ++i) {
-                c0 += zi * (load_lanes(AT(i, j), 1, nl) +
-                            zn1 * load_lanes(AT(n - 1 - i, j), 1, nl));
-                zi *= z;
-            }
-            c0 /= (ACC_T)1.0 - zn1 * zn1;
-        } else {
-            ACC_T zi = (ACC_T)1.0;
-            c0 = (accV)(0.0);
-            for (int i = 0; i < HORIZON; ++i) {
-                c0 += zi * load_lanes(AT(i, j), 1, nl);
-                zi *= z;
-            }
-        }
-        store_lanes(AT(0, j), 1, nl, GAIN * c0);
+        store_lanes(AT(0, j), 1, nl, GAIN * causal_start(p + j, n, stride, 1, nl));
     }
 }
 
@@ -336,12 +327,7 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
     const ACC_T z = POLE;
     accV8 lo[8], hi[8];
     accV tail[8];
-    ACC_T zi = (ACC_T)1.0;
-    accV c0 = (accV)(0.0);
-    for (int i = 0; i < HORIZON; ++i) {
-        c0 += zi * load_lanes(p + i, rows, LANES);
-        zi *= z;
-    }
+    accV c0 = causal_start(p, n, 1, rows, LANES);
     accV prev = GAIN * c0, before_last = prev;
     int last = (n - 1) / 8 * 8;  // first column of the last (maybe partial) tile
     tail[0] = prev;
