@@ -121,7 +121,8 @@ def limits(doc: dict) -> str:
                 f"{v['kernel']['x_identity']:.2f} |"
             )
     probe = [
-        f"| {r['pattern']} | {r['edge']}³ | {_fmt(r['best_mvox_s'], 0)} | "
+        f"| {r['pattern']} | {r.get('brick', 1)}³ | {r['edge']}³ | "
+        f"{_fmt(r['median_mvox_s'], 0)} | {_fmt(r['best_mvox_s'], 0)} | "
         f"{r['gathers_per_s'] / 1e9:.2f} | {r['x_identity']:.2f} |"
         for r in doc.get("gather_probe", [])
     ]
@@ -133,7 +134,11 @@ def limits(doc: dict) -> str:
         for order, s in rec["speedup"].items()
     ]
     for header, rows in (
-        ("| gather probe pattern | edge | best Mvoxel/s | G gathers/s | × identity |", probe),
+        (
+            "| gather probe pattern | brick | edge | median Mvoxel/s | best | "
+            "best G gathers/s | × identity (median) |",
+            probe,
+        ),
         ("| net | size | order | compute units | speed-up | load average |", cores),
     ):
         if rows:

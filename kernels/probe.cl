@@ -7,7 +7,9 @@
 // interpolation there (8 gathers). dx = (1, 0, 0), dy = (0, 1, 0), dz = (0, 0, 1) is the
 // identity; a rotation crosses input rows and planes every voxel or two, as a bend does.
 // With scatter != 0 each voxel's position is a hash of its index instead: every gather
-// misses the cache (the latency-bound limit). Defines: none.
+// misses the cache (the latency-bound limit). brick_log2 > 0 reads the input stored in
+// bricks of edge 1 << brick_log2 (offset_part): what a bricked copy of the input would
+// give the gathers. Defines: none.
 
 #define LERP(a, b, w) ((1.0f - (w)) * (a) + (w) * (b))
 // The warp's gather (interpolation.cl, gather_v): AVX2's where the compiler targets it.
@@ -18,8 +20,18 @@
     (p)[(i).s4], (p)[(i).s5], (p)[(i).s6], (p)[(i).s7]))
 #endif
 
+// The part of a wrapped index along one axis (i & mask) in the element offset: with
+// bricks of edge 1 << b the volume is stored brick after brick (x fastest, then y, z) and
+// each brick C-order inside; b = 0 is plain C order. axis 0 = x, 1 = y, 2 = z.
+inline int8 offset_part(int8 i, int mask, int n_log2, int b, int axis)
+{
+    i &= mask;
+    int8 brick = i >> b, inner = i & ((1 << b) - 1);
+    return (brick << (3 * b + axis * (n_log2 - b))) | (inner << (axis * b));
+}
+
 kernel void gather_probe(global const float *src, global float *dst, int n_log2, float16 m,
-                         int scatter)
+                         int scatter, int brick_log2)
 {
     int y = get_global_id(0), z = get_global_id(1), n = 1 << n_log2, mask = n - 1;
     if (y >= n || z >= n)
@@ -38,9 +50,10 @@ kernel void gather_probe(global const float *src, global float *dst, int n_log2,
         int8 ix = convert_int8(px), iy = convert_int8(py), iz = convert_int8(pz);
         float8 wx = px - convert_float8(ix), wy = py - convert_float8(iy);
         float8 wz = pz - convert_float8(iz);
-        int8 x0i = ix & mask, x1i = (ix + 1) & mask;
-        int8 y0i = (iy & mask) << n_log2, y1i = ((iy + 1) & mask) << n_log2;
-        int8 z0i = (iz & mask) << (2 * n_log2), z1i = ((iz + 1) & mask) << (2 * n_log2);
+        int b = brick_log2;
+        int8 x0i = offset_part(ix, mask, n_log2, b, 0), x1i = offset_part(ix + 1, mask, n_log2, b, 0);
+        int8 y0i = offset_part(iy, mask, n_log2, b, 1), y1i = offset_part(iy + 1, mask, n_log2, b, 1);
+        int8 z0i = offset_part(iz, mask, n_log2, b, 2), z1i = offset_part(iz + 1, mask, n_log2, b, 2);
         float8 c00 = LERP(GATHER8(src, z0i + y0i + x0i), GATHER8(src, z0i + y0i + x1i), wx);
         float8 c10 = LERP(GATHER8(src, z0i + y1i + x0i), GATHER8(src, z0i + y1i + x1i), wx);
         float8 c01 = LERP(GATHER8(src, z1i + y0i + x0i), GATHER8(src, z1i + y0i + x1i), wx);

@@ -36,6 +36,17 @@ def test_gather_probe_is_trilinear_with_wrap(pattern):
     np.testing.assert_allclose(out, ref, atol=2e-5)
 
 
+@pytest.mark.parametrize("pattern", ["rotated", "scattered"])
+def test_bricked_probe_reads_the_same_values(pattern):
+    """The probe on 4³ and 8³ bricks of the input gives the C-order probe's output."""
+    rt = get_runtime()
+    linear, _ = limits.gather_probe(rt, pattern, 16)()
+    linear = linear.copy()
+    for brick in (4, 8):
+        out, _ = limits.gather_probe(rt, pattern, 16, brick)()
+        np.testing.assert_array_equal(out, linear)
+
+
 def test_scattered_probe_and_bad_patterns():
     out, _ = limits.gather_probe(get_runtime(), "scattered", 8)()
     assert np.all((out >= 0) & (out <= 1))
@@ -43,6 +54,8 @@ def test_scattered_probe_and_bad_patterns():
         limits.probe_map("spiral", 8)
     with pytest.raises(ValueError, match="power of two"):
         limits.gather_probe(get_runtime(), "identity", 12)()
+    with pytest.raises(ValueError, match="bricks"):
+        limits.gather_probe(get_runtime(), "identity", 16, 3)()
 
 
 def test_identity_net_is_the_identity(case):
@@ -65,14 +78,14 @@ def test_quick_bench_reports_limits():
         (12,), (1,), ("float32",), nets=("figure2",), repeats=1, quick=True,
         methods=("copy", "limits"), out=lines.append,
     )  # fmt: skip
-    assert [r["pattern"] for r in res["gather_probe"]] == list(limits.PATTERNS)
+    assert [(r["pattern"], r["brick"]) for r in res["gather_probe"]] == list(limits.PROBES)
     assert res["gather_probe"][0]["x_identity"] == 1.0
     (loc,) = res["locality"]
     assert set(loc["nets"]) == {"identity", "figure2", "tilted"}
     assert loc["nets"]["identity"]["inside"] == 1.0
     assert all(v["e2e"]["x_identity"] > 0 for v in loc["nets"].values())
     assert sum("locality floor" in ln for ln in lines) == 2
-    assert sum("gather probe" in ln for ln in lines) == 3
+    assert sum("gather probe" in ln for ln in lines) == len(limits.PROBES)
 
 
 def test_cu_scaling_sets_the_compute_units():

@@ -36,6 +36,8 @@ ROTATION_AXIS = (1.0, 2.0, 3.0)
 """The probe's rotated pattern: 30 degrees about (1, 2, 3), so an output row crosses
 input rows and planes every one to three voxels."""
 PATTERNS = ("identity", "rotated", "scattered")
+PROBES = (("identity", 1), ("rotated", 1), ("scattered", 1), ("identity", 8), ("rotated", 8))
+"""(pattern, brick edge) pairs `probe_rows` measures: C order, then 8³ bricks."""
 GATHERS_PER_VOXEL = 8
 SCALING_NET = "figure3"
 TILT = 0.25
@@ -89,18 +91,32 @@ def probe_map(pattern: str, n: int) -> tuple[np.ndarray, bool]:
     return m, pattern == "scattered"
 
 
-def gather_probe(rt, pattern: str, n: int = PROBE_EDGE) -> Callable[[bool], tuple]:
-    """A timed-run function of the gather probe over an `n`³ volume in `pattern`; its
-    output is the probe's result volume."""
+def bricked(volume: np.ndarray, brick: int) -> np.ndarray:
+    """A cube volume stored in bricks of edge `brick` (x fastest, then y, z; each brick C
+    order), flat: the layout the probe reads with bricks."""
+    n = volume.shape[0]
+    if brick < 1 or n % brick or brick & (brick - 1):
+        raise ValueError(f"bricks need a power-of-two edge dividing {n}, got {brick}")
+    nb = n // brick
+    b = volume.reshape(nb, brick, nb, brick, nb, brick).transpose(0, 2, 4, 1, 3, 5)
+    return np.ascontiguousarray(b).ravel()
+
+
+def gather_probe(rt, pattern: str, n: int = PROBE_EDGE, brick: int = 1) -> Callable:
+    """A timed-run function of the gather probe over an `n`³ volume in `pattern`, the
+    input stored in bricks of edge `brick` (1: C order); its output is the probe's result
+    volume (the same for every `brick`: the bricks hold the same values)."""
     src = np.random.default_rng(n).random((n, n, n), dtype=np.float32)
     dst = np.empty_like(src)
+    if brick > 1:
+        src = bricked(src, brick)
     sbuf = launch.host_buffer(rt, src, write=False)
     dbuf = launch.host_buffer(rt, dst, write=True)
     m, scatter = probe_map(pattern, n)
 
     def run(first=False):
         t = time.perf_counter()
-        ev = launch.launch_gather_probe(rt, sbuf, dbuf, n, m, scatter)
+        ev = launch.launch_gather_probe(rt, sbuf, dbuf, n, m, scatter, brick)
         ev.wait()
         total = time.perf_counter() - t
         launch.sync_to_host(rt, dbuf, dst)
@@ -110,23 +126,26 @@ def gather_probe(rt, pattern: str, n: int = PROBE_EDGE) -> Callable[[bool], tupl
 
 
 def probe_rows(run, n: int = PROBE_EDGE) -> list[dict]:
-    """The gather probe in every pattern (`run` a `suite._Run`); prints one line each."""
+    """The gather probe for every `PROBES` pair (`run` a `suite._Run`), each against the
+    identity pattern in C order; prints one line each."""
     rows = []
-    for pattern in PATTERNS:
-        fig = run.timed(gather_probe(run.rt, pattern, n)).figures("kernel", n**3)
+    for pattern, brick in PROBES:
+        fig = run.timed(gather_probe(run.rt, pattern, n, brick)).figures("kernel", n**3)
         fig.update(
             pattern=pattern,
+            brick=brick,
             edge=n,
             gathers_per_s=fig["best_mvox_s"] * 1e6 * GATHERS_PER_VOXEL,
         )
         rows.append(fig)
-    base = rows[0]["best_mvox_s"]
+    base = rows[0]["median_mvox_s"]
     for r in rows:
-        r["x_identity"] = r["best_mvox_s"] / base
+        r["x_identity"] = r["median_mvox_s"] / base
+        layout = "C order" if r["brick"] == 1 else f"{r['brick']}^3 bricks"
         run.out(
-            f"# gather probe {n}^3, {r['pattern']:9s}: best {r['best_mvox_s']:.0f} Mvoxel/s "
-            f"({r['gathers_per_s'] / 1e9:.2f} G gathers/s), median {r['median_mvox_s']:.0f}; "
-            f"{r['x_identity']:.2f}x the identity pattern"
+            f"# gather probe {n}^3, {r['pattern']:9s} {layout:10s}: median "
+            f"{r['median_mvox_s']:.0f} Mvoxel/s ({r['median_mvox_s'] * 8e-3:.2f} G gathers/s), "
+            f"best {r['best_mvox_s']:.0f}; {r['x_identity']:.2f}x the identity in C order"
         )
     return rows
 

@@ -312,13 +312,18 @@ def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
     return kernel(rt.queue, (n,), None, src_buf, dst_buf)
 
 
-def launch_gather_probe(rt: Runtime, src_buf, dst_buf, n: int, m: np.ndarray, scatter: bool):
+def launch_gather_probe(
+    rt: Runtime, src_buf, dst_buf, n: int, m: np.ndarray, scatter: bool, brick: int = 1
+):
     """The gather probe (kernels/probe.cl) over an `n`³ float32 volume, `n` a power of
-    two; `m` the 16 floats of its affine map (see the kernel)."""
+    two; `m` the 16 floats of its affine map (see the kernel); the input stored in bricks
+    of edge `brick` (a power of two; 1: C order)."""
     import pyopencl.cltypes as clt
 
     if n < 8 or n & (n - 1):
         raise ValueError(f"the gather probe needs a power of two >= 8, got {n}")
+    if brick < 1 or brick > n or brick & (brick - 1):
+        raise ValueError(f"the probe's bricks need a power-of-two edge <= {n}, got {brick}")
     kernel = rt.kernel("probe", "gather_probe")
     vec = clt.make_float16(*[float(v) for v in np.asarray(m, np.float32).ravel()])
     lz = 4
@@ -331,4 +336,5 @@ def launch_gather_probe(rt: Runtime, src_buf, dst_buf, n: int, m: np.ndarray, sc
         np.int32(n.bit_length() - 1),
         vec,
         np.int32(bool(scatter)),
+        np.int32(brick.bit_length() - 1),
     )
