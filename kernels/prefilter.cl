@@ -6,15 +6,19 @@
 // The coefficients are the input padded with its edge voxels (what
 // map_coordinates(mode="nearest") extends with; pad = voxels before the input along x, y,
 // z), C-order (z, y, x, c) of shape pad_shape = (nxp, nyp, nzp, c). prefilter_z fills the
-// work volume from the input and filters along z, prefilter_y filters it along y in place,
-// prefilter_x along x into the float32 output. Work and arithmetic are ACC_T (double where
-// the device has it), so the output is rounded to float32 once, as the host's float64
-// coefficients are.
+// work volume from the input and filters along z, in runs of PREFILTER_RUN adjacent
+// columns; prefilter_yx takes one plane per work-item, filters it along y in place, then
+// along x into the float32 output (16 rows at a time in vector lanes, 16 x 8 tiles
+// transposed in registers). Every line gets the same arithmetic in the same order in
+// every path (filter_lines, filter_run, filter_rows), so the layout of the work changes no
+// bit of the result. Work and arithmetic are ACC_T (double where the device has it), so
+// the output is rounded to float32 once, as the host's float64 coefficients are.
 //
 // Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic). Shared with
-// the host, which passes it to every build (birffd_cl/engine/opencl.py, shared_defines; the
-// fallback below carries the same value, tests/test_kernel_constants.py holds them equal):
-// PREFILTER_LANES (lines per work-item, LANES here; launch.PREFILTER_LANES).
+// the host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines;
+// the fallbacks below carry the same values, tests/test_kernel_constants.py holds them
+// equal): PREFILTER_LANES (lines per vector, LANES here; launch.PREFILTER_LANES),
+// PREFILTER_RUN (columns per z-pass work-item; launch.PREFILTER_RUN).
 
 #if USE_FP64
 typedef double ACC_T;

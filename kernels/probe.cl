@@ -9,7 +9,8 @@
 // With scatter != 0 each voxel's position is a hash of its index instead: every gather
 // misses the cache (the latency-bound limit). brick_log2 > 0 reads the input stored in
 // bricks of edge 1 << brick_log2 (offset_part): what a bricked copy of the input would
-// give the gathers. Defines: none.
+// give the gathers. Defines: none (__AVX2__, set by the compiler on x86 targets with AVX2,
+// selects the warp's gather).
 
 #define LERP(a, b, w) ((1.0f - (w)) * (a) + (w) * (b))
 // The warp's gather (interpolation.cl, gather_v): AVX2's where the compiler targets it.
