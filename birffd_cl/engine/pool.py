@@ -5,8 +5,8 @@ written (measured here: a 64 MiB output takes 16 ms to fill fresh, 9 ms warm), w
 10-20% of a 256³ warp. Arrays from `empty()` are ordinary numpy arrays; when the last
 reference to one goes, its memory returns to the pool and the next request of that size
 reuses it, already faulted in. At most `max_idle_bytes` are kept idle (default: 1/8 of
-the memory available when first used, at most 1 GiB; `BIRFFD_POOL_BYTES` overrides, 0
-disables). Buffers are 4096-byte aligned, so OpenCL `USE_HOST_PTR` uses them in place.
+the memory available when first used, at most `MAX_IDLE_CAP`; `BIRFFD_POOL_BYTES`
+overrides, 0 disables). Buffers are 4096-byte aligned, so OpenCL `USE_HOST_PTR` uses them in place.
 """
 
 from __future__ import annotations
@@ -20,6 +20,10 @@ import numpy as np
 from . import memory
 
 ALIGN = 4096
+MAX_IDLE_CAP = 4 << 30
+"""Idle bytes kept at most by default: a 512³ float32 order 3 warp frees 2.4 GiB (its
+double prefilter volume, its coefficients and its output); with a 1 GiB cap each such
+warp faulted in 3 GiB of fresh pages again (measured: 1.7x its CPU time)."""
 
 
 class _Lease:
@@ -59,7 +63,7 @@ class HostPool:
                 self._max = max(0, int(env))
             else:
                 avail = memory.available_memory() or (8 << 30)
-                self._max = min(1 << 30, avail // 8)
+                self._max = min(MAX_IDLE_CAP, avail // 8)
         return self._max
 
     @property
