@@ -75,11 +75,13 @@ def test_tilted_net_bends_and_fills_the_box(case):
 def test_quick_bench_reports_limits():
     lines = []
     res = suite.run_bench(
-        (12,), (1,), ("float32",), nets=("figure2",), repeats=1, quick=True,
+        (12,), (1,), ("float32",), nets=("figure2",), repeats=2, quick=True,
         methods=("copy", "limits"), out=lines.append,
     )  # fmt: skip
     assert [(r["pattern"], r["brick"]) for r in res["gather_probe"]] == list(limits.PROBES)
-    assert res["gather_probe"][0]["x_identity"] == 1.0
+    probe = res["gather_probe"]
+    for r in probe:  # medians against the C-order identity's median
+        assert r["x_identity"] == pytest.approx(r["median_mvox_s"] / probe[0]["median_mvox_s"])
     (loc,) = res["locality"]
     assert set(loc["nets"]) == {"identity", "figure2", "tilted"}
     assert loc["nets"]["identity"]["inside"] == 1.0
