@@ -12,12 +12,15 @@ import importlib.abc
 import importlib.util
 import sys
 
+from .core.camera import Camera
 from .core.cells import BirationalLattice, column_lattice, plane_lattice, solve_lattice
 from .core.chain import Chain, compose
 from .core.grid import Grid, output_grid
 from .core.lattice import BoxLattice, LatticeFileError, fit_to_box, load_lattice, save_lattice
 from .core.nets import from_apex, from_planes, snap
 from .core.solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, solve
+from .core.transfer import Transfer
+from .engine.raycast import RenderStats, raycast
 from .engine.warp import (
     PARAM_ERROR_BOUND,
     WarpStats,
@@ -36,15 +39,19 @@ __all__ = [
     "BirationalFFD",
     "BirationalLattice",
     "BoxLattice",
+    "Camera",
     "Chain",
     "Grid",
     "LatticeFileError",
     "NotBirationalError",
+    "RenderStats",
+    "Transfer",
     "Volume",
     "VolumeFileError",
     "WarpStats",
     "jacobian_map",
     "jacobian_volume",
+    "raycast",
     "read_volume",
     "warp",
     "warp_volume",

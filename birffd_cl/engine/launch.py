@@ -69,6 +69,12 @@ def _int4(*v):
     return clt.make_int4(*(list(v) + [0] * (4 - len(v))))
 
 
+def _int2(x, y):
+    import pyopencl.cltypes as clt
+
+    return clt.make_int2(int(x), int(y))
+
+
 def _float4(*v):
     import pyopencl.cltypes as clt
 
@@ -318,3 +324,41 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
 def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
     kernel = rt.kernel("copy", "copy_elements")
     return kernel(rt.queue, (n,), None, src_buf, dst_buf)
+
+
+def launch_raycast(rt: Runtime, kernel, bufs, setup, src_full, local=(8, 8)):
+    """Enqueue the marcher (raycast.cl) over the image: `bufs` are the source, image,
+    sample counts, constant block and transfer table; `setup` an `engine.raycast.RenderSetup`
+    (rays in frame-index coordinates); `src_full` the source's `(x, y, z)` shape."""
+    w, h = setup.size
+    r = setup.to_frame
+    ri = np.linalg.inv(r)
+    lo, scale, n = setup.transfer.range_args()
+    sign = setup.face_sign if setup.face_sign is not None else np.ones(3)
+    vectors = [
+        (*setup.eye, float(setup.parallel)),
+        setup.p00 if setup.parallel else setup.p00 - setup.eye,
+        setup.du,
+        setup.dv,
+        setup.forward,
+        *r,  # rows: world gradient = R^T g
+        *ri.T,  # columns of R^-1: world direction = R^-1 d
+        setup.box[0],
+        setup.box[1],
+        sign,
+        setup.n_in,
+        (lo, scale, n, setup.transfer.iso_value),
+        setup.background,
+    ]
+    lx, ly = local
+    return kernel(
+        rt.queue,
+        (-(-w // lx) * lx, -(-h // ly) * ly),
+        (lx, ly),
+        *bufs,
+        _int4(*src_full),
+        _int2(w, h),
+        *(_float4(*(float(x) for x in v)) for v in vectors),
+        np.float32(setup.step),
+        np.float32(setup.ert_alpha),
+    )

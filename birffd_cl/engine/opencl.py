@@ -19,6 +19,14 @@ PROGRAM_FILES = {
     "points": ("closed_form.cl", "points.cl"),
     "copy": ("copy.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
+    "raycast": (
+        "types.cl",
+        "closed_form.cl",
+        "interpolation.cl",
+        "lattice.cl",
+        "warp.cl",
+        "raycast.cl",
+    ),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
 NUMPY_FALLBACK = "use backend='numpy' as a fallback"
@@ -99,7 +107,7 @@ def shared_defines() -> dict[str, int]:
     the same value as an `#ifndef` fallback, so it still builds on its own;
     `tests/test_kernel_constants.py` holds the two equal."""
     from ..core import closed_form
-    from . import launch, stages, warpmap
+    from . import launch, raycast, stages, warpmap
 
     return {
         "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
@@ -116,6 +124,11 @@ def shared_defines() -> dict[str, int]:
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
+        "RENDER_COMPOSITE": raycast.RENDER_COMPOSITE,
+        "RENDER_MIP": raycast.RENDER_MIP,
+        "RENDER_ISO": raycast.RENDER_ISO,
+        "RENDER_LABELS": raycast.RENDER_LABELS,
+        "ISO_REFINE": raycast.ISO_REFINE,
     }
 
 

@@ -1,0 +1,413 @@
+"""Render a volume directly through a deformation: rays in world space, `φ⁻¹` per sample.
+
+`raycast` binds the deformation to a frame (the grid the warp would write, `output_grid`;
+the input grid itself without a deformation) with the warp's own `WarpMap`, so the kernel
+(kernels/raycast.cl) undoes the chain per sample with warp.cl's `map_point`. The camera's
+pixel rays are carried into the frame's index coordinates (`RenderSetup`), clipped to the
+frame's box and, for one map at stage 0, to the deformed region's faces (planes: linear
+along the ray; the quadric axis: quadratic), marched at `step` input voxels, front to back
+with early ray termination (`ERT_ALPHA`). `raycast_reference.march` is the float64 mirror.
+
+Images are `(H, W, 4)` float32 RGBA with premultiplied (associated) alpha, composited over
+`background` (straight RGBA, premultiplied before use): colour channels are already
+multiplied by alpha, as OpenEXR stores them. `mode="mip"` returns `(H, W)` float32 values,
+NaN where a ray meets no sample of the (deformed) volume.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.camera import Camera, check_size
+from ..core.grid import Grid, output_grid
+from ..core.transfer import PRESETS, Transfer
+from . import launch, warpmap
+from .launch import CUBIC_PAD
+from .spec import resolve
+
+MODES = ("composite", "mip", "iso", "labels")
+RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS = range(4)
+ISO_REFINE = 6
+"""Bisection steps that refine an iso hit between two samples (`ISO_REFINE` in raycast.cl)."""
+ERT_ALPHA = 0.99
+"""Accumulated opacity at which a composite ray stops (early ray termination)."""
+BOX_MARGIN = 1.0
+"""Voxels added around the output grid's box when clipping a deformed volume's rays (the
+box of a chain's image is sampled, `Chain.bounds`)."""
+LOCAL = (8, 8)
+"""Work-group: a tile of 8 x 8 pixels, whose rays read neighbouring input."""
+DEFAULT_SIZE = (1024, 768)
+EARLY_BIT = 1 << 31
+
+
+@dataclass
+class RenderStats:
+    """What one render did: rays, samples evaluated, rays that ended early, seconds."""
+
+    rays: int = 0
+    samples: int = 0
+    early_rays: int = 0
+    kernel_seconds: float = 0.0
+    total_seconds: float = 0.0
+    frame: Grid | None = None
+
+    @property
+    def early_share(self) -> float:
+        return self.early_rays / self.rays if self.rays else 0.0
+
+    @property
+    def msamples_per_second(self) -> float:
+        return self.samples / self.kernel_seconds / 1e6 if self.kernel_seconds else 0.0
+
+    def add_counts(self, counts: np.ndarray) -> None:
+        counts = np.asarray(counts, dtype=np.uint32)
+        self.rays += int(counts.size)
+        self.samples += int((counts & ~np.uint32(EARLY_BIT)).sum(dtype=np.int64))
+        self.early_rays += int(np.count_nonzero(counts & np.uint32(EARLY_BIT)))
+
+
+@dataclass(frozen=True, eq=False)
+class RenderSetup:
+    """Everything the marcher needs, in the frame's index coordinates (float64)."""
+
+    data: np.ndarray
+    """`(z, y, x)` input values (order 3: padded B-spline coefficients, see `pad`)."""
+    in_grid: Grid
+    frame: Grid
+    wmap: warpmap.WarpMap | None
+    mode: str
+    order: int
+    step: float
+    shading: bool
+    transfer: Transfer
+    table: np.ndarray
+    """float32 RGBA table, opacity corrected for `step`."""
+    background: np.ndarray
+    """Premultiplied RGBA."""
+    size: tuple[int, int]
+    eye: np.ndarray
+    p00: np.ndarray
+    du: np.ndarray
+    dv: np.ndarray
+    forward: np.ndarray
+    parallel: bool
+    to_frame: np.ndarray
+    """3x3 `R`: frame index displacement = `R @` world displacement."""
+    box: tuple[np.ndarray, np.ndarray]
+    face_sign: np.ndarray | None
+    """Sign of `N + M` per axis inside stage 0's region (None: no face clipping)."""
+    kblock: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    affine_mask: int = 0
+
+    @property
+    def ert_alpha(self) -> float:
+        return ERT_ALPHA
+
+    @property
+    def pad(self) -> int:
+        return CUBIC_PAD if self.order == 3 else 0
+
+    @property
+    def n_in(self) -> np.ndarray:
+        return np.ones(3) if self.wmap is None else np.asarray(self.wmap.scale, float)
+
+    @property
+    def n_box(self) -> np.ndarray:
+        return self.in_grid.size_xyz
+
+    @property
+    def stage0(self) -> np.ndarray:
+        """Stage 0's block as the kernel reads it (float64 values of the buffer)."""
+        start = warpmap.STAGE_HEADER * self.wmap.stages + warpmap.INDEX_MAP_FLOATS
+        return self.kblock[start : start + 72]
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Start and unit direction `(H*W, 3)` of every pixel's ray (row-major)."""
+        w, h = self.size
+        jj, ii = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        p = self.p00 + jj.ravel()[:, None] * self.du + ii.ravel()[:, None] * self.dv
+        if self.parallel:
+            o, d = p, np.broadcast_to(self.forward, p.shape)
+        else:
+            o, d = np.broadcast_to(self.eye, p.shape), p - self.eye
+        return np.array(o), d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _volume_data(volume) -> tuple[np.ndarray, Grid]:
+    from .warp import _as_data_and_grid
+
+    data, grid = _as_data_and_grid(volume, None, None)
+    if data.ndim == 4:
+        if data.shape[3] != 1:
+            raise ValueError(
+                f"raycast renders one channel; the volume has {data.shape[3]} (select one)"
+            )
+        data = data[..., 0]
+    if data.dtype == np.bool_:
+        data = data.astype(np.uint8)
+    return data, grid
+
+
+def _region_box(wmap, frame: Grid, in_grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    n = frame.size_xyz
+    lo, hi = np.full(3, -0.5 - BOX_MARGIN), n - 0.5 + BOX_MARGIN
+    if wmap is not None and wmap.identity_outside:
+        w = frame.world_to_index()
+        c = in_grid.corners() @ w[1:, 1:].T + w[1:, 0]
+        lo, hi = np.minimum(lo, c.min(axis=0)), np.maximum(hi, c.max(axis=0))
+    return lo, hi
+
+
+def _face_sign(wmap, frame: Grid, kblock: np.ndarray) -> np.ndarray | None:
+    """Sign of `N + M` per axis of stage 0 (one map) at its region's centre."""
+    from ..core import closed_form
+
+    if wmap.stage_list[0].kind != 0:
+        return None
+    start = warpmap.STAGE_HEADER * wmap.stages + warpmap.INDEX_MAP_FLOATS
+    block = kblock[start : start + closed_form.BLOCK_SIZE]
+    last = wmap.chain.maps[-1]
+    centre = last.forward(np.full((1, 3), 0.5))
+    w = frame.world_to_index()
+    x = centre @ w[1:, 1:].T + w[1:, 0]
+    n, m = closed_form.numerators(closed_form.plane_values(block, x))
+    total = (n + m)[0]
+    if not np.all(np.isfinite(total)) or np.any(total == 0):
+        return None
+    return np.sign(total)
+
+
+def _transfer(transfer, mode, data, window, clim) -> Transfer:
+    if isinstance(transfer, Transfer):
+        return transfer.with_range(clim, window)
+    if transfer is None:
+        transfer = "labels" if mode == "labels" else "gray"
+    if not isinstance(transfer, str):
+        raise TypeError(f"transfer must be a Transfer, a preset or a colormap name, got {transfer!r}")
+    if transfer in PRESETS:
+        return Transfer.preset(transfer, clim=clim, window=window, data=data)
+    if mode == "labels":
+        top = int(np.nanmax(data)) if data.size else 1
+        return Transfer.categorical(max(top + 1, 2), cmap=transfer)
+    return Transfer.from_cmap(transfer, clim=clim, window=window, data=data)
+
+
+def _check(mode, order, step, background, backend):
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if order not in (0, 1, 3):
+        raise ValueError(f"order must be 0, 1 or 3, got {order!r}")
+    if not (isinstance(step, int | float | np.number) and 0.01 <= float(step) <= 16):
+        raise ValueError(f"step must be a number of input voxels in [0.01, 16], got {step!r}")
+    bg = np.asarray(background, dtype=float)
+    if bg.shape != (4,) or not np.all((bg >= 0) & (bg <= 1)):
+        raise ValueError(f"background must be 4 numbers in [0, 1] (RGBA), got {background!r}")
+    if backend not in ("opencl", "numpy"):
+        raise ValueError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
+    return np.concatenate([bg[:3] * bg[3], bg[3:]])
+
+
+def build_setup(
+    volume,
+    deformation=None,
+    *,
+    camera: Camera | None = None,
+    size=DEFAULT_SIZE,
+    mode: str = "composite",
+    transfer=None,
+    step: float = 0.5,
+    order: int = 1,
+    background=(0.0, 0.0, 0.0, 0.0),
+    shading: bool = True,
+    window=None,
+    clim=None,
+    iso: float | None = None,
+    backend: str = "opencl",
+) -> RenderSetup:
+    """Check the options and bind volume, deformation, camera and transfer (`raycast`)."""
+    bg = _check(mode, order, step, background, backend)
+    data, in_grid = _volume_data(volume)
+    if mode == "labels":
+        order = 0
+    tf = _transfer(transfer, mode, data, window, clim)
+    if iso is not None:
+        tf = Transfer(tf.table, tf.clim, tf.labels, float(iso))
+    if deformation is None:
+        wmap, frame, kblock, mask, sign = None, in_grid, np.zeros(96), 0, None
+    else:
+        deformation = resolve(deformation, in_grid)
+        frame = output_grid(deformation, in_grid)
+        wmap = warpmap.build(deformation, in_grid, frame)
+        kblock, mask = wmap.kernel_buffer()
+        sign = _face_sign(wmap, frame, kblock)
+    if camera is None:
+        lo, hi = in_grid.world_box() if deformation is None else deformation.bounds()
+        camera = Camera.orbit((lo, hi), 30.0, 20.0)
+    if size is DEFAULT_SIZE and camera.size is not None:
+        size = camera.size
+    size = check_size(size)
+    eye, p00, du, dv = camera.pixel_grid(size)
+    w = frame.world_to_index()
+    r, c = w[1:, 1:], w[1:, 0]
+    fwd = camera.basis()[0]
+    if order == 3:
+        from .runners import cubic_coefficients
+
+        data = cubic_coefficients(data[..., None], np.float32)[..., 0]
+    return RenderSetup(
+        data=data,
+        in_grid=in_grid,
+        frame=frame,
+        wmap=wmap,
+        mode=mode,
+        order=order,
+        step=float(step),
+        shading=bool(shading),
+        transfer=tf,
+        table=tf.for_step(step),
+        background=bg,
+        size=size,
+        eye=r @ eye + c,
+        p00=r @ p00 + c,
+        du=r @ du,
+        dv=r @ dv,
+        forward=r @ fwd,
+        parallel=bool(camera.parallel_projection),
+        to_frame=r,
+        box=_region_box(wmap, frame, in_grid),
+        face_sign=sign,
+        kblock=kblock,
+        affine_mask=mask,
+    )
+
+
+def raycast(
+    volume,
+    deformation=None,
+    *,
+    camera: Camera | None = None,
+    size=DEFAULT_SIZE,
+    mode: str = "composite",
+    transfer=None,
+    step: float = 0.5,
+    order: int = 1,
+    background=(0, 0, 0, 0),
+    shading: bool = True,
+    backend: str = "opencl",
+    window=None,
+    clim=None,
+    iso: float | None = None,
+    device=None,
+    stats: RenderStats | None = None,
+) -> np.ndarray:
+    """Render `volume` (a `Volume`, or an array in voxel units) deformed by `deformation`
+    (a map, a lattice or a chain; None: as it is) without resampling it.
+
+    Each pixel's ray (`camera`, default `Camera.orbit` of the region at azimuth 30,
+    elevation 20; `size` `(W, H)`, default the camera's own size from `Camera.along`, else
+    1024 x 768) is clipped to the deformed region and marched every `step` input voxels;
+    each sample maps back through the closed-form inverse and is interpolated (`order` 0,
+    1 or 3) once. Modes: "composite" (emission-absorption, front to back, early ray
+    termination), "mip" (maximum), "iso" (first crossing of `iso`, default the transfer's
+    middle, refined and shaded), "labels" (nearest sampling, the first labelled voxel's
+    colour). `transfer`: a `Transfer`, a preset ("ct-bone", "ct-soft", "mri",
+    "labels") or a matplotlib colormap name (linear opacity ramp); `window=(centre,
+    width)` or `clim=(lo, hi)` set its value range. `shading`: headlight Phong with
+    normals `J⁻ᵀ ∇f`. Returns float32 `(H, W, 4)` premultiplied RGBA over `background`,
+    or `(H, W)` values for "mip" (NaN where a ray meets no sample)."""
+    t0 = time.perf_counter()
+    setup = build_setup(
+        volume,
+        deformation,
+        camera=camera,
+        size=size,
+        mode=mode,
+        transfer=transfer,
+        step=step,
+        order=order,
+        background=background,
+        shading=shading,
+        window=window,
+        clim=clim,
+        iso=iso,
+        backend=backend,
+    )
+    stats = stats if stats is not None else RenderStats()
+    stats.frame = setup.frame
+    if backend == "numpy":
+        from .raycast_reference import march
+
+        t1 = time.perf_counter()
+        image, counts = march(setup)
+        stats.kernel_seconds += time.perf_counter() - t1
+    else:
+        image, counts, seconds = run_kernel(setup, device)
+        stats.kernel_seconds += seconds
+    stats.add_counts(counts)
+    stats.total_seconds += time.perf_counter() - t0
+    return image
+
+
+def kernel_defines(setup: RenderSetup, src_dtype) -> dict:
+    """The -D defines of the marcher for this setup."""
+    wmap = setup.wmap
+    defines = {
+        "ORDER": setup.order,
+        "CHANNELS": 1,
+        "MODE_NEAREST": 0,
+        "MASS_PRESERVING": 0,
+        "WIDE_INDEX": 0,
+        "RENDER_MODE": MODES.index(setup.mode),
+        "SHADING": int(setup.shading and setup.mode != "mip"),
+        "NO_DEFORM": int(wmap is None),
+        "FACE_CLIP": int(setup.face_sign is not None),
+        **launch.type_defines(np.dtype(src_dtype), np.dtype(np.float32)),
+    }
+    if wmap is not None:
+        defines.update(
+            AFFINE_MASK=setup.affine_mask,
+            QUADRIC_AXIS=wmap.quadric_axis,
+            CHAIN=wmap.stages - 1,
+            INDEX_MAP=int(not wmap.identity_index),
+            INDEX_BOX=int(wmap.index_box),
+            **wmap.stage_defines(),
+        )
+    return defines
+
+
+def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The OpenCL marcher: `(image, per-pixel sample counts | EARLY_BIT, kernel seconds)`."""
+    from .opencl import get_runtime, reported
+
+    rt = get_runtime(device)
+    src = np.ascontiguousarray(setup.data, dtype=launch.device_dtype(rt, setup.data.dtype))
+    if src.size >= 2**31 - 1:
+        raise ValueError("the marcher reads fewer than 2**31 - 1 voxels; use backend='numpy'")
+    with np.errstate(over="ignore"):
+        blk32 = setup.kblock.astype(np.float32)
+    if not np.all(np.isfinite(blk32)):
+        raise ValueError(
+            "the map's coefficients on this frame overflow float32; use backend='numpy'"
+        )
+    w, h = setup.size
+    channels = 1 if setup.mode == "mip" else 4
+    image = np.empty((h, w, channels) if channels > 1 else (h, w), np.float32)
+    counts = np.empty((h, w), np.uint32)
+    with reported(rt, f"ray casting a {w}x{h} image"):
+        kernel = rt.kernel("raycast", "raycast", kernel_defines(setup, src.dtype))
+        bufs = [
+            launch.host_buffer(rt, src, write=False),
+            launch.host_buffer(rt, image, write=True),
+            launch.host_buffer(rt, counts, write=True),
+            launch.constant_buffer(rt, blk32),
+            launch.host_buffer(rt, setup.table, write=False),
+        ]
+        event = launch.launch_raycast(rt, kernel, bufs, setup, src.shape[::-1], LOCAL)
+        event.wait()
+        seconds = (event.profile.end - event.profile.start) * 1e-9
+        launch.sync_to_host(rt, bufs[1], image)
+        launch.sync_to_host(rt, bufs[2], counts)
+    return image, counts, seconds

@@ -1,0 +1,387 @@
+// Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
+// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl and warp.cl,
+// whose map_point / input_index undo the deformation per sample (the warp's own code: one
+// closed form serves warp and render). Mirrored in float64 by
+// birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
+//
+// Rays live in the frame's index coordinates (the output grid the deformation is bound to,
+// or the input grid itself with NO_DEFORM): pixel (i, j) starts at p00 + j du + i dv
+// (parallel) or at the eye along p00 + j du + i dv (perspective, p00 relative to the
+// eye), direction of unit length in
+// index units. Samples are anchored on the ray, t_k = k * step (index units from the ray's
+// start), k over the clip interval: the frame's box, then (single map at stage 0) the
+// planar faces of the deformed region (linear along the ray, warp.cl's clip_form) and its
+// quadric faces (quadratic along the ray, clip_quadratic), widened by one step; each
+// sample keeps the warp's own inside test, so clipping only skips samples.
+//
+// Defines: RENDER_MODE (RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO or RENDER_LABELS), NO_DEFORM
+// (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
+// with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces), plus
+// those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
+// host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
+// birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
+// RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS (the modes), ISO_REFINE
+// (bisection steps of an iso hit).
+
+#ifndef RENDER_COMPOSITE
+#define RENDER_COMPOSITE 0
+#endif
+#ifndef RENDER_MIP
+#define RENDER_MIP 1
+#endif
+#ifndef RENDER_ISO
+#define RENDER_ISO 2
+#endif
+#ifndef RENDER_LABELS
+#define RENDER_LABELS 3
+#endif
+#ifndef ISO_REFINE
+#define ISO_REFINE 6
+#endif
+#ifndef RENDER_MODE
+#define RENDER_MODE RENDER_COMPOSITE
+#endif
+#ifndef NO_DEFORM
+#define NO_DEFORM 0
+#endif
+#ifndef SHADING
+#define SHADING 0
+#endif
+#ifndef FACE_CLIP
+#define FACE_CLIP 0
+#endif
+
+// Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
+#define AMBIENT 0.25f
+#define DIFFUSE 0.75f
+#define SPECULAR 0.3f
+#define SHININESS 24.0f
+
+typedef struct {
+    global const SRC_T *src;
+    src_geometry g;
+    constant const float *blk;
+    warp_params w;
+} render_volume;
+
+typedef struct {
+    global const float4 *table;  // RGBA, alpha already corrected for the step
+    float lo, scale;             // table index = (v - lo) * scale
+    int size;
+    float iso;
+} transfer_fn;
+
+// Continuous input index f of frame point x; 0 where nothing is sampled there (the warp's
+// rule: outside the deformed region, or off the input box).
+inline int to_input(const render_volume *v, float3 x, float3 *f)
+{
+#if NO_DEFORM
+    *f = x;
+    float3 hi = v->w.n_box - 0.5f;
+    return x.x >= -0.5f && x.y >= -0.5f && x.z >= -0.5f && x.x <= hi.x && x.y <= hi.y
+           && x.z <= hi.z;
+#else
+    float3 pn;
+    float det = 1.0f;
+    int code = map_point(v->blk, x, v->w.n_in, &pn, &det);
+    return code && input_index(v->blk, pn, x, code == 2, v->w.n_box, f);
+#endif
+}
+
+inline float value_at(const render_volume *v, float3 f)
+{
+    float out[CHANNELS];
+    SAMPLE(v->src, &v->g, f + (float)INPUT_PAD, out);
+    return out[0];
+}
+
+inline float4 lookup(const transfer_fn *tf, float value)
+{
+#if RENDER_MODE == RENDER_LABELS
+    int i = (int)floor(value + 0.5f);
+    return (i >= 0 && i < tf->size) ? tf->table[i] : (float4)(0.0f);
+#else
+    float u = clamp((value - tf->lo) * tf->scale, 0.0f, (float)(tf->size - 1));
+    int i0 = min((int)floor(u), tf->size - 2);
+    float w = u - (float)i0;
+    return LERP(tf->table[i0], tf->table[i0 + 1], w);
+#endif
+}
+
+// The scalar whose gradient gives the normal: the value, or a label's opacity.
+inline float field_at(const render_volume *v, const transfer_fn *tf, float3 f)
+{
+#if RENDER_MODE == RENDER_LABELS
+    return lookup(tf, value_at(v, f)).w > 0.0f ? 1.0f : 0.0f;
+#else
+    return value_at(v, f);
+#endif
+}
+
+// Gradient in frame-index coordinates: J^T grad_f, grad_f by central differences of the
+// input (one voxel), J = df/dx by central differences of the map (half a voxel; one-sided
+// at the region's edge).
+inline float3 frame_gradient(const render_volume *v, const transfer_fn *tf, float3 x, float3 f)
+{
+    float3 gf = (float3)(field_at(v, tf, f + (float3)(1.0f, 0.0f, 0.0f))
+                             - field_at(v, tf, f - (float3)(1.0f, 0.0f, 0.0f)),
+                         field_at(v, tf, f + (float3)(0.0f, 1.0f, 0.0f))
+                             - field_at(v, tf, f - (float3)(0.0f, 1.0f, 0.0f)),
+                         field_at(v, tf, f + (float3)(0.0f, 0.0f, 1.0f))
+                             - field_at(v, tf, f - (float3)(0.0f, 0.0f, 1.0f)))
+                * 0.5f;
+#if NO_DEFORM
+    return gf;
+#else
+    const float h = 0.5f;
+    float g[3];
+    for (int j = 0; j < 3; ++j) {
+        float3 e = (float3)(j == 0, j == 1, j == 2) * h;
+        float3 fp, fm, col;
+        int okp = to_input(v, x + e, &fp), okm = to_input(v, x - e, &fm);
+        if (okp && okm)
+            col = (fp - fm) / (2.0f * h);
+        else if (okp)
+            col = (fp - f) / h;
+        else if (okm)
+            col = (f - fm) / h;
+        else
+            col = (float3)(0.0f);
+        g[j] = dot(col, gf);
+    }
+    return (float3)(g[0], g[1], g[2]);
+#endif
+}
+
+typedef struct {
+    float3 o, d;     // ray start and unit direction, frame-index coordinates
+    float3 light;    // unit world direction towards the eye
+    float4 rt0, rt1, rt2;  // rows of d(frame index)/d(world): world gradient = R^T g
+} ray_info;
+
+// Headlight Phong, two-sided: rgb lit by the normal of the gradient at x (unchanged where
+// the gradient vanishes).
+inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_info *r,
+                    float3 x, float3 f, float3 rgb)
+{
+    float3 g = frame_gradient(v, tf, x, f);
+    float3 gw = r->rt0.xyz * g.x + r->rt1.xyz * g.y + r->rt2.xyz * g.z;
+    float len = length(gw);
+    if (!(len > 0.0f))
+        return rgb;
+    float c = fabs(dot(gw, r->light)) / len;
+    return rgb * (AMBIENT + DIFFUSE * c) + SPECULAR * pown(c, (int)SHININESS);
+}
+
+// Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
+// quadric face cuts a ray at most twice).
+inline void clip_quadratic(float a, float b, float c, float *lo, float *hi)
+{
+    float scale = fabs(b) + fabs(c) + 1e-30f;
+    if (fabs(a) * (1.0f + fabs(*lo) + fabs(*hi)) <= 1e-6f * scale) {
+        clip_form((float2)(c, b), lo, hi);
+        return;
+    }
+    float disc = b * b - 4.0f * a * c;
+    if (disc < 0.0f) {
+        if (a < 0.0f)
+            *lo = INFINITY;
+        return;
+    }
+    float sq = sqrt(disc);
+    float qq = -0.5f * (b + copysign(sq, b));
+    float r0 = qq / a, r1 = qq != 0.0f ? c / qq : r0;
+    float t0 = fmin(r0, r1), t1 = fmax(r0, r1);
+    if (a < 0.0f) {
+        *lo = fmax(*lo, t0);
+        *hi = fmin(*hi, t1);
+    } else if (*lo > t0 && *lo < t1) {
+        *lo = *hi <= t1 ? INFINITY : t1;
+    } else if (*hi > t0 && *hi < t1) {
+        *hi = t0;
+    }
+}
+
+// Clip the ray o + t d to the box [lo, hi] (slabs).
+inline void clip_box(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
+{
+    float oo[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
+    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
+    for (int a = 0; a < 3; ++a) {
+        if (dd[a] != 0.0f) {
+            float ta = (ll[a] - oo[a]) / dd[a], tb = (hh[a] - oo[a]) / dd[a];
+            *t0 = fmax(*t0, fmin(ta, tb));
+            *t1 = fmin(*t1, fmax(ta, tb));
+        } else if (oo[a] < ll[a] || oo[a] > hh[a]) {
+            *t0 = INFINITY;
+        }
+    }
+}
+
+#if FACE_CLIP
+// (value, slope) along the ray of plane pl, from the point o.
+inline float2 along(constant const float *pl, float3 o, float3 d)
+{
+    return (float2)(PLANE_AT(pl, o.x, o.y, o.z), pl[1] * d.x + pl[2] * d.y + pl[3] * d.z);
+}
+
+// Clip [t0, t1] (parameters from o) to stage 0's deformed region: N_a >= 0 and M_a >= 0
+// after the host's sign per axis (the sign of N + M inside).
+inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sign, float *t0,
+                       float *t1)
+{
+    float sg[3] = {sign.x, sign.y, sign.z};
+    for (int axis = 0; axis < 3; ++axis) {
+        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
+        float2 a0 = along(pl + 4 * PLANE_A0, o, d) * sg[axis];
+        float2 a1 = along(pl + 4 * PLANE_A1, o, d) * sg[axis];
+        if (axis != QUADRIC_AXIS) {
+            clip_form(a0, t0, t1);
+            clip_form(a1, t0, t1);
+            continue;
+        }
+        float2 p = along(pl + 4 * PLANE_P, o, d), q = along(pl + 4 * PLANE_Q, o, d);
+        float2 b0 = along(pl + 4 * PLANE_B0, o, d) * sg[axis];
+        float2 b1 = along(pl + 4 * PLANE_B1, o, d) * sg[axis];
+        clip_quadratic(p.y * a0.y + q.y * b0.y, p.x * a0.y + p.y * a0.x + q.x * b0.y + q.y * b0.x,
+                       p.x * a0.x + q.x * b0.x, t0, t1);
+        clip_quadratic(p.y * a1.y + q.y * b1.y, p.x * a1.y + p.y * a1.x + q.x * b1.y + q.y * b1.x,
+                       p.x * a1.x + q.x * b1.x, t0, t1);
+    }
+}
+#endif
+
+// The samples k0 .. k1 of a ray (t_k = k * step) that the clip interval can reach; empty
+// (k0 > k1) for a ray that misses.
+inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_lo,
+                        float3 box_hi, float3 sign, float step)
+{
+    float t0 = 0.0f, t1 = INFINITY;
+    clip_box(o, d, box_lo, box_hi, &t0, &t1);
+    if (!(t0 <= t1))
+        return (int2)(1, 0);
+#if FACE_CLIP
+    float3 o2 = o + t0 * d;  // faces from the box entry: smaller values, less cancellation
+    float s0 = 0.0f, s1 = t1 - t0;
+    clip_faces(STAGE0(v->blk), o2, d, sign, &s0, &s1);
+    if (!(s0 <= s1))
+        return (int2)(1, 0);
+    t1 = t0 + s1;
+    t0 = t0 + s0;
+#endif
+    return (int2)((int)ceil(fmax(t0 / step - 1.0f, 0.0f)), (int)floor(t1 / step + 1.0f));
+}
+
+kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
+                    constant const float *blk, global const float4 *table, int4 src_full,
+                    int2 image, float4 eye, float4 p00, float4 du, float4 dv, float4 fwd,
+                    float4 rt0, float4 rt1, float4 rt2, float4 ri0, float4 ri1, float4 ri2,
+                    float4 box_lo, float4 box_hi, float4 face_sign, float4 n_in,
+                    float4 tf_range, float4 background, float step, float ert_alpha)
+{
+    int j = get_global_id(0), i = get_global_id(1);
+    if (j >= image.x || i >= image.y)
+        return;
+    render_volume v;
+    v.src = src;
+    v.g = (src_geometry){src_full, (int4)(0), src_full};
+    v.blk = blk;
+    v.w = (warp_params){n_in.xyz, box_size(src_full), 0.0f, 1.0f};
+    transfer_fn tf = {table, tf_range.x, tf_range.y, (int)tf_range.z, tf_range.w};
+    ray_info r;
+    // parallel: p is the ray's start; perspective: p00 is relative to the eye (the host
+    // subtracts it in float64), so p is the ray's direction without cancellation
+    float3 p = p00.xyz + (float)j * du.xyz + (float)i * dv.xyz;
+    r.o = eye.w != 0.0f ? p : eye.xyz;
+    float3 d = eye.w != 0.0f ? fwd.xyz : p;
+    r.d = normalize(d);
+    float3 dw = ri0.xyz * r.d.x + ri1.xyz * r.d.y + ri2.xyz * r.d.z;
+    r.light = -normalize(dw);
+    r.rt0 = rt0;
+    r.rt1 = rt1;
+    r.rt2 = rt2;
+    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step);
+    size_t pix = (size_t)i * image.x + j;
+    uint samples = 0, early = 0;
+#if RENDER_MODE == RENDER_MIP
+    float best = NAN;
+    for (int k = ks.x; k <= ks.y; ++k) {
+        float3 x = r.o + ((float)k * step) * r.d, f;
+        ++samples;
+        if (!to_input(&v, x, &f))
+            continue;
+        float val = value_at(&v, f);
+        best = isnan(best) ? val : fmax(best, val);
+    }
+    dst[pix] = best;
+#else
+    float4 acc = (float4)(0.0f);
+    float t_prev = NAN;
+    for (int k = ks.x; k <= ks.y; ++k) {
+        float t = (float)k * step;
+        float3 x = r.o + t * r.d, f;
+        ++samples;
+        if (!to_input(&v, x, &f)) {
+            t_prev = NAN;
+            continue;
+        }
+        float val = value_at(&v, f);
+#if RENDER_MODE == RENDER_COMPOSITE
+        float4 c = lookup(&tf, val);
+        if (c.w <= 0.0f)
+            continue;
+        float3 rgb = c.xyz;
+#if SHADING
+        rgb = shade(&v, &tf, &r, x, f, rgb);
+#endif
+        acc.xyz += (1.0f - acc.w) * c.w * rgb;
+        acc.w += (1.0f - acc.w) * c.w;
+        if (acc.w >= ert_alpha) {
+            early = 1;
+            break;
+        }
+#elif RENDER_MODE == RENDER_LABELS
+        float4 c = lookup(&tf, val);
+        if (c.w <= 0.0f)
+            continue;
+        float3 rgb = c.xyz;
+#if SHADING
+        rgb = shade(&v, &tf, &r, x, f, rgb);
+#endif
+        acc = (float4)(rgb, 1.0f);
+        early = 1;
+        break;
+#else  // RENDER_ISO: the first crossing of tf.iso, refined between the samples around it
+        if (!(val >= tf.iso)) {
+            t_prev = t;
+            continue;
+        }
+        if (!isnan(t_prev)) {
+            float lo = t_prev, hi = t;
+            for (int it = 0; it < ISO_REFINE; ++it) {
+                float mid = 0.5f * (lo + hi);
+                float3 fm;
+                if (to_input(&v, r.o + mid * r.d, &fm) && value_at(&v, fm) >= tf.iso)
+                    hi = mid;
+                else
+                    lo = mid;
+            }
+            float3 fh;
+            x = r.o + hi * r.d;
+            if (to_input(&v, x, &fh))
+                f = fh;
+        }
+        float3 rgb = lookup(&tf, tf.iso).xyz;
+#if SHADING
+        rgb = shade(&v, &tf, &r, x, f, rgb);
+#endif
+        acc = (float4)(rgb, 1.0f);
+        early = 1;
+        break;
+#endif
+    }
+    float4 out = acc + (1.0f - acc.w) * background;
+    vstore4(out, pix, dst);
+#endif
+    stats[pix] = samples | (early << 31);
+}
