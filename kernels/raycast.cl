@@ -159,8 +159,8 @@ typedef struct {
     float4 rt0, rt1, rt2;  // rows of d(frame index)/d(world): world gradient = R^T g
 } ray_info;
 
-// Headlight Phong, two-sided: rgb lit by the normal of the gradient at x (unchanged where
-// the gradient vanishes).
+// Headlight Phong, two-sided: rgb lit by the normal of the gradient at x, at most 1
+// (unchanged where the gradient vanishes).
 inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_info *r,
                     float3 x, float3 f, float3 rgb)
 {
@@ -170,7 +170,7 @@ inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_inf
     if (!(len > 0.0f))
         return rgb;
     float c = fabs(dot(gw, r->light)) / len;
-    return rgb * (AMBIENT + DIFFUSE * c) + SPECULAR * pown(c, (int)SHININESS);
+    return fmin(rgb * (AMBIENT + DIFFUSE * c) + SPECULAR * pown(c, (int)SHININESS), 1.0f);
 }
 
 // Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
@@ -272,6 +272,95 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
     return (int2)((int)ceil(fmax(t0 / step - 1.0f, 0.0f)), (int)floor(t1 / step + 1.0f));
 }
 
+// Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
+// stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
+inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+                       floatV *fx, floatV *fy, floatV *fz)
+{
+#if NO_DEFORM
+    *fx = x;
+    *fy = y;
+    *fz = z;
+    BOX_RULE(ok, x, y, z, (float3)(-0.5f), v->w.n_box - 0.5f);
+    return ok;
+#else
+    float3 first_n = CHAIN ? (float3)(1.0f) : v->w.n_in;
+    floatV s, t, u;
+#if LATTICE0
+    int8 ident = lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
+#else
+    constant const float *blk = STAGE0(v->blk);
+    floatV p[3];
+    for (int axis = 0; axis < 3; ++axis) {
+        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
+        floatV nn = PLANE_AT(pl + 4 * PLANE_A0, x, y, z), mm;
+        if (axis == QUADRIC_AXIS)
+            FULL_FORM(floatV, pl, x, y, z, nn, mm);
+        else
+            mm = PLANE_AT(pl + 4 * PLANE_A1, x, y, z);
+        float n = axis == 0 ? first_n.x : axis == 1 ? first_n.y : first_n.z;
+        p[axis] = IS_AFFINE(axis) ? nn : n * (nn / (nn + mm));
+    }
+    s = p[0];
+    t = p[1];
+    u = p[2];
+    STAGE_RULE(ok, s, t, u, first_n);
+    int8 ident = (int8)(0);
+#endif
+    chain_to_index_v(v->blk, &v->w, x, y, z, ident, s, t, u, &ok, fx, fy, fz);
+    return ok;
+#endif
+}
+
+// One sample of value `val` at frame point x (input index f, ray parameter t) into the
+// accumulated premultiplied colour: composite (front to back), labels (first labelled
+// voxel) or iso (first crossing, refined between t_prev and t); *early set where the ray
+// ends here.
+inline float4 sample_step(const render_volume *v, const transfer_fn *tf, const ray_info *r,
+                          float3 x, float3 f, float t, float val, float4 acc, float *t_prev,
+                          uint *early, float ert_alpha)
+{
+#if RENDER_MODE == RENDER_ISO
+    if (!(val >= tf->iso)) {
+        *t_prev = t;
+        return acc;
+    }
+    if (!isnan(*t_prev)) {
+        float lo = *t_prev, hi = t;
+        for (int it = 0; it < ISO_REFINE; ++it) {
+            float mid = 0.5f * (lo + hi);
+            float3 fm;
+            if (to_input(v, r->o + mid * r->d, &fm) && value_at(v, fm) >= tf->iso)
+                hi = mid;
+            else
+                lo = mid;
+        }
+        float3 fh;
+        x = r->o + hi * r->d;
+        if (to_input(v, x, &fh))
+            f = fh;
+    }
+    float3 rgb = lookup(tf, tf->iso).xyz;
+#else
+    float4 c = lookup(tf, val);
+    if (c.w <= 0.0f)
+        return acc;
+    float3 rgb = c.xyz;
+#endif
+#if SHADING
+    rgb = shade(v, tf, r, x, f, rgb);
+#endif
+#if RENDER_MODE == RENDER_COMPOSITE
+    acc.xyz += (1.0f - acc.w) * c.w * rgb;
+    acc.w += (1.0f - acc.w) * c.w;
+    *early = acc.w >= ert_alpha;
+    return acc;
+#else
+    *early = 1;
+    return (float4)(rgb, 1.0f);
+#endif
+}
+
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
                     constant const float *blk, global const float4 *table, int4 src_full,
                     int2 image, float4 eye, float4 p00, float4 du, float4 dv, float4 fwd,
@@ -304,82 +393,55 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
 #if RENDER_MODE == RENDER_MIP
-    float best = NAN;
-    for (int k = ks.x; k <= ks.y; ++k) {
-        float3 x = r.o + ((float)k * step) * r.d, f;
-        ++samples;
-        if (!to_input(&v, x, &f))
-            continue;
-        float val = value_at(&v, f);
-        best = isnan(best) ? val : fmax(best, val);
-    }
-    dst[pix] = best;
+    floatV best = (floatV)(NAN);
 #else
     float4 acc = (float4)(0.0f);
     float t_prev = NAN;
-    for (int k = ks.x; k <= ks.y; ++k) {
-        float t = (float)k * step;
-        float3 x = r.o + t * r.d, f;
-        ++samples;
-        if (!to_input(&v, x, &f)) {
+#endif
+    for (int k0 = ks.x; k0 <= ks.y && !early; k0 += VW) {
+        int count = min(VW, ks.y - k0 + 1);
+        floatV tv = ((float)k0 + LANE_INDEX) * step;
+        floatV fx, fy, fz;
+        int8 ok = to_input_v(&v, r.o.x + tv * r.d.x, r.o.y + tv * r.d.y, r.o.z + tv * r.d.z,
+                             convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
+        if (!any(ok)) {
+            samples += count;
+#if RENDER_MODE == RENDER_ISO
             t_prev = NAN;
-            continue;
-        }
-        float val = value_at(&v, f);
-#if RENDER_MODE == RENDER_COMPOSITE
-        float4 c = lookup(&tf, val);
-        if (c.w <= 0.0f)
-            continue;
-        float3 rgb = c.xyz;
-#if SHADING
-        rgb = shade(&v, &tf, &r, x, f, rgb);
 #endif
-        acc.xyz += (1.0f - acc.w) * c.w * rgb;
-        acc.w += (1.0f - acc.w) * c.w;
-        if (acc.w >= ert_alpha) {
-            early = 1;
-            break;
-        }
-#elif RENDER_MODE == RENDER_LABELS
-        float4 c = lookup(&tf, val);
-        if (c.w <= 0.0f)
-            continue;
-        float3 rgb = c.xyz;
-#if SHADING
-        rgb = shade(&v, &tf, &r, x, f, rgb);
-#endif
-        acc = (float4)(rgb, 1.0f);
-        early = 1;
-        break;
-#else  // RENDER_ISO: the first crossing of tf.iso, refined between the samples around it
-        if (!(val >= tf.iso)) {
-            t_prev = t;
             continue;
         }
-        if (!isnan(t_prev)) {
-            float lo = t_prev, hi = t;
-            for (int it = 0; it < ISO_REFINE; ++it) {
-                float mid = 0.5f * (lo + hi);
-                float3 fm;
-                if (to_input(&v, r.o + mid * r.d, &fm) && value_at(&v, fm) >= tf.iso)
-                    hi = mid;
-                else
-                    lo = mid;
+        floatV val = SAMPLE_V(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
+                              fz + (float)INPUT_PAD);
+#if RENDER_MODE == RENDER_MIP
+        best = select(best, fmax(best, val), ok);
+        samples += count;
+#else
+        float vals[VW], ts[VW], xs[VW], ys[VW], zs[VW];
+        int oks[VW];
+        vstore8(val, 0, vals);
+        vstore8(tv, 0, ts);
+        vstore8(ok, 0, oks);
+        vstore8(fx, 0, xs);
+        vstore8(fy, 0, ys);
+        vstore8(fz, 0, zs);
+        for (int l = 0; l < count && !early; ++l) {
+            ++samples;
+            if (!oks[l]) {
+                t_prev = NAN;
+                continue;
             }
-            float3 fh;
-            x = r.o + hi * r.d;
-            if (to_input(&v, x, &fh))
-                f = fh;
+            float t = ts[l];
+            float3 x = r.o + t * r.d, f = (float3)(xs[l], ys[l], zs[l]);
+            acc = sample_step(&v, &tf, &r, x, f, t, vals[l], acc, &t_prev, &early, ert_alpha);
         }
-        float3 rgb = lookup(&tf, tf.iso).xyz;
-#if SHADING
-        rgb = shade(&v, &tf, &r, x, f, rgb);
-#endif
-        acc = (float4)(rgb, 1.0f);
-        early = 1;
-        break;
 #endif
     }
+#if RENDER_MODE == RENDER_MIP
+    float m = fmax(fmax(fmax(best.s0, best.s1), fmax(best.s2, best.s3)),
+                   fmax(fmax(best.s4, best.s5), fmax(best.s6, best.s7)));
+    dst[pix] = m;
+#else
     float4 out = acc + (1.0f - acc.w) * background;
     vstore4(out, pix, dst);
 #endif

@@ -458,6 +458,59 @@ kernel void warp_voxel(global const SRC_T *src, global DST_T *dst, constant cons
     warp_store(src, &g, &w, blk, x, dst, o);
 }
 
+#if LATTICE0
+// Stage 0, a lattice, on 8 lanes at output-index points (x, y, z): its parameters (scaled by
+// first_n) and rule; returns the lanes mapped by the identity outside its cube.
+inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, float3 first_n,
+                       floatV *s, floatV *t, floatV *u, int8 *ok)
+{
+    lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, y, z, first_n,
+                      PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y.s0, z.s0) / first_n.z, s, t, u);
+    return stage_rule_v(STAGE_HDR(blk, 0), x, y, z, s, t, u, first_n, ok);
+}
+#endif
+
+// The chain after stage 0 on 8 lanes at output-index points (x, y, z), from stage 0's
+// parameters (s, t, u) (`ident`: lanes stage 0 maps by the identity): the continuous input
+// indices f of the last stage's parameters, and the rule in ok (the row kernel's and the
+// ray marcher's, kernels/raycast.cl).
+inline void chain_to_index_v(constant const float *blk, const warp_params *w, floatV x,
+                             floatV y, floatV z, int8 ident, floatV s, floatV t, floatV u,
+                             int8 *ok, floatV *fx, floatV *fy, floatV *fz)
+{
+#if CHAIN
+    for (int k = 1; k <= CHAIN; ++k) {
+        float3 n = k == CHAIN ? w->n_in : (float3)(1.0f);
+#if LATER_LATTICES
+        stage_v(blk, k, s, t, u, n, &s, &t, &u, ok);
+#else
+        stage_inverse_v(STAGE_CELLS(blk, k), &s, &t, &u, n);
+        int8 k_ok = *ok;
+        STAGE_RULE(k_ok, s, t, u, n);
+        *ok = k_ok;
+#endif
+    }
+#endif
+    floatV gx, gy, gz;
+    TO_INDEX(blk, gx, gy, gz, s, t, u);
+#if DIRECT_IDENTITY
+    if (any(ident)) {
+        constant const float *id = STAGE_HDR(blk, 0) + 20;
+        gx = select(gx, PLANE_AT(id, x, y, z), ident);
+        gy = select(gy, PLANE_AT(id + 4, x, y, z), ident);
+        gz = select(gz, PLANE_AT(id + 8, x, y, z), ident);
+    }
+#endif
+#if INDEX_BOX
+    int8 b_ok = *ok;
+    BOX_RULE(b_ok, gx, gy, gz, (float3)(-0.5f), w->n_box - 0.5f);
+    *ok = b_ok;
+#endif
+    *fx = gx;
+    *fy = gy;
+    *fz = gz;
+}
+
 kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const float *blk,
                      int4 src_shape, int4 src_offset, int4 src_full, int4 dst_shape,
                      int4 dst_first, float4 n_in, float cval, float det_scale)
@@ -500,41 +553,16 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
         int8 ok = convert_int8(LANE_INDEX) < count;
 #if LATTICE0
         floatV s, t, u;
-        lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, (floatV)(y),
-                          (floatV)(z), first_n,
-                          PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y, z) / first_n.z, &s, &t,
-                          &u);
-        int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), &s, &t, &u,
-                                  first_n, &ok);
+        int8 ident = lattice0_v(blk, x, (floatV)(y), (floatV)(z), first_n, &s, &t, &u, &ok);
 #else
         floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
         floatV u = row_param(&ru, 2, x, first_n.z);
         STAGE_RULE(ok, s, t, u, first_n);
-#endif
-#if CHAIN
-        for (int k = 1; k <= CHAIN; ++k) {
-            float3 n = k == CHAIN ? w.n_in : (float3)(1.0f);
-#if LATER_LATTICES
-            stage_v(blk, k, s, t, u, n, &s, &t, &u, &ok);
-#else
-            stage_inverse_v(STAGE_CELLS(blk, k), &s, &t, &u, n);
-            STAGE_RULE(ok, s, t, u, n);
-#endif
-        }
+        int8 ident = (int8)(0);
 #endif
         floatV fx, fy, fz;
-        TO_INDEX(blk, fx, fy, fz, s, t, u);
-#if DIRECT_IDENTITY
-        if (any(ident)) {
-            constant const float *id = STAGE_HDR(blk, 0) + 20;
-            fx = select(fx, PLANE_AT(id, x, y, z), ident);
-            fy = select(fy, PLANE_AT(id + 4, x, y, z), ident);
-            fz = select(fz, PLANE_AT(id + 8, x, y, z), ident);
-        }
-#endif
-#if INDEX_BOX
-        BOX_RULE(ok, fx, fy, fz, (float3)(-0.5f), w.n_box - 0.5f);
-#endif
+        chain_to_index_v(blk, &w, x, (floatV)(y), (floatV)(z), ident, s, t, u, &ok, &fx, &fy,
+                         &fz);
         size_t o = (row + x0) * CHANNELS;
         if (!any(ok)) {
             store_cval(dst, o, count, cval);

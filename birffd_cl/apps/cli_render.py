@@ -19,6 +19,7 @@ from .cli_common import (
     quiet,
     show_progress,
 )
+from .cli_raycast import add_raycast_options, engine_of, render_direct
 
 # ----------------------------------------------------------------------------------- render
 
@@ -35,8 +36,20 @@ def cmd_render(args) -> int:
     refuse_overwrite(
         args.output, args.volume, *(lattice_inputs(args.lattice) if args.lattice else [])
     )
+    inputs = [args.volume, *(lattice_inputs(args.deform) if args.deform else [])]
+    refuse_overwrite(args.output, *inputs)
+    engine = engine_of(args)
+    if engine == "opencl":
+        path, what = render_direct(args, read_volume(args.volume))
+        if not quiet(args):
+            print(f"{path}: {what}" + (f", deformed by {args.deform}" if args.deform else ""))
+        return 0
     ffd = load_lattice_arg(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
+    if args.deform:  # the baseline: warp, then render the warped volume with VTK
+        from ..engine.warp import warp_volume
+
+        volume = warp_volume(volume, load_lattice_arg(args.deform))
     if ffd is not None:
         from ..core.chain import Chain
         from ..core.grid import Grid
@@ -56,7 +69,7 @@ def cmd_render(args) -> int:
             out,
             ffd=ffd,
             style=style,
-            window_size=args.size,
+            window_size=args.size or (800, 600),
             cmap=args.cmap,
             clim=args.clim,
             channel=args.channel,
@@ -68,7 +81,7 @@ def cmd_render(args) -> int:
         what = (
             f"MIP along {args.axis}"
             if style == "mip"
-            else (f"{style}, {args.size[0]}x{args.size[1]}")
+            else (f"{style}, {(args.size or (800, 600))[0]}x{(args.size or (800, 600))[1]}")
         )
         print(f"{path}: {what}" + (f", lattice {args.lattice}" if ffd is not None else ""))
     return 0
@@ -111,9 +124,10 @@ def add_render(sub) -> None:
     p.add_argument(
         "--size",
         type=parse_window,
-        default=(800, 600),
+        default=None,
         metavar="W,H",
-        help="image size in pixels (default 800,600; not for --mip)",
+        help="image size in pixels (default 800,600 with pyvista, 1024,768 with opencl; "
+        "not for --mip)",
     )
     p.add_argument("--cmap", default="gray", help="matplotlib colour map (default gray)")
     p.add_argument(
@@ -123,6 +137,7 @@ def add_render(sub) -> None:
         help="value range mapped to the colour map (default the data range)",
     )
     p.add_argument("--channel", type=int, metavar="C", help="channel of a multi-channel volume")
+    add_raycast_options(p)
     add_quiet(p)
     p.set_defaults(func=cmd_render)
 

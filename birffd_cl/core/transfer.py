@@ -31,7 +31,12 @@ _CT = {
     ),
     "ct-soft": (
         (-300.0, 500.0),
-        ((0.0, 0.3, 0.1, 0.05), (0.4, 0.75, 0.35, 0.3), (0.6, 0.95, 0.7, 0.6), (1.0, 1.0, 1.0, 1.0)),
+        (
+            (0.0, 0.3, 0.1, 0.05),
+            (0.4, 0.75, 0.35, 0.3),
+            (0.6, 0.95, 0.7, 0.6),
+            (1.0, 1.0, 1.0, 1.0),
+        ),
         ((0.0, 0.0), (0.3, 0.0), (0.4, 0.01), (0.55, 0.05), (0.75, 0.12), (1.0, 0.5)),
     ),
 }
@@ -181,7 +186,10 @@ class Transfer:
             return cls(table, rng)
         if name == "mri":
             return cls.from_cmap(
-                "gray", opacity=((0.0, 0.0), (0.15, 0.0), (1.0, 0.12)), clim=clim, window=window,
+                "gray",
+                opacity=((0.0, 0.0), (0.15, 0.0), (1.0, 0.12)),
+                clim=clim,
+                window=window,
                 data=data,
             )
         if name == "labels":
@@ -194,7 +202,9 @@ def opacity_ramp(opacity, u: np.ndarray) -> np.ndarray:
     """Opacity per voxel at positions `u` in [0, 1] of the range."""
     if isinstance(opacity, str):
         if opacity != "linear":
-            raise ValueError(f"opacity must be 'linear', a number or (u, alpha) stops, got {opacity!r}")
+            raise ValueError(
+                f"opacity must be 'linear', a number or (u, alpha) stops, got {opacity!r}"
+            )
         opacity = LINEAR_RAMP
     if np.ndim(opacity) == 0:
         a = float(opacity)

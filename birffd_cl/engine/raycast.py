@@ -186,7 +186,9 @@ def _transfer(transfer, mode, data, window, clim) -> Transfer:
     if transfer is None:
         transfer = "labels" if mode == "labels" else "gray"
     if not isinstance(transfer, str):
-        raise TypeError(f"transfer must be a Transfer, a preset or a colormap name, got {transfer!r}")
+        raise TypeError(
+            f"transfer must be a Transfer, a preset or a colormap name, got {transfer!r}"
+        )
     if transfer in PRESETS:
         return Transfer.preset(transfer, clim=clim, window=window, data=data)
     if mode == "labels":

@@ -79,7 +79,9 @@ def shade(setup, x, f, rgb, light) -> np.ndarray:
     lit = length > 0
     c = np.abs(np.einsum("nk,nk->n", gw[lit], light[lit])) / length[lit]
     out = rgb.copy()
-    out[lit] = rgb[lit] * (AMBIENT + DIFFUSE * c)[:, None] + (SPECULAR * c**SHININESS)[:, None]
+    out[lit] = np.minimum(
+        rgb[lit] * (AMBIENT + DIFFUSE * c)[:, None] + (SPECULAR * c**SHININESS)[:, None], 1.0
+    )
     return out
 
 
@@ -148,8 +150,10 @@ def clip_faces(setup: RenderSetup, o, d, t0, t1):
             t0, t1 = clip_form(*a1, t0, t1)
             continue
         p, q = _along(pl[0], o, d), _along(pl[1], o, d)
-        for a, b in ((a0, [v * sg for v in _along(pl[3], o, d)]),
-                     (a1, [v * sg for v in _along(pl[5], o, d)])):
+        for a, b in (
+            (a0, [v * sg for v in _along(pl[3], o, d)]),
+            (a1, [v * sg for v in _along(pl[5], o, d)]),
+        ):
             t0, t1 = clip_quadratic(
                 p[1] * a[1] + q[1] * b[1],
                 p[0] * a[1] + p[1] * a[0] + q[0] * b[1] + q[1] * b[0],
@@ -243,7 +247,9 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
                 x[refine] = xr
                 f[refine] = np.where(okr[:, None], fr, f[refine])
             rgb = np.repeat(lookup(setup, np.array([iso]))[:, :3], len(idx), 0)
-            acc[idx] = np.c_[_hit_colour(setup, o[idx], d[idx], light[idx], x, f, rgb), np.ones(len(idx))]
+            acc[idx] = np.c_[
+                _hit_colour(setup, o[idx], d[idx], light[idx], x, f, rgb), np.ones(len(idx))
+            ]
             early[idx] = True
             continue
         c = lookup(setup, val)
@@ -259,7 +265,7 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
         acc[idx, 3] += a
         early[idx] = acc[idx, 3] >= setup.ert_alpha
     w, h = setup.size
-    packed = (counts.astype(np.uint32) | np.where(early, EARLY_BIT, 0).astype(np.uint32))
+    packed = counts.astype(np.uint32) | np.where(early, EARLY_BIT, 0).astype(np.uint32)
     if setup.mode == "mip":
         return best.reshape(h, w).astype(np.float32), packed.reshape(h, w)
     out = acc + (1 - acc[:, 3:]) * setup.background
