@@ -16,12 +16,14 @@
 //
 // Defines: RENDER_MODE (RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO or RENDER_LABELS), NO_DEFORM
 // (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
-// with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces), plus
+// with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces),
+// SKIP_EMPTY (1: skip 8 samples whose input blocks the transfer makes empty), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
 // RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS (the modes), ISO_REFINE
-// (bisection steps of an iso hit).
+// (bisection steps of an iso hit), SKIP_BLOCK_SHIFT (log2 of the empty-space blocks' edge
+// in input voxels; the host's flags cover each block and one block around it).
 
 #ifndef RENDER_COMPOSITE
 #define RENDER_COMPOSITE 0
@@ -37,6 +39,12 @@
 #endif
 #ifndef ISO_REFINE
 #define ISO_REFINE 6
+#endif
+#ifndef SKIP_BLOCK_SHIFT
+#define SKIP_BLOCK_SHIFT 3
+#endif
+#ifndef SKIP_EMPTY
+#define SKIP_EMPTY 0
 #endif
 #ifndef RENDER_MODE
 #define RENDER_MODE RENDER_COMPOSITE
@@ -361,8 +369,23 @@ inline float4 sample_step(const render_volume *v, const transfer_fn *tf, const r
 #endif
 }
 
+// Lanes whose sample's stencil may read a voxel the transfer makes visible: the flag of the
+// block of floor(f) in the sampled array (the host dilates the flags by one block, which
+// covers every stencil's reach).
+inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy, floatV fz)
+{
+    int8 bx = clamp(convert_int8(floor(fx + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.x - 1);
+    int8 by = clamp(convert_int8(floor(fy + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.y - 1);
+    int8 bz = clamp(convert_int8(floor(fz + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.z - 1);
+    int8 i = (bz * dims.y + by) * dims.x + bx;
+    int8 flag = (int8)(occ[i.s0], occ[i.s1], occ[i.s2], occ[i.s3], occ[i.s4], occ[i.s5],
+                       occ[i.s6], occ[i.s7]);
+    return flag != 0;
+}
+
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
-                    constant const float *blk, global const float4 *table, int4 src_full,
+                    constant const float *blk, global const float4 *table,
+                    global const uchar *occ, int4 occ_dims, int4 src_full,
                     int2 image, float4 eye, float4 p00, float4 du, float4 dv, float4 fwd,
                     float4 rt0, float4 rt1, float4 rt2, float4 ri0, float4 ri1, float4 ri2,
                     float4 box_lo, float4 box_hi, float4 face_sign, float4 n_in,
@@ -404,10 +427,20 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV fx, fy, fz;
         int8 ok = to_input_v(&v, r.o.x + tv * r.d.x, r.o.y + tv * r.d.y, r.o.z + tv * r.d.z,
                              convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
-        if (!any(ok)) {
+#if SKIP_EMPTY
+        int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
+#else
+        int8 busy = ok;
+#endif
+        if (!any(busy)) {
             samples += count;
 #if RENDER_MODE == RENDER_ISO
-            t_prev = NAN;
+            // the last lane: below the iso value where it maps (its block holds none above)
+            int last_ok[VW];
+            float last_t[VW];
+            vstore8(ok, 0, last_ok);
+            vstore8(tv, 0, last_t);
+            t_prev = last_ok[count - 1] ? last_t[count - 1] : NAN;
 #endif
             continue;
         }

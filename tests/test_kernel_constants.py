@@ -11,7 +11,7 @@ from importlib.resources import files
 import pytest
 
 from birffd_cl.core import closed_form
-from birffd_cl.engine import launch, opencl, stages, warpmap
+from birffd_cl.engine import launch, opencl, raycast, stages, warpmap
 
 CL_FILES = sorted(p.name for p in files("birffd_cl.kernels").iterdir() if p.name.endswith(".cl"))
 FALLBACK = re.compile(
@@ -73,6 +73,12 @@ def test_shared_defines_are_the_python_constants():
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
+        "RENDER_COMPOSITE": raycast.RENDER_COMPOSITE,
+        "RENDER_MIP": raycast.RENDER_MIP,
+        "RENDER_ISO": raycast.RENDER_ISO,
+        "RENDER_LABELS": raycast.RENDER_LABELS,
+        "ISO_REFINE": raycast.ISO_REFINE,
+        "SKIP_BLOCK_SHIFT": raycast.SKIP_BLOCK_SHIFT,
     }
     for i, name in enumerate(closed_form.PLANE_NAMES):
         assert shared[f"PLANE_{name}"] == i

@@ -540,6 +540,12 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         help=f"timed runs for methods slower than {SLOW_SECONDS:g} s a run "
         "(5; fewer for a quicker run)",
     )
+    parser.add_argument(
+        "--render",
+        action="store_true",
+        help="benchmark the direct ray marcher against warp + VTK instead (frog labels and "
+        "a 256^3 volume, under a bend and a lattice, at 512^2 and 1024^2)",
+    )
     parser.add_argument("--json", metavar="OUT", help="write all results as JSON")
     parser.add_argument("--plot", metavar="OUT.png", help="plot throughput against size")
     parser.add_argument(
@@ -553,6 +559,8 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 def bench_main(args: argparse.Namespace) -> int:
     """Run `run_bench` from parsed `add_bench_arguments` options; returns the exit status
     (0, or 2 with a one-line message on stderr for bad options)."""
+    if getattr(args, "render", False):
+        return _render_main(args)
     try:
         run_bench(
             args.sizes,
@@ -572,6 +580,19 @@ def bench_main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"birffd bench: error: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _render_main(args: argparse.Namespace) -> int:
+    import json
+
+    from .render_bench import run_render_bench
+
+    rows = run_render_bench(quick=args.quick, repeats=max(1, min(args.repeats, 3)))
+    if args.json:
+        from ..io.atomic import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(rows, indent=2))
     return 0
 
 

@@ -129,6 +129,7 @@ def shared_defines() -> dict[str, int]:
         "RENDER_ISO": raycast.RENDER_ISO,
         "RENDER_LABELS": raycast.RENDER_LABELS,
         "ISO_REFINE": raycast.ISO_REFINE,
+        "SKIP_BLOCK_SHIFT": raycast.SKIP_BLOCK_SHIFT,
     }
 
 

@@ -31,6 +31,8 @@ from .spec import resolve
 MODES = ("composite", "mip", "iso", "labels")
 RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS = range(4)
 ISO_REFINE = 6
+SKIP_BLOCK_SHIFT = 3
+"""Empty-space blocks are 2**3 = 8 input voxels on a side (`SKIP_BLOCK_SHIFT` in raycast.cl)."""
 """Bisection steps that refine an iso hit between two samples (`ISO_REFINE` in raycast.cl)."""
 ERT_ALPHA = 0.99
 """Accumulated opacity at which a composite ray stops (early ray termination)."""
@@ -366,6 +368,7 @@ def kernel_defines(setup: RenderSetup, src_dtype) -> dict:
         "SHADING": int(setup.shading and setup.mode != "mip"),
         "NO_DEFORM": int(wmap is None),
         "FACE_CLIP": int(setup.face_sign is not None),
+        "SKIP_EMPTY": int(setup.mode != "mip"),
         **launch.type_defines(np.dtype(src_dtype), np.dtype(np.float32)),
     }
     if wmap is not None:
@@ -398,6 +401,7 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
     channels = 1 if setup.mode == "mip" else 4
     image = np.empty((h, w, channels) if channels > 1 else (h, w), np.float32)
     counts = np.empty((h, w), np.uint32)
+    occ = occupancy(setup) if setup.mode != "mip" else np.ones((1, 1, 1), np.uint8)
     with reported(rt, f"ray casting a {w}x{h} image"):
         kernel = rt.kernel("raycast", "raycast", kernel_defines(setup, src.dtype))
         bufs = [
@@ -406,10 +410,55 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
             launch.host_buffer(rt, counts, write=True),
             launch.constant_buffer(rt, blk32),
             launch.host_buffer(rt, setup.table, write=False),
+            launch.host_buffer(rt, occ, write=False),
         ]
-        event = launch.launch_raycast(rt, kernel, bufs, setup, src.shape[::-1], LOCAL)
+        event = launch.launch_raycast(
+            rt, kernel, bufs, occ.shape[::-1], setup, src.shape[::-1], LOCAL
+        )
         event.wait()
         seconds = (event.profile.end - event.profile.start) * 1e-9
         launch.sync_to_host(rt, bufs[1], image)
         launch.sync_to_host(rt, bufs[2], counts)
     return image, counts, seconds
+
+
+def _block_reduce(data: np.ndarray, ufunc) -> np.ndarray:
+    """`ufunc` over blocks of `2**SKIP_BLOCK_SHIFT` voxels per axis (ragged at the ends),
+    one axis at a time: the temporaries are an eighth of the input or less."""
+    out = data
+    edge = 1 << SKIP_BLOCK_SHIFT
+    for axis in (2, 1, 0):
+        out = ufunc.reduceat(out, np.arange(0, out.shape[axis], edge), axis=axis)
+    return out
+
+
+def occupancy(setup: RenderSetup) -> np.ndarray:
+    """uint8 flags `(bz, by, bx)` of the sampled array's blocks: 1 where a sample whose
+    stencil starts in the block or a neighbouring one may be visible (composite, labels:
+    the transfer gives some value in the block's range an opacity; iso: the range reaches
+    the iso value). NaN values make their block visible."""
+    data = setup.data
+    lo_b = _block_reduce(data, np.minimum).astype(np.float64)  # NaN where a block has NaN
+    hi_b = _block_reduce(data, np.maximum).astype(np.float64)
+    nan = np.isnan(lo_b) | np.isnan(hi_b)
+    tf = setup.transfer
+    if setup.mode == "iso":
+        vis = hi_b >= tf.iso_value
+    else:
+        lo, scale, n = tf.range_args()
+        alpha = setup.table[:, 3] > 0
+        count = np.concatenate([[0], np.cumsum(alpha)])
+        if tf.labels:
+            i0 = np.clip(np.floor(lo_b + 0.5), 0, n)
+            i1 = np.clip(np.floor(hi_b + 0.5), -1, n - 1)
+        else:
+            i0 = np.clip(np.floor((lo_b - lo) * scale), 0, n - 1)
+            i1 = np.clip(np.ceil((hi_b - lo) * scale), 0, n - 1)
+        i0, i1 = np.nan_to_num(i0).astype(int), np.nan_to_num(i1).astype(int)
+        vis = count[np.maximum(i1 + 1, i0)] - count[i0] > 0
+    vis = vis | nan
+    grown = np.pad(vis, 1)
+    out = np.zeros_like(vis)
+    for dz, dy, dx in np.ndindex(3, 3, 3):
+        out |= grown[dz : dz + vis.shape[0], dy : dy + vis.shape[1], dx : dx + vis.shape[2]]
+    return np.ascontiguousarray(out, dtype=np.uint8)
