@@ -17,7 +17,8 @@
 // Defines: RENDER_MODE (RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO or RENDER_LABELS), NO_DEFORM
 // (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
 // with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces),
-// SKIP_EMPTY (1: skip 8 samples whose input blocks the transfer makes empty), plus
+// SKIP_EMPTY (1: skip empty space: frame blocks at a step, 8 samples whose input blocks
+// the transfer makes empty), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
@@ -383,9 +384,30 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
     return flag != 0;
 }
 
+// Sample k0 itself where its frame block may hold a visible sample; else the last sample
+// at or before the ray's exit from that (empty) block, at least k0 + 1. The host flags a
+// frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input blocks its
+// corners map to, dilated by one block.
+inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
+                      float step, int k0)
+{
+    const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
+    float3 x = o + ((float)k0 * step) * d;
+    int3 b = convert_int3(floor((x - lo) / edge));
+    b = clamp(b, (int3)(0), dims.xyz - 1);
+    if (focc[(b.z * dims.y + b.y) * dims.x + b.x])
+        return k0;
+    float3 blo = lo + convert_float3(b) * edge, bhi = blo + edge;
+    float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
+                       (bhi - o) / d, isgreater(d, (float3)(0.0f)));
+    float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
+    return max(k0 + 1, (int)floor(t_exit / step));
+}
+
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
                     constant const float *blk, global const float4 *table,
-                    global const uchar *occ, int4 occ_dims, int4 src_full,
+                    global const uchar *occ, int4 occ_dims, global const uchar *focc,
+                    int4 focc_dims, float4 focc_lo, int4 src_full,
                     int2 image, float4 eye, float4 p00, float4 du, float4 dv, float4 fwd,
                     float4 rt0, float4 rt1, float4 rt2, float4 ri0, float4 ri1, float4 ri2,
                     float4 box_lo, float4 box_hi, float4 face_sign, float4 n_in,
@@ -422,6 +444,16 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     float t_prev = NAN;
 #endif
     for (int k0 = ks.x; k0 <= ks.y && !early; k0 += VW) {
+#if SKIP_EMPTY
+        int k_next = skip_block(focc, focc_dims, focc_lo.xyz, r.o, r.d, step, k0);
+        if (k_next > k0) {  // lane 0 is in an empty frame block: go to the block's exit
+            k0 = k_next - VW;
+#if RENDER_MODE != RENDER_MIP
+            t_prev = NAN;
+#endif
+            continue;
+        }
+#endif
         int count = min(VW, ks.y - k0 + 1);
         floatV tv = ((float)k0 + LANE_INDEX) * step;
         floatV fx, fy, fz;

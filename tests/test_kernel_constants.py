@@ -73,15 +73,12 @@ def test_shared_defines_are_the_python_constants():
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
-        "RENDER_COMPOSITE": raycast.RENDER_COMPOSITE,
-        "RENDER_MIP": raycast.RENDER_MIP,
-        "RENDER_ISO": raycast.RENDER_ISO,
-        "RENDER_LABELS": raycast.RENDER_LABELS,
-        "ISO_REFINE": raycast.ISO_REFINE,
-        "SKIP_BLOCK_SHIFT": raycast.SKIP_BLOCK_SHIFT,
+        **{name: getattr(raycast, name) for name in raycast.SHARED_NAMES},
     }
     for i, name in enumerate(closed_form.PLANE_NAMES):
         assert shared[f"PLANE_{name}"] == i
+    modes = [shared[f"RENDER_{m.upper()}"] for m in raycast.MODES]
+    assert modes == list(range(len(raycast.MODES)))  # RENDER_MODE is the mode's index
     assert closed_form.BLOCK_SIZE == 3 * 4 * closed_form.PLANES_PER_AXIS
 
 

@@ -110,7 +110,14 @@ def test_opencl_matches_the_numpy_marcher(name, mode):
     # by ~1e-5; a sample within that of the region's face or of the threshold may flip
     # (iso: a refined hit moves; labels: a neighbouring label), at most a few pixels
     assert np.mean(err > 1e-4) <= 0.01, np.nanmax(err)
-    assert np.mean(counts != ref_counts) <= 0.01
+    early, ref_early = counts >= rc.EARLY_BIT, ref_counts >= rc.EARLY_BIT
+    assert np.mean(early != ref_early) <= 0.01
+    if mode == "mip":  # no empty-space skipping: the kernel steps through every sample
+        assert np.mean(counts != ref_counts) <= 0.01
+    else:  # the reference steps through what the kernel skips as empty
+        assert np.all(
+            (counts & ~np.uint32(rc.EARLY_BIT)) <= (ref_counts & ~np.uint32(rc.EARLY_BIT)) + 1
+        )
     assert np.nanmax(err) <= (1.0 if mode in ("iso", "labels") else 1e-3)
 
 
@@ -151,6 +158,28 @@ def test_kernel_clip_equals_the_reference_clip():
         expect = np.maximum(k1 - k0 + 1, 0).reshape(counts.shape)
         assert np.mean(counts != expect) <= 0.01
         assert np.abs(counts.astype(int) - expect).max() <= 1
+
+
+def test_empty_space_skipping_changes_nothing():
+    """A bump whose low values the transfer makes transparent: most blocks are empty and
+    skipped (far fewer samples than the reference steps through), the image is the
+    reference's."""
+    from birffd_cl.bench.render_bench import deformations
+
+    big = Grid((80, 72, 64))
+    c = (np.array(big.world_box()[0]) + big.world_box()[1]) / 2
+    r2 = ((big.world_points() - c) ** 2).sum(axis=-1)
+    vol = bf.Volume(np.exp(-r2 / 32).astype(np.float32), big.spacing, big.origin)
+    cam = bf.Camera.orbit(big, 35.0, 25.0, 1.3)
+    for d in (None, *deformations(vol).values()):
+        setup = rc.build_setup(vol, d, camera=cam, size=SIZE, mode="composite", clim=(0.3, 1.0))
+        occ = rc.occupancy(setup)
+        assert 0 < occ.mean() < 0.9
+        got, counts, _ = rc.run_kernel(setup)
+        ref, ref_counts = rr.march(setup)
+        assert np.abs(got - ref).max() <= 1e-4
+        mask = ~np.uint32(rc.EARLY_BIT)
+        assert (counts & mask).sum() < 0.8 * (ref_counts & mask).sum()
 
 
 def bump(grid, sigma=6.0):

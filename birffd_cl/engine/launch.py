@@ -326,11 +326,12 @@ def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
     return kernel(rt.queue, (n,), None, src_buf, dst_buf)
 
 
-def launch_raycast(rt: Runtime, kernel, bufs, occ_dims, setup, src_full, local=(8, 8)):
+def launch_raycast(rt: Runtime, kernel, bufs, occ, setup, src_full, local=(8, 8)):
     """Enqueue the marcher (raycast.cl) over the image: `bufs` are the source, image,
-    sample counts, constant block, transfer table and empty-space flags (`occ_dims` blocks
-    `(x, y, z)`); `setup` an `engine.raycast.RenderSetup` (rays in frame-index
-    coordinates); `src_full` the source's `(x, y, z)` shape."""
+    sample counts, constant block, transfer table, input and frame empty-space flags;
+    `occ` is `(input flags' (x, y, z) dims, frame flags' dims, frame flags' origin)`;
+    `setup` an `engine.raycast.RenderSetup` (rays in frame-index coordinates); `src_full`
+    the source's `(x, y, z)` shape."""
     w, h = setup.size
     r = setup.to_frame
     ri = np.linalg.inv(r)
@@ -356,8 +357,11 @@ def launch_raycast(rt: Runtime, kernel, bufs, occ_dims, setup, src_full, local=(
         rt.queue,
         (-(-w // lx) * lx, -(-h // ly) * ly),
         (lx, ly),
-        *bufs,
-        _int4(*occ_dims),
+        *bufs[:6],
+        _int4(*occ[0]),
+        bufs[6],
+        _int4(*occ[1]),
+        _float4(*(float(v) for v in occ[2])),
         _int4(*src_full),
         _int2(w, h),
         *(_float4(*(float(x) for x in v)) for v in vectors),

@@ -124,12 +124,7 @@ def shared_defines() -> dict[str, int]:
         "CUBIC_PAD": launch.CUBIC_PAD,
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
-        "RENDER_COMPOSITE": raycast.RENDER_COMPOSITE,
-        "RENDER_MIP": raycast.RENDER_MIP,
-        "RENDER_ISO": raycast.RENDER_ISO,
-        "RENDER_LABELS": raycast.RENDER_LABELS,
-        "ISO_REFINE": raycast.ISO_REFINE,
-        "SKIP_BLOCK_SHIFT": raycast.SKIP_BLOCK_SHIFT,
+        **{name: getattr(raycast, name) for name in raycast.SHARED_NAMES},
     }
 
 

@@ -32,6 +32,15 @@ MODES = ("composite", "mip", "iso", "labels")
 RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS = range(4)
 ISO_REFINE = 6
 SKIP_BLOCK_SHIFT = 3
+SHARED_NAMES = (
+    "RENDER_COMPOSITE",
+    "RENDER_MIP",
+    "RENDER_ISO",
+    "RENDER_LABELS",
+    "ISO_REFINE",
+    "SKIP_BLOCK_SHIFT",
+)
+"""The constants every program build gets (`opencl.shared_defines`), raycast.cl's fallbacks."""
 """Empty-space blocks are 2**3 = 8 input voxels on a side (`SKIP_BLOCK_SHIFT` in raycast.cl)."""
 """Bisection steps that refine an iso hit between two samples (`ISO_REFINE` in raycast.cl)."""
 ERT_ALPHA = 0.99
@@ -42,19 +51,38 @@ box of a chain's image is sampled, `Chain.bounds`)."""
 LOCAL = (8, 8)
 """Work-group: a tile of 8 x 8 pixels, whose rays read neighbouring input."""
 DEFAULT_SIZE = (1024, 768)
+SETUP_OPTIONS = {
+    "camera": None,
+    "size": DEFAULT_SIZE,
+    "mode": "composite",
+    "transfer": None,
+    "step": 0.5,
+    "order": 1,
+    "background": (0, 0, 0, 0),
+    "shading": True,
+    "window": None,
+    "clim": None,
+    "iso": None,
+    "backend": "opencl",
+}
+"""`raycast`'s rendering options and their defaults (`build_setup` takes the same)."""
 EARLY_BIT = 1 << 31
 
 
 @dataclass
 class RenderStats:
-    """What one render did: rays, samples evaluated, rays that ended early, seconds."""
+    """What renders did (summed over the calls that were given it)."""
 
-    rays: int = 0
-    samples: int = 0
-    early_rays: int = 0
-    kernel_seconds: float = 0.0
-    total_seconds: float = 0.0
     frame: Grid | None = None
+    rays: int = 0
+    early_rays: int = 0
+    """Rays that ended before leaving the region: opaque (composite), or a hit."""
+    samples: int = 0
+    """Samples the rays stepped through (mapped; interpolated unless in an empty block)."""
+    total_seconds: float = 0.0
+    """End to end: options, binding, empty-space flags, kernel, copies."""
+    kernel_seconds: float = 0.0
+    """`frame`: the grid the last render's rays were marched in (the warp's output grid)."""
 
     @property
     def early_share(self) -> float:
@@ -214,25 +242,18 @@ def _check(mode, order, step, background, backend):
     return np.concatenate([bg[:3] * bg[3], bg[3:]])
 
 
-def build_setup(
-    volume,
-    deformation=None,
-    *,
-    camera: Camera | None = None,
-    size=DEFAULT_SIZE,
-    mode: str = "composite",
-    transfer=None,
-    step: float = 0.5,
-    order: int = 1,
-    background=(0.0, 0.0, 0.0, 0.0),
-    shading: bool = True,
-    window=None,
-    clim=None,
-    iso: float | None = None,
-    backend: str = "opencl",
-) -> RenderSetup:
-    """Check the options and bind volume, deformation, camera and transfer (`raycast`)."""
-    bg = _check(mode, order, step, background, backend)
+def build_setup(volume, deformation=None, **options) -> RenderSetup:
+    """Check the options (`raycast`'s, `SETUP_OPTIONS`) and bind volume, deformation,
+    camera and transfer."""
+    unknown = sorted(set(options) - set(SETUP_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown render options: {', '.join(unknown)}")
+    opts = {**SETUP_OPTIONS, **options}
+    camera, size, mode, transfer, step, order = (
+        opts[k] for k in ("camera", "size", "mode", "transfer", "step", "order")
+    )
+    shading, window, clim, iso = (opts[k] for k in ("shading", "window", "clim", "iso"))
+    bg = _check(mode, order, step, opts["background"], opts["backend"])
     data, in_grid = _volume_data(volume)
     if mode == "labels":
         order = 0
@@ -323,22 +344,8 @@ def raycast(
     normals `J⁻ᵀ ∇f`. Returns float32 `(H, W, 4)` premultiplied RGBA over `background`,
     or `(H, W)` values for "mip" (NaN where a ray meets no sample)."""
     t0 = time.perf_counter()
-    setup = build_setup(
-        volume,
-        deformation,
-        camera=camera,
-        size=size,
-        mode=mode,
-        transfer=transfer,
-        step=step,
-        order=order,
-        background=background,
-        shading=shading,
-        window=window,
-        clim=clim,
-        iso=iso,
-        backend=backend,
-    )
+    options = {k: v for k, v in locals().items() if k in SETUP_OPTIONS}
+    setup = build_setup(volume, deformation, **options)
     stats = stats if stats is not None else RenderStats()
     stats.frame = setup.frame
     if backend == "numpy":
@@ -401,7 +408,12 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
     channels = 1 if setup.mode == "mip" else 4
     image = np.empty((h, w, channels) if channels > 1 else (h, w), np.float32)
     counts = np.empty((h, w), np.uint32)
-    occ = occupancy(setup) if setup.mode != "mip" else np.ones((1, 1, 1), np.uint8)
+    if setup.mode == "mip":
+        occ = focc = np.ones((1, 1, 1), np.uint8)
+        focc_lo = np.zeros(3)
+    else:
+        occ = occupancy(setup)
+        focc, focc_lo = frame_occupancy(setup, occ)
     with reported(rt, f"ray casting a {w}x{h} image"):
         kernel = rt.kernel("raycast", "raycast", kernel_defines(setup, src.dtype))
         bufs = [
@@ -411,10 +423,10 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
             launch.constant_buffer(rt, blk32),
             launch.host_buffer(rt, setup.table, write=False),
             launch.host_buffer(rt, occ, write=False),
+            launch.host_buffer(rt, focc, write=False),
         ]
-        event = launch.launch_raycast(
-            rt, kernel, bufs, occ.shape[::-1], setup, src.shape[::-1], LOCAL
-        )
+        dims = (occ.shape[::-1], focc.shape[::-1], focc_lo)
+        event = launch.launch_raycast(rt, kernel, bufs, dims, setup, src.shape[::-1], LOCAL)
         event.wait()
         seconds = (event.profile.end - event.profile.start) * 1e-9
         launch.sync_to_host(rt, bufs[1], image)
@@ -456,9 +468,61 @@ def occupancy(setup: RenderSetup) -> np.ndarray:
             i1 = np.clip(np.ceil((hi_b - lo) * scale), 0, n - 1)
         i0, i1 = np.nan_to_num(i0).astype(int), np.nan_to_num(i1).astype(int)
         vis = count[np.maximum(i1 + 1, i0)] - count[i0] > 0
-    vis = vis | nan
-    grown = np.pad(vis, 1)
-    out = np.zeros_like(vis)
+    return np.ascontiguousarray(_dilate(vis | nan), dtype=np.uint8)
+
+
+def _dilate(flags: np.ndarray) -> np.ndarray:
+    """Flags or-ed with their 26 neighbours."""
+    grown = np.pad(flags, 1)
+    out = np.zeros_like(flags)
+    nz, ny, nx = flags.shape
     for dz, dy, dx in np.ndindex(3, 3, 3):
-        out |= grown[dz : dz + vis.shape[0], dy : dy + vis.shape[1], dx : dx + vis.shape[2]]
-    return np.ascontiguousarray(out, dtype=np.uint8)
+        out |= grown[dz : dz + nz, dy : dy + ny, dx : dx + nx]
+    return out
+
+
+def frame_occupancy(setup: RenderSetup, occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 flags `(z, y, x)` of frame blocks (edge `2**SKIP_BLOCK_SHIFT` frame voxels from
+    the clip box's low corner, returned beside them): 1 where the box of the input indices
+    its 8 corners map to (plus the stencil's reach) meets a flagged input block of `occ`,
+    dilated by one block (the preimage of a block bulges between its corners by far less
+    than the one input block and one frame block of margin)."""
+    edge = 1 << SKIP_BLOCK_SHIFT
+    lo, hi = setup.box
+    dims = np.maximum(np.ceil((hi - lo) / edge).astype(int), 1)
+    axes = [lo[a] + edge * np.arange(dims[a] + 1) for a in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    if setup.wmap is None:
+        f, ok = pts, np.ones(len(pts), bool)
+    else:
+        _, f, ok = setup.wmap.params(pts, "constant")
+    f = np.where(ok[:, None], f + setup.pad, np.nan).reshape(*z.shape, 3)
+    corner = [
+        f[dz : dz + dims[2], dy : dy + dims[1], dx : dx + dims[0]]
+        for dz, dy, dx in np.ndindex(2, 2, 2)
+    ]
+    with np.errstate(invalid="ignore"):
+        fmin = np.fmin.reduce(corner)
+        fmax = np.fmax.reduce(corner)
+    mapped = np.isfinite(fmin).all(axis=-1)
+    n_occ = np.array(occ.shape[::-1])
+    reach = 2
+    b0 = np.clip(np.floor(np.nan_to_num(fmin - reach) / edge), 0, n_occ - 1).astype(int)
+    b1 = np.clip(np.floor(np.nan_to_num(fmax + reach) / edge), 0, n_occ - 1).astype(int)
+    sat = np.zeros(tuple(s + 1 for s in occ.shape), np.int64)
+    sat[1:, 1:, 1:] = occ.astype(np.int64).cumsum(0).cumsum(1).cumsum(2)
+    x0, y0, z0 = (b0[..., a] for a in range(3))
+    x1, y1, z1 = (b1[..., a] + 1 for a in range(3))
+    count = (
+        sat[z1, y1, x1]
+        - sat[z0, y1, x1]
+        - sat[z1, y0, x1]
+        - sat[z1, y1, x0]
+        + sat[z0, y0, x1]
+        + sat[z0, y1, x0]
+        + sat[z1, y0, x0]
+        - sat[z0, y0, x0]
+    )
+    flags = _dilate(mapped & (count > 0))
+    return np.ascontiguousarray(flags, dtype=np.uint8), lo
