@@ -161,15 +161,17 @@ def test_kernel_clip_equals_the_reference_clip():
 
 
 def test_empty_space_skipping_changes_nothing():
-    """A bump whose low values the transfer makes transparent: most blocks are empty and
-    skipped (far fewer samples than the reference steps through), the image is the
-    reference's."""
+    """Three small spots whose low values the transfer makes transparent: most blocks are
+    empty and skipped (far fewer samples than the reference steps through), the image is
+    the reference's."""
     from birffd_cl.bench.render_bench import deformations
 
     big = Grid((80, 72, 64))
-    c = (np.array(big.world_box()[0]) + big.world_box()[1]) / 2
-    r2 = ((big.world_points() - c) ** 2).sum(axis=-1)
-    vol = bf.Volume(np.exp(-r2 / 32).astype(np.float32), big.spacing, big.origin)
+    x = big.world_points()
+    data = np.zeros(big.shape, np.float32)
+    for c in ([12, 20, 60], [50, 40, 18], [30, 60, 40]):  # off-centre, asymmetric spots
+        data += np.exp(-((x - c) ** 2).sum(axis=-1) / 8).astype(np.float32)
+    vol = bf.Volume(data, big.spacing, big.origin)
     cam = bf.Camera.orbit(big, 35.0, 25.0, 1.3)
     for d in (None, *deformations(vol).values()):
         setup = rc.build_setup(vol, d, camera=cam, size=SIZE, mode="composite", clim=(0.3, 1.0))
