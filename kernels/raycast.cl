@@ -168,18 +168,22 @@ typedef struct {
     float4 rt0, rt1, rt2;  // rows of d(frame index)/d(world): world gradient = R^T g
 } ray_info;
 
-// Headlight Phong, two-sided: rgb lit by the normal of the gradient at x, at most 1
-// (unchanged where the gradient vanishes).
-inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_info *r,
-                    float3 x, float3 f, float3 rgb)
+// Headlight Phong, two-sided: rgb lit by the normal of the frame gradient g, at most 1
+// (unchanged where the gradient vanishes); `shade` at the point x.
+inline float3 shade_g(const ray_info *r, float3 g, float3 rgb)
 {
-    float3 g = frame_gradient(v, tf, x, f);
     float3 gw = r->rt0.xyz * g.x + r->rt1.xyz * g.y + r->rt2.xyz * g.z;
     float len = length(gw);
     if (!(len > 0.0f))
         return rgb;
     float c = fabs(dot(gw, r->light)) / len;
     return fmin(rgb * (AMBIENT + DIFFUSE * c) + SPECULAR * pown(c, (int)SHININESS), 1.0f);
+}
+
+inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_info *r,
+                    float3 x, float3 f, float3 rgb)
+{
+    return shade_g(r, frame_gradient(v, tf, x, f), rgb);
 }
 
 // Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
@@ -321,13 +325,51 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
 #endif
 }
 
+#if SHADING && RENDER_MODE == RENDER_COMPOSITE
+// frame_gradient on 8 lanes (frame points x, y, z; input indices f; lanes `ok`): the same
+// central differences, the map's through to_input_v.
+inline void frame_gradient_v(const render_volume *v, floatV x, floatV y, floatV z, floatV fx,
+                             floatV fy, floatV fz, int8 ok, floatV *g)
+{
+    const float p = (float)INPUT_PAD;
+    floatV gf[3];
+    gf[0] = (SAMPLE_V(v->src, &v->g, fx + 1.0f + p, fy + p, fz + p)
+             - SAMPLE_V(v->src, &v->g, fx - 1.0f + p, fy + p, fz + p)) * 0.5f;
+    gf[1] = (SAMPLE_V(v->src, &v->g, fx + p, fy + 1.0f + p, fz + p)
+             - SAMPLE_V(v->src, &v->g, fx + p, fy - 1.0f + p, fz + p)) * 0.5f;
+    gf[2] = (SAMPLE_V(v->src, &v->g, fx + p, fy + p, fz + 1.0f + p)
+             - SAMPLE_V(v->src, &v->g, fx + p, fy + p, fz - 1.0f + p)) * 0.5f;
+#if NO_DEFORM
+    for (int j = 0; j < 3; ++j)
+        g[j] = gf[j];
+#else
+    const float h = 0.5f;
+    for (int j = 0; j < 3; ++j) {
+        floatV ex = (floatV)(j == 0 ? h : 0.0f), ey = (floatV)(j == 1 ? h : 0.0f);
+        floatV ez = (floatV)(j == 2 ? h : 0.0f);
+        floatV px, py, pz, mx, my, mz;
+        int8 okp = to_input_v(v, x + ex, y + ey, z + ez, ok, &px, &py, &pz);
+        int8 okm = to_input_v(v, x - ex, y - ey, z - ez, ok, &mx, &my, &mz);
+        int8 both = okp & okm, only_p = okp & ~okm, only_m = okm & ~okp;
+        floatV cx = select(select(select((floatV)(0.0f), (fx - mx) / h, only_m), (px - fx) / h,
+                                  only_p), (px - mx) / (2.0f * h), both);
+        floatV cy = select(select(select((floatV)(0.0f), (fy - my) / h, only_m), (py - fy) / h,
+                                  only_p), (py - my) / (2.0f * h), both);
+        floatV cz = select(select(select((floatV)(0.0f), (fz - mz) / h, only_m), (pz - fz) / h,
+                                  only_p), (pz - mz) / (2.0f * h), both);
+        g[j] = cx * gf[0] + cy * gf[1] + cz * gf[2];
+    }
+#endif
+}
+#endif
+
 // One sample of value `val` at frame point x (input index f, ray parameter t) into the
-// accumulated premultiplied colour: composite (front to back), labels (first labelled
-// voxel) or iso (first crossing, refined between t_prev and t); *early set where the ray
-// ends here.
+// accumulated premultiplied colour: composite (front to back; g its frame gradient),
+// labels (first labelled voxel) or iso (first crossing, refined between t_prev and t);
+// *early set where the ray ends here.
 inline float4 sample_step(const render_volume *v, const transfer_fn *tf, const ray_info *r,
-                          float3 x, float3 f, float t, float val, float4 acc, float *t_prev,
-                          uint *early, float ert_alpha)
+                          float3 x, float3 f, float t, float val, float3 g, float4 acc,
+                          float *t_prev, uint *early, float ert_alpha)
 {
 #if RENDER_MODE == RENDER_ISO
     if (!(val >= tf->iso)) {
@@ -356,7 +398,9 @@ inline float4 sample_step(const render_volume *v, const transfer_fn *tf, const r
         return acc;
     float3 rgb = c.xyz;
 #endif
-#if SHADING
+#if SHADING && RENDER_MODE == RENDER_COMPOSITE
+    rgb = shade_g(r, g, rgb);  // the lanes' gradient at x (frame_gradient_v)
+#elif SHADING
     rgb = shade(v, tf, r, x, f, rgb);
 #endif
 #if RENDER_MODE == RENDER_COMPOSITE
@@ -456,9 +500,9 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
         int count = min(VW, ks.y - k0 + 1);
         floatV tv = ((float)k0 + LANE_INDEX) * step;
-        floatV fx, fy, fz;
-        int8 ok = to_input_v(&v, r.o.x + tv * r.d.x, r.o.y + tv * r.d.y, r.o.z + tv * r.d.z,
-                             convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
+        floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
+        floatV zv = r.o.z + tv * r.d.z;
+        int8 ok = to_input_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
 #if SKIP_EMPTY
         int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
 #else
@@ -490,6 +534,13 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         vstore8(fx, 0, xs);
         vstore8(fy, 0, ys);
         vstore8(fz, 0, zs);
+        float gs[3][VW] = {{0.0f}};
+#if SHADING && RENDER_MODE == RENDER_COMPOSITE
+        floatV gv[3];
+        frame_gradient_v(&v, xv, yv, zv, fx, fy, fz, ok, gv);
+        for (int a = 0; a < 3; ++a)
+            vstore8(gv[a], 0, gs[a]);
+#endif
         for (int l = 0; l < count && !early; ++l) {
             ++samples;
             if (!oks[l]) {
@@ -498,7 +549,9 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
             }
             float t = ts[l];
             float3 x = r.o + t * r.d, f = (float3)(xs[l], ys[l], zs[l]);
-            acc = sample_step(&v, &tf, &r, x, f, t, vals[l], acc, &t_prev, &early, ert_alpha);
+            float3 g = (float3)(gs[0][l], gs[1][l], gs[2][l]);
+            acc = sample_step(&v, &tf, &r, x, f, t, vals[l], g, acc, &t_prev, &early,
+                              ert_alpha);
         }
 #endif
     }
