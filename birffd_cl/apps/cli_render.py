@@ -33,11 +33,8 @@ def cmd_render(args) -> int:
     out = Path(args.output)
     if not out.parent.is_dir():
         raise UserError(f"{out}: output directory {out.parent} does not exist")
-    refuse_overwrite(
-        args.output, args.volume, *(lattice_inputs(args.lattice) if args.lattice else [])
-    )
-    inputs = [args.volume, *(lattice_inputs(args.deform) if args.deform else [])]
-    refuse_overwrite(args.output, *inputs)
+    nets = [n for n in (args.lattice, args.deform) if n]
+    refuse_overwrite(args.output, args.volume, *(p for n in nets for p in lattice_inputs(n)))
     engine = engine_of(args)
     if engine == "opencl":
         path, what = render_direct(args, read_volume(args.volume))
@@ -94,8 +91,13 @@ def add_render(sub) -> None:
         help="render a volume to an image (off-screen)",
         description="Render VOLUME off-screen: a volume rendering (default), three orthogonal "
         "slices\n(--slices) or a maximum intensity projection (--mip, written "
-        "as .png or .exr).\n--lattice draws a control net (not with --mip).",
+        "as .png or .exr).\n--lattice draws a control net (not with --mip). --deform "
+        "renders VOLUME deformed,\nray-marched through the closed-form inverse without "
+        "resampling (--engine opencl,\nthe default; --engine pyvista warps, then renders "
+        "with VTK).",
         epilog="examples:\n"
+        "  birffd render scan.nii.gz -o out.png --deform bump --camera 30,20,1.2\n"
+        "  birffd render seg.vti -o labels.png --mode labels --deform figure3\n"
         "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
         "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
         "  birffd render warped.nii.gz -o mip.png --mip --axis y",
