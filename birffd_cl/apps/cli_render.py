@@ -97,7 +97,7 @@ def add_render(sub) -> None:
         "with VTK).",
         epilog="examples:\n"
         "  birffd render scan.nii.gz -o out.png --deform bump --camera 30,20,1.2\n"
-        "  birffd render seg.vti -o labels.png --mode labels --deform figure3\n"
+        "  birffd render seg.vti -o labels.png --mode labels --deform bump --size 512,512\n"
         "  birffd render warped.nii.gz -o warped.png --lattice figure2\n"
         "  birffd render warped.nii.gz -o slices.png --slices --size 1024,768\n"
         "  birffd render warped.nii.gz -o mip.png --mip --axis y",
