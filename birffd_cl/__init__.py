@@ -20,6 +20,7 @@ from .core.lattice import BoxLattice, LatticeFileError, fit_to_box, load_lattice
 from .core.nets import from_apex, from_planes, snap
 from .core.solver import DEFAULT_TOL, BirationalFFD, NotBirationalError, solve
 from .core.transfer import Transfer
+from .engine.overlay import draw_net
 from .engine.raycast import RenderStats, raycast
 from .engine.warp import (
     PARAM_ERROR_BOUND,
@@ -59,6 +60,7 @@ __all__ = [
     "column_lattice",
     "compose",
     "displacement_field",
+    "draw_net",
     "fit_to_box",
     "from_apex",
     "from_planes",

@@ -449,6 +449,7 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
 }
 
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
+                    global float *depth,
                     constant const float *blk, global const float4 *table,
                     global const uchar *occ, int4 occ_dims, global const uchar *focc,
                     int4 focc_dims, float4 focc_lo, int4 src_full,
@@ -481,6 +482,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
+    float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
 #else
@@ -552,6 +554,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
             float3 g = (float3)(gs[0][l], gs[1][l], gs[2][l]);
             acc = sample_step(&v, &tf, &r, x, f, t, vals[l], g, acc, &t_prev, &early,
                               ert_alpha);
+            if (isinf(hit_t) && (acc.w >= 0.5f || early))
+                hit_t = t;
         }
 #endif
     }
@@ -564,4 +568,5 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     vstore4(out, pix, dst);
 #endif
     stats[pix] = samples | (early << 31);
+    depth[pix] = hit_t * length(dw);  // world distance along the ray from its start
 }

@@ -102,9 +102,13 @@ def test_opencl_matches_the_numpy_marcher(name, mode):
         vol = bf.Volume(np.rint(vol.data).astype(np.uint8), vol.spacing, vol.origin)
     kw = dict(camera=CAMERA, size=SIZE, mode=mode, clim=(1.0, 5.0), iso=3.2, shading=True)
     setup = rc.build_setup(vol, d, **kw)
-    got, counts, _ = rc.run_kernel(setup)
-    ref, ref_counts = rr.march(setup)
+    got, counts, depth, _ = rc.run_kernel(setup)
+    ref, ref_counts, ref_depth = rr.march(setup)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    hit, ref_hit = np.isfinite(depth), np.isfinite(ref_depth)
+    assert np.mean(hit != ref_hit) <= 0.01 and (mode == "mip") == (not ref_hit.any())
+    both = hit & ref_hit
+    assert np.count_nonzero(np.abs(depth[both] - ref_depth[both]) > 1e-3) <= 0.01 * both.size
     err = np.abs(got - ref)
     # float32 sample positions (|start| * 2^-24 ~ 1e-5 voxels) and parameters move values
     # by ~1e-5; a sample within that of the region's face or of the threshold may flip
@@ -153,7 +157,7 @@ def test_kernel_clip_equals_the_reference_clip():
     vol = smooth()
     for name in ("bend", "quadric"):
         setup = rc.build_setup(vol, DEFS[name], camera=CAMERA, size=SIZE, mode="mip")
-        _, counts, _ = rc.run_kernel(setup)
+        _, counts, _, _ = rc.run_kernel(setup)
         k0, k1 = rr.ray_samples(setup, *setup.rays())
         expect = np.maximum(k1 - k0 + 1, 0).reshape(counts.shape)
         assert np.mean(counts != expect) <= 0.01
@@ -177,8 +181,8 @@ def test_empty_space_skipping_changes_nothing():
         setup = rc.build_setup(vol, d, camera=cam, size=SIZE, mode="composite", clim=(0.3, 1.0))
         occ = rc.occupancy(setup)
         assert 0 < occ.mean() < 0.9
-        got, counts, _ = rc.run_kernel(setup)
-        ref, ref_counts = rr.march(setup)
+        got, counts, _, _ = rc.run_kernel(setup)
+        ref, ref_counts, ref_depth = rr.march(setup)
         assert np.abs(got - ref).max() <= 1e-4
         mask = ~np.uint32(rc.EARLY_BIT)
         assert (counts & mask).sum() < 0.8 * (ref_counts & mask).sum()

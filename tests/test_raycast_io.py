@@ -200,3 +200,43 @@ def test_render_bench_quick():
     for r in rows:
         assert r["direct_fps"] > 0 and r["samples_per_frame"] > 0 and 0 <= r["early_share"] <= 1
         assert "fps" in format_row(r)
+
+
+def test_net_drawn_with_depth(tmp_path, capsys, volume_file):
+    from birffd_cl.engine.overlay import draw_net, project
+    from tests.test_raycast import identity_ffd
+
+    grid = Grid((24, 24, 24))
+    cam = Camera.along("z", grid)
+    voxel = np.array([[3.0, 2.0, 5.0]])  # world = index here
+    px, depth = project(cam, cam.size, voxel)
+    np.testing.assert_allclose(px, [[3.0, 2.0]], atol=1e-9)  # pixel centres on voxel centres
+    np.testing.assert_allclose(depth, [6.0])  # rays start one voxel before the grid
+    x = grid.world_points()
+    ball = (((x - 11.5) ** 2).sum(-1) < 8.0**2).astype(np.float32)
+    vol = bf.Volume(ball, grid.spacing, grid.origin)
+    orbit = Camera.orbit(grid, 30, 20, 1.0)
+    stats = bf.RenderStats()
+    tf = Transfer(np.array([[0.5, 0.5, 0.5, 1.0]] * 2), (0.0, 1.0))
+    img = bf.raycast(
+        vol,
+        camera=orbit,
+        size=(64, 64),
+        mode="iso",
+        iso=0.5,
+        transfer=tf,
+        shading=False,
+        background=(0, 0, 0, 1),
+        stats=stats,
+    )
+    assert np.isfinite(stats.depth).sum() == (img[..., 0] > 0.25).sum()
+    drawn = draw_net(img, identity_ffd(grid), orbit, stats.depth, color=(1.0, 0.0, 0.0), behind=0.3)
+    full = np.all(np.isclose(drawn[..., :3], [1, 0, 0]), axis=-1)
+    dimmed = np.all(np.isclose(drawn[..., :3], [0.3 + 0.7 * 0.5, 0.35, 0.35]), axis=-1)
+    assert full.sum() > 50  # the box's edges in front of the ball or beside it
+    assert dimmed.sum() > 5  # its hidden edge behind the ball shows through
+    assert np.all(np.isfinite(stats.depth[dimmed]))  # only over the ball
+    out = tmp_path / "net.png"
+    args = ["render", volume_file, "-o", out, "--engine", "opencl", "--lattice", "bump", "-q"]
+    assert main([str(a) for a in args + ["--size", "48,36"]]) == 0
+    assert read_image(out).shape == (36, 48, 4)

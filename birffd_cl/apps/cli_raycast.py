@@ -44,9 +44,9 @@ def add_raycast_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--engine",
         choices=ENGINES,
-        help="opencl: ray-march the volume (through --deform, no resampling; the default); "
-        "pyvista: VTK off-screen (the default with --slices or --lattice; warps first "
-        "with --deform)",
+        help="opencl: ray-march the volume (through --deform, no resampling; the default; "
+        "--lattice: the net drawn over it with depth); pyvista: VTK off-screen (the default "
+        "with --slices or --lattice; warps first with --deform)",
     )
     g.add_argument(
         "--deform",
@@ -88,9 +88,8 @@ def add_raycast_options(p: argparse.ArgumentParser) -> None:
 def engine_of(args) -> str:
     """The engine: `--engine`, else pyvista for --slices or --lattice, else opencl."""
     if args.engine:
-        if args.engine == "opencl" and (args.slices or args.lattice):
-            what = "--slices" if args.slices else "--lattice (drawing the net)"
-            raise UserError(f"{what} needs --engine pyvista")
+        if args.engine == "opencl" and args.slices:
+            raise UserError("--slices needs --engine pyvista")
         return args.engine
     return "pyvista" if args.slices or args.lattice else "opencl"
 
@@ -133,6 +132,13 @@ def render_direct(args, volume) -> tuple[Path, str]:
             camera = Camera.orbit(bounds, *(args.camera or DEFAULT_CAMERA))
             size = tuple(args.size) if args.size else OPENCL_SIZE
         image = raycast(volume, deformation, camera=camera, size=size, **kw)
+        if args.lattice and mode != "mip":
+            from ..core.grid import Grid
+            from ..engine.overlay import draw_net
+            from ..engine.spec import resolve
+
+            net = resolve(load_lattice_arg(args.lattice), Grid.of(volume))
+            image = draw_net(image, net, camera, stats.depth)
         bits, clim = args.bits, args.clim
         if args.window:
             clim = (args.window[0] - args.window[1] / 2, args.window[0] + args.window[1] / 2)

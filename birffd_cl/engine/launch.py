@@ -328,7 +328,7 @@ def launch_copy(rt: Runtime, src_buf, dst_buf, n: int):
 
 def launch_raycast(rt: Runtime, kernel, bufs, occ, setup, src_full, local=(8, 8)):
     """Enqueue the marcher (raycast.cl) over the image: `bufs` are the source, image,
-    sample counts, constant block, transfer table, input and frame empty-space flags;
+    sample counts, depths, constant block, transfer table, input and frame empty-space flags;
     `occ` is `(input flags' (x, y, z) dims, frame flags' dims, frame flags' origin)`;
     `setup` an `engine.raycast.RenderSetup` (rays in frame-index coordinates); `src_full`
     the source's `(x, y, z)` shape."""
@@ -357,9 +357,9 @@ def launch_raycast(rt: Runtime, kernel, bufs, occ, setup, src_full, local=(8, 8)
         rt.queue,
         (-(-w // lx) * lx, -(-h // ly) * ly),
         (lx, ly),
-        *bufs[:6],
+        *bufs[:7],
         _int4(*occ[0]),
-        bufs[6],
+        bufs[7],
         _int4(*occ[1]),
         _float4(*(float(v) for v in occ[2])),
         _int4(*src_full),

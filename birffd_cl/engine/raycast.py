@@ -82,6 +82,8 @@ class RenderStats:
     total_seconds: float = 0.0
     """End to end: options, binding, empty-space flags, kernel, copies."""
     kernel_seconds: float = 0.0
+    depth: np.ndarray | None = None
+    """The last render's depths `(H, W)` (`run_kernel`), for drawing nets over it."""
     """`frame`: the grid the last render's rays were marched in (the warp's output grid)."""
 
     @property
@@ -352,11 +354,12 @@ def raycast(
         from .raycast_reference import march
 
         t1 = time.perf_counter()
-        image, counts = march(setup)
+        image, counts, depth = march(setup)
         stats.kernel_seconds += time.perf_counter() - t1
     else:
-        image, counts, seconds = run_kernel(setup, device)
+        image, counts, depth, seconds = run_kernel(setup, device)
         stats.kernel_seconds += seconds
+    stats.depth = depth
     stats.add_counts(counts)
     stats.total_seconds += time.perf_counter() - t0
     return image
@@ -390,8 +393,10 @@ def kernel_defines(setup: RenderSetup, src_dtype) -> dict:
     return defines
 
 
-def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray, float]:
-    """The OpenCL marcher: `(image, per-pixel sample counts | EARLY_BIT, kernel seconds)`."""
+def run_kernel(setup: RenderSetup, device=None):
+    """The OpenCL marcher: `(image, per-pixel sample counts | EARLY_BIT, depth, kernel
+    seconds)`; depth is the world distance along each ray where its opacity first reaches
+    1/2 (the hit in iso and labels modes), inf where it never does."""
     from .opencl import get_runtime, reported
 
     rt = get_runtime(device)
@@ -408,6 +413,7 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
     channels = 1 if setup.mode == "mip" else 4
     image = np.empty((h, w, channels) if channels > 1 else (h, w), np.float32)
     counts = np.empty((h, w), np.uint32)
+    depth = np.empty((h, w), np.float32)
     if setup.mode == "mip":
         occ = focc = np.ones((1, 1, 1), np.uint8)
         focc_lo = np.zeros(3)
@@ -420,6 +426,7 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
             launch.host_buffer(rt, src, write=False),
             launch.host_buffer(rt, image, write=True),
             launch.host_buffer(rt, counts, write=True),
+            launch.host_buffer(rt, depth, write=True),
             launch.constant_buffer(rt, blk32),
             launch.host_buffer(rt, setup.table, write=False),
             launch.host_buffer(rt, occ, write=False),
@@ -431,7 +438,8 @@ def run_kernel(setup: RenderSetup, device=None) -> tuple[np.ndarray, np.ndarray,
         seconds = (event.profile.end - event.profile.start) * 1e-9
         launch.sync_to_host(rt, bufs[1], image)
         launch.sync_to_host(rt, bufs[2], counts)
-    return image, counts, seconds
+        launch.sync_to_host(rt, bufs[3], depth)
+    return image, counts, depth, seconds
 
 
 def _block_reduce(data: np.ndarray, ufunc) -> np.ndarray:

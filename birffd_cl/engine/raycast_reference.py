@@ -202,8 +202,8 @@ def _hit_colour(setup, o, d, light, x, f, rgb):
 
 
 def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
-    """`(image, counts)`: the float32 image (`raycast`'s layout) and the per-pixel sample
-    counts `| EARLY_BIT` (uint32)."""
+    """`(image, counts, depth)`: the float32 image (`raycast`'s layout), the per-pixel sample
+    counts `| EARLY_BIT` (uint32) and depths (`run_kernel`'s)."""
     o, d = setup.rays()
     n = len(o)
     dw = d @ np.linalg.inv(setup.to_frame).T
@@ -214,6 +214,7 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
     best = np.full(n, np.nan)
     acc = np.zeros((n, 4))
     t_prev = np.full(n, np.nan)
+    hit_t = np.full(n, np.inf)
     hit = k0 <= k1
     ks = range(int(k0[hit].min()), int(k1[hit].max()) + 1) if hit.any() else range(0)
     iso = setup.transfer.iso_value
@@ -251,6 +252,7 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
                 _hit_colour(setup, o[idx], d[idx], light[idx], x, f, rgb), np.ones(len(idx))
             ]
             early[idx] = True
+            hit_t[idx] = t
             continue
         c = lookup(setup, val)
         keep = c[:, 3] > 0
@@ -259,14 +261,18 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
         if setup.mode == "labels":
             acc[idx] = np.c_[rgb, np.ones(len(idx))]
             early[idx] = True
+            hit_t[idx] = t
             continue
         a = (1 - acc[idx, 3]) * c[:, 3]
         acc[idx, :3] += a[:, None] * rgb
         acc[idx, 3] += a
         early[idx] = acc[idx, 3] >= setup.ert_alpha
+        half = idx[np.isinf(hit_t[idx]) & ((acc[idx, 3] >= 0.5) | early[idx])]
+        hit_t[half] = t
     w, h = setup.size
+    depth = (hit_t * np.linalg.norm(dw, axis=1)).reshape(h, w).astype(np.float32)
     packed = counts.astype(np.uint32) | np.where(early, EARLY_BIT, 0).astype(np.uint32)
     if setup.mode == "mip":
-        return best.reshape(h, w).astype(np.float32), packed.reshape(h, w)
+        return best.reshape(h, w).astype(np.float32), packed.reshape(h, w), depth
     out = acc + (1 - acc[:, 3:]) * setup.background
-    return out.reshape(h, w, 4).astype(np.float32), packed.reshape(h, w)
+    return out.reshape(h, w, 4).astype(np.float32), packed.reshape(h, w), depth
