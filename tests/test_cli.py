@@ -536,6 +536,8 @@ def test_demo_writes_its_files_and_reruns_safely(tmp_path, capsys):
                 "before_mip.png",
                 "after_mip.png",
                 "jacobian_slices.png",
+                "raycast.png",
+                "labels_raycast.png",
             )
         ]
     expected += ["local_bump_warped.nii.gz", "local_bump_slices.png"]  # a local deformation
@@ -557,6 +559,9 @@ def test_demo_writes_its_files_and_reruns_safely(tmp_path, capsys):
         assert labels.data.dtype == np.uint8 and labels.data.max() >= 2
         assert np.abs(read_volume(outdir / f"{net}_jacobian.nii.gz").data).max() > 0
         assert _read_image(outdir / f"{net}_after_volume.png").std() > 0.01
+        pair = _read_image(outdir / f"{net}_raycast.png")
+        assert pair.shape[:2] == (768, 1024) and pair[:, :512].std() > 0.01
+        assert pair[:, 512:].std() > 0.01
     # a rerun overwrites the demo's own files and leaves others alone
     (outdir / "keep.txt").write_text("mine")
     rc, out, err = cli(capsys, "demo", outdir, "--size", "12", "--quiet")

@@ -32,7 +32,7 @@ LOCAL = "local_bump"
 LOCAL_REST = ((0.25, 0.25, 0.3), (0.75, 0.75, 0.8))  # the lattice's rest box, box fractions
 LOCAL_BUMP = 0.20  # the centre vertex moves down by this fraction of the rest box height
 WINDOW_SIZE = (640, 480)
-_STEPS_PER_NET = 15  # 3 computations, 5 volume files, 7 renders (see _demo_net)
+_STEPS_PER_NET = 17  # 3 computations, 5 volume files, 7 renders, 2 ray-marched (_demo_net)
 _STEPS_LOCAL = 3  # warp, volume file, picture (see _demo_local)
 
 
@@ -142,6 +142,8 @@ def _demo_net(
         with steps(f"{name}: render {fname}"):
             render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE, **extra)
         files.append((fname, what))
+    if backend == "opencl":  # the ray marcher: no GL, no intermediate volume
+        files += _raycast_pictures(name, out, before, before_labels, box, ffd, device, steps)
     info = {
         "kind": ffd.kind,
         "input_shape": list(before.shape),
@@ -149,6 +151,44 @@ def _demo_net(
         "jacobian_range": [float(jac.data.min()), float(jac.data.max())],
     }
     return files, info
+
+
+RAYCAST_SIZE = (512, 768)
+"""Each half of the ray-marched side-by-side pictures (1024 x 768 in all)."""
+
+
+def _raycast_pictures(name, out, before, labels, box, ffd, device, steps) -> list:
+    """Input and deformed phantom side by side, ray-marched through the closed form with
+    the net drawn over (depth-tested), and the deformed labels in colour."""
+    from ..core.camera import Camera
+    from ..core.transfer import Transfer
+    from ..engine.overlay import draw_net
+    from ..engine.raycast import RenderStats, raycast
+    from ..io.image import write_image
+
+    lo, hi = (
+        np.minimum(*[b.bounds()[0] for b in (box, ffd)]),
+        np.maximum(*[b.bounds()[1] for b in (box, ffd)]),
+    )
+    cam = Camera.orbit((lo, hi), 30.0, 20.0, 1.1)
+    tf = Transfer.from_cmap(
+        "bone", clim=(0.05, 1.0), opacity=((0.0, 0.0), (0.05, 0.02), (0.3, 0.08), (1.0, 0.6))
+    )
+    kw = dict(camera=cam, size=RAYCAST_SIZE, background=(0, 0, 0, 1), device=device)
+    halves = []
+    for deformation, net in ((None, box), (ffd, ffd)):
+        stats = RenderStats()
+        img = raycast(before, deformation, transfer=tf, stats=stats, **kw)
+        halves.append(draw_net(img, net, cam, stats.depth))
+    fname, lname = f"{name}_raycast.png", f"{name}_labels_raycast.png"
+    with steps(f"{name}: render {fname}"):
+        write_image(out / fname, np.concatenate(halves, axis=1))
+    with steps(f"{name}: render {lname}"):
+        write_image(out / lname, raycast(labels, ffd, mode="labels", **kw))
+    return [
+        (fname, "ray-marched input and deformed phantom side by side, net drawn over"),
+        (lname, "the labels deformed, ray-marched, one colour per label"),
+    ]
 
 
 def local_rest_box(size: int) -> tuple[np.ndarray, np.ndarray]:
