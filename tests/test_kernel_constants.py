@@ -11,7 +11,7 @@ from importlib.resources import files
 import pytest
 
 from birffd_cl.core import closed_form
-from birffd_cl.engine import launch, opencl, stages, warpmap
+from birffd_cl.engine import launch, opencl, raycast, stages, warpmap
 
 CL_FILES = sorted(p.name for p in files("birffd_cl.kernels").iterdir() if p.name.endswith(".cl"))
 FALLBACK = re.compile(
@@ -75,9 +75,12 @@ def test_shared_defines_are_the_python_constants():
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
         "PREFILTER_RUN": launch.PREFILTER_RUN,
+        **{name: getattr(raycast, name) for name in raycast.SHARED_NAMES},
     }
     for i, name in enumerate(closed_form.PLANE_NAMES):
         assert shared[f"PLANE_{name}"] == i
+    modes = [shared[f"RENDER_{m.upper()}"] for m in raycast.MODES]
+    assert modes == list(range(len(raycast.MODES)))  # RENDER_MODE is the mode's index
     assert closed_form.BLOCK_SIZE == 3 * 4 * closed_form.PLANES_PER_AXIS
 
 

@@ -20,6 +20,7 @@ from .cli_common import (
     quiet,
     show_progress,
 )
+from .cli_raycast import add_raycast_options, engine_of, render_direct
 
 # ----------------------------------------------------------------------------------- render
 
@@ -29,9 +30,13 @@ def cmd_render(args) -> int:
 
     Render VOLUME off-screen: a volume rendering (default), three orthogonal slices
     (--slices) or a maximum intensity projection (--mip, written as .png or .exr).
-    --lattice draws a control net (not with --mip).
+    --lattice draws a control net (not with --mip). --deform renders VOLUME deformed,
+    ray-marched through the closed-form inverse without resampling (--engine opencl,
+    the default; --engine pyvista warps, then renders with VTK).
 
     examples:
+      birffd render scan.nii.gz -o out.png --deform bump --camera 30,20,1.2
+      birffd render seg.vti -o labels.png --mode labels --deform bump --size 512,512
       birffd render warped.nii.gz -o warped.png --lattice figure2
       birffd render warped.nii.gz -o slices.png --slices --size 1024,768
       birffd render warped.nii.gz -o mip.png --mip --axis y
@@ -44,11 +49,20 @@ def cmd_render(args) -> int:
     out = Path(args.output)
     if not out.parent.is_dir():
         raise UserError(f"{out}: output directory {out.parent} does not exist")
-    refuse_overwrite(
-        args.output, args.volume, *(lattice_inputs(args.lattice) if args.lattice else [])
-    )
+    nets = [n for n in (args.lattice, args.deform) if n]
+    refuse_overwrite(args.output, args.volume, *(p for n in nets for p in lattice_inputs(n)))
+    engine = engine_of(args)
+    if engine == "opencl":
+        path, what = render_direct(args, read_volume(args.volume))
+        if not quiet(args):
+            print(f"{path}: {what}" + (f", deformed by {args.deform}" if args.deform else ""))
+        return 0
     ffd = load_lattice_arg(args.lattice) if args.lattice else None
     volume = read_volume(args.volume)
+    if args.deform:  # the baseline: warp, then render the warped volume with VTK
+        from ..engine.warp import warp_volume
+
+        volume = warp_volume(volume, load_lattice_arg(args.deform))
     if ffd is not None:
         from ..core.chain import Chain
         from ..core.grid import Grid
@@ -68,7 +82,7 @@ def cmd_render(args) -> int:
             out,
             ffd=ffd,
             style=style,
-            window_size=args.size,
+            window_size=args.size or (800, 600),
             cmap=args.cmap,
             clim=args.clim,
             channel=args.channel,
@@ -80,7 +94,7 @@ def cmd_render(args) -> int:
         what = (
             f"MIP along {args.axis}"
             if style == "mip"
-            else (f"{style}, {args.size[0]}x{args.size[1]}")
+            else (f"{style}, {(args.size or (800, 600))[0]}x{(args.size or (800, 600))[1]}")
         )
         print(f"{path}: {what}" + (f", lattice {args.lattice}" if ffd is not None else ""))
     return 0
@@ -112,9 +126,10 @@ def add_render(sub) -> None:
     p.add_argument(
         "--size",
         type=parse_window,
-        default=(800, 600),
+        default=None,
         metavar="W,H",
-        help="image size in pixels (default 800,600; not for --mip)",
+        help="image size in pixels (default 800,600 with pyvista, 1024,768 with opencl; "
+        "not for --mip)",
     )
     p.add_argument("--cmap", default="gray", help="matplotlib colour map (default gray)")
     p.add_argument(
@@ -124,6 +139,7 @@ def add_render(sub) -> None:
         help="value range mapped to the colour map (default the data range)",
     )
     p.add_argument("--channel", type=int, metavar="C", help="channel of a multi-channel volume")
+    add_raycast_options(p)
     add_quiet(p)
 
 

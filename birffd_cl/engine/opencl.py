@@ -30,6 +30,14 @@ PROGRAM_FILES = {
     "copy": ("copy.cl",),
     "probe": ("probe.cl",),
     "prefilter": ("types.cl", "prefilter.cl"),
+    "raycast": (
+        "types.cl",
+        "closed_form.cl",
+        "interpolation.cl",
+        "lattice.cl",
+        "warp.cl",
+        "raycast.cl",
+    ),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
 NUMPY_FALLBACK = "use backend='numpy' as a fallback"
@@ -120,7 +128,7 @@ def shared_defines() -> dict[str, int]:
     the same value as an `#ifndef` fallback, so it still builds on its own;
     `tests/test_kernel_constants.py` holds the two equal."""
     from ..core import closed_form
-    from . import launch, stages, warpmap
+    from . import launch, raycast, stages, warpmap
 
     return {
         "PLANES_PER_AXIS": closed_form.PLANES_PER_AXIS,
@@ -139,6 +147,7 @@ def shared_defines() -> dict[str, int]:
         "VW": launch.ROW_LANES,
         "PREFILTER_LANES": launch.PREFILTER_LANES,
         "PREFILTER_RUN": launch.PREFILTER_RUN,
+        **{name: getattr(raycast, name) for name in raycast.SHARED_NAMES},
     }
 
 
