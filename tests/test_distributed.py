@@ -292,3 +292,57 @@ def test_worker_killed_then_resume(client, tmp_path):
         warp_zarr(
             tmp_path / "in.zarr", out_path, ffd, chunks=8, scheduler=client, resume=True, order=0
         )
+
+
+def test_client_in_a_thread_outlives_a_newer_client(client, tmp_path):
+    """`warp_zarr(scheduler=client)` in a thread while a newer `Client` (another caller's)
+    closes mid-run: `default_client()` in that thread is the newer one, and results
+    awaited on its loop stopped arriving when it closed (the two-warps hang)."""
+    ffd, vol, sp, org = placed("figure3", (24, 24, 24), seed=5)
+    write_input(tmp_path / "in.zarr", vol, sp, org)
+    go = tmp_path / "go"
+
+    def hold(path=str(go)):  # keeps a worker busy, so the blocks wait for `go`
+        deadline = time.monotonic() + 60
+        while not os.path.exists(path) and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    holds = [client.submit(hold, workers=[w], pure=False) for w in client.run(os.getpid)]
+    other = distributed.Client(client.scheduler.address)
+    result = {}
+
+    def run():
+        try:
+            result["summary"] = warp_zarr(
+                tmp_path / "in.zarr", tmp_path / "out.zarr", ffd, chunks=8,
+                scheduler=client, order=1,
+            )  # fmt: skip
+        except BaseException as exc:  # handed to the test
+            result["error"] = exc
+
+    def submitted():
+        return client.run_on_scheduler(
+            lambda dask_scheduler: sum(
+                str(k).startswith("birffd-block") for k in dask_scheduler.tasks
+            )
+        )
+
+    thread = threading.Thread(target=run, daemon=True)
+    try:
+        thread.start()
+        deadline = time.monotonic() + 60
+        while submitted() < 27 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # the blocks are submitted and awaited: now the other client goes
+        other.close()
+        go.touch()
+        thread.join(30)
+        assert not thread.is_alive(), "warp_zarr did not finish after the other client closed"
+    finally:
+        go.touch()
+        other.close()
+        distributed.wait(holds)
+    assert "error" not in result, result["error"]
+    assert result["summary"]["computed"] == result["summary"]["blocks"] == 27
+    out = zarr.open_array(str(tmp_path / "out.zarr"), mode="r")[...]
+    check_bitwise(out, warp(vol, ffd, order=1, spacing=sp, origin=org))

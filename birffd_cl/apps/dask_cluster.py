@@ -93,7 +93,10 @@ def _compute_blocks(
         ]
         results = []
         try:
-            for fut in as_completed(futures):
+            # this client's loop: without `loop`, as_completed takes `default_client()`'s,
+            # in a thread that is the newest Client (another caller's), and its results
+            # stop arriving when that client closes
+            for fut in as_completed(futures, loop=client.loop):
                 results.append(fut.result())
                 if progress:
                     progress(already + len(results), total)
