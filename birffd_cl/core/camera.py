@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .grid import Grid
+from .hints import Box, Size
 
 AXES = ("x", "y", "z")
 
@@ -97,7 +98,9 @@ class Camera:
             return self.distance * float(np.tan(np.radians(self.view_angle) / 2))
         return float(np.tan(np.radians(self.view_angle) / 2))
 
-    def pixel_grid(self, size) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def pixel_grid(
+        self, size: Size | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """World `(eye, p00, du, dv)`: pixel `(i, j)`'s point `p00 + j du + i dv` on the
         image plane (through `position` for parallel projection, at unit distance in front
         of the eye otherwise); parallel rays start there along `forward`, perspective rays
@@ -113,13 +116,13 @@ class Camera:
         p00 = centre - right * hw + up * hh + du / 2 + dv / 2
         return eye, p00, du, dv
 
-    def with_size(self, size) -> Camera:
+    def with_size(self, size: Size) -> Camera:
         return replace(self, size=check_size(size))
 
     @classmethod
     def orbit(
         cls,
-        bounds,
+        bounds: Box,
         azimuth: float = 0.0,
         elevation: float = 0.0,
         zoom: float = 1.0,
@@ -151,7 +154,7 @@ class Camera:
         )
 
     @classmethod
-    def along(cls, axis: str, grid) -> Camera:
+    def along(cls, axis: str, grid: Grid) -> Camera:
         """Orthographic view along the grid's index `axis` ("x", "y" or "z") with pixel
         centres on its voxel centres: the image is the array projected along that axis,
         `(ny, nx)` for "z", `(nz, nx)` for "y", `(nz, ny)` for "x" (rows and columns in

@@ -19,6 +19,12 @@ Shape: TypeAlias = tuple[int, int, int]
 Deformation: TypeAlias = "BirationalFFD | BirationalLattice | Chain"
 """What every warp takes: one map, a lattice of cells, or a chain from `compose` (lattice
 files in box units resolve to one on the input's box)."""
+Size: TypeAlias = tuple[int, int]
+"""An image size `(width, height)` in pixels."""
+Range: TypeAlias = tuple[float, float]
+"""A value range `(lo, hi)`, or a window `(centre, width)`."""
+Colour: TypeAlias = tuple[float, ...] | ArrayLike
+"""An RGB or RGBA colour, components in [0, 1]."""
 DeviceLike: TypeAlias = "str | pyopencl.Device"
 """An OpenCL device: a `pyopencl.Device`, a `"platform:device"` index or a name substring."""
 

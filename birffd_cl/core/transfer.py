@@ -19,6 +19,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from .hints import Range
 
 TABLE_SIZE = 256
 PRESETS = ("ct-bone", "ct-soft", "mri", "labels")
@@ -108,7 +111,7 @@ class Transfer:
     def iso_value(self) -> float:
         return float(self.iso) if self.iso is not None else (self.clim[0] + self.clim[1]) / 2
 
-    def with_range(self, clim=None, window=None) -> Transfer:
+    def with_range(self, clim: Range | None = None, window: Range | None = None) -> Transfer:
         """The same table over another value range (a label table keeps its entries)."""
         if clim is None and window is None:
             return self
@@ -122,7 +125,7 @@ class Transfer:
             t[:, 3] = 1.0 - (1.0 - np.minimum(t[:, 3], 1.0)) ** float(step)
         return np.ascontiguousarray(t, dtype=np.float32)
 
-    def lookup(self, values) -> np.ndarray:
+    def lookup(self, values: ArrayLike) -> np.ndarray:
         """RGBA (straight, opacity per voxel) of `values` (float64, as the marcher reads the
         table: linear between entries, labels by the nearest integer)."""
         return table_lookup(self.table, self.range_args(), values, self.labels)
@@ -136,12 +139,12 @@ class Transfer:
     @classmethod
     def from_cmap(
         cls,
-        cmap="gray",
+        cmap: str | object = "gray",
         *,
         opacity: float | str | Sequence = "linear",
-        clim=None,
-        window=None,
-        data=None,
+        clim: Range | None = None,
+        window: Range | None = None,
+        data: ArrayLike | None = None,
         iso: float | None = None,
     ) -> Transfer:
         """Colours from a matplotlib colormap (a name or a `Colormap`) over the value range,
@@ -157,7 +160,9 @@ class Transfer:
         return cls(table, value_range(clim, window, data, (1.0, 99.5)), False, iso)
 
     @classmethod
-    def categorical(cls, count: int, cmap="tab20", opacity: float = 1.0, background: int = 0):
+    def categorical(
+        cls, count: int, cmap: str | object = "tab20", opacity: float = 1.0, background: int = 0
+    ) -> Transfer:
         """`count` label entries coloured by a qualitative colormap in turn, label
         `background` transparent."""
         import matplotlib
@@ -174,7 +179,14 @@ class Transfer:
         return cls(table, (0.0, float(len(table) - 1)), True)
 
     @classmethod
-    def preset(cls, name: str, *, clim=None, window=None, data=None) -> Transfer:
+    def preset(
+        cls,
+        name: str,
+        *,
+        clim: Range | None = None,
+        window: Range | None = None,
+        data: ArrayLike | None = None,
+    ) -> Transfer:
         """A named preset (`PRESETS`); `clim`/`window` move its value range."""
         if name in _CT:
             (lo, hi), colours, alphas = _CT[name]

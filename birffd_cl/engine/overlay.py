@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.camera import Camera, check_size
+from ..core.hints import Colour, Deformation
 
 
 def net_segments(deformation) -> np.ndarray:
@@ -50,11 +51,11 @@ def project(camera: Camera, size, points: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def draw_net(
     image: np.ndarray,
-    deformation,
+    deformation: Deformation,
     camera: Camera,
     depth: np.ndarray,
     *,
-    color=(1.0, 0.8, 0.2),
+    color: Colour = (1.0, 0.8, 0.2),
     behind: float = 0.3,
 ) -> np.ndarray:
     """A copy of `image` (`raycast`'s premultiplied RGBA) with the nets of `deformation`

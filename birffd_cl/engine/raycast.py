@@ -23,7 +23,9 @@ import numpy as np
 
 from ..core.camera import Camera, check_size
 from ..core.grid import Grid, output_grid
+from ..core.hints import Colour, Deformation, DeviceLike, Range, Size
 from ..core.transfer import PRESETS, Transfer
+from ..io.volume import Volume
 from . import launch, warpmap
 from .launch import CUBIC_PAD
 from .spec import resolve
@@ -312,22 +314,22 @@ def build_setup(volume, deformation=None, **options) -> RenderSetup:
 
 
 def raycast(
-    volume,
-    deformation=None,
+    volume: Volume | np.ndarray,
+    deformation: Deformation | None = None,
     *,
     camera: Camera | None = None,
-    size=DEFAULT_SIZE,
+    size: Size = DEFAULT_SIZE,
     mode: str = "composite",
-    transfer=None,
+    transfer: Transfer | str | None = None,
     step: float = 0.5,
     order: int = 1,
-    background=(0, 0, 0, 0),
+    background: Colour = (0, 0, 0, 0),
     shading: bool = True,
     backend: str = "opencl",
-    window=None,
-    clim=None,
+    window: Range | None = None,
+    clim: Range | None = None,
     iso: float | None = None,
-    device=None,
+    device: DeviceLike | None = None,
     stats: RenderStats | None = None,
 ) -> np.ndarray:
     """Render `volume` (a `Volume`, or an array in voxel units) deformed by `deformation`
