@@ -369,7 +369,7 @@ class _Runner:
         from ..core.lattice import load_lattice
 
         times = anim.times()
-        names = [f"{anim.name} frame {n} (t={t:g})" for n, t in enumerate(times)]
+        names = self._frame_names(anim)
         try:
             keys = [(t, load_lattice(_lattice_path(p))) for t, p in anim.keyframes]
             key_digests = [(t, _lattice_digest(p)) for t, p in anim.keyframes]
@@ -403,6 +403,7 @@ class _Runner:
                 data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
                 lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
                 state["clim"] = (lo, hi) if hi > lo else None
+                state["bounds"] = _union_bounds(volume, [f for f in ffds if f is not None])
             return state
 
         common = {
@@ -412,15 +413,16 @@ class _Runner:
             "frames": anim.frames,
             "render": [anim.render, anim.render_style, list(anim.render_size), anim.render_net],
         }
+        if anim.direct is not None:
+            common["direct"] = anim.direct.as_dict()
+        frame_digests: list = []
         for n, (t, ffd) in enumerate(zip(times, ffds, strict=True)):
-            outputs = [anim.frame_output(n)]
-            if anim.render:
-                outputs.append(anim.frame_render(n))
+            outputs = [p for p in (anim.frame_output(n), anim.frame_render(n)) if p is not None]
 
             def digest(n=n, t=t, outputs=outputs):
                 if errors[n] is not None:
                     raise KeyframeError(errors[n])
-                return _digest(
+                key = _digest(
                     {
                         **common,
                         "input_signature": _input_signature(anim.input),
@@ -430,33 +432,70 @@ class _Runner:
                         "outputs": [self.manifest.key(p) for p in outputs],
                     }
                 )
+                frame_digests.append(key)
+                return key
 
             def work(n=n, ffd=ffd, outputs=outputs):
-                from ..io.volume_io import write_volume
-
-                s = shared()
-                out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
-                write_volume(outputs[0], out)
-                if anim.render:
-                    from ..core.chain import MAP_TYPES
-                    from ..core.grid import Grid
-                    from ..engine.warp import resolve
-                    from .render import render_volume
-
-                    net = None  # a chain has no single net (or lattice) to draw
-                    if anim.render_net and anim.render_style != "mip":
-                        net = resolve(ffd, Grid.of(s["volume"]))
-                        net = net if isinstance(net, MAP_TYPES) else None
-                    render_volume(
-                        out,
-                        outputs[1],
-                        ffd=net,
-                        style=anim.render_style,
-                        window_size=anim.render_size,
-                        clim=s["clim"],
-                    )
+                self.frame(anim, shared(), n, ffd, outputs)
 
             self.unit(names[n], outputs, [anim.input], digest, work)
+        if anim.video_path() is not None:
+            self.run_video(anim, frame_digests)
+
+    def frame(self, anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path]) -> None:
+        """Write frame `n`: its direct render, and its warped volume and render."""
+        from ..io.volume_io import write_volume
+
+        if anim.direct is not None:
+            from .anim_render import render_frame
+
+            camera = anim.direct.camera(s["bounds"], n, anim.frames)
+            render_frame(anim.direct, s["volume"], ffd, camera, outputs[-1], s["clim"], self.device)
+        if anim.output is None:
+            return
+        out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
+        write_volume(outputs[0], out)
+        if anim.render:
+            from ..core.chain import MAP_TYPES
+            from ..core.grid import Grid
+            from ..engine.warp import resolve
+            from .render import render_volume
+
+            net = None  # a chain has no single net (or lattice) to draw
+            if anim.render_net and anim.render_style != "mip":
+                net = resolve(ffd, Grid.of(s["volume"]))
+                net = net if isinstance(net, MAP_TYPES) else None
+            render_volume(
+                out,
+                outputs[1],
+                ffd=net,
+                style=anim.render_style,
+                window_size=anim.render_size,
+                clim=s["clim"],
+            )
+
+    def run_video(self, anim: AnimationJob, frame_digests: list) -> None:
+        """The render table's MP4 from the frames, once all of them are written."""
+        from .anim_render import write_video
+
+        video = anim.video_path()
+        images = [anim.frame_render(n) for n in range(anim.frames)]
+        name = f"{anim.name} video"
+
+        def digest():
+            done = set(self.summary.ok) | set(self.summary.skipped)
+            if len(frame_digests) != anim.frames or not done.issuperset(self._frame_names(anim)):
+                raise BatchFileError(f"{video}: not written, some frames failed")
+            return _digest({"kind": "video", "frames": frame_digests, "fps": anim.direct.fps})
+
+        def work():
+            write_video(video, images, anim.direct.fps)
+
+        self.unit(name, [video], [anim.input], digest, work)
+
+    @staticmethod
+    def _frame_names(anim: AnimationJob) -> list[str]:
+        return [f"{anim.name} frame {n} (t={t:g})" for n, t in enumerate(anim.times())]
 
 
 class _Union:
@@ -468,6 +507,17 @@ class _Union:
     def bounds(self, direction=None):
         boxes = [m.bounds(direction) for m in self.maps]
         return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
+
+
+def _union_bounds(volume, ffds: list):
+    """World box of every frame's deformed region (the input's box without frames)."""
+    from ..core.grid import Grid
+    from ..engine.warp import resolve
+
+    in_grid = Grid.of(volume)
+    if not ffds:
+        return in_grid.world_box()
+    return _Union([resolve(f, in_grid) for f in ffds]).bounds()
 
 
 def _union_grid(volume, ffds: list, options: WarpOptions):
@@ -497,7 +547,8 @@ def run_batch(
     t0 = time.perf_counter()
     jobs = load_jobs(jobs_path)
     runner = _Runner(jobs, device, quiet, allow_outside)
-    total = len(jobs.jobs) + (jobs.animation.frames if jobs.animation else 0)
+    anim = jobs.animation
+    total = len(jobs.jobs) + (anim.frames + (anim.video_path() is not None) if anim else 0)
     from tqdm import tqdm
 
     with tqdm(

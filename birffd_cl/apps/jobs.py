@@ -24,13 +24,16 @@ animation, or both::
     [animation]
     input = "brain.nii.gz"
     frames = 24
-    output = "frames/frame_%04d.nii.gz"   # one %d field: the frame index from 0
+    output = "frames/frame_%04d.nii.gz"   # one %d field: the frame index from 0 (required,
+                                          # unless render is a table)
     render = "frames/frame_%04d.png"      # optional
     render_style = "volume"               # "volume" (default), "slices" or "mip"
     render_size = [640, 480]
     keyframes = [{time = 0, lattice = "a.json"}, {time = 1, lattice = "b.json"}]
     # optional too: order, mode, cval, output_shape, output_spacing, backend, dtype,
     # mass_preserving, render_net (draw the control net, default true), name
+    # Or `[animation.render]`, a table (`birffd_cl.apps.anim_render`): every frame
+    # ray-marched through its deformation; then `output` is optional (no volumes written).
 
 `load_jobs` validates it (every error a `BatchFileError` naming the file and the field)
 and resolves relative paths against the file's directory; `birffd_cl.apps.batch` runs it.
@@ -108,7 +111,8 @@ ANIMATION_FIELDS = {
     "mass_preserving",
     "name",
 }
-ANIMATION_REQUIRED = ("input", "keyframes", "frames", "output")
+ANIMATION_REQUIRED = ("input", "keyframes", "frames")
+PYVISTA_RENDER_FIELDS = ("render_style", "render_size", "render_net")
 KEYFRAME_FIELDS = {"time", "lattice"}
 
 
@@ -211,22 +215,32 @@ class AnimationJob:
     input: Path
     keyframes: tuple[tuple[float, Path], ...]
     frames: int
-    output: str
+    output: str | None
     options: WarpOptions
     render: str | None = None
     render_style: str = "volume"
     render_size: tuple[int, int] = (640, 480)
     render_net: bool = True
+    direct: Any = None
+    """A `render` table: the frames ray-marched (`birffd_cl.apps.anim_render.DirectRender`)."""
 
     def times(self) -> np.ndarray:
         return np.linspace(self.keyframes[0][0], self.keyframes[-1][0], self.frames)
 
-    def frame_output(self, n: int) -> Path:
+    def frame_output(self, n: int) -> Path | None:
         """Volume path of frame `n` (`output` is relative to `root` or absolute)."""
-        return self.root / _fill(self.output, n)
+        return None if self.output is None else self.root / _fill(self.output, n)
 
     def frame_render(self, n: int) -> Path | None:
+        """Image path of frame `n`: the pyvista `render` pattern's or the render table's."""
+        if self.direct is not None:
+            return self.root / _fill(self.direct.images, n)
         return None if self.render is None else self.root / _fill(self.render, n)
+
+    def video_path(self) -> Path | None:
+        """The render table's MP4, if any."""
+        video = None if self.direct is None else self.direct.video
+        return None if video is None else self.root / os.path.expanduser(video)
 
 
 @dataclass(frozen=True)
@@ -481,27 +495,48 @@ def _animation(check: _Checker, doc) -> AnimationJob:
             )
         keys.append((t, check.lattice(key["lattice"], f"{kw}.lattice")))
     style = check.choice(doc.get("render_style", "volume"), f"{where}.render_style", RENDER_STYLES)
-    render = None
-    if "render" in doc:
+    name = check.string(doc.get("name", "animation"), f"{where}.name")
+    render, direct = None, None
+    if isinstance(doc.get("render"), dict):
+        from .anim_render import parse_render
+
+        extra = [k for k in PYVISTA_RENDER_FIELDS if k in doc]
+        if extra:
+            check.fail(
+                where,
+                f"{', '.join(map(repr, extra))} belong to render = PATTERN (a render of the "
+                "warped volume); a render table takes mode, size, camera, ...",
+            )
+        direct = parse_render(check, doc["render"], f"{where}.render", name)
+    elif "output" not in doc:
+        check.fail(
+            where,
+            "missing required field 'output' (frames without volumes need a render table: "
+            "[animation.render])",
+        )
+    elif "render" in doc:
         suffixes = MIP_SUFFIXES if style == "mip" else SCREENSHOT_SUFFIXES
         render = check.frame_pattern(doc["render"], f"{where}.render", suffixes)
     size = (640, 480)
     if "render_size" in doc:
         size = check.int_list(doc["render_size"], f"{where}.render_size", 2)
     render_net = check.boolean(doc.get("render_net", True), f"{where}.render_net")
-    name = check.string(doc.get("name", "animation"), f"{where}.name")
+    output = None
+    if "output" in doc:
+        output = check.frame_pattern(doc["output"], f"{where}.output", VOLUME_SUFFIXES)
     return AnimationJob(
         name=name,
         root=check.root,
         input=check.path_of(doc["input"], f"{where}.input"),
         keyframes=tuple(keys),
         frames=check.integer(doc["frames"], f"{where}.frames"),
-        output=check.frame_pattern(doc["output"], f"{where}.output", VOLUME_SUFFIXES),
+        output=output,
         options=options,
         render=render,
         render_style=style,
         render_size=tuple(size),
         render_net=render_net,
+        direct=direct,
     )
 
 
@@ -538,9 +573,12 @@ def load_jobs(path: str | os.PathLike) -> JobsFile:
     places += [(f"jobs[{j.index}].jacobian", j.jacobian) for j in jobs if j.jacobian]
     if animation is not None:
         for n in range(animation.frames):
-            places.append((f"animation frame {n} output", animation.frame_output(n)))
-            if animation.render:
+            if animation.output is not None:
+                places.append((f"animation frame {n} output", animation.frame_output(n)))
+            if animation.frame_render(n) is not None:
                 places.append((f"animation frame {n} render", animation.frame_render(n)))
+        if animation.video_path() is not None:
+            places.append(("animation video", animation.video_path()))
     for where, p in places:
         key = os.path.normcase(os.path.normpath(os.fspath(p)))
         if key in seen:
