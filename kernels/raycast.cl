@@ -8,7 +8,7 @@
 // or the input grid itself with NO_DEFORM): pixel (i, j) starts at p00 + j du + i dv
 // (parallel) or at the eye along p00 + j du + i dv (perspective, p00 relative to the
 // eye), direction of unit length in
-// index units. Samples are anchored on the ray, t_k = k * step (index units from the ray's
+// index units. Samples are anchored on the ray, t_k = (k + u) * step (index units from the ray's
 // start), k over the clip interval: the frame's box, then (single map at stage 0) the
 // planar faces of the deformed region (linear along the ray, warp.cl's clip_form) and its
 // quadric faces (quadratic along the ray, clip_quadratic), widened by one step; each
@@ -18,11 +18,13 @@
 // (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
 // with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces),
 // SKIP_EMPTY (1: skip empty space: frame blocks at a step, 8 samples whose input blocks
-// the transfer makes empty), plus
+// the transfer makes empty), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
+// in [0, 1), against wood-grain rings; 0: u = 0), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
-// RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS (the modes), ISO_REFINE
+// RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS (the modes), JITTER_SHIFT (the
+// hash bits dropped from a pixel's jitter), ISO_REFINE
 // (bisection steps of an iso hit), SKIP_BLOCK_SHIFT (log2 of the empty-space blocks' edge
 // in input voxels; the host's flags cover each block and one block around it).
 
@@ -46,6 +48,12 @@
 #endif
 #ifndef SKIP_EMPTY
 #define SKIP_EMPTY 0
+#endif
+#ifndef JITTER
+#define JITTER 0
+#endif
+#ifndef JITTER_SHIFT
+#define JITTER_SHIFT 8
 #endif
 #ifndef RENDER_MODE
 #define RENDER_MODE RENDER_COMPOSITE
@@ -264,10 +272,25 @@ inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sig
 }
 #endif
 
-// The samples k0 .. k1 of a ray (t_k = k * step) that the clip interval can reach; empty
-// (k0 > k1) for a ray that misses.
+// The start offset in [0, 1) steps of pixel (i, j) of an image `width` wide: an integer
+// hash of i * width + j (multiply-add, xor-shift-multiply), its top 32 - JITTER_SHIFT bits over 2^24,
+// exact in float32 (the host's raycast.pixel_jitter, the same uint32 arithmetic).
+inline float pixel_jitter(int i, int j, int width)
+{
+    uint x = (uint)i * (uint)width + (uint)j;
+    x = x * 0x9e3779b9u + 0x632be5abu;  // spread neighbours apart
+    x ^= x >> 16;
+    x *= 0x7feb352du;
+    x ^= x >> 15;
+    x *= 0x846ca68bu;
+    x ^= x >> 16;
+    return (float)(x >> JITTER_SHIFT) * (1.0f / (float)(1u << (32 - JITTER_SHIFT)));
+}
+
+// The samples k0 .. k1 of a ray (t_k = (k + u) * step) that the clip interval can reach;
+// empty (k0 > k1) for a ray that misses.
 inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_lo,
-                        float3 box_hi, float3 sign, float step)
+                        float3 box_hi, float3 sign, float step, float u)
 {
     float t0 = 0.0f, t1 = INFINITY;
     clip_box(o, d, box_lo, box_hi, &t0, &t1);
@@ -282,7 +305,8 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
     t1 = t0 + s1;
     t0 = t0 + s0;
 #endif
-    return (int2)((int)ceil(fmax(t0 / step - 1.0f, 0.0f)), (int)floor(t1 / step + 1.0f));
+    return (int2)((int)ceil(fmax(t0 / step - u - 1.0f, 0.0f)),
+                  (int)floor(t1 / step - u + 1.0f));
 }
 
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
@@ -433,10 +457,10 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
 // frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input blocks its
 // corners map to, dilated by one block.
 inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
-                      float step, int k0)
+                      float step, float u, int k0)
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
-    float3 x = o + ((float)k0 * step) * d;
+    float3 x = o + (((float)k0 + u) * step) * d;
     int3 b = convert_int3(floor((x - lo) / edge));
     b = clamp(b, (int3)(0), dims.xyz - 1);
     if (focc[(b.z * dims.y + b.y) * dims.x + b.x])
@@ -445,7 +469,7 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
     float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
                        (bhi - o) / d, isgreater(d, (float3)(0.0f)));
     float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
-    return max(k0 + 1, (int)floor(t_exit / step));
+    return max(k0 + 1, (int)floor(t_exit / step - u));
 }
 
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
@@ -479,7 +503,12 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     r.rt0 = rt0;
     r.rt1 = rt1;
     r.rt2 = rt2;
-    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step);
+#if JITTER
+    const float u = pixel_jitter(i, j, image.x);
+#else
+    const float u = 0.0f;
+#endif
+    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
@@ -491,7 +520,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
     for (int k0 = ks.x; k0 <= ks.y && !early; k0 += VW) {
 #if SKIP_EMPTY
-        int k_next = skip_block(focc, focc_dims, focc_lo.xyz, r.o, r.d, step, k0);
+        int k_next = skip_block(focc, focc_dims, focc_lo.xyz, r.o, r.d, step, u, k0);
         if (k_next > k0) {  // lane 0 is in an empty frame block: go to the block's exit
             k0 = k_next - VW;
 #if RENDER_MODE != RENDER_MIP
@@ -501,7 +530,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
 #endif
         int count = min(VW, ks.y - k0 + 1);
-        floatV tv = ((float)k0 + LANE_INDEX) * step;
+        floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
         int8 ok = to_input_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);

@@ -39,6 +39,7 @@ SHARED_NAMES = (
     "RENDER_LABELS",
     "ISO_REFINE",
     "SKIP_BLOCK_SHIFT",
+    "JITTER_SHIFT",
 )
 """The constants every program build gets (`opencl.shared_defines`), raycast.cl's fallbacks."""
 """Empty-space blocks are 2**3 = 8 input voxels on a side (`SKIP_BLOCK_SHIFT` in raycast.cl)."""
@@ -64,9 +65,28 @@ SETUP_OPTIONS = {
     "clim": None,
     "iso": None,
     "backend": "opencl",
+    "jitter": True,
 }
 """`raycast`'s rendering options and their defaults (`build_setup` takes the same)."""
 EARLY_BIT = 1 << 31
+JITTER_SHIFT = 8
+"""A pixel's jitter is the top `32 - JITTER_SHIFT` bits of its hash over `2**24`: exact in
+float32, in [0, 1) (raycast.cl's `pixel_jitter`)."""
+
+
+def pixel_jitter(i, j, width: int) -> np.ndarray:
+    """Start offsets in [0, 1) steps of pixels `(i, j)` (rows, columns) of an image `width`
+    wide: the integer hash of `i * width + j` (multiply-add, xor-shift-multiply, raycast.cl's
+    `pixel_jitter`, the same uint32 arithmetic) scaled to [0, 1)."""
+    x = (np.asarray(i, np.uint64) * np.uint64(width) + np.asarray(j, np.uint64)).astype(np.uint32)
+    with np.errstate(over="ignore"):
+        x = x * np.uint32(0x9E3779B9) + np.uint32(0x632BE5AB)  # spread neighbours apart
+        x = x ^ (x >> np.uint32(16))
+        x = x * np.uint32(0x7FEB352D)
+        x = x ^ (x >> np.uint32(15))
+        x = x * np.uint32(0x846CA68B)
+        x = x ^ (x >> np.uint32(16))
+    return (x >> np.uint32(JITTER_SHIFT)).astype(np.float64) * 2.0 ** (JITTER_SHIFT - 32)
 
 
 @dataclass
@@ -133,6 +153,8 @@ class RenderSetup:
     """Sign of `N + M` per axis inside stage 0's region (None: no face clipping)."""
     kblock: np.ndarray = field(default_factory=lambda: np.zeros(1))
     affine_mask: int = 0
+    jitter: bool = False
+    """Samples at `t_k = (k + u) * step`, `u = pixel_jitter(i, j)` (False: `u = 0`)."""
 
     @property
     def ert_alpha(self) -> float:
@@ -155,6 +177,14 @@ class RenderSetup:
         """Stage 0's block as the kernel reads it (float64 values of the buffer)."""
         start = warpmap.STAGE_HEADER * self.wmap.stages + warpmap.INDEX_MAP_FLOATS
         return self.kblock[start : start + 72]
+
+    def offsets(self) -> np.ndarray:
+        """The march's start offsets `u` in [0, 1) steps, `(H*W,)` row-major."""
+        w, h = self.size
+        if not self.jitter:
+            return np.zeros(w * h)
+        jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+        return pixel_jitter(ii.ravel(), jj.ravel(), w)
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
         """Start and unit direction `(H*W, 3)` of every pixel's ray (row-major)."""
@@ -255,6 +285,8 @@ def build_setup(volume, deformation=None, **options) -> RenderSetup:
         opts[k] for k in ("camera", "size", "mode", "transfer", "step", "order")
     )
     shading, window, clim, iso = (opts[k] for k in ("shading", "window", "clim", "iso"))
+    if not isinstance(opts["jitter"], bool | np.bool_):
+        raise TypeError(f"jitter must be True or False, got {opts['jitter']!r}")
     bg = _check(mode, order, step, opts["background"], opts["backend"])
     data, in_grid = _volume_data(volume)
     if mode == "labels":
@@ -308,6 +340,7 @@ def build_setup(volume, deformation=None, **options) -> RenderSetup:
         face_sign=sign,
         kblock=kblock,
         affine_mask=mask,
+        jitter=bool(opts["jitter"]) and mode != "mip" and not camera.parallel_projection,
     )
 
 
@@ -327,6 +360,7 @@ def raycast(
     window=None,
     clim=None,
     iso: float | None = None,
+    jitter: bool = True,
     device=None,
     stats: RenderStats | None = None,
 ) -> np.ndarray:
@@ -343,8 +377,11 @@ def raycast(
     colour). `transfer`: a `Transfer`, a preset ("ct-bone", "ct-soft", "mri",
     "labels") or a matplotlib colormap name (linear opacity ramp); `window=(centre,
     width)` or `clim=(lo, hi)` set its value range. `shading`: headlight Phong with
-    normals `J⁻ᵀ ∇f`. Returns float32 `(H, W, 4)` premultiplied RGBA over `background`,
-    or `(H, W)` values for "mip" (NaN where a ray meets no sample)."""
+    normals `J⁻ᵀ ∇f`. `jitter` (perspective composite, iso and labels): each pixel's
+    samples start a deterministic offset in [0, step) along its ray (a hash of the pixel),
+    which turns the wood-grain rings of sharp edges into fine noise; MIP and parallel
+    views keep samples at `k * step`. Returns float32 `(H, W, 4)` premultiplied RGBA over
+    `background`, or `(H, W)` values for "mip" (NaN where a ray meets no sample)."""
     t0 = time.perf_counter()
     options = {k: v for k, v in locals().items() if k in SETUP_OPTIONS}
     setup = build_setup(volume, deformation, **options)
@@ -379,6 +416,7 @@ def kernel_defines(setup: RenderSetup, src_dtype) -> dict:
         "NO_DEFORM": int(wmap is None),
         "FACE_CLIP": int(setup.face_sign is not None),
         "SKIP_EMPTY": int(setup.mode != "mip"),
+        "JITTER": int(setup.jitter),
         **launch.type_defines(np.dtype(src_dtype), np.dtype(np.float32)),
     }
     if wmap is not None:

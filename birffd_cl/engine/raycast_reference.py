@@ -1,7 +1,8 @@
 """The numpy float64 reference of the ray marcher, mirroring `kernels/raycast.cl`.
 
 Same names and steps as the kernel: rays from `RenderSetup`, `ray_samples` (the box,
-then stage 0's faces, widened by one step), samples `t_k = k * step` mapped by the warp's
+then stage 0's faces, widened by one step), samples `t_k = (k + u) * step` (`u` the
+pixel's jitter, `RenderSetup.offsets`) mapped by the warp's
 float64 mirror (`WarpMap.params`), interpolated by `reference`'s samplers, read through
 the transfer table, shaded and composited front to back. All rays advance together, one
 sample index `k` at a time, so it is for small images.
@@ -175,13 +176,15 @@ def clip_interval(setup: RenderSetup, o, d) -> tuple[np.ndarray, np.ndarray]:
     return t0, t1
 
 
-def ray_samples(setup: RenderSetup, o, d) -> tuple[np.ndarray, np.ndarray]:
-    """Sample indices `k0 .. k1` per ray (`k0 > k1`: misses), as the kernel's."""
+def ray_samples(setup: RenderSetup, o, d, u=None) -> tuple[np.ndarray, np.ndarray]:
+    """Sample indices `k0 .. k1` per ray (`k0 > k1`: misses), as the kernel's; `u` the
+    rays' offsets (default `setup.offsets()`, rays of `setup.rays()`)."""
+    u = setup.offsets() if u is None else u
     t0, t1 = clip_interval(setup, o, d)
     hit = t0 <= t1
     with np.errstate(invalid="ignore"):
-        k0 = np.where(hit, np.ceil(np.fmax(t0 / setup.step - 1, 0)), 1).astype(np.int64)
-        k1 = np.where(hit, np.floor(t1 / setup.step + 1), 0).astype(np.int64)
+        k0 = np.where(hit, np.ceil(np.fmax(t0 / setup.step - u - 1, 0)), 1).astype(np.int64)
+        k1 = np.where(hit, np.floor(t1 / setup.step - u + 1), 0).astype(np.int64)
     return k0, k1
 
 
@@ -208,7 +211,8 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
     n = len(o)
     dw = d @ np.linalg.inv(setup.to_frame).T
     light = -dw / np.linalg.norm(dw, axis=1, keepdims=True)
-    k0, k1 = ray_samples(setup, o, d)
+    u = setup.offsets()
+    k0, k1 = ray_samples(setup, o, d, u)
     counts = np.zeros(n, np.int64)
     early = np.zeros(n, bool)
     best = np.full(n, np.nan)
@@ -222,13 +226,13 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
         idx = np.nonzero((k >= k0) & (k <= k1) & ~early)[0]
         if not len(idx):
             continue
-        t = k * setup.step
-        x = o[idx] + t * d[idx]
+        t = (k + u[idx]) * setup.step
+        x = o[idx] + t[:, None] * d[idx]
         counts[idx] += 1
         f, ok = to_input(setup, x)
         if setup.mode == "iso":
             t_prev[idx[~ok]] = np.nan
-        idx, x, f = idx[ok], x[ok], f[ok]
+        idx, x, f, t = idx[ok], x[ok], f[ok], t[ok]
         if not len(idx):
             continue
         val = value_at(setup, f)
@@ -237,12 +241,12 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
             continue
         if setup.mode == "iso":
             above = val >= iso
-            t_prev[idx[~above]] = t
-            idx, x, f = idx[above], x[above], f[above]
+            t_prev[idx[~above]] = t[~above]
+            idx, x, f, t = idx[above], x[above], f[above], t[above]
             refine = ~np.isnan(t_prev[idx])
             if refine.any():
                 r = idx[refine]
-                th = _iso_refine(setup, o[r], d[r], t_prev[r], np.full(len(r), t))
+                th = _iso_refine(setup, o[r], d[r], t_prev[r], t[refine])
                 xr = o[r] + th[:, None] * d[r]
                 fr, okr = to_input(setup, xr)
                 x[refine] = xr
@@ -256,7 +260,7 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
             continue
         c = lookup(setup, val)
         keep = c[:, 3] > 0
-        idx, x, f, c = idx[keep], x[keep], f[keep], c[keep]
+        idx, x, f, c, t = idx[keep], x[keep], f[keep], c[keep], t[keep]
         rgb = _hit_colour(setup, o[idx], d[idx], light[idx], x, f, c[:, :3])
         if setup.mode == "labels":
             acc[idx] = np.c_[rgb, np.ones(len(idx))]
@@ -267,8 +271,8 @@ def march(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
         acc[idx, :3] += a[:, None] * rgb
         acc[idx, 3] += a
         early[idx] = acc[idx, 3] >= setup.ert_alpha
-        half = idx[np.isinf(hit_t[idx]) & ((acc[idx, 3] >= 0.5) | early[idx])]
-        hit_t[half] = t
+        half = np.isinf(hit_t[idx]) & ((acc[idx, 3] >= 0.5) | early[idx])
+        hit_t[idx[half]] = t[half]
     w, h = setup.size
     depth = (hit_t * np.linalg.norm(dw, axis=1)).reshape(h, w).astype(np.float32)
     packed = counts.astype(np.uint32) | np.where(early, EARLY_BIT, 0).astype(np.uint32)
