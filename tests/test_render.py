@@ -367,3 +367,34 @@ def test_missing_gl_is_a_clear_error_not_a_crash(tmp_path):
         pytest.skip("this machine still renders with GL hidden; nothing to check")
     assert "libegl1" in proc.stdout
     assert not (tmp_path / "x.png").exists()
+
+
+@needs_gl
+def test_slices_colour_bar(tmp_path, blob):
+    """`scalar_bar` draws a bar at the right edge: the grey ramp appears there (the plain
+    slices leave the right eighth black) and nothing else moves much."""
+    kw = dict(style="slices", window_size=(W, H))
+    plain = _assert_rendered(render_volume(blob, tmp_path / "a.png", **kw))
+    bar = _assert_rendered(render_volume(blob, tmp_path / "b.png", scalar_bar="value", **kw))
+    right = slice(int(0.86 * W), int(0.92 * W))
+    assert plain[:, right].max() < 10
+    column = bar[int(0.2 * H) : int(0.8 * H), right].mean(axis=(1, 2))
+    assert column.max() - column.min() > 100  # a ramp from black to white
+    assert np.abs(plain[:, : int(0.8 * W)] - bar[:, : int(0.8 * W)]).mean() < 1.0
+
+
+def test_demo_mip_window_is_a_percentile_window_of_a_slab():
+    from birffd_cl.apps.demo import MIP_PERCENTILES, slab_mip_window
+    from birffd_cl.apps.phantom import shepp_logan_3d
+
+    data = shepp_logan_3d((30, 32, 34))
+    data[15, 16:18, 16:18] = 5.0  # 4 hot pixels of 1088 (0.37%): above the window
+    vol = Volume(data, (1.0, 2.0, 0.5))
+    slab, kw = slab_mip_window(vol)
+    assert slab.shape == (10, 32, 34) and slab.spacing == vol.spacing
+    np.testing.assert_array_equal(slab.data, vol.data[10:20])
+    proj = slab.data.max(axis=0)
+    lo, hi = kw["clim"]
+    assert (lo, hi) == tuple(np.percentile(proj, MIP_PERCENTILES)) == (0.0, 1.0)
+    assert np.mean(proj > hi) <= 1 - MIP_PERCENTILES[1] / 100 + 1 / proj.size  # clipped
+    assert np.mean(proj > 0.15) > 0.3  # the brain, not just the skull, is in the window

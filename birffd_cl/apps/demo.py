@@ -120,8 +120,8 @@ def _demo_net(
         ("after_volume", after, ffd, "volume", "volume rendering of the warped phantom and net"),
         ("before_slices", before, box, "slices", "three orthogonal slices of the input"),
         ("after_slices", after, ffd, "slices", "three orthogonal slices of the warped phantom"),
-        ("before_mip", before, None, "mip", "maximum intensity projection along z, input"),
-        ("after_mip", after, None, "mip", "maximum intensity projection along z, warped"),
+        ("before_mip", before, None, "mip", f"{SLAB_MIP} along z, input"),
+        ("after_mip", after, None, "mip", f"{SLAB_MIP} along z, warped"),
         (
             "jacobian_slices",
             jac,
@@ -138,7 +138,14 @@ def _demo_net(
         renders = [r for r in renders if r[3] == "mip"]  # MIPs need no GL
     for tag, vol, net, style, what in renders:
         fname = f"{name}_{tag}.png"
-        extra = {"cmap": "coolwarm", "clim": (-lim, lim)} if tag.startswith("jacobian") else {}
+        if tag.startswith("jacobian"):
+            extra = {"cmap": "coolwarm", "clim": (-lim, lim), "scalar_bar": "det J"}
+        elif style == "slices":
+            extra = {"scalar_bar": "intensity"}
+        elif style == "mip":
+            vol, extra = slab_mip_window(vol)
+        else:
+            extra = {}
         with steps(f"{name}: render {fname}"):
             render_volume(vol, out / fname, ffd=net, style=style, window_size=WINDOW_SIZE, **extra)
         files.append((fname, what))
@@ -151,6 +158,23 @@ def _demo_net(
         "jacobian_range": [float(jac.data.min()), float(jac.data.max())],
     }
     return files, info
+
+
+SLAB_MIP = "maximum intensity projection of the central third (a slab)"
+MIP_PERCENTILES = (1.0, 99.5)
+"""The MIP pictures' window: these percentiles of the projection's pixels."""
+
+
+def slab_mip_window(vol: Volume) -> tuple[Volume, dict]:
+    """The central third of `vol` along z (a full MIP of the phantom is its bright shell
+    everywhere) and `render_volume`'s `clim` for it: `MIP_PERCENTILES` of its projection."""
+    nz = vol.shape[0]
+    cut = nz // 3 if nz >= 3 else 0
+    slab = Volume(np.ascontiguousarray(vol.data[cut : nz - cut]), vol.spacing, vol.origin)
+    proj = np.fmax.reduce(slab.data, axis=0)
+    proj = proj[np.isfinite(proj)]
+    lo, hi = (float(v) for v in np.percentile(proj, MIP_PERCENTILES)) if proj.size else (0, 1)
+    return slab, {"clim": (lo, hi if hi > lo else lo + 1.0)}
 
 
 RAYCAST_SIZE = (512, 768)

@@ -331,6 +331,23 @@ def _frame_isometric(plotter: pv.Plotter, bounds: np.ndarray) -> None:
     plotter.camera_set = True
 
 
+def _bar_args(title: str | None) -> dict:
+    """A vertical colour bar at the right edge, white text (pyvista's scalar bar)."""
+    if title is None:
+        return {}
+    return {
+        "title": title,
+        "vertical": True,
+        "position_x": 0.86,
+        "position_y": 0.15,
+        "width": 0.06,
+        "height": 0.7,
+        "n_labels": 5,
+        "fmt": "%.3g",
+        "color": "white",
+    }
+
+
 def _render_plotter(
     path: Path,
     grid: pv.ImageData,
@@ -341,6 +358,7 @@ def _render_plotter(
     clim: tuple[float, float],
     background: str,
     net_color: str,
+    scalar_bar: str | None = None,
 ) -> None:
     with vtk_warnings_off():
         plotter = pv.Plotter(off_screen=True, window_size=list(window_size))
@@ -353,7 +371,8 @@ def _render_plotter(
                 cmap=cmap,
                 clim=clim,
                 opacity="linear",
-                show_scalar_bar=False,
+                show_scalar_bar=scalar_bar is not None,
+                scalar_bar_args=_bar_args(scalar_bar),
                 reset_camera=False,
             )
         else:
@@ -363,7 +382,8 @@ def _render_plotter(
                 scalars="values",
                 cmap=cmap,
                 clim=clim,
-                show_scalar_bar=False,
+                show_scalar_bar=scalar_bar is not None,
+                scalar_bar_args=_bar_args(scalar_bar),
                 lighting=False,
                 opacity=0.8 if ffd is not None else 1.0,  # the net shows through
                 reset_camera=False,
@@ -421,6 +441,7 @@ def render_volume(
     axis: str = "z",
     background: str = "black",
     net_color: str = "orange",
+    scalar_bar: str | None = None,
 ) -> Path:
     """Render ``volume`` to ``path`` and return the path.
 
@@ -432,7 +453,9 @@ def render_volume(
     voxel resolution: ``.png`` normalised over ``clim`` (uint8 for 8-bit data, else uint16) or
     ``.exr`` with raw float32 values; ``window_size``, ``cmap`` and ``ffd`` do not apply (an
     ``ffd`` raises).  ``clim`` defaults to the data range.  Multi-channel volumes render
-    ``channel`` (default 0).  The file appears atomically; on failure nothing is left.
+    ``channel`` (default 0).  ``scalar_bar``: the title of a colour bar over ``clim`` drawn
+    at the right of a screenshot (None: none).  The file appears atomically; on failure
+    nothing is left.
     """
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
@@ -461,6 +484,6 @@ def render_volume(
     return _atomic_write(
         path,
         lambda tmp: _render_plotter(
-            tmp, grid, ffd, style, (w, h), cmap, lim, background, net_color
+            tmp, grid, ffd, style, (w, h), cmap, lim, background, net_color, scalar_bar
         ),
     )
