@@ -96,53 +96,16 @@ def test_warp_quiet_prints_nothing(tmp_path, capsys, fig2):
 def test_warp_options_are_passed_through(tmp_path, capsys, fig2):
     src = write_input(tmp_path, fig2, "in.nii.gz")
     dst = tmp_path / "out.nii.gz"
-    rc, _, err = cli(
-        capsys,
-        "warp",
-        src,
-        dst,
-        "-l",
-        "figure2",
-        "--order",
-        "3",
-        "--mode",
-        "nearest",
-        "--dtype",
-        "uint16",
-        "--output-spacing",
-        "0.25",
-        "--memory-limit",
-        "16M",
-        "--quiet",
-    )
+    options = "-l figure2 --order 3 --mode nearest --dtype uint16".split()
+    options += "--output-spacing 0.25 --memory-limit 16M".split()
+    rc, _, err = cli(capsys, "warp", src, dst, *options, "--quiet")
     assert rc == 0, err
     vol = read_volume(src)
     scaled = Volume(vol.data * 1000, vol.spacing, vol.origin)
     write_volume(tmp_path / "scaled.nii.gz", scaled)
     dst2 = tmp_path / "out2.nii.gz"
     assert (
-        cli(
-            capsys,
-            "warp",
-            tmp_path / "scaled.nii.gz",
-            dst2,
-            "-l",
-            "figure2",
-            "--order",
-            "3",
-            "--mode",
-            "nearest",
-            "--dtype",
-            "uint16",
-            "--output-spacing",
-            "0.25",
-            "--memory-limit",
-            "16M",
-            "--cval",
-            "7",
-            "-q",
-        )[0]
-        == 0
+        cli(capsys, "warp", tmp_path / "scaled.nii.gz", dst2, *options, "--cval", "7", "-q")[0] == 0
     )
     expected = warp_volume(
         read_volume(tmp_path / "scaled.nii.gz"),
