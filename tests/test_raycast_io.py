@@ -240,3 +240,35 @@ def test_net_drawn_with_depth(tmp_path, capsys, volume_file):
     args = ["render", volume_file, "-o", out, "--engine", "opencl", "--lattice", "bump", "-q"]
     assert main([str(a) for a in args + ["--size", "48,36"]]) == 0
     assert read_image(out).shape == (36, 48, 4)
+
+
+def test_render_bench_vtk_frame_is_rendered_anew():
+    """The baseline renders every frame: after one deformation, a second one's VTK picture
+    matches the direct render of the second (an independent renderer), not the first's."""
+    pytest.importorskip("pyvista")
+    from birffd_cl.bench.render_bench import VTKFrame, cases, deformations, image_difference
+
+    case = cases(quick=True)[0]
+    bend = deformations(case.volume)["bend"]
+    lo, hi = Grid.of(case.volume).world_box()
+    corners = np.stack(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"), axis=-1)
+    first = bf.solve((lo + hi) / 2 + 0.5 * (corners - (lo + hi) / 2), rest_box=(lo, hi))
+    lo, hi = bend.bounds()
+    camera = Camera.orbit((lo, hi), 30.0, 20.0, 1.0)
+    size = (64, 64)
+    kw = dict(camera=camera, size=size, mode=case.mode, transfer=case.transfer, step=0.5)
+    want = bf.raycast(case.volume, bend, shading=False, **kw)
+    other = bf.raycast(case.volume, first, shading=False, **kw)
+    try:
+        vtk = VTKFrame(case, camera, size)
+    except Exception as exc:  # no off-screen GL here
+        pytest.skip(f"no VTK off-screen render: {exc}")
+    try:
+        vtk(first)
+        got = vtk(bend)
+    finally:
+        vtk.close()
+    # Measured 8e-4 at 512² and 2e-3 here (sampling and colour-table rounding differ);
+    # the first deformation's picture is 0.023 away.
+    assert image_difference(got, want) < 0.006
+    assert image_difference(got, other) > 0.015

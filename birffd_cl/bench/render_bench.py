@@ -146,6 +146,7 @@ class VTKFrame:
         self.actor.SetMapper(self.mapper)
         self.actor.SetProperty(prop)
         self.plotter.add_actor(self.actor, reset_camera=False)
+        self.plotter.set_background("black")
         cam = self.plotter.camera
         cam.position, cam.focal_point, cam.up = camera.position, camera.focal_point, camera.view_up
         cam.view_angle = camera.view_angle
@@ -161,6 +162,9 @@ class VTKFrame:
         img.point_data["values"] = data.ravel()
         self.mapper.SetInputData(img)
         self.plotter.renderer.ResetCameraClippingRange()
+        # pyvista's screenshot renders only the first frame; later ones would read back the
+        # previous picture without rendering the new volume.
+        self.plotter.render()
         return self.plotter.screenshot(return_img=True)
 
     def close(self):
@@ -176,7 +180,7 @@ def bench_case(case: Case, name: str, deformation, size, repeats: int) -> dict:
     def direct(shading, stats=None):
         return raycast(case.volume, deformation, shading=shading, stats=stats, **kw)
 
-    direct(False)  # build the program
+    picture = direct(False)  # build the program
     stats = RenderStats()
     times, peak = [], 0
     for _ in range(repeats):
@@ -206,7 +210,7 @@ def bench_case(case: Case, name: str, deformation, size, repeats: int) -> dict:
         row["vtk_error"] = f"{type(exc).__name__}: {exc}"
         return row
     try:
-        vtk(deformation)  # shaders, first upload
+        row["image_difference"] = image_difference(vtk(deformation), picture)  # + shaders
         vt, vpeak = [], 0
         for _ in range(repeats):
             s, p = _peak(lambda: vtk(deformation))  # noqa: B023
@@ -217,6 +221,16 @@ def bench_case(case: Case, name: str, deformation, size, repeats: int) -> dict:
     row.update(vtk_fps=1.0 / min(vt), vtk_peak_bytes=vpeak)
     row["speedup"] = row["direct_fps"] / row["vtk_fps"]
     return row
+
+
+def image_difference(vtk_rgb: np.ndarray, direct: np.ndarray) -> float:
+    """Mean |VTK - direct| over pixels and colour channels, in [0, 1] (black background).
+
+    It shows both sides drew the same picture: the direct RGBA is premultiplied, so its
+    colour is its composite over black, as VTK's is.
+    """
+    colour = np.clip(direct[..., :3], 0.0, 1.0) if direct.ndim == 3 else direct[..., None]
+    return float(np.abs(vtk_rgb[..., :3] / 255.0 - colour).mean())
 
 
 def run_render_bench(quick: bool = False, repeats: int = 2, out=None) -> list[dict]:
@@ -255,7 +269,8 @@ def run_render_bench(quick: bool = False, repeats: int = 2, out=None) -> list[di
 
 def format_row(r: dict) -> str:
     vtk = (
-        f"warp+VTK {r['vtk_fps']:6.2f} fps  x{r['speedup']:.2f}"
+        f"warp+VTK {r['vtk_fps']:6.2f} fps  x{r['speedup']:.2f}  "
+        f"|VTK-direct| {r['image_difference']:.4f}"
         if "vtk_fps" in r
         else f"warp+VTK unavailable ({r.get('vtk_error', '')})"
     )
