@@ -158,6 +158,15 @@ def test_mp4(scene):
         ({"iso": 0.5}, {}, "only with mode = 'iso'"),
         ({"fov": 30}, {}, r"unknown field\(s\) 'fov'"),
         ({"video": "a.avi"}, {}, r"must end in \.mp4"),
+        ({"net": True, "mode": "mip"}, {}, "a MIP has no depth"),
+        ({"net": 1}, {}, r"render\.net: must be true or false"),
+        ({"net_colour": [1, 0, 0]}, {}, r"render\.net_colour: only with net = true"),
+        ({"net": True, "net_colour": [1, 2, 0]}, {}, r"net_colour\[1\]: must be in \[0, 1\]"),
+        ({"net": True, "net_colour": [1, 0]}, {}, r"net_colour: must be \[r, g, b\]"),
+        ({"net": True, "net_behind": -0.5}, {}, r"net_behind: must be in \[0, 1\]"),
+        ({"scheduler": "threads"}, {}, "'threads' is not a cluster"),
+        ({"scheduler": "myhost"}, {}, r"render\.scheduler: expected 'local' or a scheduler"),
+        ({"workers": 0}, {}, r"render\.workers: must be >= 1"),
         ({}, {"render_size": [64, 48]}, "'render_size' belong to render = PATTERN"),
         (None, {}, "missing required field 'output'"),
     ],
@@ -173,3 +182,138 @@ def test_bad_render_options(scene, capsys, render, extra, match):
     assert main(["batch", str(jobs)]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.startswith("birffd batch: error: ")
+
+
+# --------------------------------------------------------------------------- the net
+
+
+NET = (0.0, 1.0, 0.0)
+BEHIND = 0.25
+
+
+def net_pixels(camera, size, ffd, samples=400):
+    """Pixels `(H, W)` bool within one pixel of the projected net edges, from the pixel
+    rays: a point P is seen in pixel (i, j) where P - eye = t (p00 - eye + j du + i dv),
+    a 3x3 linear solve per point (not the overlay's projection)."""
+    w, h = size
+    eye, p00, du, dv = camera.pixel_grid(size)
+    cp = np.asarray(ffd.control_points, float)
+    ends = []
+    for axis in range(3):
+        a = np.moveaxis(cp, axis, 0)
+        ends.append(np.stack([a[:-1], a[1:]], axis=-2).reshape(-1, 2, 3))
+    ends = np.concatenate(ends)
+    u = np.linspace(0, 1, samples)[None, :, None]
+    pts = (ends[:, :1] + u * (ends[:, 1:] - ends[:, :1])).reshape(-1, 3)
+    m = np.stack([p00 - eye, du, dv], axis=1)
+    t, tj, ti = np.linalg.solve(m, (pts - eye).T)
+    j, i = np.rint(tj / t).astype(int), np.rint(ti / t).astype(int)
+    mask = np.zeros((h + 2, w + 2), bool)
+    ok = (t > 0) & (j >= -1) & (j <= w) & (i >= -1) & (i <= h)
+    mask[i[ok] + 1, j[ok] + 1] = True
+    near = np.zeros_like(mask)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            near |= np.roll(np.roll(mask, di, 0), dj, 1)
+    return near[1:-1, 1:-1]
+
+
+def test_net_drawn_with_depth(scene):
+    """`net = true`: the frame's deformed net over the iso surface. Pixels far from the
+    projected edges are bitwise the plain frame's; where the net passes in front of the
+    surface (or over the background) it is the net's colour, behind the surface it shows
+    through at `net_behind`."""
+    root, vol, keys = scene
+    plain = {
+        "size": [48, 40],
+        "mode": "iso",
+        "iso": 0.5,
+        "camera": {"azimuth": 35, "elevation": 25, "zoom": 0.9},
+        "images": "plain/%02d.exr",
+        "video": False,
+    }
+    net = {**plain, "images": "net/%02d.exr", "net": True, "net_colour": list(NET)}
+    net["net_behind"] = BEHIND
+    for render in (plain, net):
+        assert len(run_batch(write_jobs(root, animation(render)), quiet=True).ok) == FRAMES
+    ffds, bounds = frames_and_bounds(keys)
+    cam = b.Camera.orbit(bounds, 35.0, 25.0, 0.9)
+    colour = np.array([*NET, 1.0], np.float32)
+    for n, ffd in enumerate(ffds):
+        a = read_image(root / f"plain/{n:02d}.exr")
+        got = read_image(root / f"net/{n:02d}.exr")
+        near = net_pixels(cam, (48, 40), ffd)
+        changed = np.any(got != a, axis=-1)
+        assert changed.sum() > 40  # the net is drawn: a frame with net = true differs
+        np.testing.assert_array_equal(got[~near], a[~near])  # far from it: bitwise plain
+        front = np.all(got == colour, axis=-1)
+        blended = changed & ~front
+        empty = a[..., 3] == 0  # no surface there: nothing to hide the net
+        assert front.sum() > 10 and not (changed & empty & ~front).any()
+        assert blended.sum() > 10 and np.all(a[blended, 3] > 0)
+        once = np.all(np.abs(got - (BEHIND * colour + (1 - BEHIND) * a)) < 1e-6, axis=-1)
+        assert (blended & once).sum() > 5  # drawn once behind the surface: at net_behind
+
+
+def test_net_is_in_the_digest(scene):
+    root, _, _ = scene
+    render = {"size": [32, 24], "video": False}
+    jobs = write_jobs(root, animation(render))
+    assert len(run_batch(jobs, quiet=True).ok) == FRAMES
+    first = read_image(root / "frames/0000.png")
+    for change, redone in (
+        ({}, 0),
+        ({"net": False}, 0),  # the default: the same frames
+        ({"net": True}, FRAMES),
+        ({"net": True}, 0),
+        ({"net": True, "net_colour": [1, 0, 0]}, FRAMES),
+        ({"net": True, "net_colour": [1, 0, 0], "net_behind": 0.5}, FRAMES),
+        ({}, FRAMES),
+    ):
+        summary = run_batch(write_jobs(root, animation({**render, **change})), quiet=True)
+        assert len(summary.ok) == redone and len(summary.skipped) == FRAMES - redone, change
+        if change.get("net"):
+            assert not np.array_equal(read_image(root / "frames/0000.png"), first)
+    np.testing.assert_array_equal(read_image(root / "frames/0000.png"), first)
+
+
+def test_a_failed_frame_write_leaves_the_old_frame(scene, monkeypatch):
+    """A frame whose image write fails (the encoder reports an error after writing) keeps
+    the frame written before, bit for bit, and leaves no temporary file."""
+    import OpenImageIO as oiio
+
+    root, _, _ = scene
+    render = {"size": [32, 24], "video": False}
+    assert len(run_batch(write_jobs(root, animation(render)), quiet=True).ok) == FRAMES
+    before = {p.name: p.read_bytes() for p in (root / "frames").iterdir()}
+    real = oiio.ImageOutput
+
+    class Failing:
+        def __init__(self, out):
+            self.out = out
+
+        def open(self, *args):
+            return self.out.open(*args)
+
+        def write_image(self, *args):
+            self.out.write_image(*args)  # every byte written, then an error
+            return False
+
+        def geterror(self):
+            return "disk full (simulated)"
+
+        def close(self):
+            return self.out.close()
+
+    class Factory:
+        @staticmethod
+        def create(name):
+            return Failing(real.create(name))
+
+    monkeypatch.setattr(oiio, "ImageOutput", Factory)
+    render["step"] = 1.0  # every frame is redone
+    summary = run_batch(write_jobs(root, animation(render)), quiet=True)
+    assert len(summary.failed) == FRAMES and "disk full" in summary.failed[0][1]
+    assert {p.name: p.read_bytes() for p in (root / "frames").iterdir()} == before
+    monkeypatch.setattr(oiio, "ImageOutput", real)
+    assert len(run_batch(write_jobs(root, animation(render)), quiet=True).ok) == FRAMES

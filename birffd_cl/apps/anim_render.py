@@ -18,6 +18,12 @@ In a jobs file::
     fps = 24
     shading = true
     iso = 0.5                       # mode "iso" only
+    net = true                      # draw each frame's deformed net (lattice edges) over it,
+                                    # with depth; not with mode "mip"
+    net_colour = [1.0, 0.8, 0.2]    # RGB in [0, 1]
+    net_behind = 0.3                # opacity of the net where it is behind the volume
+    scheduler = "tcp://host:8786"   # frames on a Dask cluster (or "local"; see anim_dask)
+    workers = 2                     # workers of a "local" cluster
 """
 
 from __future__ import annotations
@@ -26,8 +32,14 @@ import importlib.util
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..core.camera import Camera
+    from ..core.hints import Deformation, DeviceLike, Range
+    from ..io.volume import Volume
 
 RENDER_FIELDS = {
     "mode",
@@ -41,7 +53,17 @@ RENDER_FIELDS = {
     "fps",
     "shading",
     "iso",
+    "net",
+    "net_colour",
+    "net_behind",
+    "scheduler",
+    "workers",
 }
+NET_FIELDS = ("net_colour", "net_behind")
+RUN_FIELDS = ("scheduler", "workers")
+"""Where the frames run, not what they show: not part of a frame's digest."""
+NET_COLOUR = (1.0, 0.8, 0.2)
+NET_BEHIND = 0.3
 RAYCAST_KEYS = ("size", "mode", "transfer", "step", "window", "shading", "iso")
 CAMERA_FIELDS = {"azimuth", "elevation", "zoom", "orbit"}
 IMAGE_SUFFIXES = (".png", ".exr", ".tif", ".tiff")
@@ -53,7 +75,10 @@ _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 class DirectRender:
     """How an animation's frames are ray-marched: `raycast`'s options, the camera
     (`azimuth` fixed, or from `orbit[0]` at frame 0 to `orbit[1]` at the last frame),
-    the image pattern and the optional video (relative to the jobs file's directory)."""
+    the image pattern and the optional video (relative to the jobs file's directory), the
+    net drawn over (`net`, `net_colour`, `net_behind`: `draw_net`'s `color` and `behind`)
+    and the Dask cluster the frames run on (`scheduler`: None serial, "local" or an
+    address; `workers` of a local one)."""
 
     mode: str = "composite"
     size: tuple[int, int] = (1024, 768)
@@ -69,9 +94,22 @@ class DirectRender:
     fps: float = 24.0
     shading: bool = True
     iso: float | None = None
+    net: bool = False
+    net_colour: tuple[float, float, float] = NET_COLOUR
+    net_behind: float = NET_BEHIND
+    scheduler: str | None = None
+    workers: int = 2
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The options as hashed into a frame's digest: what the frames show, not where
+        they run (`RUN_FIELDS`); the net's fields only with `net`, so that manifests
+        written before the net existed stay valid."""
+        doc = asdict(self)
+        for key in RUN_FIELDS + ("net",) + (() if self.net else NET_FIELDS):
+            del doc[key]
+        if self.net:
+            doc["net"] = True
+        return doc
 
     def azimuth_at(self, n: int, frames: int) -> float:
         """The camera's azimuth in frame `n` of `frames`."""
@@ -128,7 +166,51 @@ def parse_render(check, doc, where: str, name: str) -> DirectRender:
         if kw.get("mode") != "iso":
             check.fail(f"{where}.iso", "only with mode = 'iso'")
         kw["iso"] = check.number(doc["iso"], f"{where}.iso")
+    kw.update(_net(check, doc, where, kw.get("mode", "composite")))
+    if "scheduler" in doc:
+        kw["scheduler"] = check_scheduler(check, doc["scheduler"], f"{where}.scheduler")
+    if "workers" in doc:
+        kw["workers"] = check.integer(doc["workers"], f"{where}.workers")
     return DirectRender(**kw)
+
+
+def check_scheduler(check, value, where: str) -> str:
+    """A Dask cluster as `birffd warp --scheduler` names one: "local" or an address."""
+    from .anim_dask import scheduler_problem
+
+    text = check.string(value, where)
+    problem = scheduler_problem(text)
+    if problem:
+        check.fail(where, problem)
+    return text
+
+
+def _net(check, doc, where: str, mode: str) -> dict:
+    kw: dict = {}
+    if "net" in doc:
+        kw["net"] = check.boolean(doc["net"], f"{where}.net")
+    for key in NET_FIELDS:
+        if key in doc and not kw.get("net"):
+            check.fail(f"{where}.{key}", "only with net = true")
+    if kw.get("net") and mode == "mip":
+        check.fail(f"{where}.net", "not with mode = 'mip' (a MIP has no depth to draw it against)")
+    if "net_colour" in doc:
+        value = doc["net_colour"]
+        if not isinstance(value, list) or len(value) != 3:
+            check.fail(f"{where}.net_colour", f"must be [r, g, b] in [0, 1], got {value!r}")
+        kw["net_colour"] = tuple(
+            _unit(check, v, f"{where}.net_colour[{n}]") for n, v in enumerate(value)
+        )
+    if "net_behind" in doc:
+        kw["net_behind"] = _unit(check, doc["net_behind"], f"{where}.net_behind")
+    return kw
+
+
+def _unit(check, value, where: str) -> float:
+    v = check.number(value, where)
+    if not 0 <= v <= 1:
+        check.fail(where, f"must be in [0, 1], got {v:g}")
+    return v
 
 
 def _video(check, value, where: str, name: str) -> str | None:
@@ -186,12 +268,33 @@ def _camera(check, value, where: str) -> dict:
     return kw
 
 
-def render_frame(spec: DirectRender, volume, ffd, camera, path: Path, clim, device=None):
-    """Ray-march one frame through `ffd` and write it atomically to `path`."""
-    from ..engine.raycast import raycast
+def render_frame(
+    spec: DirectRender,
+    volume: Volume,
+    ffd: Deformation,
+    camera: Camera,
+    path: Path,
+    clim: Range | None,
+    device: DeviceLike | None = None,
+) -> None:
+    """Ray-march one frame through `ffd` (with `spec.net`, its net drawn over with depth)
+    and write it atomically to `path`."""
+    from ..engine.raycast import RenderStats, raycast
     from ..io.image import write_image
 
-    image = raycast(volume, ffd, camera=camera, device=device, **spec.raycast_options())
+    stats = RenderStats()
+    image = raycast(
+        volume, ffd, camera=camera, device=device, stats=stats, **spec.raycast_options()
+    )
+    if spec.net:
+        from ..core.grid import Grid
+        from ..engine.overlay import draw_net
+        from ..engine.spec import resolve
+
+        net = resolve(ffd, Grid.of(volume))
+        image = draw_net(
+            image, net, camera, stats.depth, color=spec.net_colour, behind=spec.net_behind
+        )
     if spec.mode == "mip":  # values: a window, else the input's range, for every frame
         if spec.window is not None:
             c, w = spec.window

@@ -17,6 +17,7 @@ entries and redoes the rest.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -29,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from .anim_dask import RenderClusterError
 from .jobs import (
     AnimationJob,
     BatchFileError,
@@ -46,9 +48,11 @@ __all__ = [
     "BatchFileError",
     "BatchSummary",
     "JobsFile",
+    "RenderClusterError",
     "WarpJob",
     "load_jobs",
     "run_batch",
+    "write_frame",
 ]
 
 MANIFEST_NAME = ".birffd-batch.json"
@@ -255,12 +259,25 @@ class _Runner:
     def __init__(self, jobs: JobsFile, device, quiet: bool, allow_outside: bool):
         self.jobs = jobs
         self.device = device
+        self.scheduler = None
+        """Where the animation's frames run: None here, else a Dask cluster (`anim_dask`)."""
+        self.n_workers = 2
+        self.stack = contextlib.ExitStack()
+        self._client = None
         self.allow_outside = allow_outside
         self.quiet = quiet
         self.bar = None
         self.manifest = _Manifest(jobs, self.warn)
         self.summary = BatchSummary(jobs.path)
         self._volumes: dict[tuple, Any] = {}
+
+    def client(self):
+        """The Dask client of `scheduler`, connected (or its LocalCluster started) once."""
+        if self._client is None:
+            from .anim_dask import open_cluster
+
+            self._client = open_cluster(self.stack, self.scheduler, self.n_workers)
+        return self._client
 
     def warn(self, text: str) -> None:
         if self.quiet:
@@ -301,16 +318,6 @@ class _Runner:
             self._volumes = {key: vol}  # keep only the latest input
         return vol
 
-    def warp(self, volume, ffd, options: WarpOptions, **grid):
-        from ..engine.warp import WarpStats, warp_volume
-
-        stats = WarpStats()
-        out = warp_volume(
-            volume, ffd, **options.warp_options(), device=self.device, stats=stats, **grid
-        )
-        self.count(out, stats)
-        return out, stats
-
     def count(self, out, stats) -> None:
         """Add a warp's output voxels and seconds to the summary."""
         self.summary.voxels += int(np.prod(out.shape))
@@ -318,24 +325,50 @@ class _Runner:
 
     def unit(self, name: str, outputs: list[Path], inputs: list[Path], digest, work) -> None:
         """Run one unit of work unless its outputs are complete; record the outcome."""
+        key = self.begin(name, outputs, inputs, digest)
+        if key is None:
+            return
+        try:
+            work()
+        except Exception as exc:  # one failing job must not stop the rest
+            self.end(name, outputs, key, exc)
+        else:
+            self.end(name, outputs, key)
+
+    def begin(self, name: str, outputs: list[Path], inputs: list[Path], digest) -> str | None:
+        """A unit's digest when it has work to do (its outputs' folders made); None when
+        its outputs are complete (skipped) or it cannot run (failed), both recorded."""
         if self.bar is not None:
             self.bar.set_postfix_str(name[-40:], refresh=False)
         try:
             self.check_outputs(outputs, inputs)
             key = digest()
             if self.manifest.complete(outputs, key):
-                raise _Skip
+                self.summary.skipped.append(name)
+                self.tick()
+                return None
             self.make_parents(outputs)
-            work()
-            self.manifest.record(outputs, key, name)
-        except _Skip:
-            self.summary.skipped.append(name)
-        except Exception as exc:  # one failing job must not stop the rest
+        except Exception as exc:
+            self.end(name, outputs, None, exc)
+            return None
+        return key
+
+    def end(self, name: str, outputs: list[Path], key, exc: BaseException | None = None):
+        """A unit's outcome: its outputs recorded under `key`, or its failure."""
+        if exc is None:
+            try:
+                self.manifest.record(outputs, key, name)
+            except Exception as record_exc:
+                exc = record_exc
+        if exc is None:
+            self.summary.ok.append(name)
+        else:
             msg = _message(exc)
             self.summary.failed.append((name, msg))
             self.warn(f"FAILED {name}: {msg}")
-        else:
-            self.summary.ok.append(name)
+        self.tick()
+
+    def tick(self) -> None:
         if self.bar is not None:
             self.bar.update(1)
 
@@ -381,29 +414,13 @@ class _Runner:
             if self.bar is not None:
                 self.bar.update(anim.frames)
             return
-        ffds: list = []
-        errors: list[str | None] = []
-        for t in times:
-            try:
-                ffds.append(frame_at(keys, t))
-                errors.append(None)
-            except KeyframeError as exc:
-                ffds.append(None)
-                errors.append(str(exc))
+        ffds, errors = _interpolate(keys, times)
         state: dict[str, Any] = {}
 
         def shared():
-            """Input volume, common output grid and render range, computed once."""
+            """Input volume, common output grid, render range and box, computed once."""
             if not state:
-                volume = self.read(anim.input)
-                state["volume"] = volume
-                state["grid"] = _union_grid(
-                    volume, [f for f in ffds if f is not None], anim.options
-                )
-                data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
-                lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
-                state["clim"] = (lo, hi) if hi > lo else None
-                state["bounds"] = _union_bounds(volume, [f for f in ffds if f is not None])
+                state.update(_shared_state(self.read(anim.input), ffds, anim.options))
             return state
 
         common = {
@@ -416,6 +433,7 @@ class _Runner:
         if anim.direct is not None:
             common["direct"] = anim.direct.as_dict()
         frame_digests: list = []
+        pending: dict[int, tuple] = {}
         for n, (t, ffd) in enumerate(zip(times, ffds, strict=True)):
             outputs = [p for p in (anim.frame_output(n), anim.frame_render(n)) if p is not None]
 
@@ -438,41 +456,37 @@ class _Runner:
             def work(n=n, ffd=ffd, outputs=outputs):
                 self.frame(anim, shared(), n, ffd, outputs)
 
-            self.unit(names[n], outputs, [anim.input], digest, work)
+            if self.scheduler is None:
+                self.unit(names[n], outputs, [anim.input], digest, work)
+            else:  # on the cluster, below: here only what is missing
+                key = self.begin(names[n], outputs, [anim.input], digest)
+                if key is not None:
+                    pending[n] = (ffd, outputs, key)
+        if pending:
+            self.run_on_cluster(anim, shared(), names, pending)
         if anim.video_path() is not None:
             self.run_video(anim, frame_digests)
 
     def frame(self, anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path]) -> None:
-        """Write frame `n`: its direct render, and its warped volume and render."""
-        from ..io.volume_io import write_volume
+        """Write frame `n` here (`write_frame`) and count its warp."""
+        voxels, seconds = write_frame(anim, s, n, ffd, outputs, self.device)
+        self.summary.voxels += voxels
+        self.summary.warp_seconds += seconds
 
-        if anim.direct is not None:
-            from .anim_render import render_frame
+    def run_on_cluster(self, anim: AnimationJob, s: dict, names: list, pending: dict) -> None:
+        """The frames `pending` (`n: (deformation, outputs, digest)`) as tasks on the
+        cluster; each is recorded as it finishes."""
+        from .anim_dask import run_frames
 
-            camera = anim.direct.camera(s["bounds"], n, anim.frames)
-            render_frame(anim.direct, s["volume"], ffd, camera, outputs[-1], s["clim"], self.device)
-        if anim.output is None:
-            return
-        out, _ = self.warp(s["volume"], ffd, anim.options, like=s["grid"])
-        write_volume(outputs[0], out)
-        if anim.render:
-            from ..core.chain import MAP_TYPES
-            from ..core.grid import Grid
-            from ..engine.warp import resolve
-            from .render import render_volume
+        def done(n, result, exc):
+            _, outputs, key = pending[n]
+            if result is not None:
+                self.summary.voxels += result[0]
+                self.summary.warp_seconds += result[1]
+            self.end(names[n], outputs, key, exc)
 
-            net = None  # a chain has no single net (or lattice) to draw
-            if anim.render_net and anim.render_style != "mip":
-                net = resolve(ffd, Grid.of(s["volume"]))
-                net = net if isinstance(net, MAP_TYPES) else None
-            render_volume(
-                out,
-                outputs[1],
-                ffd=net,
-                style=anim.render_style,
-                window_size=anim.render_size,
-                clim=s["clim"],
-            )
+        frames = [(n, ffd, outputs) for n, (ffd, outputs, _) in sorted(pending.items())]
+        run_frames(self.client(), anim, s, frames, self.device, done)
 
     def run_video(self, anim: AnimationJob, frame_digests: list) -> None:
         """The render table's MP4 from the frames, once all of them are written."""
@@ -498,6 +512,53 @@ class _Runner:
         return [f"{anim.name} frame {n} (t={t:g})" for n, t in enumerate(anim.times())]
 
 
+def write_frame(
+    anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path], device=None
+) -> tuple[int, float]:
+    """Write frame `n` of `anim` (here, or in a Dask worker: `anim_dask`): its direct
+    render, and its warped volume and render; `s` holds the input `volume`, the common
+    `grid`, `clim` and `bounds`. Returns the output voxels warped and the warp's seconds."""
+    from ..engine.warp import WarpStats, warp_volume
+    from ..io.volume_io import write_volume
+
+    if anim.direct is not None:
+        from .anim_render import render_frame
+
+        camera = anim.direct.camera(s["bounds"], n, anim.frames)
+        render_frame(anim.direct, s["volume"], ffd, camera, outputs[-1], s["clim"], device)
+    if anim.output is None:
+        return 0, 0.0
+    stats = WarpStats()
+    out = warp_volume(
+        s["volume"],
+        ffd,
+        **anim.options.warp_options(),
+        device=device,
+        stats=stats,
+        like=s["grid"],
+    )
+    write_volume(outputs[0], out)
+    if anim.render:
+        from ..core.chain import MAP_TYPES
+        from ..core.grid import Grid
+        from ..engine.warp import resolve
+        from .render import render_volume
+
+        net = None  # a chain has no single net (or lattice) to draw
+        if anim.render_net and anim.render_style != "mip":
+            net = resolve(ffd, Grid.of(s["volume"]))
+            net = net if isinstance(net, MAP_TYPES) else None
+        render_volume(
+            out,
+            outputs[1],
+            ffd=net,
+            style=anim.render_style,
+            window_size=anim.render_size,
+            clim=s["clim"],
+        )
+    return int(np.prod(out.shape)), stats.total_seconds
+
+
 class _Union:
     """The union of several deformations, where only `bounds(direction)` is needed."""
 
@@ -507,6 +568,36 @@ class _Union:
     def bounds(self, direction=None):
         boxes = [m.bounds(direction) for m in self.maps]
         return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
+
+
+def _interpolate(keys: list, times) -> tuple[list, list[str | None]]:
+    """Every frame's deformation (None where it fails) and its error (None where not)."""
+    from ..core.keyframes import KeyframeError, frame_at
+
+    ffds: list = []
+    errors: list[str | None] = []
+    for t in times:
+        try:
+            ffds.append(frame_at(keys, t))
+            errors.append(None)
+        except KeyframeError as exc:
+            ffds.append(None)
+            errors.append(str(exc))
+    return ffds, errors
+
+
+def _shared_state(volume, ffds: list, options: WarpOptions) -> dict:
+    """What every frame of an animation uses: the input `volume`, the common output
+    `grid`, the render range `clim` (the input's) and the camera's `bounds`."""
+    ffds = [f for f in ffds if f is not None]
+    data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
+    lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
+    return {
+        "volume": volume,
+        "grid": _union_grid(volume, ffds, options),
+        "clim": (lo, hi) if hi > lo else None,
+        "bounds": _union_bounds(volume, ffds),
+    }
 
 
 def _union_bounds(volume, ffds: list):
@@ -535,7 +626,13 @@ def _union_grid(volume, ffds: list, options: WarpOptions):
 
 
 def run_batch(
-    jobs_path: str | os.PathLike, *, device=None, quiet: bool = False, allow_outside: bool = False
+    jobs_path: str | os.PathLike,
+    *,
+    device=None,
+    quiet: bool = False,
+    allow_outside: bool = False,
+    scheduler=None,
+    n_workers: int | None = None,
 ) -> BatchSummary:
     """Run every job (and the animation) of a jobs file; return the summary.
 
@@ -543,21 +640,41 @@ def run_batch(
     `BatchSummary.failed` and the others still run. Jobs whose outputs the manifest shows
     complete and up to date are skipped. `device` picks the OpenCL device (see
     `birffd_cl.engine.opencl.get_runtime`); one context serves the whole batch.
+
+    `scheduler` ("local", a scheduler address or a `distributed.Client`; default the
+    render table's `scheduler`) renders the animation's frames on that Dask cluster, one
+    task per frame (`birffd_cl.apps.anim_dask`), `n_workers` (default the table's
+    `workers`, 2) the processes of a local one. A scheduler address is connected before
+    any job runs: one that cannot be reached raises `RenderClusterError`, nothing written.
     """
     t0 = time.perf_counter()
     jobs = load_jobs(jobs_path)
     runner = _Runner(jobs, device, quiet, allow_outside)
     anim = jobs.animation
+    direct = anim.direct if anim is not None else None
+    if scheduler is not None and direct is None:
+        raise BatchFileError(
+            f"{jobs.path}: a Dask scheduler renders an animation's frames, and this jobs "
+            "file has no [animation.render] table"
+        )
+    if direct is not None:
+        runner.scheduler = scheduler if scheduler is not None else direct.scheduler
+        runner.n_workers = n_workers or direct.workers
     total = len(jobs.jobs) + (anim.frames + (anim.video_path() is not None) if anim else 0)
     from tqdm import tqdm
 
-    with tqdm(
-        total=total,
-        unit="job",
-        disable=quiet,
-        file=sys.stderr,
-        desc=f"birffd batch {jobs.path.name}",
-    ) as bar:
+    with (
+        runner.stack,
+        tqdm(
+            total=total,
+            unit="job",
+            disable=quiet,
+            file=sys.stderr,
+            desc=f"birffd batch {jobs.path.name}",
+        ) as bar,
+    ):
+        if runner.scheduler not in (None, "local"):
+            runner.client()  # an unreachable scheduler stops the batch before any write
         runner.bar = bar
         for job in jobs.jobs:
             runner.run_job(job)

@@ -31,9 +31,15 @@ def cmd_batch(args) -> int:
       output = "out/head_fig2.nii.gz"
       jacobian = "out/head_fig2_jac.nii.gz"
 
+    An animation with a render table renders its frames on a Dask cluster with
+    --scheduler (or the table's scheduler field), one task per frame; the workers
+    write the images, so they need the jobs file's directory at the same path.
+
     examples:
       birffd batch jobs.toml
       birffd batch jobs.json --quiet --device 0:0
+      birffd batch spin.toml --scheduler tcp://10.0.0.5:8786
+      birffd batch spin.toml --scheduler local --workers 4
     """
     import importlib
 
@@ -47,9 +53,14 @@ def cmd_batch(args) -> int:
         ) from None
     try:
         summary = batch.run_batch(
-            args.jobs, device=args.device, quiet=quiet(args), allow_outside=args.allow_outside
+            args.jobs,
+            device=args.device,
+            quiet=quiet(args),
+            allow_outside=args.allow_outside,
+            scheduler=args.scheduler,
+            n_workers=args.workers,
         )
-    except batch.BatchFileError as exc:
+    except (batch.BatchFileError, batch.RenderClusterError) as exc:
         raise UserError(error_text(exc)) from None
     if not quiet(args):
         print(summary)
@@ -61,7 +72,43 @@ def add_batch(sub) -> None:
     p.add_argument("jobs", metavar="JOBS", help="jobs file")
     add_device(p)
     add_flag(p, "--allow-outside", "allow outputs outside the jobs file's directory")
+    p.add_argument(
+        "--scheduler",
+        type=_scheduler,
+        metavar="ADDRESS|local",
+        help="render the animation's frames on this Dask cluster (a scheduler address, or "
+        "'local': a LocalCluster here); default the render table's scheduler, else here",
+    )
+    p.add_argument(
+        "--workers",
+        type=_workers,
+        metavar="N",
+        help="workers of a local cluster (default the render table's workers, 2)",
+    )
     add_quiet(p)
+
+
+def _scheduler(text: str) -> str:
+    import argparse
+
+    from .anim_dask import scheduler_problem
+
+    problem = scheduler_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+def _workers(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
 
 
 # ------------------------------------------------------------------------------------ bench

@@ -1,0 +1,123 @@
+"""An animation's frames spread over a Dask cluster: one task per frame.
+
+The cluster is named as `birffd warp --scheduler` names one (`dask_cluster._client`, the
+same client handling): "local" starts a LocalCluster of `workers` processes here, an
+address (``tcp://HOST:PORT``) or a `distributed.Client` uses that cluster. Every worker
+gets its own PoCL kernel cache (`dask_worker.PoclCachePlugin`); workers are separate
+processes (spawned, or `dask worker` processes), so PoCL is never used after a fork.
+
+The client does everything but the frames: it validates the jobs file, interpolates the
+keyframes, decides from the manifest which frames are missing or out of date, and records
+each frame in the manifest when its task reports it done. The input volume is sent to
+the cluster once (`scatter`); each task gets its frame's index, deformation and output
+paths, ray-marches the frame (`batch.write_frame`, the serial path's own code, so frames
+are bitwise those of a serial run) and writes its files atomically. Workers therefore
+need the jobs file's directory at the same path (a shared file system), as `warp_zarr`'s
+workers need the Zarr output.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ..core.errors import HintedError
+
+
+def scheduler_problem(text: str) -> str | None:
+    """What is wrong with `text` as a cluster's name ("local" or a scheduler address such
+    as tcp://10.0.0.5:8786, as `birffd warp --scheduler`), None when nothing is."""
+    if text in ("synchronous", "threads"):
+        return f"{text!r} is not a cluster; give 'local' or a scheduler address"
+    if text != "local" and ":" not in text:
+        return f"expected 'local' or a scheduler address (tcp://HOST:PORT), got {text!r}"
+    return None
+
+
+class RenderClusterError(HintedError, RuntimeError):
+    """The Dask cluster named for an animation's frames cannot be reached; the batch
+    stopped before writing anything."""
+
+
+def open_cluster(
+    stack: contextlib.ExitStack, scheduler: Any, n_workers: int
+) -> Any:  # distributed.Client
+    """A `distributed.Client` for `scheduler` ("local", an address or a `Client`), closed
+    with `stack`; raises `RenderClusterError` when the scheduler cannot be reached."""
+    from .dask_cluster import _client
+
+    try:
+        client = stack.enter_context(_client(scheduler, n_workers, "auto"))
+    except (OSError, TimeoutError) as exc:  # distributed: "Timed out trying to connect"
+        raise RenderClusterError(
+            f"cannot reach the Dask scheduler {scheduler} ({exc}); nothing was written",
+            hint="start it (dask scheduler; dask worker ADDRESS), correct the address, "
+            "or use scheduler='local'",
+            cli_hint="start it (dask scheduler; dask worker ADDRESS), correct the address, "
+            "or use --scheduler local",
+        ) from None
+    if client is None:  # pragma: no cover - parse_render refuses dask's local schedulers
+        raise RenderClusterError(f"{scheduler!r} is not a Dask cluster")
+    return client
+
+
+def frame_task(
+    anim: Any, volume: Any, shared: dict, n: int, ffd: Any, outputs: list[Path], device: Any
+) -> tuple[int, float]:
+    """On a worker: frame `n`'s files (`batch.write_frame`); returns the output voxels
+    warped and the warp's seconds."""
+    from .batch import write_frame
+
+    return write_frame(anim, {**shared, "volume": volume}, n, ffd, outputs, device)
+
+
+def run_frames(
+    client: Any,
+    anim: Any,
+    state: dict,
+    frames: list[tuple[int, Any, list[Path]]],
+    device: Any,
+    done: Callable[[int, tuple[int, float] | None, BaseException | None], None],
+) -> None:
+    """Frames `(n, deformation, outputs)` as tasks on `client`'s cluster; `done(n, result,
+    error)` is called here as each one finishes (or fails, or is lost with its cluster)."""
+    from distributed import as_completed
+
+    run = uuid.uuid4().hex[:16]  # this run's keys only
+    volume = client.scatter(state["volume"], hash=False)
+    shared = {k: v for k, v in state.items() if k != "volume"}
+    futures = {
+        client.submit(
+            frame_task,
+            anim,
+            volume,
+            shared,
+            n,
+            ffd,
+            outputs,
+            device,
+            pure=False,
+            key=f"birffd-frame-{run}-{n}",
+        ): n
+        for n, ffd, outputs in frames
+    }
+    finished: set[int] = set()
+    try:
+        # this client's loop, as in dask_cluster: not default_client()'s
+        for fut in as_completed(list(futures), loop=client.loop):
+            n = futures[fut]
+            finished.add(n)
+            if fut.status == "finished":
+                done(n, fut.result(), None)
+            else:
+                done(n, None, fut.exception())
+    except Exception as exc:  # the cluster went away: every frame not reported fails
+        client.cancel(list(futures))
+        for n in futures.values():
+            if n not in finished:
+                done(n, None, exc)
+    finally:
+        client.cancel([volume])
