@@ -663,23 +663,21 @@ def run_batch(
     total = len(jobs.jobs) + (anim.frames + (anim.video_path() is not None) if anim else 0)
     from tqdm import tqdm
 
-    with (
-        runner.stack,
-        tqdm(
+    with runner.stack:
+        if runner.scheduler not in (None, "local"):
+            runner.client()  # an unreachable scheduler stops the batch before any write
+        with tqdm(
             total=total,
             unit="job",
             disable=quiet,
             file=sys.stderr,
             desc=f"birffd batch {jobs.path.name}",
-        ) as bar,
-    ):
-        if runner.scheduler not in (None, "local"):
-            runner.client()  # an unreachable scheduler stops the batch before any write
-        runner.bar = bar
-        for job in jobs.jobs:
-            runner.run_job(job)
-        if jobs.animation is not None:
-            runner.run_animation(jobs.animation)
+        ) as bar:
+            runner.bar = bar
+            for job in jobs.jobs:
+                runner.run_job(job)
+            if jobs.animation is not None:
+                runner.run_animation(jobs.animation)
     runner.bar = None
     summary = runner.summary
     summary.seconds = time.perf_counter() - t0
