@@ -580,14 +580,16 @@ def test_batch_exit_codes(monkeypatch, capsys, tmp_path):
 
     calls = []
 
-    def fake(jobs, *, device=None, quiet=False, allow_outside=False, failed=()):
-        calls.append((jobs, device, quiet, allow_outside))
+    def fake(jobs, *, device=None, quiet=False, allow_outside=False, failed=(), **cluster):
+        calls.append((jobs, device, quiet, allow_outside, cluster))
         return Summary(list(failed))
 
     monkeypatch.setattr(batch, "run_batch", fake)
     rc, out, _ = cli(capsys, "batch", bad, "--device", "0:0", "--allow-outside")
     assert rc == 0 and "2 ok" in out
-    assert calls[-1] == (str(bad), "0:0", False, True)
+    assert calls[-1] == (str(bad), "0:0", False, True, {"scheduler": None, "n_workers": None})
+    rc, _, _ = cli(capsys, "batch", bad, "--scheduler", "tcp://h:8786", "--workers", "3")
+    assert rc == 0 and calls[-1][4] == {"scheduler": "tcp://h:8786", "n_workers": 3}
     monkeypatch.setattr(batch, "run_batch", lambda jobs, **kw: fake(jobs, **kw, failed=["x"]))
     rc, _, _ = cli(capsys, "batch", bad, "--quiet")
     assert rc == 1 and calls[-1][2] is True

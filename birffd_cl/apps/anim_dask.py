@@ -22,9 +22,16 @@ import contextlib
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..core.errors import HintedError
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+    from ..core.hints import Deformation, DeviceLike
+    from ..io.volume import Volume
+    from .jobs import AnimationJob
 
 
 def scheduler_problem(text: str) -> str | None:
@@ -42,9 +49,7 @@ class RenderClusterError(HintedError, RuntimeError):
     stopped before writing anything."""
 
 
-def open_cluster(
-    stack: contextlib.ExitStack, scheduler: Any, n_workers: int
-) -> Any:  # distributed.Client
+def open_cluster(stack: contextlib.ExitStack, scheduler: str | Client, n_workers: int) -> Client:
     """A `distributed.Client` for `scheduler` ("local", an address or a `Client`), closed
     with `stack`; raises `RenderClusterError` when the scheduler cannot be reached."""
     from .dask_cluster import _client
@@ -65,7 +70,13 @@ def open_cluster(
 
 
 def frame_task(
-    anim: Any, volume: Any, shared: dict, n: int, ffd: Any, outputs: list[Path], device: Any
+    anim: AnimationJob,
+    volume: Volume,
+    shared: dict[str, Any],
+    n: int,
+    ffd: Deformation,
+    outputs: list[Path],
+    device: DeviceLike | None,
 ) -> tuple[int, float]:
     """On a worker: frame `n`'s files (`batch.write_frame`); returns the output voxels
     warped and the warp's seconds."""
@@ -75,11 +86,11 @@ def frame_task(
 
 
 def run_frames(
-    client: Any,
-    anim: Any,
-    state: dict,
-    frames: list[tuple[int, Any, list[Path]]],
-    device: Any,
+    client: Client,
+    anim: AnimationJob,
+    state: dict[str, Any],
+    frames: list[tuple[int, Deformation, list[Path]]],
+    device: DeviceLike | None,
     done: Callable[[int, tuple[int, float] | None, BaseException | None], None],
 ) -> None:
     """Frames `(n, deformation, outputs)` as tasks on `client`'s cluster; `done(n, result,

@@ -13,6 +13,10 @@ output written, the hash of what produced it (job options, the input's size and 
 the lattice files' contents, the package version) and the output's size and mtime after
 its atomic write. A rerun skips a job (or frame) whose outputs all exist with matching
 entries and redoes the rest.
+
+An animation's render table can put its frames on a Dask cluster (`scheduler`, or
+`run_batch(scheduler=...)`): `birffd_cl.apps.anim_dask`, one task per frame, each frame
+written by its worker (`write_frame`, the code of the serial path) and recorded here.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -41,6 +45,11 @@ from .jobs import (
     load_jobs,
     run_warp_job,
 )
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+    from ..core.hints import Deformation, DeviceLike
 
 __all__ = [
     "MANIFEST_NAME",
@@ -513,7 +522,12 @@ class _Runner:
 
 
 def write_frame(
-    anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path], device=None
+    anim: AnimationJob,
+    s: dict[str, Any],
+    n: int,
+    ffd: Deformation,
+    outputs: list[Path],
+    device: DeviceLike | None = None,
 ) -> tuple[int, float]:
     """Write frame `n` of `anim` (here, or in a Dask worker: `anim_dask`): its direct
     render, and its warped volume and render; `s` holds the input `volume`, the common
@@ -631,7 +645,7 @@ def run_batch(
     device=None,
     quiet: bool = False,
     allow_outside: bool = False,
-    scheduler=None,
+    scheduler: str | Client | None = None,
     n_workers: int | None = None,
 ) -> BatchSummary:
     """Run every job (and the animation) of a jobs file; return the summary.

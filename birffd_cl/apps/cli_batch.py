@@ -22,7 +22,11 @@ def cmd_batch(args) -> int:
     Run the warp jobs (and keyframed animation) of a JSON or TOML jobs file; relative
     paths are relative to the file, outputs must stay in its directory, and jobs whose
     outputs are up to date are skipped. Exit status 1 if any job failed, 2 for a bad
-    jobs file.
+    jobs file or an unreachable Dask scheduler.
+
+    An animation with a render table renders its frames on a Dask cluster with
+    --scheduler (or the table's scheduler field), one task per frame; the workers
+    write the images, so they need the jobs file's directory at the same path.
 
     example jobs.toml:
       [[jobs]]
@@ -30,10 +34,6 @@ def cmd_batch(args) -> int:
       lattice = "figure2"
       output = "out/head_fig2.nii.gz"
       jacobian = "out/head_fig2_jac.nii.gz"
-
-    An animation with a render table renders its frames on a Dask cluster with
-    --scheduler (or the table's scheduler field), one task per frame; the workers
-    write the images, so they need the jobs file's directory at the same path.
 
     examples:
       birffd batch jobs.toml

@@ -33,7 +33,8 @@ animation, or both::
     # optional too: order, mode, cval, output_shape, output_spacing, backend, dtype,
     # mass_preserving, render_net (draw the control net, default true), name
     # Or `[animation.render]`, a table (`birffd_cl.apps.anim_render`): every frame
-    # ray-marched through its deformation; then `output` is optional (no volumes written).
+    # ray-marched through its deformation (net drawn over with `net = true`, on a Dask
+    # cluster with `scheduler`: `anim_dask`); then `output` is optional (no volumes written).
 
 `load_jobs` validates it (every error a `BatchFileError` naming the file and the field)
 and resolves relative paths against the file's directory; `birffd_cl.apps.batch` runs it.
