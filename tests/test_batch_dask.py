@@ -159,3 +159,55 @@ def test_local_cluster_from_the_command_line(scene):  # noqa: F811
     assert main(["batch", str(jobs), "--scheduler", "local", "--workers", "2", "-q"]) == 0
     for got, want in zip(images(root, "l/%02d.exr"), images(root, "s/%02d.exr"), strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+def test_scheduler_lost_mid_run(scene, tmp_path):  # noqa: F811
+    """Half the frames are written; on the cluster the rest queue behind a long task on
+    the only worker, then the scheduler dies: those frames fail naming the lost cluster,
+    the written ones are kept, and a rerun (here, serially) renders only the failed ones."""
+    import os
+    import signal
+    import threading
+    import time
+
+    root, _, _ = scene
+    frames = 6
+    doc = animation({**RENDER, "images": "f/%02d.exr"})
+    doc["animation"]["frames"] = frames
+    jobs = write_jobs(root, doc)
+    assert len(run_batch(jobs, quiet=True).ok) == frames
+    for n in range(3, frames):
+        (root / f"f/{n:02d}.exr").unlink()
+    kept = {n: (root / f"f/{n:02d}.exr").read_bytes() for n in range(3)}
+    with process_cluster(tmp_path / "cluster", 1) as (cl, client):
+        busy = client.submit(time.sleep, 300, pure=False)  # the worker's only thread
+        doc["animation"]["render"]["scheduler"] = cl.address
+        result = {}
+
+        def run():
+            result["summary"] = run_batch(write_jobs(root, doc), quiet=True)
+
+        thread = threading.Thread(target=run)
+        thread.start()
+        deadline = time.monotonic() + 60
+
+        def queued(dask_scheduler) -> int:  # by value: the scheduler cannot import tests
+            return sum("birffd-frame" in str(key) for key in dask_scheduler.tasks)
+
+        while client.run_on_scheduler(queued) < frames - 3:
+            assert thread.is_alive() and time.monotonic() < deadline, result
+            time.sleep(0.01)
+        assert not busy.done()
+        os.killpg(cl.procs[0].pid, signal.SIGKILL)  # the scheduler
+        thread.join(120)
+    assert not thread.is_alive()
+    summary = result["summary"]
+    names = [f"animation frame {n} (t={t:g})" for n, t in enumerate(np.linspace(0, 1, frames))]
+    assert summary.skipped == names[:3] and summary.ok == []
+    assert [name for name, _ in summary.failed] == names[3:]
+    assert all("lost" in msg or "cluster failed" in msg for _, msg in summary.failed)
+    assert {n: (root / f"f/{n:02d}.exr").read_bytes() for n in range(3)} == kept
+    assert not (root / "f/03.exr").exists()
+    del doc["animation"]["render"]["scheduler"]
+    again = run_batch(write_jobs(root, doc), quiet=True)
+    assert again.ok == names[3:] and again.skipped == names[:3]

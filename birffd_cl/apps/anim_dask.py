@@ -98,37 +98,53 @@ def run_frames(
     from distributed import as_completed
 
     run = uuid.uuid4().hex[:16]  # this run's keys only
-    volume = client.scatter(state["volume"], hash=False)
     shared = {k: v for k, v in state.items() if k != "volume"}
-    futures = {
-        client.submit(
-            frame_task,
-            anim,
-            volume,
-            shared,
-            n,
-            ffd,
-            outputs,
-            device,
-            pure=False,
-            key=f"birffd-frame-{run}-{n}",
-        ): n
-        for n, ffd, outputs in frames
-    }
+    futures: dict = {}
     finished: set[int] = set()
     try:
+        volume = client.scatter(state["volume"], hash=False)
+        for n, ffd, outputs in frames:
+            fut = client.submit(
+                frame_task,
+                anim,
+                volume,
+                shared,
+                n,
+                ffd,
+                outputs,
+                device,
+                pure=False,
+                key=f"birffd-frame-{run}-{n}",
+            )
+            futures[fut] = n
         # this client's loop, as in dask_cluster: not default_client()'s
         for fut in as_completed(list(futures), loop=client.loop):
             n = futures[fut]
+            done(n, *_outcome(fut, n))
             finished.add(n)
-            if fut.status == "finished":
-                done(n, fut.result(), None)
-            else:
-                done(n, None, fut.exception())
     except Exception as exc:  # the cluster went away: every frame not reported fails
-        client.cancel(list(futures))
-        for n in futures.values():
+        with contextlib.suppress(Exception):
+            client.cancel(list(futures))
+        lost = RenderClusterError(
+            f"the Dask cluster failed ({type(exc).__name__}: {exc})",
+            hint="rerun to render the frames not written",
+        )
+        for n, _, _ in frames:
             if n not in finished:
-                done(n, None, exc)
-    finally:
-        client.cancel([volume])
+                done(n, None, lost)
+
+
+def _outcome(fut, n: int) -> tuple[tuple[int, float] | None, BaseException | None]:
+    """A finished future's result, or the error of one that failed or was lost."""
+    if fut.status == "finished":
+        return fut.result(), None
+    try:
+        error = fut.exception()
+    except Exception as exc:
+        error = exc
+    if error is None or "Cancelled" in type(error).__name__:
+        error = RenderClusterError(
+            f"frame {n}'s task was {fut.status}: its worker or the scheduler was lost",
+            hint="rerun to render the frames not written",
+        )
+    return None, error

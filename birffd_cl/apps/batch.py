@@ -258,6 +258,7 @@ def _message(exc: BaseException) -> str:
         LatticeFileError,
         NotBirationalError,
         BatchFileError,
+        RenderClusterError,
         FileNotFoundError,
     )
     text = str(exc) or type(exc).__name__
@@ -489,7 +490,14 @@ class _Runner:
 
         def done(n, result, exc):
             _, outputs, key = pending[n]
-            if result is not None:
+            missing = [p for p in outputs if _signature(p) is None]
+            if exc is None and missing:
+                exc = RenderClusterError(
+                    f"{missing[0]}: its worker wrote it, but it is not here",
+                    hint="workers need the jobs file's directory at the same path "
+                    "(a shared file system)",
+                )
+            if exc is None:
                 self.summary.voxels += result[0]
                 self.summary.warp_seconds += result[1]
             self.end(names[n], outputs, key, exc)
