@@ -205,9 +205,31 @@ def test_scheduler_lost_mid_run(scene, tmp_path):  # noqa: F811
     names = [f"animation frame {n} (t={t:g})" for n, t in enumerate(np.linspace(0, 1, frames))]
     assert summary.skipped == names[:3] and summary.ok == []
     assert [name for name, _ in summary.failed] == names[3:]
-    assert all("lost" in msg or "cluster failed" in msg for _, msg in summary.failed)
+    lost = ("its worker or the scheduler was lost", "the Dask cluster failed")
+    assert all(any(text in msg for text in lost) for _, msg in summary.failed), summary.failed
     assert {n: (root / f"f/{n:02d}.exr").read_bytes() for n in range(3)} == kept
     assert not (root / "f/03.exr").exists()
     del doc["animation"]["render"]["scheduler"]
     again = run_batch(write_jobs(root, doc), quiet=True)
     assert again.ok == names[3:] and again.skipped == names[:3]
+
+
+def test_frames_reported_but_not_here(scene, monkeypatch):  # noqa: F811
+    """Workers without the jobs file's directory (no shared file system) report frames
+    written that the client cannot see: each fails saying so, none is recorded. (The
+    cluster is stood in for: workers that write elsewhere cannot be made on one host.)"""
+    from birffd_cl.apps import anim_dask
+
+    root, _, _ = scene
+    monkeypatch.setattr(anim_dask, "open_cluster", lambda stack, scheduler, n: "client")
+
+    def elsewhere(client, anim, state, frames, device, done):
+        for n, _, _ in frames:
+            done(n, (0, 0.0), None)
+
+    monkeypatch.setattr(anim_dask, "run_frames", elsewhere)
+    jobs = write_jobs(root, animation({**RENDER, "scheduler": "local"}))
+    summary = run_batch(jobs, quiet=True)
+    assert summary.ok == [] and len(summary.failed) == FRAMES
+    assert all("need the jobs file's directory" in msg for _, msg in summary.failed)
+    assert not (root / ".birffd-batch.json").exists()
