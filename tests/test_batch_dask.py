@@ -233,3 +233,14 @@ def test_frames_reported_but_not_here(scene, monkeypatch):  # noqa: F811
     assert summary.ok == [] and len(summary.failed) == FRAMES
     assert all("need the jobs file's directory" in msg for _, msg in summary.failed)
     assert not (root / ".birffd-batch.json").exists()
+
+
+def test_unreadable_input_fails_the_frames(scene, cluster):  # noqa: F811
+    root, _, _ = scene
+    cl, _ = cluster
+    (root / "in.npy").write_bytes(b"not a volume")
+    jobs = write_jobs(root, animation({**RENDER, "scheduler": cl.address}))
+    summary = run_batch(jobs, quiet=True)
+    assert summary.ok == [] and len(summary.failed) == FRAMES
+    assert all("in.npy" in msg for _, msg in summary.failed), summary.failed
+    assert main(["batch", str(jobs), "-q"]) == 1

@@ -244,10 +244,6 @@ class BatchSummary:
 # --------------------------------------------------------------------------- running
 
 
-class _Skip(Exception):
-    pass
-
-
 def _message(exc: BaseException) -> str:
     from ..core.lattice import LatticeFileError
     from ..core.solver import NotBirationalError
@@ -473,7 +469,7 @@ class _Runner:
                 if key is not None:
                     pending[n] = (ffd, outputs, key)
         if pending:
-            self.run_on_cluster(anim, shared(), names, pending)
+            self.run_on_cluster(anim, shared, names, pending)
         if anim.video_path() is not None:
             self.run_video(anim, frame_digests)
 
@@ -483,10 +479,18 @@ class _Runner:
         self.summary.voxels += voxels
         self.summary.warp_seconds += seconds
 
-    def run_on_cluster(self, anim: AnimationJob, s: dict, names: list, pending: dict) -> None:
+    def run_on_cluster(self, anim: AnimationJob, shared, names: list, pending: dict) -> None:
         """The frames `pending` (`n: (deformation, outputs, digest)`) as tasks on the
-        cluster; each is recorded as it finishes."""
+        cluster (`shared()`: what they all use); each is recorded as it finishes."""
         from .anim_dask import run_frames
+
+        try:
+            state = shared()
+            client = self.client()
+        except Exception as exc:  # the input unreadable, a local cluster that cannot start
+            for n, (_, outputs, key) in pending.items():
+                self.end(names[n], outputs, key, exc)
+            return
 
         def done(n, result, exc):
             _, outputs, key = pending[n]
@@ -503,7 +507,7 @@ class _Runner:
             self.end(names[n], outputs, key, exc)
 
         frames = [(n, ffd, outputs) for n, (ffd, outputs, _) in sorted(pending.items())]
-        run_frames(self.client(), anim, s, frames, self.device, done)
+        run_frames(client, anim, state, frames, self.device, done)
 
     def run_video(self, anim: AnimationJob, frame_digests: list) -> None:
         """The render table's MP4 from the frames, once all of them are written."""
