@@ -128,6 +128,7 @@ def test_unreachable_scheduler(scene, capsys):  # noqa: F811
         err = capsys.readouterr().err
         assert err.startswith(f"birffd batch: error: cannot reach the Dask scheduler {address}")
         assert "Traceback" not in err and "--scheduler local" in err
+        assert "nothing was written" in err
         del doc["animation"]["render"]["scheduler"]
         plain = write_jobs(root, doc, "plain.json")
         assert main(["batch", str(plain), "--scheduler", address, "-q"]) == 2

@@ -45,8 +45,8 @@ def scheduler_problem(text: str) -> str | None:
 
 
 class RenderClusterError(HintedError, RuntimeError):
-    """The Dask cluster named for an animation's frames cannot be reached; the batch
-    stopped before writing anything."""
+    """The Dask cluster named for an animation's frames cannot be reached (an address is
+    connected before the batch writes anything), or a frame was lost with it."""
 
 
 def open_cluster(stack: contextlib.ExitStack, scheduler: str | Client, n_workers: int) -> Client:
@@ -57,8 +57,10 @@ def open_cluster(stack: contextlib.ExitStack, scheduler: str | Client, n_workers
     try:
         client = stack.enter_context(_client(scheduler, n_workers, "auto"))
     except (OSError, TimeoutError) as exc:  # distributed: "Timed out trying to connect"
+        first = isinstance(scheduler, str) and scheduler != "local"  # run_batch: up front
         raise RenderClusterError(
-            f"cannot reach the Dask scheduler {scheduler} ({exc}); nothing was written",
+            f"cannot reach the Dask scheduler {scheduler} ({exc})"
+            + ("; nothing was written" if first else ""),
             hint="start it (dask scheduler; dask worker ADDRESS), correct the address, "
             "or use scheduler='local'",
             cli_hint="start it (dask scheduler; dask worker ADDRESS), correct the address, "
