@@ -10,7 +10,7 @@ The client does everything but the frames: it validates the jobs file, interpola
 keyframes, decides from the manifest which frames are missing or out of date, and records
 each frame in the manifest when its task reports it done. The input volume is sent to
 the cluster once (`scatter`); each task gets its frame's index, deformation and output
-paths, ray-marches the frame (`batch.write_frame`, the serial path's own code, so frames
+paths, ray-marches the frame (`anim_frames.write_frame`, the serial path's own code, so frames
 are bitwise those of a serial run) and writes its files atomically. Workers therefore
 need the jobs file's directory at the same path (a shared file system), as `warp_zarr`'s
 workers need the Zarr output.
@@ -80,9 +80,9 @@ def frame_task(
     outputs: list[Path],
     device: DeviceLike | None,
 ) -> tuple[int, float]:
-    """On a worker: frame `n`'s files (`batch.write_frame`); returns the output voxels
+    """On a worker: frame `n`'s files (`anim_frames.write_frame`); returns the output voxels
     warped and the warp's seconds."""
-    from .batch import write_frame
+    from .anim_frames import write_frame
 
     return write_frame(anim, {**shared, "volume": volume}, n, ffd, outputs, device)
 
