@@ -186,6 +186,10 @@ def test_resume_after_a_worker_is_killed(cluster, volume, tmp_path):
     thread, result = in_thread(
         warp_zarr, input_path=path, output_path=out, ffd=ffd, chunks=6, scheduler=client
     )
+    # Stopped at the run's first block, the victim holds its queued blocks (a stopped worker
+    # answers no steal request), so the run cannot finish before the kill, however loaded.
+    wait_for(lambda: len(done_blocks(out)) >= 1 or not thread.is_alive(), what="a block")
+    os.kill(victim, signal.SIGSTOP)
     wait_for(lambda: len(done_blocks(out)) >= 10 or not thread.is_alive(), what="10 blocks")
     os.kill(victim, signal.SIGKILL)
     thread.join(RUN_TIMEOUT)
