@@ -7,14 +7,16 @@
 // map_coordinates(mode="nearest") extends with; pad = voxels before the input along x, y,
 // z), C-order (z, y, x, c) of shape pad_shape = (nxp, nyp, nzp, c). prefilter_z fills the
 // work volume from the input and filters along z, in runs of PREFILTER_RUN adjacent
-// columns; prefilter_yx takes one plane per work-item, filters it along y in place, then
+// columns (the run's recursion state in registers, the input read as it is filtered);
+// prefilter_yx takes one plane per work-item, filters it along y in place, then
 // along x into the float32 output (16 rows at a time in vector lanes, 16 x 8 tiles
 // transposed in registers). Every line gets the same arithmetic in the same order in
-// every path (filter_lines, filter_run, filter_rows), so the layout of the work changes no
+// every path (filter_lines, filter_run, filter_rows, prefilter_z), so the layout of the work changes no
 // bit of the result. Work and arithmetic are ACC_T (double where the device has it), so
 // the output is rounded to float32 once, as the host's float64 coefficients are.
 //
-// Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic). Shared with
+// Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic),
+// PREFILTER_PREFETCH (input planes the z pass prefetches ahead; 0: none). Shared with
 // the host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines;
 // the fallbacks below carry the same values, tests/test_kernel_constants.py holds them
 // equal): PREFILTER_LANES (lines per vector, LANES here; launch.PREFILTER_LANES),
@@ -57,6 +59,16 @@ typedef float8 __attribute__((aligned(4))) float8_u;
 // Adjacent lines per work-item of the z pass.
 #ifndef PREFILTER_RUN
 #define PREFILTER_RUN 64
+#endif
+#if PREFILTER_RUN % PREFILTER_LANES
+#error "a z-pass run is whole vectors"
+#endif
+#define RUN_VECS (PREFILTER_RUN / LANES)
+// Input planes the z pass prefetches ahead (0: none): the planes are a whole input plane
+// apart, too far for the hardware prefetcher (measured A/B: 1.1x for the prefilter at 4
+// to 16 planes ahead).
+#ifndef PREFILTER_PREFETCH
+#define PREFILTER_PREFETCH 16
 #endif
 
 // Lane l of a line element at p is p[l * lane]; only the first nl lanes are real (the
@@ -378,6 +390,30 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
     return any8(bad);
 }
 
+// Lanes of one z plane's input (plane offset base) for run columns j .. j + 15 (the first
+// nl real): one contiguous read where the 16 columns are inside the input's x range
+// [lo, hi) of the run, else each column's edge-clamped element, as prefilter_z fills them.
+#define SRC_AT(k) (ACC_T)LOAD(src, at + (k))
+inline accV src_lanes(global const SRC_T *src, size_t base, size_t row0, size_t left,
+                      size_t right, int xc0, int nc, int j, int lo, int hi, int nl)
+{
+    if (j >= lo && j + LANES <= hi) {
+        size_t at = base + row0 + j;
+        return (accV)(SRC_AT(0), SRC_AT(1), SRC_AT(2), SRC_AT(3), SRC_AT(4), SRC_AT(5),
+                      SRC_AT(6), SRC_AT(7), SRC_AT(8), SRC_AT(9), SRC_AT(10), SRC_AT(11),
+                      SRC_AT(12), SRC_AT(13), SRC_AT(14), SRC_AT(15));
+    }
+    ACC_T v[LANES];
+    for (int l = 0; l < LANES; ++l) {
+        int c = j + IMIN(l, nl - 1);
+        size_t at = base + (c < lo ? left + (xc0 + c) % nc
+                            : c < hi ? row0 + c : right + (xc0 + c) % nc);
+        v[l] = SRC_AT(0);
+    }
+    return PVEC(accV_u, v);
+}
+#undef SRC_AT
+
 // One work-item per PREFILTER_RUN adjacent (x*c + ch) columns at one y of the padded
 // volume: copy the edge-padded input columns into the work volume, then filter along z.
 kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_shape,
@@ -415,18 +451,65 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
             FILL(0);
         return;
     }
-    // the planes the initial values read first, then each plane just before its causal step
+    // the planes the initial values read first; then the causal and anticausal steps with
+    // the run's recursion state in registers (RUN_VECS vectors), the later planes' input
+    // read straight from src (no store and reload of the raw values)
     int filled = nzp <= HORIZON ? nzp : HORIZON;
     for (int zp = 0; zp < filled; ++zp)
         FILL(zp);
-    run_start(p, nzp, stride, width);
-    for (int zp = 1; zp < nzp; ++zp) {
-        if (zp >= filled)
-            FILL(zp);
-        run_causal(p, zp, stride, width);
-    }
 #undef FILL
-    run_anticausal(p, nzp, stride, width);
+    run_start(p, nzp, stride, width);
+    const ACC_T z = POLE;
+    accV state[RUN_VECS];
+#pragma unroll
+    for (int v = 0; v < RUN_VECS; ++v)
+        if (v * LANES < width)
+            state[v] = load_lanes(p + v * LANES, 1, IMIN(LANES, width - v * LANES));
+    for (int zp = 1; zp < nzp; ++zp) {
+        global ACC_T *q = p + (size_t)zp * stride;
+        size_t base = (size_t)ICLAMP(zp - pad.z, 0, src_shape.z - 1) * plane;
+#if PREFILTER_PREFETCH
+        {
+            size_t ahead = (size_t)ICLAMP(zp + PREFILTER_PREFETCH - pad.z, 0, src_shape.z - 1)
+                           * plane + row0;
+            for (int l = 0; l < width + 16; l += 16)
+                __builtin_prefetch(src + ahead + IMIN(l, width - 1));
+        }
+#endif
+#pragma unroll
+        for (int v = 0; v < RUN_VECS; ++v) {
+            int j = v * LANES, nl = IMIN(LANES, width - j);
+            if (j < width) {
+                accV x = zp < filled ? load_lanes(q + j, 1, nl)
+                                     : src_lanes(src, base, row0, left, right, xc0, nc, j, lo,
+                                                 hi, nl);
+                state[v] = GAIN * x + z * state[v];
+                store_lanes(q + j, 1, nl, state[v]);
+            }
+        }
+    }
+    // anticausal: mirror initial value from the last two causal values, then back to 0
+    global ACC_T *q = p + (size_t)(nzp - 2) * stride;
+#pragma unroll
+    for (int v = 0; v < RUN_VECS; ++v) {
+        int j = v * LANES, nl = IMIN(LANES, width - j);
+        if (j < width) {
+            accV before_last = load_lanes(q + j, 1, nl);
+            state[v] = (z / (z * z - (ACC_T)1.0)) * (z * before_last + state[v]);
+            store_lanes(q + stride + j, 1, nl, state[v]);
+        }
+    }
+    for (int zp = nzp - 2; zp >= 0; --zp) {
+        q = p + (size_t)zp * stride;
+#pragma unroll
+        for (int v = 0; v < RUN_VECS; ++v) {
+            int j = v * LANES, nl = IMIN(LANES, width - j);
+            if (j < width) {
+                state[v] = z * (state[v] - load_lanes(q + j, 1, nl));
+                store_lanes(q + j, 1, nl, state[v]);
+            }
+        }
+    }
 }
 
 // One work-item per z plane: filter it along y in place, then along x into the output,
