@@ -4,6 +4,8 @@ scaling in child processes."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -88,6 +90,24 @@ def test_quick_bench_reports_limits():
     assert all(v["e2e"]["x_identity"] > 0 for v in loc["nets"].values())
     assert sum("locality floor" in ln for ln in lines) == 2
     assert sum("gather probe" in ln for ln in lines) == len(limits.PROBES)
+
+
+def test_quick_bench_reports_order_ratio():
+    """With order 3 and limits, each case gets order 3 against order 1 per net (the
+    case's, tilted, identity), both clocks, and one printed line per net."""
+    lines = []
+    res = suite.run_bench(
+        (12,), (1, 3), ("float32",), nets=("figure3",), repeats=2, quick=True,
+        methods=("limits",), out=lines.append,
+    )  # fmt: skip
+    (rec,) = res["order_ratio"]
+    assert set(rec["nets"]) == {"figure3", "tilted", "identity"}
+    for entry in rec["nets"].values():
+        sec = entry["seconds"]
+        assert entry["x_order1"] == pytest.approx(sec["wall"]["1"] / sec["wall"]["3"])
+        assert entry["x_order1_cpu"] == pytest.approx(sec["cpu"]["1"] / sec["cpu"]["3"])
+    assert sum("order 3 / order 1" in ln for ln in lines) == 3
+    json.dumps(res["order_ratio"])  # goes into the results file
 
 
 def test_cu_scaling_sets_the_compute_units():

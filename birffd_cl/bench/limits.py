@@ -8,6 +8,7 @@
   the closed-form inverse, at the identity's locality, at a rotation's (input rows and
   planes crossed every voxel or two, as in a bend) and scattered (every gather a cache
   miss): Mvoxel/s and gathers/s of this CPU.
+- Order 3 against order 1 (`order_ratio`): the same warps, interleaved, per net.
 - Compute-unit scaling: order 1 and 3 end to end in child processes with
   `POCL_CPU_MAX_CU_COUNT` (and `POCL_MAX_PTHREAD_COUNT`) 1 and all, interleaved.
 """
@@ -184,6 +185,46 @@ def locality(run, case: Case) -> dict:
                 f"{entry['kernel']['x_identity']:.2f}x; {100 * entry['inside']:.0f}% of its "
                 "output voxels sample the input)"
             )
+    return rec
+
+
+ORDER_ROUNDS = 7
+"""Interleaved order 1 / order 3 pairs `order_ratio` times per net (2 in a quick bench)."""
+
+
+def order_ratio(run, case: Case) -> dict:
+    """Order 3 against order 1 end to end (`warp()`, float32, row variant) for the case's
+    net, `tilted_net` and the identity (`run` a `suite._Run`): after a warm-up, order 1 and
+    3 alternate `ORDER_ROUNDS` times; the ratio of the medians, of wall time and of the
+    process's CPU time (which other jobs' load disturbs less). Prints one line per net."""
+    nets = {case.net: case.ffd, "tilted": tilted_net(case), "identity": identity_net(case)}
+    rounds = 2 if run.quick else ORDER_ROUNDS
+    rec = {"net": case.net, "size": case.size, "load_before": os.getloadavg(), "nets": {}}
+    for name, ffd in nets.items():
+        jobs = {o: run_opencl(case, int(o), "float32", "row", deformation=ffd) for o in ("1", "3")}
+        clocks = {"wall": {o: [] for o in jobs}, "cpu": {o: [] for o in jobs}}
+        for job in jobs.values():
+            job()
+        for _ in range(rounds):
+            for o, job in jobs.items():
+                c, t = time.process_time(), time.perf_counter()
+                job()
+                clocks["wall"][o].append(time.perf_counter() - t)
+                clocks["cpu"][o].append(time.process_time() - c)
+        med = {k: {o: statistics.median(v[o]) for o in jobs} for k, v in clocks.items()}
+        entry = {
+            "seconds": med,
+            "x_order1": med["wall"]["1"] / med["wall"]["3"],
+            "x_order1_cpu": med["cpu"]["1"] / med["cpu"]["3"],
+            "order3_mvox_s": case.n_out / med["wall"]["3"] / 1e6,
+        }
+        rec["nets"][name] = entry
+        run.out(
+            f"# order 3 / order 1 {case.size}^3, {name} net, end to end, interleaved: "
+            f"{entry['x_order1']:.2f}x (cpu {entry['x_order1_cpu']:.2f}x; order 3 "
+            f"{entry['order3_mvox_s']:.0f} Mvoxel/s; load average {os.getloadavg()[0]:.2f})"
+        )
+    rec["load_after"] = os.getloadavg()
     return rec
 
 

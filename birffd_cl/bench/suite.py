@@ -13,7 +13,8 @@ One run measures, on the same input data and the same output grid per net and si
 - VTK: `vtkImageReslice` through the inverse of a `vtkGridTransform` sampled from φ;
 - a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor);
 - the limits of this machine (`birffd_cl.bench.limits`): the locality floor (the
-  identity net on the same grid as a bend), the gather probe, and (`--methods cores`)
+  identity net on the same grid as a bend), the gather probe, order 3 against order 1
+  (interleaved, when the orders include 3), and (`--methods cores`)
   the speed-up from 1 compute unit to all;
 - 4x4x4 lattices of birational cells (a plane and a column lattice) on each case's box,
   against the single-cell map on the same grid and numpy + scipy on the same lattice
@@ -51,7 +52,7 @@ from .lattices import (
     print_lattice_rows,
     run_lattice_scipy,
 )
-from .limits import PROBE_EDGE, cu_scaling, locality, probe_rows
+from .limits import PROBE_EDGE, cu_scaling, locality, order_ratio, probe_rows
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, SLOW_SECONDS, Timing, environment, timed
 from .plot import plot_results
 from .report import (
@@ -364,6 +365,13 @@ class _Run:
             self.results["workgroup_sweep"].extend(workgroup_sweep(self.rt, case, self.repeats))
 
 
+def _limits(run: _Run, case: Case, orders, results: dict) -> None:
+    """The locality floor of `case`, and order 3 against order 1 when `orders` has 3."""
+    results["locality"].append(locality(run, case))
+    if 3 in orders:
+        results["order_ratio"].append(order_ratio(run, case))
+
+
 def run_bench(
     sizes: Sequence[int] | str | None = DEFAULT_SIZES,
     orders: Sequence[int] | str | None = DEFAULT_ORDERS,
@@ -438,6 +446,7 @@ def run_bench(
         "gather_probe": [],
         "locality": [],
         "cu_scaling": [],
+        "order_ratio": [],
         "skipped": [],
     }
     run = _Run(
@@ -470,7 +479,7 @@ def run_bench(
                     out(format_row(row))
             results["rows"].extend(rows)
             if "limits" in methods:
-                results["locality"].append(locality(run, case))
+                _limits(run, case, orders, results)
             if "lattices" in methods:
                 lattice_rows = run.lattices(case)
                 print_lattice_rows(lattice_rows, out)

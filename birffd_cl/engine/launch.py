@@ -277,9 +277,7 @@ def launch_lattice_points(
     return dst
 
 
-def cubic_coefficients(
-    rt: Runtime, data: np.ndarray, pad=CUBIC_PAD, fp64: bool | None = None
-) -> tuple[np.ndarray, bool]:
+def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
     x_hi))` as for `numpy.pad`.
@@ -299,7 +297,7 @@ def cubic_coefficients(
         np.float32,
     )
     nzp, nyp, nxp = out.shape[:3]
-    fp64 = bool(rt.device.double_fp_config) if fp64 is None else fp64 and bool(rt.device.double_fp_config)
+    fp64 = bool(rt.device.double_fp_config)
     defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
