@@ -107,7 +107,7 @@ def scaling(doc: dict, methods=("opencl row end to end", "opencl row kernel only
 
 def limits(doc: dict) -> str:
     """The machine-limit tables (`birffd bench --methods ...,limits,cores`): the locality
-    floor, the gather probe and the compute-unit scaling."""
+    floor, order 3 against order 1, the gather probe and the compute-unit scaling."""
     lines = [
         "| input | output | net | inside | end to end, median Mvoxel/s | × identity | "
         "kernel only × identity |",
@@ -133,7 +133,18 @@ def limits(doc: dict) -> str:
         for rec in doc.get("cu_scaling", [])
         for order, s in rec["speedup"].items()
     ]
+    ratios = [
+        f"| {rec['size']}³ | {rec['net']} | {name} | {v['x_order1']:.2f} | "
+        f"{v['x_order1_cpu']:.2f} | {_fmt(v['order3_mvox_s'], 0)} | "
+        f"{rec['load_before'][0]:.2f}–{rec['load_after'][0]:.2f} |"
+        for rec in doc.get("order_ratio", [])
+        for name, v in rec["nets"].items()
+    ]
     for header, rows in (
+        (
+            "| size | case | net | order 3 ÷ order 1 | (cpu) | order 3 Mvoxel/s | load average |",
+            ratios,
+        ),
         (
             "| gather probe pattern | brick | edge | median Mvoxel/s | best | "
             "best G gathers/s | × identity (median) |",
