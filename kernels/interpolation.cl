@@ -216,6 +216,21 @@ inline void sample_cubic(global const SRC_T *src, const src_geometry *g, float3 
     }
 }
 
+// floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
+// rounded up), and i clamped to [0, hi] (0 where hi < 0), in plain vector operations:
+// PoCL's vector floor, clamp and max are out-of-line calls (perf: 7% of the cubic kernel).
+inline int8 floor_int_v(floatV f)
+{
+    int8 i = convert_int8(f);
+    return i + (convert_float8(i) > f);
+}
+
+inline int8 clamp_v(int8 i, int hi)
+{
+    i = i > hi ? (int8)(hi) : i;
+    return i < 0 ? (int8)(0) : i;
+}
+
 // The padded coefficient block holds every stencil inside the cube (sample_cubic), so the
 // 4x4x4 stencil is placed once per lane (clamped to the block for safety) and its taps are
 // fixed offsets from there. The sum is separable: each of the 16 rows of 4 x-taps weighted
@@ -226,14 +241,14 @@ inline floatV sample_cubic_v(global const SRC_T *src, const src_geometry *g, flo
                              floatV fy, floatV fz)
 {
     int sy = g->shape.x, sz = g->shape.x * g->shape.y;
-    floatV flx = floor(fx), fly = floor(fy), flz = floor(fz);
+    int8 ix = floor_int_v(fx), iy = floor_int_v(fy), iz = floor_int_v(fz);
     floatV wx[4], wy[4], wz[4];
-    bspline_weights_v(fx - flx, wx);
-    bspline_weights_v(fy - fly, wy);
-    bspline_weights_v(fz - flz, wz);
-    int8 x0 = clamp(convert_int8(flx) - 1 - g->offset.x, 0, max(g->shape.x - 4, 0));
-    int8 y0 = clamp(convert_int8(fly) - 1 - g->offset.y, 0, max(g->shape.y - 4, 0));
-    int8 z0 = clamp(convert_int8(flz) - 1 - g->offset.z, 0, max(g->shape.z - 4, 0));
+    bspline_weights_v(fx - convert_float8(ix), wx);
+    bspline_weights_v(fy - convert_float8(iy), wy);
+    bspline_weights_v(fz - convert_float8(iz), wz);
+    int8 x0 = clamp_v(ix - 1 - g->offset.x, g->shape.x - 4);
+    int8 y0 = clamp_v(iy - 1 - g->offset.y, g->shape.y - 4);
+    int8 z0 = clamp_v(iz - 1 - g->offset.z, g->shape.z - 4);
     indexV base = CONVERT_INDEX(x0) + CONVERT_INDEX(y0) * sy + CONVERT_INDEX(z0) * sz;
     floatV acc = (floatV)(0.0f);
     for (int k = 0; k < 4; ++k) {
