@@ -453,9 +453,13 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
 }
 
 // Sample k0 itself where its frame block may hold a visible sample; else the last sample
-// at or before the ray's exit from that (empty) block, at least k0 + 1. The host flags a
-// frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input blocks its
-// corners map to, dilated by one block.
+// at or before the ray's exit from the empty cube of blocks around it, at least k0 + 1. The
+// host flags a frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input
+// blocks its corners map to, dilated by one block, and stores per block its Chebyshev
+// distance D in blocks to the nearest flagged one (0: flagged; a cap where none is): the
+// blocks b - (D - 1) .. b + (D - 1) are all empty, so is every point of their box (a point
+// off the grid has the empty status of the edge block it clamps to, which lies in that
+// range too).
 inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
                       float step, float u, int k0)
 {
@@ -463,9 +467,11 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
     float3 x = o + (((float)k0 + u) * step) * d;
     int3 b = convert_int3(floor((x - lo) / edge));
     b = clamp(b, (int3)(0), dims.xyz - 1);
-    if (focc[(b.z * dims.y + b.y) * dims.x + b.x])
+    int dist = focc[(b.z * dims.y + b.y) * dims.x + b.x];
+    if (dist == 0)
         return k0;
-    float3 blo = lo + convert_float3(b) * edge, bhi = blo + edge;
+    float3 blo = lo + convert_float3(b - (dist - 1)) * edge;
+    float3 bhi = lo + convert_float3(b + dist) * edge;
     float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
                        (bhi - o) / d, isgreater(d, (float3)(0.0f)));
     float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
@@ -598,4 +604,70 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
     stats[pix] = samples | (early << 31);
     depth[pix] = hit_t * length(dw);  // world distance along the ray from its start
+}
+
+#if SRC_HALF
+#define LOAD8(p, i) vload_half8(0, (p) + (i))
+#else
+#define LOAD8(p, i) convert_float8(vload8(0, (p) + (i)))
+#endif
+
+// Value range (min, max) of each empty-space block of the sampled array (edge
+// 2^SKIP_BLOCK_SHIFT voxels, ragged at the far ends), one block per work-item; NaN for both
+// where the block holds a NaN (numpy's minimum/maximum.reduceat in raycast.occupancy).
+kernel void block_ranges(global const SRC_T *src, int4 shape, int4 blocks, global float2 *out)
+{
+    int bx = get_global_id(0), by = get_global_id(1), bz = get_global_id(2);
+    if (bx >= blocks.x || by >= blocks.y || bz >= blocks.z)
+        return;
+    const int e = 1 << SKIP_BLOCK_SHIFT;
+    int x0 = bx * e, y0 = by * e, z0 = bz * e;
+    int x1 = min(x0 + e, shape.x), y1 = min(y0 + e, shape.y), z1 = min(z0 + e, shape.z);
+    float lo = INFINITY, hi = -INFINITY;
+    int nan = 0;
+    if (x1 - x0 == 8) {  // rows of 8: one vector load each
+        floatV lo8 = (floatV)(INFINITY), hi8 = (floatV)(-INFINITY);
+        int8 nan8 = (int8)(0);
+        for (int z = z0; z < z1; ++z)
+            for (int y = y0; y < y1; ++y) {
+                floatV v = LOAD8(src, ((size_t)z * shape.y + y) * shape.x + x0);
+                nan8 |= isnan(v);
+                lo8 = fmin(lo8, v);
+                hi8 = fmax(hi8, v);
+            }
+        nan = any(nan8);
+        lo = fmin(fmin(fmin(lo8.s0, lo8.s1), fmin(lo8.s2, lo8.s3)),
+                  fmin(fmin(lo8.s4, lo8.s5), fmin(lo8.s6, lo8.s7)));
+        hi = fmax(fmax(fmax(hi8.s0, hi8.s1), fmax(hi8.s2, hi8.s3)),
+                  fmax(fmax(hi8.s4, hi8.s5), fmax(hi8.s6, hi8.s7)));
+    } else {
+        for (int z = z0; z < z1; ++z)
+            for (int y = y0; y < y1; ++y) {
+                size_t row = ((size_t)z * shape.y + y) * shape.x;
+                for (int x = x0; x < x1; ++x) {
+                    float v = LOAD(src, row + x);
+                    nan |= isnan(v);
+                    lo = fmin(lo, v);
+                    hi = fmax(hi, v);
+                }
+            }
+    }
+    out[((size_t)bz * blocks.y + by) * blocks.x + bx] = nan ? (float2)(NAN) : (float2)(lo, hi);
+}
+
+// Continuous input index (x, y, z, 1) of the frame points lo + edge * (i, j, k), NaN where
+// nothing is sampled there (to_input, the marcher's own map): the corners of the frame's
+// empty-space blocks (raycast.frame_occupancy).
+kernel void frame_corners(constant const float *blk, int4 src_full, float4 n_in, float4 lo,
+                          int4 points, float edge, global float4 *out)
+{
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= points.x || j >= points.y || k >= points.z)
+        return;
+    render_volume v;
+    v.blk = blk;
+    v.w = (warp_params){n_in.xyz, box_size(src_full), 0.0f, 1.0f};
+    float3 x = lo.xyz + edge * (float3)((float)i, (float)j, (float)k), f;
+    int ok = to_input(&v, x, &f);
+    out[((size_t)k * points.y + j) * points.x + i] = ok ? (float4)(f, 1.0f) : (float4)(NAN);
 }

@@ -454,20 +454,28 @@ def run_kernel(setup: RenderSetup, device=None):
     image = np.empty((h, w, channels) if channels > 1 else (h, w), np.float32)
     counts = np.empty((h, w), np.uint32)
     depth = np.empty((h, w), np.float32)
-    if setup.mode == "mip":
-        occ = focc = np.ones((1, 1, 1), np.uint8)
-        focc_lo = np.zeros(3)
-    else:
-        occ = occupancy(setup)
-        focc, focc_lo = frame_occupancy(setup, occ)
     with reported(rt, f"ray casting a {w}x{h} image"):
-        kernel = rt.kernel("raycast", "raycast", kernel_defines(setup, src.dtype))
+        defines = kernel_defines(setup, src.dtype)
+        kernel = rt.kernel("raycast", "raycast", defines)
+        src_buf = launch.host_buffer(rt, src, write=False)
+        blk_buf = launch.constant_buffer(rt, blk32)
+        if setup.mode == "mip":
+            occ = focc = np.ones((1, 1, 1), np.uint8)
+            focc_lo = np.zeros(3)
+        else:
+            ranges = device_block_ranges(rt, defines, src_buf, src.shape)
+            occ = occupancy(setup, ranges)
+            corners = None
+            if setup.wmap is not None:
+                corners = device_frame_corners(rt, defines, blk_buf, setup)
+            focc, focc_lo = frame_occupancy(setup, occ, corners)
+            focc = skip_distances(focc)
         bufs = [
-            launch.host_buffer(rt, src, write=False),
+            src_buf,
             launch.host_buffer(rt, image, write=True),
             launch.host_buffer(rt, counts, write=True),
             launch.host_buffer(rt, depth, write=True),
-            launch.constant_buffer(rt, blk32),
+            blk_buf,
             launch.host_buffer(rt, setup.table, write=False),
             launch.host_buffer(rt, occ, write=False),
             launch.host_buffer(rt, focc, write=False),
@@ -492,14 +500,23 @@ def _block_reduce(data: np.ndarray, ufunc) -> np.ndarray:
     return out
 
 
-def occupancy(setup: RenderSetup) -> np.ndarray:
+def block_ranges(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 min and max `(bz, by, bx)` of the blocks of `2**SKIP_BLOCK_SHIFT` voxels of
+    `data` (ragged at the ends), NaN where a block holds a NaN (raycast.cl's `block_ranges`
+    on the device)."""
+    lo_b = _block_reduce(data, np.minimum).astype(np.float64)
+    return lo_b, _block_reduce(data, np.maximum).astype(np.float64)
+
+
+def occupancy(
+    setup: RenderSetup, ranges: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
     """uint8 flags `(bz, by, bx)` of the sampled array's blocks: 1 where a sample whose
     stencil starts in the block or a neighbouring one may be visible (composite, labels:
     the transfer gives some value in the block's range an opacity; iso: the range reaches
-    the iso value). NaN values make their block visible."""
-    data = setup.data
-    lo_b = _block_reduce(data, np.minimum).astype(np.float64)  # NaN where a block has NaN
-    hi_b = _block_reduce(data, np.maximum).astype(np.float64)
+    the iso value). NaN values make their block visible. `ranges`: the blocks' (min, max)
+    (default `block_ranges(setup.data)`)."""
+    lo_b, hi_b = block_ranges(setup.data) if ranges is None else ranges
     nan = np.isnan(lo_b) | np.isnan(hi_b)
     tf = setup.transfer
     if setup.mode == "iso":
@@ -529,23 +546,30 @@ def _dilate(flags: np.ndarray) -> np.ndarray:
     return out
 
 
-def frame_occupancy(setup: RenderSetup, occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def frame_occupancy(
+    setup: RenderSetup, occ: np.ndarray, corners: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """uint8 flags `(z, y, x)` of frame blocks (edge `2**SKIP_BLOCK_SHIFT` frame voxels from
     the clip box's low corner, returned beside them): 1 where the box of the input indices
     its 8 corners map to (plus the stencil's reach) meets a flagged input block of `occ`,
     dilated by one block (the preimage of a block bulges between its corners by far less
-    than the one input block and one frame block of margin)."""
+    than the one input block and one frame block of margin). `corners`: the corners' input
+    indices `(z, y, x, 3)`, NaN where unmapped (`device_frame_corners`; default the float64
+    map, `WarpMap.params`)."""
     edge = 1 << SKIP_BLOCK_SHIFT
     lo, hi = setup.box
     dims = np.maximum(np.ceil((hi - lo) / edge).astype(int), 1)
     axes = [lo[a] + edge * np.arange(dims[a] + 1) for a in range(3)]
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     pts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    if setup.wmap is None:
-        f, ok = pts, np.ones(len(pts), bool)
+    if corners is not None:
+        f = corners.reshape(*z.shape, 3).astype(np.float64) + setup.pad
     else:
-        _, f, ok = setup.wmap.params(pts, "constant")
-    f = np.where(ok[:, None], f + setup.pad, np.nan).reshape(*z.shape, 3)
+        if setup.wmap is None:
+            f, ok = pts, np.ones(len(pts), bool)
+        else:
+            _, f, ok = setup.wmap.params(pts, "constant")
+        f = np.where(ok[:, None], f + setup.pad, np.nan).reshape(*z.shape, 3)
     corner = [
         f[dz : dz + dims[2], dy : dy + dims[1], dx : dx + dims[0]]
         for dz, dy, dx in np.ndindex(2, 2, 2)
@@ -574,3 +598,65 @@ def frame_occupancy(setup: RenderSetup, occ: np.ndarray) -> tuple[np.ndarray, np
     )
     flags = _dilate(mapped & (count > 0))
     return np.ascontiguousarray(flags, dtype=np.uint8), lo
+
+
+SKIP_DISTANCE_CAP = 255
+"""The largest Chebyshev distance `skip_distances` stores (uint8)."""
+
+
+def skip_distances(flags: np.ndarray) -> np.ndarray:
+    """uint8 Chebyshev distance, in blocks, of every block to the nearest flagged one (0 on
+    flagged blocks; `SKIP_DISTANCE_CAP` at most, and where none is flagged): the marcher
+    jumps over the empty cube of blocks within distance - 1 in one step."""
+    from scipy import ndimage
+
+    empty = flags == 0
+    if empty.all():
+        return np.full(flags.shape, SKIP_DISTANCE_CAP, np.uint8)
+    dist = ndimage.distance_transform_cdt(empty, metric="chessboard")
+    return np.ascontiguousarray(np.minimum(dist, SKIP_DISTANCE_CAP), dtype=np.uint8)
+
+
+def device_block_ranges(rt, defines: dict, src_buf, shape) -> tuple[np.ndarray, np.ndarray]:
+    """`block_ranges` of the source buffer `src_buf` (`(z, y, x)` `shape`) on the device."""
+    edge = 1 << SKIP_BLOCK_SHIFT
+    blocks = tuple(-(-n // edge) for n in shape)
+    out = np.empty((*blocks, 2), np.float32)
+    buf = launch.host_buffer(rt, out, write=True)
+    kernel = rt.kernel("raycast", "block_ranges", defines)
+    kernel(
+        rt.queue,
+        blocks[::-1],
+        None,
+        src_buf,
+        launch._int4(*shape[::-1]),
+        launch._int4(*blocks[::-1]),
+        buf,
+    )
+    launch.sync_to_host(rt, buf, out)
+    return out[..., 0].astype(np.float64), out[..., 1].astype(np.float64)
+
+
+def device_frame_corners(rt, defines: dict, blk_buf, setup: RenderSetup) -> np.ndarray:
+    """Input indices `(z, y, x, 3)` (float32, NaN where unmapped) of the corners of the
+    frame's empty-space blocks (`frame_occupancy`), through the marcher's own map."""
+    edge = 1 << SKIP_BLOCK_SHIFT
+    lo, hi = setup.box
+    dims = np.maximum(np.ceil((hi - lo) / edge).astype(int), 1) + 1
+    out = np.empty((dims[2], dims[1], dims[0], 4), np.float32)
+    buf = launch.host_buffer(rt, out, write=True)
+    kernel = rt.kernel("raycast", "frame_corners", defines)
+    kernel(
+        rt.queue,
+        tuple(int(n) for n in dims),
+        None,
+        blk_buf,
+        launch._int4(*setup.data.shape[::-1]),
+        launch._float4(*(float(v) for v in setup.n_in)),
+        launch._float4(*(float(v) for v in lo)),
+        launch._int4(*dims),
+        np.float32(edge),
+        buf,
+    )
+    launch.sync_to_host(rt, buf, out)
+    return out[..., :3]
