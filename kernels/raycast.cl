@@ -67,6 +67,9 @@
 #ifndef FACE_CLIP
 #define FACE_CLIP 0
 #endif
+#ifndef LATTICE_HINT
+#define LATTICE_HINT 1
+#endif
 
 // Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
 #define AMBIENT 0.25f
@@ -309,10 +312,78 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
                   (int)floor(t1 / step - u + 1.0f));
 }
 
+#if LATTICE0 && !NO_DEFORM
+// A ray's next 8 samples mostly lie in the cells of its previous 8: lattice0_v (warp.cl)
+// with the cells (a, b, c) of the previous lanes as a hint, checked on every lane the way
+// lattice.cl's fast paths check the first lane's cell (inside both planes of the slab, the
+// outer slabs also beyond their outer plane; a column's u in [0, 1], the end cells also
+// beyond their ends): where every lane passes, they share that cell, the one
+// lattice_inverse_v gives them (up to rounding on the cells' faces, where the two cells'
+// parameters agree); else lattice0_v itself. The hint becomes the last lane's cells.
+inline int lat_slab_hint(constant const float *cells, int axis, int count, floatV x, floatV y,
+                         floatV z, int h, floatV *param)
+{
+    if (h < 0 || h >= count)
+        return -1;
+    int ia = axis == 0 ? h : 0, ib = axis == 1 ? h : 0, ic = axis == 2 ? h : 0;
+    constant const float *pl = lat_cell(cells, ia, ib, ic, LAT0_M, LAT0_N)
+                               + 4 * PLANES_PER_AXIS * axis;
+    floatV a0 = PLANE_AT(pl + 4 * PLANE_A0, x, y, z);
+    floatV a1 = PLANE_AT(pl + 4 * PLANE_A1, x, y, z);
+    int8 in = ((a0 >= 0.0f) | (int8)(h == 0 ? -1 : 0))
+              & ((a1 >= 0.0f) | (int8)(h == count - 1 ? -1 : 0));
+    if (!all(in))
+        return -1;
+    *param = a0 / (a0 + a1);
+    return h;
+}
+
+inline int8 lattice0_ray_v(constant const float *blk, floatV x, floatV y, floatV z,
+                           float3 first_n, floatV *s, floatV *t, floatV *u, int8 *ok,
+                           int3 *hint)
+{
+    constant const float *cells = STAGE0(blk);
+    floatV ls, lt, lu;
+    int a = lat_slab_hint(cells, 0, LAT0_L, x, y, z, hint->x, &ls);
+    int b = a < 0 ? -1 : lat_slab_hint(cells, 1, LAT0_M, x, y, z, hint->y, &lt);
+    int c = -1;
+    if (b >= 0) {
+#if LATTICE0 == LATTICE_COLUMN
+        c = hint->z;
+        if (c >= 0 && c < LAT0_N) {
+            lu = lat_quadric_u(lat_cell(cells, a, b, c, LAT0_M, LAT0_N), x, y, z);
+            int8 in = ((lu >= 0.0f) | (int8)(c == 0 ? -1 : 0))
+                      & ((lu <= 1.0f) | (int8)(c == LAT0_N - 1 ? -1 : 0));
+            c = all(in) ? c : -1;
+        } else {
+            c = -1;
+        }
+#else
+        c = lat_slab_hint(cells, 2, LAT0_N, x, y, z, hint->z, &lu);
+#endif
+    }
+    constant const float *hdr = STAGE_HDR(blk, 0);
+    if (c < 0) {
+        int8 ident = lattice0_v(blk, x, y, z, first_n, s, t, u, ok);
+        // the cells of the last lane's parameters (a guess: the next chunk checks it)
+        float3 g = (float3)((*s).s7 / first_n.x, (*t).s7 / first_n.y, (*u).s7 / first_n.z);
+        *hint = clamp(convert_int3_sat(floor(g * (float3)((float)LAT0_L, (float)LAT0_M, (float)LAT0_N))), (int3)(0),
+                      (int3)(LAT0_L - 1, LAT0_M - 1, LAT0_N - 1));
+        return ident;
+    }
+    *s = (convert_float8((int8)(a)) + ls) * (first_n.x / (float)LAT0_L);
+    *t = (convert_float8((int8)(b)) + lt) * (first_n.y / (float)LAT0_M);
+    *u = (convert_float8((int8)(c)) + lu) * (first_n.z / (float)LAT0_N);
+    int8 ident = stage_rule_v(hdr, x, y, z, s, t, u, first_n, ok);
+    lattice_rest_v(cells, hdr, ident, first_n, s, t, u);
+    return ident;
+}
+#endif
+
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
-inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
-                       floatV *fx, floatV *fy, floatV *fz)
+inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+                            floatV *fx, floatV *fy, floatV *fz, int3 *hint)
 {
 #if NO_DEFORM
     *fx = x;
@@ -323,7 +394,10 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
 #else
     float3 first_n = CHAIN ? (float3)(1.0f) : v->w.n_in;
     floatV s, t, u;
-#if LATTICE0
+#if LATTICE0 && LATTICE_HINT
+    int8 ident = hint ? lattice0_ray_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok, hint)
+                      : lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
+#elif LATTICE0
     int8 ident = lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
 #else
     constant const float *blk = STAGE0(v->blk);
@@ -347,6 +421,13 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
     chain_to_index_v(v->blk, &v->w, x, y, z, ident, s, t, u, &ok, fx, fy, fz);
     return ok;
 #endif
+}
+
+// to_input_hint_v without a ray's hint.
+inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+                       floatV *fx, floatV *fy, floatV *fz)
+{
+    return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, 0);
 }
 
 #if SHADING && RENDER_MODE == RENDER_COMPOSITE
@@ -517,6 +598,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
+    int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
@@ -539,7 +621,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
-        int8 ok = to_input_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
+        int8 ok = to_input_hint_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy,
+                                  &fz, &hint);
 #if SKIP_EMPTY
         int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
 #else
