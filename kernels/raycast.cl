@@ -67,6 +67,9 @@
 #ifndef FACE_CLIP
 #define FACE_CLIP 0
 #endif
+#ifndef VISIBLE_TEST
+#define VISIBLE_TEST 1
+#endif
 #ifndef LATTICE_HINT
 #define LATTICE_HINT 1
 #endif
@@ -127,6 +130,23 @@ inline float4 lookup(const transfer_fn *tf, float value)
     return LERP(tf->table[i0], tf->table[i0 + 1], w);
 #endif
 }
+
+#if RENDER_MODE == RENDER_LABELS
+// Lanes whose label `lookup` gives an opacity (NaN lanes too: the lane loop decides); a
+// chunk without one adds nothing. (The same test on composite's blended entries made the
+// smooth volume's frames slower: few of its chunks are wholly transparent.)
+inline int8 visible_v(const transfer_fn *tf, floatV value)
+{
+    global const float *alpha = (global const float *)tf->table + 3;
+    int8 i = convert_int8(floor(value + 0.5f));
+    int8 in = (i >= 0) & (i < tf->size);
+    int idx[VW];
+    vstore8(4 * select((int8)(0), i, in), 0, idx);
+    floatV a = (floatV)(alpha[idx[0]], alpha[idx[1]], alpha[idx[2]], alpha[idx[3]],
+                        alpha[idx[4]], alpha[idx[5]], alpha[idx[6]], alpha[idx[7]]);
+    return (in & (a > 0.0f)) | isnan(value);
+}
+#endif
 
 // The scalar whose gradient gives the normal: the value, or a label's opacity.
 inline float field_at(const render_volume *v, const transfer_fn *tf, float3 f)
@@ -642,6 +662,12 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
         floatV val = SAMPLE_V(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                               fz + (float)INPUT_PAD);
+#if VISIBLE_TEST && RENDER_MODE == RENDER_LABELS
+        if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
+            samples += count;
+            continue;
+        }
+#endif
 #if RENDER_MODE == RENDER_MIP
         best = select(best, fmax(best, val), ok);
         samples += count;
