@@ -1,7 +1,7 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
-// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl and warp.cl,
-// whose map_point / input_index undo the deformation per sample (the warp's own code: one
-// closed form serves warp and render). Mirrored in float64 by
+// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl and
+// raycast_lattice.cl, whose map_point / input_index undo the deformation per sample (the
+// warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
 // Rays live in the frame's index coordinates (the output grid the deformation is bound to,
@@ -17,8 +17,11 @@
 // Defines: RENDER_MODE (RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO or RENDER_LABELS), NO_DEFORM
 // (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
 // with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces),
-// SKIP_EMPTY (1: skip empty space: frame blocks at a step, 8 samples whose input blocks
-// the transfer makes empty), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
+// SKIP_EMPTY (1: skip empty space: the empty cube of frame blocks around a sample at a
+// step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
+// the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
+// (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
+// VISIBLE_TEST (1: the labels test), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
@@ -331,74 +334,6 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
     return (int2)((int)ceil(fmax(t0 / step - u - 1.0f, 0.0f)),
                   (int)floor(t1 / step - u + 1.0f));
 }
-
-#if LATTICE0 && !NO_DEFORM
-// A ray's next 8 samples mostly lie in the cells of its previous 8: lattice0_v (warp.cl)
-// with the cells (a, b, c) of the previous lanes as a hint, checked on every lane the way
-// lattice.cl's fast paths check the first lane's cell (inside both planes of the slab, the
-// outer slabs also beyond their outer plane; a column's u in [0, 1], the end cells also
-// beyond their ends): where every lane passes, they share that cell, the one
-// lattice_inverse_v gives them (up to rounding on the cells' faces, where the two cells'
-// parameters agree); else lattice0_v itself. The hint becomes the last lane's cells.
-inline int lat_slab_hint(constant const float *cells, int axis, int count, floatV x, floatV y,
-                         floatV z, int h, floatV *param)
-{
-    if (h < 0 || h >= count)
-        return -1;
-    int ia = axis == 0 ? h : 0, ib = axis == 1 ? h : 0, ic = axis == 2 ? h : 0;
-    constant const float *pl = lat_cell(cells, ia, ib, ic, LAT0_M, LAT0_N)
-                               + 4 * PLANES_PER_AXIS * axis;
-    floatV a0 = PLANE_AT(pl + 4 * PLANE_A0, x, y, z);
-    floatV a1 = PLANE_AT(pl + 4 * PLANE_A1, x, y, z);
-    int8 in = ((a0 >= 0.0f) | (int8)(h == 0 ? -1 : 0))
-              & ((a1 >= 0.0f) | (int8)(h == count - 1 ? -1 : 0));
-    if (!all(in))
-        return -1;
-    *param = a0 / (a0 + a1);
-    return h;
-}
-
-inline int8 lattice0_ray_v(constant const float *blk, floatV x, floatV y, floatV z,
-                           float3 first_n, floatV *s, floatV *t, floatV *u, int8 *ok,
-                           int3 *hint)
-{
-    constant const float *cells = STAGE0(blk);
-    floatV ls, lt, lu;
-    int a = lat_slab_hint(cells, 0, LAT0_L, x, y, z, hint->x, &ls);
-    int b = a < 0 ? -1 : lat_slab_hint(cells, 1, LAT0_M, x, y, z, hint->y, &lt);
-    int c = -1;
-    if (b >= 0) {
-#if LATTICE0 == LATTICE_COLUMN
-        c = hint->z;
-        if (c >= 0 && c < LAT0_N) {
-            lu = lat_quadric_u(lat_cell(cells, a, b, c, LAT0_M, LAT0_N), x, y, z);
-            int8 in = ((lu >= 0.0f) | (int8)(c == 0 ? -1 : 0))
-                      & ((lu <= 1.0f) | (int8)(c == LAT0_N - 1 ? -1 : 0));
-            c = all(in) ? c : -1;
-        } else {
-            c = -1;
-        }
-#else
-        c = lat_slab_hint(cells, 2, LAT0_N, x, y, z, hint->z, &lu);
-#endif
-    }
-    constant const float *hdr = STAGE_HDR(blk, 0);
-    if (c < 0) {
-        int8 ident = lattice0_v(blk, x, y, z, first_n, s, t, u, ok);
-        // the cells of the last lane's parameters (a guess: the next chunk checks it)
-        float3 g = (float3)((*s).s7 / first_n.x, (*t).s7 / first_n.y, (*u).s7 / first_n.z);
-        *hint = clamp(convert_int3_sat(floor(g * (float3)((float)LAT0_L, (float)LAT0_M, (float)LAT0_N))), (int3)(0),
-                      (int3)(LAT0_L - 1, LAT0_M - 1, LAT0_N - 1));
-        return ident;
-    }
-    *s = (convert_float8((int8)(a)) + ls) * (first_n.x / (float)LAT0_L);
-    *t = (convert_float8((int8)(b)) + lt) * (first_n.y / (float)LAT0_M);
-    *u = (convert_float8((int8)(c)) + lu) * (first_n.z / (float)LAT0_N);
-    int8 ident = stage_rule_v(hdr, x, y, z, s, t, u, first_n, ok);
-    lattice_rest_v(cells, hdr, ident, first_n, s, t, u);
-    return ident;
-}
-#endif
 
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
@@ -713,70 +648,4 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
     stats[pix] = samples | (early << 31);
     depth[pix] = hit_t * length(dw);  // world distance along the ray from its start
-}
-
-#if SRC_HALF
-#define LOAD8(p, i) vload_half8(0, (p) + (i))
-#else
-#define LOAD8(p, i) convert_float8(vload8(0, (p) + (i)))
-#endif
-
-// Value range (min, max) of each empty-space block of the sampled array (edge
-// 2^SKIP_BLOCK_SHIFT voxels, ragged at the far ends), one block per work-item; NaN for both
-// where the block holds a NaN (numpy's minimum/maximum.reduceat in raycast.occupancy).
-kernel void block_ranges(global const SRC_T *src, int4 shape, int4 blocks, global float2 *out)
-{
-    int bx = get_global_id(0), by = get_global_id(1), bz = get_global_id(2);
-    if (bx >= blocks.x || by >= blocks.y || bz >= blocks.z)
-        return;
-    const int e = 1 << SKIP_BLOCK_SHIFT;
-    int x0 = bx * e, y0 = by * e, z0 = bz * e;
-    int x1 = min(x0 + e, shape.x), y1 = min(y0 + e, shape.y), z1 = min(z0 + e, shape.z);
-    float lo = INFINITY, hi = -INFINITY;
-    int nan = 0;
-    if (x1 - x0 == 8) {  // rows of 8: one vector load each
-        floatV lo8 = (floatV)(INFINITY), hi8 = (floatV)(-INFINITY);
-        int8 nan8 = (int8)(0);
-        for (int z = z0; z < z1; ++z)
-            for (int y = y0; y < y1; ++y) {
-                floatV v = LOAD8(src, ((size_t)z * shape.y + y) * shape.x + x0);
-                nan8 |= isnan(v);
-                lo8 = fmin(lo8, v);
-                hi8 = fmax(hi8, v);
-            }
-        nan = any(nan8);
-        lo = fmin(fmin(fmin(lo8.s0, lo8.s1), fmin(lo8.s2, lo8.s3)),
-                  fmin(fmin(lo8.s4, lo8.s5), fmin(lo8.s6, lo8.s7)));
-        hi = fmax(fmax(fmax(hi8.s0, hi8.s1), fmax(hi8.s2, hi8.s3)),
-                  fmax(fmax(hi8.s4, hi8.s5), fmax(hi8.s6, hi8.s7)));
-    } else {
-        for (int z = z0; z < z1; ++z)
-            for (int y = y0; y < y1; ++y) {
-                size_t row = ((size_t)z * shape.y + y) * shape.x;
-                for (int x = x0; x < x1; ++x) {
-                    float v = LOAD(src, row + x);
-                    nan |= isnan(v);
-                    lo = fmin(lo, v);
-                    hi = fmax(hi, v);
-                }
-            }
-    }
-    out[((size_t)bz * blocks.y + by) * blocks.x + bx] = nan ? (float2)(NAN) : (float2)(lo, hi);
-}
-
-// Continuous input index (x, y, z, 1) of the frame points lo + edge * (i, j, k), NaN where
-// nothing is sampled there (to_input, the marcher's own map): the corners of the frame's
-// empty-space blocks (raycast.frame_occupancy).
-kernel void frame_corners(constant const float *blk, int4 src_full, float4 n_in, float4 lo,
-                          int4 points, float edge, global float4 *out)
-{
-    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    if (i >= points.x || j >= points.y || k >= points.z)
-        return;
-    render_volume v;
-    v.blk = blk;
-    v.w = (warp_params){n_in.xyz, box_size(src_full), 0.0f, 1.0f};
-    float3 x = lo.xyz + edge * (float3)((float)i, (float)j, (float)k), f;
-    int ok = to_input(&v, x, &f);
-    out[((size_t)k * points.y + j) * points.x + i] = ok ? (float4)(f, 1.0f) : (float4)(NAN);
 }

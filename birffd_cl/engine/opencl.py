@@ -36,7 +36,9 @@ PROGRAM_FILES = {
         "interpolation.cl",
         "lattice.cl",
         "warp.cl",
+        "raycast_lattice.cl",
         "raycast.cl",
+        "raycast_tables.cl",
     ),
 }
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
