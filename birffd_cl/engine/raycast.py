@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from ..io.volume import Volume
 from . import launch, warpmap
 from .launch import CUBIC_PAD
 from .spec import resolve
+
+if TYPE_CHECKING:
+    from .opencl import Runtime
 
 MODES = ("composite", "mip", "iso", "labels")
 RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO, RENDER_LABELS = range(4)
@@ -617,7 +621,9 @@ def skip_distances(flags: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.minimum(dist, SKIP_DISTANCE_CAP), dtype=np.uint8)
 
 
-def device_block_ranges(rt, defines: dict, src_buf, shape) -> tuple[np.ndarray, np.ndarray]:
+def device_block_ranges(
+    rt: Runtime, defines: dict, src_buf: object, shape: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
     """`block_ranges` of the source buffer `src_buf` (`(z, y, x)` `shape`) on the device."""
     edge = 1 << SKIP_BLOCK_SHIFT
     blocks = tuple(-(-n // edge) for n in shape)
@@ -637,7 +643,9 @@ def device_block_ranges(rt, defines: dict, src_buf, shape) -> tuple[np.ndarray, 
     return out[..., 0].astype(np.float64), out[..., 1].astype(np.float64)
 
 
-def device_frame_corners(rt, defines: dict, blk_buf, setup: RenderSetup) -> np.ndarray:
+def device_frame_corners(
+    rt: Runtime, defines: dict, blk_buf: object, setup: RenderSetup
+) -> np.ndarray:
     """Input indices `(z, y, x, 3)` (float32, NaN where unmapped) of the corners of the
     frame's empty-space blocks (`frame_occupancy`), through the marcher's own map."""
     edge = 1 << SKIP_BLOCK_SHIFT
