@@ -1,7 +1,7 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
-// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl and warp.cl,
-// whose map_point / input_index undo the deformation per sample (the warp's own code: one
-// closed form serves warp and render). Mirrored in float64 by
+// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl and
+// raycast_lattice.cl, whose map_point / input_index undo the deformation per sample (the
+// warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
 // Rays live in the frame's index coordinates (the output grid the deformation is bound to,
@@ -17,8 +17,11 @@
 // Defines: RENDER_MODE (RENDER_COMPOSITE, RENDER_MIP, RENDER_ISO or RENDER_LABELS), NO_DEFORM
 // (1: no deformation, the frame is the input's index space), SHADING (0/1: headlight Phong
 // with normals J^-T grad f), FACE_CLIP (1: stage 0 is one map, clip to its faces),
-// SKIP_EMPTY (1: skip empty space: frame blocks at a step, 8 samples whose input blocks
-// the transfer makes empty), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
+// SKIP_EMPTY (1: skip empty space: the empty cube of frame blocks around a sample at a
+// step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
+// the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
+// (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
+// VISIBLE_TEST (1: the labels test), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
@@ -66,6 +69,12 @@
 #endif
 #ifndef FACE_CLIP
 #define FACE_CLIP 0
+#endif
+#ifndef VISIBLE_TEST
+#define VISIBLE_TEST 1
+#endif
+#ifndef LATTICE_HINT
+#define LATTICE_HINT 1
 #endif
 
 // Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
@@ -124,6 +133,23 @@ inline float4 lookup(const transfer_fn *tf, float value)
     return LERP(tf->table[i0], tf->table[i0 + 1], w);
 #endif
 }
+
+#if RENDER_MODE == RENDER_LABELS
+// Lanes whose label `lookup` gives an opacity (NaN lanes too: the lane loop decides); a
+// chunk without one adds nothing. (The same test on composite's blended entries made the
+// smooth volume's frames slower: few of its chunks are wholly transparent.)
+inline int8 visible_v(const transfer_fn *tf, floatV value)
+{
+    global const float *alpha = (global const float *)tf->table + 3;
+    int8 i = convert_int8(floor(value + 0.5f));
+    int8 in = (i >= 0) & (i < tf->size);
+    int idx[VW];
+    vstore8(4 * select((int8)(0), i, in), 0, idx);
+    floatV a = (floatV)(alpha[idx[0]], alpha[idx[1]], alpha[idx[2]], alpha[idx[3]],
+                        alpha[idx[4]], alpha[idx[5]], alpha[idx[6]], alpha[idx[7]]);
+    return (in & (a > 0.0f)) | isnan(value);
+}
+#endif
 
 // The scalar whose gradient gives the normal: the value, or a label's opacity.
 inline float field_at(const render_volume *v, const transfer_fn *tf, float3 f)
@@ -311,8 +337,8 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
 
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
-inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
-                       floatV *fx, floatV *fy, floatV *fz)
+inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+                            floatV *fx, floatV *fy, floatV *fz, int3 *hint)
 {
 #if NO_DEFORM
     *fx = x;
@@ -323,7 +349,10 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
 #else
     float3 first_n = CHAIN ? (float3)(1.0f) : v->w.n_in;
     floatV s, t, u;
-#if LATTICE0
+#if LATTICE0 && LATTICE_HINT
+    int8 ident = hint ? lattice0_ray_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok, hint)
+                      : lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
+#elif LATTICE0
     int8 ident = lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
 #else
     constant const float *blk = STAGE0(v->blk);
@@ -347,6 +376,13 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
     chain_to_index_v(v->blk, &v->w, x, y, z, ident, s, t, u, &ok, fx, fy, fz);
     return ok;
 #endif
+}
+
+// to_input_hint_v without a ray's hint.
+inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+                       floatV *fx, floatV *fy, floatV *fz)
+{
+    return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, 0);
 }
 
 #if SHADING && RENDER_MODE == RENDER_COMPOSITE
@@ -453,9 +489,13 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
 }
 
 // Sample k0 itself where its frame block may hold a visible sample; else the last sample
-// at or before the ray's exit from that (empty) block, at least k0 + 1. The host flags a
-// frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input blocks its
-// corners map to, dilated by one block.
+// at or before the ray's exit from the empty cube of blocks around it, at least k0 + 1. The
+// host flags a frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input
+// blocks its corners map to, dilated by one block, and stores per block its Chebyshev
+// distance D in blocks to the nearest flagged one (0: flagged; a cap where none is): the
+// blocks b - (D - 1) .. b + (D - 1) are all empty, so is every point of their box (a point
+// off the grid has the empty status of the edge block it clamps to, which lies in that
+// range too).
 inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
                       float step, float u, int k0)
 {
@@ -463,9 +503,11 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
     float3 x = o + (((float)k0 + u) * step) * d;
     int3 b = convert_int3(floor((x - lo) / edge));
     b = clamp(b, (int3)(0), dims.xyz - 1);
-    if (focc[(b.z * dims.y + b.y) * dims.x + b.x])
+    int dist = focc[(b.z * dims.y + b.y) * dims.x + b.x];
+    if (dist == 0)
         return k0;
-    float3 blo = lo + convert_float3(b) * edge, bhi = blo + edge;
+    float3 blo = lo + convert_float3(b - (dist - 1)) * edge;
+    float3 bhi = lo + convert_float3(b + dist) * edge;
     float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
                        (bhi - o) / d, isgreater(d, (float3)(0.0f)));
     float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
@@ -511,6 +553,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
+    int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
@@ -533,7 +576,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
-        int8 ok = to_input_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy, &fz);
+        int8 ok = to_input_hint_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy,
+                                  &fz, &hint);
 #if SKIP_EMPTY
         int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
 #else
@@ -553,6 +597,12 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
         floatV val = SAMPLE_V(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                               fz + (float)INPUT_PAD);
+#if VISIBLE_TEST && RENDER_MODE == RENDER_LABELS
+        if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
+            samples += count;
+            continue;
+        }
+#endif
 #if RENDER_MODE == RENDER_MIP
         best = select(best, fmax(best, val), ok);
         samples += count;
