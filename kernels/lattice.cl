@@ -344,3 +344,281 @@ inline float3 lattice_global(constant const float *cells, constant const float *
                       PLANE_AT(hdr + 16, x.x, x.y, x.z) / scale.z, &s, &t, &u);
     return (float3)(s.s0, t.s0, u.s0);
 }
+
+
+#if defined(LATTICE0) && LATTICE0
+// ---- Stage 0 a lattice, along one row of the row kernel (warp.cl's warp_row) ------------
+// Along an output row (y, z fixed) every plane is affine in the column x: its row form
+// (value at x = 0, increment per voxel). So is the slab boundary of an axis (the A0 plane
+// of the slab beyond it): a voxel is past it on one side of one column, found per row in
+// closed form (the crossing). A voxel's slab is the number of boundaries it is past, as in
+// lat_slab; a run of chunks between crossings shares each axis's slab and that slab's two
+// row forms, and a chunk with a crossing inside takes each lane's slab from the crossings.
+// A column lattice's u cell, along the column (a, b): the cell of the last chunk first,
+// then lanes below it walk down and lanes above walk up (u is monotone along a column),
+// each cell's six u forms taken along the row; a lane that two cells hold (a face, to
+// float32 rounding) takes the lower, as the numpy reference (stages.Stage._column). The
+// classification depends on the voxel alone, not on the chunk it falls in, so slabbed,
+// tiled and one-pass results stay bitwise identical.
+//
+// Defines (warp.cl): LAT0_L, LAT0_M, LAT0_N, stage 0's cells.
+#define LAT0_MAX ((LAT0_L > LAT0_M ? LAT0_L : LAT0_M) > LAT0_N ? (LAT0_L > LAT0_M ? LAT0_L : LAT0_M) : LAT0_N)
+#define LAT_LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+// A lane whose u in its cell is below this also lies in the cell under it when that cell's
+// u there is at most 1 (float32 rounding on the face is about 1e-7).
+#define LAT_FACE_EPS 1e-5f
+
+// Row form of plane `plane` of `axis` in block `blk` along the row (y, z).
+inline float2 lat_form(constant const float *blk, int axis, int plane, float y, float z)
+{
+    constant const float *pl = blk + 4 * (PLANES_PER_AXIS * axis + plane);
+    return (float2)(pl[0] + pl[2] * y + pl[3] * z, pl[1]);
+}
+
+inline float8 lat_form_at(float2 f, float8 x)
+{
+    return f.x + f.y * x;
+}
+
+// One planar axis along a row: the crossings of its count - 1 inner boundaries (column i
+// of the launch is past boundary k iff (i >= cross[k]) == after[k]), and the slab found
+// at the last lookup, which holds up to column next - 1, with that slab's A0 and A1 forms.
+typedef struct {
+    int cross[LAT0_MAX], after[LAT0_MAX];
+    int slab, next;
+    float2 a0, a1;
+} lat_row_axis;
+
+// The block of slab `a` along `axis` (the other two cells 0: its planes of that axis).
+inline constant const float *lat_slab_block(constant const float *cells, int axis, int a)
+{
+    return lat_cell(cells, axis == 0 ? a : 0, axis == 1 ? a : 0, axis == 2 ? a : 0, LAT0_M,
+                    LAT0_N);
+}
+
+// The crossings of one axis (`count` slabs) along the row (y, z) of a launch whose
+// columns 0 .. nx - 1 are x = x_first .. x_first + nx - 1. A boundary c + d x >= 0 is
+// passed at x >= ceil(-c / d) (d > 0) or x <= floor(-c / d) (d < 0); crossings are clamped
+// to [-1, nx + 1] (a boundary the row does not cross).
+inline void lat_row_axis_init(lat_row_axis *r, constant const float *cells, int axis,
+                              int count, float y, float z, int x_first, int nx)
+{
+    float lo = -1.0f, hi = (float)(nx + 1);
+    for (int k = 1; k < count; ++k) {
+        float2 f = lat_form(lat_slab_block(cells, axis, k), axis, PLANE_A0, y, z);
+        float root = -f.x / f.y;
+        if (f.y > 0.0f) {
+            r->after[k] = 1;
+            r->cross[k] = (int)clamp(ceil(root) - (float)x_first, lo, hi);
+        } else if (f.y < 0.0f) {
+            r->after[k] = 0;
+            r->cross[k] = (int)clamp(floor(root) + 1.0f - (float)x_first, lo, hi);
+        } else {  // parallel to the row: past everywhere or nowhere
+            r->after[k] = 1;
+            r->cross[k] = f.x >= 0.0f ? -1 : nx + 1;
+        }
+    }
+    r->slab = -1;
+    r->next = -1;
+}
+
+// The slab of column i and the first column past i where it may change; the slab's forms.
+inline void lat_row_axis_at(lat_row_axis *r, constant const float *cells, int axis,
+                            int count, float y, float z, int i)
+{
+    int slab = 0, next = INT_MAX;
+    for (int k = 1; k < count; ++k) {
+        int cr = r->cross[k];
+        slab += (i >= cr) == r->after[k];
+        if (cr > i)
+            next = min(next, cr);
+    }
+    r->next = next;
+    if (slab != r->slab) {
+        constant const float *blk = lat_slab_block(cells, axis, slab);
+        r->slab = slab;
+        r->a0 = lat_form(blk, axis, PLANE_A0, y, z);
+        r->a1 = lat_form(blk, axis, PLANE_A1, y, z);
+    }
+}
+
+// Slab and planar parameter of one axis at the chunk of lanes x (columns x0 .. last of
+// the launch): the run's slab, or where a boundary is crossed inside the chunk, each lane's.
+inline int8 lat_row_axis_chunk(lat_row_axis *r, constant const float *cells, int axis,
+                               int count, float y, float z, int x0, int last, float8 x,
+                               float8 *param)
+{
+    if (last >= r->next)
+        lat_row_axis_at(r, cells, axis, count, y, z, x0);
+    if (last < r->next) {
+        float8 a0 = lat_form_at(r->a0, x), a1 = lat_form_at(r->a1, x);
+        *param = a0 / (a0 + a1);
+        return (int8)(r->slab);
+    }
+    int8 col = (int8)(x0) + LAT_LANES;
+    int8 slab = (int8)(0);
+    for (int k = 1; k < count; ++k) {
+        int8 ge = col >= (int8)(r->cross[k]);
+        slab -= r->after[k] ? ge : ~ge;  // true is -1
+    }
+    int lo = min(min(min(slab.s0, slab.s1), min(slab.s2, slab.s3)),
+                 min(min(slab.s4, slab.s5), min(slab.s6, slab.s7)));
+    int hi = max(max(max(slab.s0, slab.s1), max(slab.s2, slab.s3)),
+                 max(max(slab.s4, slab.s5), max(slab.s6, slab.s7)));
+    float8 out = (float8)(0.0f);
+    for (int a = lo; a <= hi; ++a) {
+        constant const float *blk = lat_slab_block(cells, axis, a);
+        float8 a0 = lat_form_at(lat_form(blk, axis, PLANE_A0, y, z), x);
+        float8 a1 = lat_form_at(lat_form(blk, axis, PLANE_A1, y, z), x);
+        out = select(out, a0 / (a0 + a1), slab == a);
+    }
+    *param = out;
+    return slab;
+}
+
+// A column lattice's u along the row: the six u forms of one cell (`cell`, flat; -1 none)
+// and the cell along the column to start from (the last chunk's).
+typedef struct {
+    int cell, c;
+    float2 p, q, a0, b0, a1, b1;
+} lat_row_u;
+
+// Quadric u of cell (a, b, c) at the lanes x of the row, its forms kept in `w`.
+inline float8 lat_row_u_at(lat_row_u *w, constant const float *cells, int a, int b, int c,
+                           float y, float z, float8 x)
+{
+    int cell = (a * LAT0_M + b) * LAT0_N + c;
+    if (cell != w->cell) {
+        constant const float *blk = cells + cell * BLOCK_SIZE;
+        w->cell = cell;
+        w->p = lat_form(blk, 2, PLANE_P, y, z);
+        w->q = lat_form(blk, 2, PLANE_Q, y, z);
+        w->a0 = lat_form(blk, 2, PLANE_A0, y, z);
+        w->b0 = lat_form(blk, 2, PLANE_B0, y, z);
+        w->a1 = lat_form(blk, 2, PLANE_A1, y, z);
+        w->b1 = lat_form(blk, 2, PLANE_B1, y, z);
+    }
+    float8 p = lat_form_at(w->p, x), q = lat_form_at(w->q, x);
+    float8 nn = p * lat_form_at(w->a0, x) + q * lat_form_at(w->b0, x);
+    float8 mm = p * lat_form_at(w->a1, x) + q * lat_form_at(w->b1, x);
+    return nn / (nn + mm);
+}
+
+// (c, local u) of the lanes `mine` along column (a, b) (the other lanes: anything). From
+// the kept cell, lanes below it walk down to the first cell where u >= 0, lanes above walk
+// up to the first where u <= 1 (the end cells extrapolate); a lane in a cell near its
+// bottom (u < LAT_FACE_EPS) that the cell under it holds too takes that one.
+inline float8 lat_row_column(lat_row_u *w, constant const float *cells, int a, int b,
+                             float y, float z, float8 x, int8 mine, int8 *c_out)
+{
+    int c = w->c;
+    float8 u = lat_row_u_at(w, cells, a, b, c, y, z, x);
+    int8 cc = (int8)(c);
+    int8 down = mine & (u < 0.0f) & (int8)(c > 0 ? -1 : 0);
+    int8 up = mine & (u > 1.0f) & (int8)(c < LAT0_N - 1 ? -1 : 0);
+    for (int k = c - 1; k >= 0 && any(down); --k) {
+        float8 uk = lat_row_u_at(w, cells, a, b, k, y, z, x);
+        int8 take = down & ((uk >= 0.0f) | (int8)(k == 0 ? -1 : 0));
+        u = select(u, uk, take);
+        cc = select(cc, (int8)(k), take);
+        down &= ~take;
+    }
+    for (int k = c + 1; k < LAT0_N && any(up); ++k) {
+        float8 uk = lat_row_u_at(w, cells, a, b, k, y, z, x);
+        int8 take = up & ((uk <= 1.0f) | (int8)(k == LAT0_N - 1 ? -1 : 0));
+        u = select(u, uk, take);
+        cc = select(cc, (int8)(k), take);
+        up &= ~take;
+    }
+    int8 low = mine & (cc > 0) & (u < LAT_FACE_EPS) & (u >= 0.0f);
+    while (any(low)) {  // rare: lanes on a face, by cell
+        int cs[8], lows[8];
+        vstore8(cc, 0, cs);
+        vstore8(low, 0, lows);
+        int lane = 0;
+        while (!lows[lane])
+            ++lane;
+        int k = cs[lane] - 1;
+        int8 sel = low & (cc == k + 1);
+        float8 uk = lat_row_u_at(w, cells, a, b, k, y, z, x);
+        int8 take = sel & (uk >= 0.0f) & (uk <= 1.0f);
+        u = select(u, uk, take);
+        cc = select(cc, (int8)(k), take);
+        low &= ~sel;
+    }
+    int8 moved = mine & (cc != (int8)(c));
+    if (any(moved)) {  // start the next chunk from the cell of the last lane
+        int cs[8], mines[8];
+        vstore8(cc, 0, cs);
+        vstore8(mine, 0, mines);
+        int lane = 7;
+        while (lane > 0 && !mines[lane])
+            --lane;
+        w->c = cs[lane];
+    }
+    *c_out = cc;
+    return u;
+}
+
+// Stage 0's lattice along one row: its axes (s, t and, for a plane lattice, u) and u forms.
+typedef struct {
+    lat_row_axis ax[3];
+    lat_row_u u;
+} lat_row;
+
+// The row (y, z) of a launch of nx columns from x_first; `rest_u` (the row's first
+// voxel's rest-box u in [0, 1]) picks the first column cell to try.
+inline void lat_row_init(lat_row *r, constant const float *cells, int kind, float y, float z,
+                         int x_first, int nx, float rest_u)
+{
+    lat_row_axis_init(&r->ax[0], cells, 0, LAT0_L, y, z, x_first, nx);
+    lat_row_axis_init(&r->ax[1], cells, 1, LAT0_M, y, z, x_first, nx);
+    if (kind != LATTICE_COLUMN)
+        lat_row_axis_init(&r->ax[2], cells, 2, LAT0_N, y, z, x_first, nx);
+    r->u.cell = -1;
+    r->u.c = clamp((int)floor(rest_u * (float)LAT0_N), 0, LAT0_N - 1);
+}
+
+// Global parameters (s, t, u) in [0, 1]^3 of stage 0 at the chunk of lanes x (columns
+// x0 .. x0 + count - 1 of the launch) of the row, times `scale` (lattice_inverse_v's).
+inline void lat_row_inverse(lat_row *r, constant const float *cells, int kind, float y,
+                            float z, int x0, int count, float8 x, float3 scale, float8 *s,
+                            float8 *t, float8 *u)
+{
+    int last = x0 + count - 1;
+    float8 ls, lt, lu;
+    int8 sa = lat_row_axis_chunk(&r->ax[0], cells, 0, LAT0_L, y, z, x0, last, x, &ls);
+    int8 sb = lat_row_axis_chunk(&r->ax[1], cells, 1, LAT0_M, y, z, x0, last, x, &lt);
+    int8 sc;
+    if (kind == LATTICE_COLUMN) {
+        int8 lanes = LAT_LANES < count;
+        if (all((sa == sa.s0) & (sb == sb.s0) | ~lanes)) {
+            lu = lat_row_column(&r->u, cells, sa.s0, sb.s0, y, z, x, lanes, &sc);
+        } else {  // a chunk across columns: one column at a time
+            lu = (float8)(0.0f);
+            sc = (int8)(0);
+            int8 todo = lanes;
+            while (any(todo)) {
+                int as[8], bs[8], todos[8];
+                vstore8(sa, 0, as);
+                vstore8(sb, 0, bs);
+                vstore8(todo, 0, todos);
+                int lane = 0;
+                while (!todos[lane])
+                    ++lane;
+                int8 mine = todo & (sa == as[lane]) & (sb == bs[lane]);
+                int8 ck;
+                float8 uk = lat_row_column(&r->u, cells, as[lane], bs[lane], y, z, x, mine, &ck);
+                lu = select(lu, uk, mine);
+                sc = select(sc, ck, mine);
+                todo &= ~mine;
+            }
+        }
+    } else {
+        sc = lat_row_axis_chunk(&r->ax[2], cells, 2, LAT0_N, y, z, x0, last, x, &lu);
+    }
+    *s = (convert_float8(sa) + ls) * (scale.x / (float)LAT0_L);
+    *t = (convert_float8(sb) + lt) * (scale.y / (float)LAT0_M);
+    *u = (convert_float8(sc) + lu) * (scale.z / (float)LAT0_N);
+}
+#endif

@@ -335,9 +335,11 @@ inline int8 stage_rule_v(constant const float *hdr, floatV x, floatV y, floatV z
     if (hdr[5] != 0.0f) {
         int8 inside = (*s >= 0.0f) & (*s <= n.x) & (*t >= 0.0f) & (*t <= n.y)
                       & (*u >= 0.0f) & (*u <= n.z);
-        *s = select(PLANE_AT(hdr + 8, x, y, z), *s, inside);
-        *t = select(PLANE_AT(hdr + 12, x, y, z), *t, inside);
-        *u = select(PLANE_AT(hdr + 16, x, y, z), *u, inside);
+        if (!all(inside)) {
+            *s = select(PLANE_AT(hdr + 8, x, y, z), *s, inside);
+            *t = select(PLANE_AT(hdr + 12, x, y, z), *t, inside);
+            *u = select(PLANE_AT(hdr + 16, x, y, z), *u, inside);
+        }
         return ~inside;
     }
     int8 k = *ok;
@@ -403,6 +405,19 @@ inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, 
     lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, y, z, first_n,
                       PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y.s0, z.s0) / first_n.z, s, t, u);
     int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, y, z, s, t, u, first_n, ok);
+    lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, s, t, u);
+    return ident;
+}
+
+// The same in the row kernel, at the chunk of lanes x (columns x0 .. x0 + count - 1 of the
+// launch) of the row `r` (y, z): the lattice's row forms (lattice.cl, lat_row_inverse).
+inline int8 lattice0_row_v(constant const float *blk, lat_row *r, int x0, int count,
+                           floatV x, float y, float z, float3 first_n, floatV *s, floatV *t,
+                           floatV *u, int8 *ok)
+{
+    lat_row_inverse(r, STAGE0(blk), LATTICE0, y, z, x0, count, x, first_n, s, t, u);
+    int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), s, t, u,
+                              first_n, ok);
     lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, s, t, u);
     return ident;
 }
@@ -527,7 +542,11 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     warp_params w = {n_in.xyz, box_size(src_full), cval, det_scale};
     float3 first_n = CHAIN ? (float3)(1.0f) : w.n_in;
     float y = (float)(iy + dst_first.y), z = (float)(iz + dst_first.z);
-#if !LATTICE0
+#if LATTICE0
+    lat_row lr;
+    lat_row_init(&lr, STAGE0(blk), LATTICE0, y, z, dst_first.x, dst_shape.x,
+                 PLANE_AT(STAGE_HDR(blk, 0) + 16, (float)dst_first.x, y, z) / first_n.z);
+#else
     axis_row rs = make_axis_row(STAGE0(blk), 0, y, z);
     axis_row rt = make_axis_row(STAGE0(blk), 1, y, z);
     axis_row ru = make_axis_row(STAGE0(blk), 2, y, z);
@@ -558,7 +577,7 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
         int8 ok = convert_int8(LANE_INDEX) < count;
 #if LATTICE0
         floatV s, t, u;
-        int8 ident = lattice0_v(blk, x, (floatV)(y), (floatV)(z), first_n, &s, &t, &u, &ok);
+        int8 ident = lattice0_row_v(blk, &lr, x0, count, x, y, z, first_n, &s, &t, &u, &ok);
 #else
         floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
         floatV u = row_param(&ru, 2, x, first_n.z);

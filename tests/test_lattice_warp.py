@@ -178,3 +178,56 @@ def test_identity_outside_bitwise_on_coarse_grids():
     for backend in ("opencl", "numpy"):
         out = bf.warp_volume(vol, lat, like=vol, backend=backend)
         np.testing.assert_array_equal(out.data[outside], vol.data[outside])
+
+
+def crossing_planes():
+    """A 6x2x3 plane lattice whose s planes lean along y by different amounts and whose
+    slabs have uneven multipliers (the slope of s jumps at each face): along the rows (x)
+    it is crossed at columns of every residue mod 8, up to 5 times per row."""
+    xs = [0, 6.3, 13.1, 19.6, 26.2, 33.4, 40]
+    lean = [0, 0.11, -0.07, 0.19, 0.05, -0.13, 0]
+    sp = [(-x0 + k * 22, 1, -k, 0) for x0, k in zip(xs, lean)]
+    tp = [(-y0, 0.03 * i, 1, 0) for i, y0 in enumerate([0, 23, 44])]
+    up = [(-z0, -0.05 * i, 0.02 * i, 1) for i, z0 in enumerate([0, 15, 31, 48])]
+    mult = ([1, 1.6, 0.7, 1.4, 0.8, 1.3], [1, 1.3], [1, 0.8, 1.2])
+    return bf.plane_lattice(sp, tp, up, mult, free_weights=(1, 1.2, 0.9, 1.1))
+
+
+def deep_column():
+    """A 4x4x8 column lattice whose interior columns rise by up to 10 (cells are 6 high):
+    a launch that starts inside it starts its u search (from the rest position) two cells
+    above a voxel's cell."""
+    off = np.zeros((5, 5, 9))
+    off[1:4, 1:4, :] = [0, 10, 10, 10, 6, 3, 3, 3, 0]
+    return bf.column_lattice((LO, HI), (4, 4, 8), offsets=off)
+
+
+def test_rows_crossing_slabs_between_chunks():
+    """The row kernel splits each row at its slab crossings (lattice.cl, lat_row_axis):
+    rows that cross several s slabs at columns off the 8-voxel chunks, and a column
+    lattice whose rows cross u faces inside chunks, match the float64 reference as
+    test_lattice_opencl_matches_reference; and each voxel's cell does not depend on the
+    chunk it falls in: launches split at x blocks of 13 give bitwise the one-pass result."""
+    lat, column = crossing_planes(), bumped_column(seed=3, amount=4.5)
+    for lattice, axis, most in ((lat, 0, 5), (lat, 2, 1), (column, 2, 2)):
+        p = lattice.with_rest_box((LO, HI)).inverse(GRID.world_points().reshape(-1, 3))
+        n = lattice.cells[axis]
+        cell = np.clip(np.floor(p[:, axis] * n), 0, n - 1).reshape(GRID.shape)
+        change = np.diff(cell, axis=2) != 0
+        cols = np.nonzero(change)[2] + 1  # first column of the new cell
+        assert len(np.unique(cols % 8)) == 8
+        assert np.count_nonzero(change, axis=2).max() >= most
+    vol = volume()
+    tol = 3 * PARAM_ERROR_BOUND * 48 * 1.5
+    for lattice in (lat, column, deep_column()):
+        band = face_band(lattice, GRID, 4 * PARAM_ERROR_BOUND)
+        for mode in ("constant", "nearest"):
+            ref = warp(vol, lattice, backend="numpy", like=GRID, mode=mode)
+            cl = warp(vol, lattice, like=GRID, mode=mode)
+            diff = np.abs(cl - ref)[~band]
+            assert diff.max() <= tol, (mode, diff.max())
+        kw = dict(spacing=GRID.spacing, origin=GRID.origin, order=1)
+        split = warp_dask(
+            da.from_array(vol.data, chunks=24), lattice, chunks=(-1, 11, 13), like=GRID, **kw
+        ).compute(scheduler="synchronous")
+        np.testing.assert_array_equal(split, warp(vol.data, lattice, like=GRID, **kw))
