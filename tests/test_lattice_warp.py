@@ -186,7 +186,7 @@ def crossing_planes():
     it is crossed at columns of every residue mod 8, up to 5 times per row."""
     xs = [0, 6.3, 13.1, 19.6, 26.2, 33.4, 40]
     lean = [0, 0.11, -0.07, 0.19, 0.05, -0.13, 0]
-    sp = [(-x0 + k * 22, 1, -k, 0) for x0, k in zip(xs, lean)]
+    sp = [(-x0 + k * 22, 1, -k, 0) for x0, k in zip(xs, lean, strict=True)]
     tp = [(-y0, 0.03 * i, 1, 0) for i, y0 in enumerate([0, 23, 44])]
     up = [(-z0, -0.05 * i, 0.02 * i, 1) for i, z0 in enumerate([0, 15, 31, 48])]
     mult = ([1, 1.6, 0.7, 1.4, 0.8, 1.3], [1, 1.3], [1, 0.8, 1.2])
