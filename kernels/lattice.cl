@@ -382,12 +382,26 @@ inline float8 lat_form_at(float2 f, float8 x)
 
 // One planar axis along a row: the crossings of its count - 1 inner boundaries (column i
 // of the launch is past boundary k iff (i >= cross[k]) == after[k]), and the slab found
-// at the last lookup, which holds up to column next - 1, with that slab's A0 and A1 forms.
+// at the last lookup, which holds up to column next - 1, with that slab's A0 and A1 forms
+// and, where A0 + A1 is constant along the row (`flat`), its inverse.
 typedef struct {
     int cross[LAT0_MAX], after[LAT0_MAX];
-    int slab, next;
+    int slab, next, flat;
     float2 a0, a1;
+    float inv;
 } lat_row_axis;
+
+// A slab's planar parameter A0 / (A0 + A1) at the lanes x from its row forms: A0 times the
+// inverse of A0 + A1 where that is constant along the row (a slab between planes parallel
+// to the row, e.g. a column lattice's s and t: one division per slab and row), else the
+// division. Every chunk computes it so, whichever path it takes.
+inline float8 lat_local(float2 a0f, float2 a1f, float8 x)
+{
+    float8 a0 = lat_form_at(a0f, x);
+    if (a0f.y + a1f.y == 0.0f)
+        return a0 * (1.0f / (a0f.x + a1f.x));
+    return a0 / (a0 + lat_form_at(a1f, x));
+}
 
 // The block of slab `a` along `axis` (the other two cells 0: its planes of that axis).
 inline constant const float *lat_slab_block(constant const float *cells, int axis, int a)
@@ -439,6 +453,8 @@ inline void lat_row_axis_at(lat_row_axis *r, constant const float *cells, int ax
         r->slab = slab;
         r->a0 = lat_form(blk, axis, PLANE_A0, y, z);
         r->a1 = lat_form(blk, axis, PLANE_A1, y, z);
+        r->flat = r->a0.y + r->a1.y == 0.0f;
+        r->inv = 1.0f / (r->a0.x + r->a1.x);
     }
 }
 
@@ -451,8 +467,8 @@ inline int8 lat_row_axis_chunk(lat_row_axis *r, constant const float *cells, int
     if (last >= r->next)
         lat_row_axis_at(r, cells, axis, count, y, z, x0);
     if (last < r->next) {
-        float8 a0 = lat_form_at(r->a0, x), a1 = lat_form_at(r->a1, x);
-        *param = a0 / (a0 + a1);
+        float8 a0 = lat_form_at(r->a0, x);
+        *param = r->flat ? a0 * r->inv : a0 / (a0 + lat_form_at(r->a1, x));
         return (int8)(r->slab);
     }
     int8 col = (int8)(x0) + LAT_LANES;
@@ -468,9 +484,8 @@ inline int8 lat_row_axis_chunk(lat_row_axis *r, constant const float *cells, int
     float8 out = (float8)(0.0f);
     for (int a = lo; a <= hi; ++a) {
         constant const float *blk = lat_slab_block(cells, axis, a);
-        float8 a0 = lat_form_at(lat_form(blk, axis, PLANE_A0, y, z), x);
-        float8 a1 = lat_form_at(lat_form(blk, axis, PLANE_A1, y, z), x);
-        out = select(out, a0 / (a0 + a1), slab == a);
+        float2 a0f = lat_form(blk, axis, PLANE_A0, y, z), a1f = lat_form(blk, axis, PLANE_A1, y, z);
+        out = select(out, lat_local(a0f, a1f, x), slab == a);
     }
     *param = out;
     return slab;
@@ -482,6 +497,15 @@ typedef struct {
     int cell, c;
     float2 p, q, a0, b0, a1, b1;
 } lat_row_u;
+
+// Quadric u at the lanes x of the row of the cell whose forms `w` holds.
+inline float8 lat_row_u_kept(const lat_row_u *w, float8 x)
+{
+    float8 p = lat_form_at(w->p, x), q = lat_form_at(w->q, x);
+    float8 nn = p * lat_form_at(w->a0, x) + q * lat_form_at(w->b0, x);
+    float8 mm = p * lat_form_at(w->a1, x) + q * lat_form_at(w->b1, x);
+    return nn / (nn + mm);
+}
 
 // Quadric u of cell (a, b, c) at the lanes x of the row, its forms kept in `w`.
 inline float8 lat_row_u_at(lat_row_u *w, constant const float *cells, int a, int b, int c,
@@ -498,10 +522,7 @@ inline float8 lat_row_u_at(lat_row_u *w, constant const float *cells, int a, int
         w->a1 = lat_form(blk, 2, PLANE_A1, y, z);
         w->b1 = lat_form(blk, 2, PLANE_B1, y, z);
     }
-    float8 p = lat_form_at(w->p, x), q = lat_form_at(w->q, x);
-    float8 nn = p * lat_form_at(w->a0, x) + q * lat_form_at(w->b0, x);
-    float8 mm = p * lat_form_at(w->a1, x) + q * lat_form_at(w->b1, x);
-    return nn / (nn + mm);
+    return lat_row_u_kept(w, x);
 }
 
 // (c, local u) of the lanes `mine` along column (a, b) (the other lanes: anything). From
@@ -593,7 +614,18 @@ inline void lat_row_inverse(lat_row *r, constant const float *cells, int kind, f
     if (kind == LATTICE_COLUMN) {
         int8 lanes = LAT_LANES < count;
         if (all((sa == sa.s0) & (sb == sb.s0) | ~lanes)) {
-            lu = lat_row_column(&r->u, cells, sa.s0, sb.s0, y, z, x, lanes, &sc);
+            // Most chunks: every lane in the kept cell and none near its bottom face
+            // (where lat_row_column keeps them too).
+            int c = r->u.c, done = 0;
+            if (r->u.cell == (sa.s0 * LAT0_M + sb.s0) * LAT0_N + c) {
+                lu = lat_row_u_kept(&r->u, x);
+                float lo = c > 0 ? LAT_FACE_EPS : -INFINITY;
+                float hi = c < LAT0_N - 1 ? 1.0f : INFINITY;
+                sc = (int8)(c);
+                done = all((lu >= lo) & (lu <= hi) | ~lanes);
+            }
+            if (!done)
+                lu = lat_row_column(&r->u, cells, sa.s0, sb.s0, y, z, x, lanes, &sc);
         } else {  // a chunk across columns: one column at a time
             lu = (float8)(0.0f);
             sc = (int8)(0);
