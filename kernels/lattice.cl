@@ -15,6 +15,10 @@
 // stage's output is then phi_rest of the global parameters (lattice_rest_v, after the
 // stage rule: identity lanes keep the identity, nearest clamps the global parameters).
 //
+// The row kernel's lattice stage 0 (lat_row_*, at the end) is built where LATTICE0 (stage
+// 0's kind, a lattice: warp.cl's define, absent in the points program) is set, with
+// LAT0_L, LAT0_M, LAT0_N (its cells).
+//
 // Defines, shared with the host, which passes them to every build (birffd_cl/engine/
 // opencl.py, shared_defines; the fallbacks below carry the same values): the stage kinds
 // LATTICE_SINGLE (one map), LATTICE_PLANE, LATTICE_COLUMN (birffd_cl/engine/stages.py),
@@ -41,6 +45,17 @@ inline constant const float *lat_cell(constant const float *cells, int a, int b,
     return cells + ((a * m + b) * n + c) * BLOCK_SIZE;
 }
 
+// Smallest and largest of 8 lanes.
+inline int lat_min8(int8 v)
+{
+    return min(min(min(v.s0, v.s1), min(v.s2, v.s3)), min(min(v.s4, v.s5), min(v.s6, v.s7)));
+}
+
+inline int lat_max8(int8 v)
+{
+    return max(max(max(v.s0, v.s1), max(v.s2, v.s3)), max(max(v.s4, v.s5), max(v.s6, v.s7)));
+}
+
 // Slab index (0 .. count - 1) of 8 points along `axis`.
 inline int8 lat_slab(constant const float *cells, int axis, int count, int m, int n, float8 x,
                      float8 y, float8 z)
@@ -60,10 +75,7 @@ inline int8 lat_slab(constant const float *cells, int axis, int count, int m, in
 inline float8 lat_planar(constant const float *cells, int axis, int m, int n, int8 slab,
                          float8 x, float8 y, float8 z)
 {
-    int lo = min(min(min(slab.s0, slab.s1), min(slab.s2, slab.s3)),
-                 min(min(slab.s4, slab.s5), min(slab.s6, slab.s7)));
-    int hi = max(max(max(slab.s0, slab.s1), max(slab.s2, slab.s3)),
-                 max(max(slab.s4, slab.s5), max(slab.s6, slab.s7)));
+    int lo = lat_min8(slab), hi = lat_max8(slab);
     float8 out = (float8)(0.0f);
     for (int a = lo; a <= hi; ++a) {
         int ia = axis == 0 ? a : 0, ib = axis == 1 ? a : 0, ic = axis == 2 ? a : 0;
@@ -104,14 +116,7 @@ inline float lat_quadric_u1(constant const float *blk, float x, float y, float z
 inline float8 lat_column(constant const float *cells, int l, int m, int n, int8 sa, int8 sb,
                          float8 x, float8 y, float8 z, int start, int8 *slab_c)
 {
-    int alo = min(min(min(sa.s0, sa.s1), min(sa.s2, sa.s3)), min(min(sa.s4, sa.s5),
-                                                                  min(sa.s6, sa.s7)));
-    int ahi = max(max(max(sa.s0, sa.s1), max(sa.s2, sa.s3)), max(max(sa.s4, sa.s5),
-                                                                  max(sa.s6, sa.s7)));
-    int blo = min(min(min(sb.s0, sb.s1), min(sb.s2, sb.s3)), min(min(sb.s4, sb.s5),
-                                                                  min(sb.s6, sb.s7)));
-    int bhi = max(max(max(sb.s0, sb.s1), max(sb.s2, sb.s3)), max(max(sb.s4, sb.s5),
-                                                                  max(sb.s6, sb.s7)));
+    int alo = lat_min8(sa), ahi = lat_max8(sa), blo = lat_min8(sb), bhi = lat_max8(sb);
     float8 u = (float8)(0.0f);
     int8 c_out = (int8)(0);
     for (int a = alo; a <= ahi; ++a) {
@@ -354,6 +359,8 @@ inline float3 lattice_global(constant const float *cells, constant const float *
 // closed form (the crossing). A voxel's slab is the number of boundaries it is past, as in
 // lat_slab; a run of chunks between crossings shares each axis's slab and that slab's two
 // row forms, and a chunk with a crossing inside takes each lane's slab from the crossings.
+// Where a slab's A0 + A1 is constant along the row (its planes parallel to the row, as a
+// column lattice's s and t planes), its parameter is A0 times that constant's inverse.
 // A column lattice's u cell, along the column (a, b): the cell of the last chunk first,
 // then lanes below it walk down and lanes above walk up (u is monotone along a column),
 // each cell's six u forms taken along the row; a lane that two cells hold (a face, to
@@ -361,8 +368,10 @@ inline float3 lattice_global(constant const float *cells, constant const float *
 // classification depends on the voxel alone, not on the chunk it falls in, so slabbed,
 // tiled and one-pass results stay bitwise identical.
 //
-// Defines (warp.cl): LAT0_L, LAT0_M, LAT0_N, stage 0's cells.
-#define LAT0_MAX ((LAT0_L > LAT0_M ? LAT0_L : LAT0_M) > LAT0_N ? (LAT0_L > LAT0_M ? LAT0_L : LAT0_M) : LAT0_N)
+// Defines (with LATTICE0, from warpmap.stage_defines): LAT0_L, LAT0_M, LAT0_N, stage 0's
+// cells.
+#define LAT0_LM (LAT0_L > LAT0_M ? LAT0_L : LAT0_M)
+#define LAT0_MAX (LAT0_LM > LAT0_N ? LAT0_LM : LAT0_N)
 #define LAT_LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
 // A lane whose u in its cell is below this also lies in the cell under it when that cell's
 // u there is at most 1 (float32 rounding on the face is about 1e-7).
@@ -477,14 +486,12 @@ inline int8 lat_row_axis_chunk(lat_row_axis *r, constant const float *cells, int
         int8 ge = col >= (int8)(r->cross[k]);
         slab -= r->after[k] ? ge : ~ge;  // true is -1
     }
-    int lo = min(min(min(slab.s0, slab.s1), min(slab.s2, slab.s3)),
-                 min(min(slab.s4, slab.s5), min(slab.s6, slab.s7)));
-    int hi = max(max(max(slab.s0, slab.s1), max(slab.s2, slab.s3)),
-                 max(max(slab.s4, slab.s5), max(slab.s6, slab.s7)));
+    int lo = lat_min8(slab), hi = lat_max8(slab);
     float8 out = (float8)(0.0f);
     for (int a = lo; a <= hi; ++a) {
         constant const float *blk = lat_slab_block(cells, axis, a);
-        float2 a0f = lat_form(blk, axis, PLANE_A0, y, z), a1f = lat_form(blk, axis, PLANE_A1, y, z);
+        float2 a0f = lat_form(blk, axis, PLANE_A0, y, z);
+        float2 a1f = lat_form(blk, axis, PLANE_A1, y, z);
         out = select(out, lat_local(a0f, a1f, x), slab == a);
     }
     *param = out;
