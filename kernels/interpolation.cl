@@ -138,24 +138,57 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
     }
 }
 
+// floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
+// rounded up), and i clamped to [0, hi] (0 where hi < 0), in plain vector operations:
+// PoCL's vector floor, clamp and max are out-of-line calls (perf: 7% of the cubic kernel).
+inline int8 floor_int_v(floatV f)
+{
+    int8 i = convert_int8(f);
+    return i + (convert_float8(i) > f);
+}
+
+inline int8 clamp_v(int8 i, int hi)
+{
+    i = i > hi ? (int8)(hi) : i;
+    return i < 0 ? (int8)(0) : i;
+}
+
+// min(i, hi) of 8 lanes; f clamped to [0, hi] with NaN read as 0 (clamp's fmax/fmin
+// order); local_v with clamp_v: plain vector operations (PoCL's min, clamp are calls).
+inline int8 min_v(int8 i, int hi)
+{
+    return i > hi ? (int8)(hi) : i;
+}
+
+inline floatV clamp_fv(floatV f, float hi)
+{
+    f = f > 0.0f ? f : (floatV)(0.0f);
+    return f < hi ? f : (floatV)(hi);
+}
+
+inline indexV local_lin_v(int8 i, int offset, int size, int stride)
+{
+    return CONVERT_INDEX(clamp_v(i - offset, size - 1)) * stride;
+}
+
 inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, floatV fx,
                               floatV fy, floatV fz)
 {
     int sy = g->shape.x, sz = g->shape.x * g->shape.y;
-    fx = clamp(fx, 0.0f, (float)(g->full.x - 1));
-    fy = clamp(fy, 0.0f, (float)(g->full.y - 1));
-    fz = clamp(fz, 0.0f, (float)(g->full.z - 1));
-    int8 x0 = min(convert_int8(fx), max(g->full.x - 2, 0));
-    int8 y0 = min(convert_int8(fy), max(g->full.y - 2, 0));
-    int8 z0 = min(convert_int8(fz), max(g->full.z - 2, 0));
+    fx = clamp_fv(fx, (float)(g->full.x - 1));
+    fy = clamp_fv(fy, (float)(g->full.y - 1));
+    fz = clamp_fv(fz, (float)(g->full.z - 1));
+    int8 x0 = min_v(convert_int8(fx), max(g->full.x - 2, 0));  // fx >= 0: truncation is floor
+    int8 y0 = min_v(convert_int8(fy), max(g->full.y - 2, 0));
+    int8 z0 = min_v(convert_int8(fz), max(g->full.z - 2, 0));
     floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
     floatV wz = fz - convert_float8(z0);
-    indexV lx0 = local_v(x0, g->offset.x, g->shape.x, 1);
-    indexV lx1 = local_v(min(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
-    indexV ly0 = local_v(y0, g->offset.y, g->shape.y, sy);
-    indexV ly1 = local_v(min(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
-    indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
-    indexV lz1 = local_v(min(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
+    indexV lx0 = local_lin_v(x0, g->offset.x, g->shape.x, 1);
+    indexV lx1 = local_lin_v(min_v(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
+    indexV ly0 = local_lin_v(y0, g->offset.y, g->shape.y, sy);
+    indexV ly1 = local_lin_v(min_v(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
+    indexV lz0 = local_lin_v(z0, g->offset.z, g->shape.z, sz);
+    indexV lz1 = local_lin_v(min_v(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
     floatV c00 = LERP(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
     floatV c10 = LERP(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
     floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
@@ -214,21 +247,6 @@ inline void sample_cubic(global const SRC_T *src, const src_geometry *g, float3 
         for (int c = 0; c < CHANNELS; ++c)
             out[c] += wzs[k] * plane[c];
     }
-}
-
-// floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
-// rounded up), and i clamped to [0, hi] (0 where hi < 0), in plain vector operations:
-// PoCL's vector floor, clamp and max are out-of-line calls (perf: 7% of the cubic kernel).
-inline int8 floor_int_v(floatV f)
-{
-    int8 i = convert_int8(f);
-    return i + (convert_float8(i) > f);
-}
-
-inline int8 clamp_v(int8 i, int hi)
-{
-    i = i > hi ? (int8)(hi) : i;
-    return i < 0 ? (int8)(0) : i;
 }
 
 // The padded coefficient block holds every stencil inside the cube (sample_cubic), so the

@@ -73,6 +73,8 @@
 #ifndef VISIBLE_TEST
 #define VISIBLE_TEST 1
 #endif
+// Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
+#define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
 #ifndef LATTICE_HINT
 #define LATTICE_HINT 1
 #endif
@@ -479,9 +481,10 @@ inline float4 sample_step(const render_volume *v, const transfer_fn *tf, const r
 // covers every stencil's reach).
 inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy, floatV fz)
 {
-    int8 bx = clamp(convert_int8(floor(fx + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.x - 1);
-    int8 by = clamp(convert_int8(floor(fy + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.y - 1);
-    int8 bz = clamp(convert_int8(floor(fz + (float)INPUT_PAD)) >> SKIP_BLOCK_SHIFT, 0, dims.z - 1);
+    // interpolation.cl's floor_int_v, clamp_v: plain operations (PoCL's are calls)
+    int8 bx = clamp_v(floor_int_v(fx + (float)INPUT_PAD) >> SKIP_BLOCK_SHIFT, dims.x - 1);
+    int8 by = clamp_v(floor_int_v(fy + (float)INPUT_PAD) >> SKIP_BLOCK_SHIFT, dims.y - 1);
+    int8 bz = clamp_v(floor_int_v(fz + (float)INPUT_PAD) >> SKIP_BLOCK_SHIFT, dims.z - 1);
     int8 i = (bz * dims.y + by) * dims.x + bx;
     int8 flag = (int8)(occ[i.s0], occ[i.s1], occ[i.s2], occ[i.s3], occ[i.s4], occ[i.s5],
                        occ[i.s6], occ[i.s7]);
@@ -501,8 +504,9 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
     float3 x = o + (((float)k0 + u) * step) * d;
-    int3 b = convert_int3(floor((x - lo) / edge));
-    b = clamp(b, (int3)(0), dims.xyz - 1);
+    float3 q = (x - lo) / edge;  // scalar floor, min, max: inline (the float3 ones are calls)
+    int3 b = (int3)(min(max((int)floor(q.x), 0), dims.x - 1), min(max((int)floor(q.y), 0), dims.y - 1),
+                    min(max((int)floor(q.z), 0), dims.z - 1));
     int dist = focc[(b.z * dims.y + b.y) * dims.x + b.x];
     if (dist == 0)
         return k0;
@@ -557,6 +561,10 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
+#elif LANE_COMPOSITE
+    float3 acc_rgb = (float3)(0.0f);  // premultiplied colour so far
+    float trans = 1.0f;               // and its transmittance, 1 - alpha
+    float t_prev = NAN;
 #else
     float4 acc = (float4)(0.0f);
     float t_prev = NAN;
@@ -583,7 +591,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #else
         int8 busy = ok;
 #endif
-        if (!any(busy)) {
+        if (!any_v(busy)) {
             samples += count;
 #if RENDER_MODE == RENDER_ISO
             // the last lane: below the iso value where it maps (its block holds none above)
@@ -604,8 +612,12 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
 #endif
 #if RENDER_MODE == RENDER_MIP
-        best = select(best, fmax(best, val), ok);
+        // fmax(best, val) on the lanes ok, as plain operations (fmax is a call)
+        best = ok && (val > best || isnan(best)) ? val : best;
         samples += count;
+#elif LANE_COMPOSITE
+        samples += composite_v(table, tf.lo, tf.scale, tf.size, val, tv, ok, count, ert_alpha,
+                               &acc_rgb, &trans, &hit_t, &early);
 #else
         float vals[VW], ts[VW], xs[VW], ys[VW], zs[VW];
         int oks[VW];
@@ -643,6 +655,9 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
                    fmax(fmax(best.s4, best.s5), fmax(best.s6, best.s7)));
     dst[pix] = m;
 #else
+#if LANE_COMPOSITE
+    float4 acc = (float4)(acc_rgb, 1.0f - trans);
+#endif
     float4 out = acc + (1.0f - acc.w) * background;
     vstore4(out, pix, dst);
 #endif

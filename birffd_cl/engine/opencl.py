@@ -37,6 +37,7 @@ PROGRAM_FILES = {
         "lattice.cl",
         "warp.cl",
         "raycast_lattice.cl",
+        "raycast_lanes.cl",
         "raycast.cl",
         "raycast_tables.cl",
     ),

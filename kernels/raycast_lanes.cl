@@ -1,0 +1,120 @@
+// The ray marcher's unshaded composite on a chunk of 8 samples (lanes) at once, in plain
+// vector operations (PoCL compiles vector clamp, floor, fmin/fmax as out-of-line calls):
+// the transfer table read on the lanes and front-to-back compositing by a prefix product of
+// the lanes' transparencies (a log-step scan) in place of raycast.cl's sample-by-sample
+// loop. Concatenated after interpolation.cl (floatV, indexV) and before raycast.cl, which
+// calls it; the same sums as raycast.cl's `lookup` and `sample_step` up to float32
+// rounding (the opacity kept as its complement, the transmittance).
+
+#define ONES_V ((floatV)(1.0f))
+
+// The 8 adjacent float pairs at float offsets i and i + 1 of table t: one 64-bit gather with
+// AVX-512, else 16 loads.
+inline void table_pairs_v(global const float *t, indexV i, floatV *a, floatV *b)
+{
+#if defined(__AVX512F__) && !WIDE_INDEX
+    float16 f = as_float16(__builtin_ia32_gathersiv8df((double8)(0.0), t, i, (uchar)0xff, 4));
+    *a = __builtin_shufflevector(f, f, 0, 2, 4, 6, 8, 10, 12, 14);
+    *b = __builtin_shufflevector(f, f, 1, 3, 5, 7, 9, 11, 13, 15);
+#else
+    *a = (floatV)(t[i.s0], t[i.s1], t[i.s2], t[i.s3], t[i.s4], t[i.s5], t[i.s6], t[i.s7]);
+    i += 1;
+    *b = (floatV)(t[i.s0], t[i.s1], t[i.s2], t[i.s3], t[i.s4], t[i.s5], t[i.s6], t[i.s7]);
+#endif
+}
+
+// raycast.cl's `lookup` (composite and mip tables) on 8 lanes: RGBA c[0..3] blended between
+// the two table entries around (value - lo) * scale, clamped to [0, size - 1], NaN read as 0
+// (numpy's table_lookup).
+inline void lookup_v(global const float4 *table, float lo, float scale, int size, floatV value,
+                     floatV *c)
+{
+    floatV u = (value - lo) * scale;
+    const float top = (float)(size - 1);
+    u = u > 0.0f ? u : (floatV)(0.0f);  // NaN fails the test: 0
+    u = u < top ? u : (floatV)(top);
+    int8 i0 = convert_int8(u);  // u >= 0: the truncation is the floor
+    i0 = i0 < size - 2 ? i0 : (int8)(size - 2);
+    floatV w = u - convert_float8(i0);
+    int is[VW];
+    float ws[VW];
+    vstore8(i0, 0, is);
+    vstore8(w, 0, ws);
+    float4 e[VW];
+    for (int l = 0; l < VW; ++l)
+        e[l] = LERP(table[is[l]], table[is[l] + 1], ws[l]);
+    c[0] = (floatV)(e[0].x, e[1].x, e[2].x, e[3].x, e[4].x, e[5].x, e[6].x, e[7].x);
+    c[1] = (floatV)(e[0].y, e[1].y, e[2].y, e[3].y, e[4].y, e[5].y, e[6].y, e[7].y);
+    c[2] = (floatV)(e[0].z, e[1].z, e[2].z, e[3].z, e[4].z, e[5].z, e[6].z, e[7].z);
+    c[3] = (floatV)(e[0].w, e[1].w, e[2].w, e[3].w, e[4].w, e[5].w, e[6].w, e[7].w);
+}
+
+// any(m) of a lane mask (-1 / 0) as plain operations (PoCL's any is a call).
+inline int any_v(int8 m)
+{
+    int4 h = m.lo | m.hi;
+    int2 q = h.lo | h.hi;
+    return (q.x | q.y) < 0;
+}
+
+inline float sum_v(floatV v)
+{
+    float4 h = v.lo + v.hi;
+    float2 q = h.lo + h.hi;
+    return q.x + q.y;
+}
+
+// First lane set in mask m (8 where none is).
+inline int first_lane(int8 m)
+{
+    int8 l = m ? convert_int8(LANE_INDEX) : (int8)(8);
+    int4 h = min(l.lo, l.hi);
+    int2 q = min(h.lo, h.hi);
+    return min(q.x, q.y);
+}
+
+// Composite the lanes `ok` of values `val` (ray parameters tv) in front of the colour so far
+// (*rgb premultiplied, *trans its transmittance 1 - alpha): lane l adds its opacity a_l times
+// the product of 1 - a over the lanes before it. The ray ends at the first lane whose
+// opacity reaches ert_alpha (*early; later lanes add nothing); *hit_t is set (where still
+// infinite) at the first lane where it reaches 1/2 or ends. Returns how many lanes were
+// marched (`count`, or one past the last).
+inline int composite_v(global const float4 *table, float lo, float scale, int size, floatV val,
+                       floatV tv, int8 ok, int count, float ert_alpha, float3 *rgb,
+                       float *trans, float *hit_t, uint *early)
+{
+    floatV c[4];
+    lookup_v(table, lo, scale, size, val, c);
+    floatV a = ok && c[3] > 0.0f ? c[3] : (floatV)(0.0f);
+    floatV ti = ONES_V - a;  // inclusive prefix products of 1 - a, lanes 0 .. l
+    ti *= __builtin_shufflevector(ti, ONES_V, 8, 0, 1, 2, 3, 4, 5, 6);
+    ti *= __builtin_shufflevector(ti, ONES_V, 8, 8, 0, 1, 2, 3, 4, 5);
+    ti *= __builtin_shufflevector(ti, ONES_V, 8, 8, 8, 8, 0, 1, 2, 3);
+    floatV te = __builtin_shufflevector(ti, ONES_V, 8, 0, 1, 2, 3, 4, 5, 6);  // lanes < l
+    floatV opacity = 1.0f - *trans * ti;  // the ray's alpha after lane l
+    int8 lane = convert_int8(LANE_INDEX);
+    int8 live = ok && lane < count;
+    int8 ends = live && opacity >= ert_alpha;
+    int n = count;
+    if (any_v(ends)) {
+        int l = first_lane(ends);
+        n = l + 1;
+        *early = 1;
+        a = lane <= l ? a : (floatV)(0.0f);
+        float tis[VW];
+        vstore8(ti, 0, tis);
+        ti = (floatV)(tis[l]);  // the transmittance through lane l
+    }
+    if (isinf(*hit_t)) {
+        int h = first_lane(live && (opacity >= 0.5f || ends));
+        if (h < n) {
+            float ts[VW];
+            vstore8(tv, 0, ts);
+            *hit_t = ts[h];
+        }
+    }
+    floatV wgt = *trans * te * a;
+    *rgb += (float3)(sum_v(wgt * c[0]), sum_v(wgt * c[1]), sum_v(wgt * c[2]));
+    *trans *= ti.s7;
+    return n;
+}
