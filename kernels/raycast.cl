@@ -491,6 +491,15 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
     return flag != 0;
 }
 
+// clamp((int)floor(q), 0, hi) in plain operations (PoCL's floor, min, max are calls).
+inline int floor_clamp(float q, int hi)
+{
+    int i = (int)q;
+    i -= (float)i > q;
+    i = i > hi ? hi : i;
+    return i < 0 ? 0 : i;
+}
+
 // Sample k0 itself where its frame block may hold a visible sample; else the last sample
 // at or before the ray's exit from the empty cube of blocks around it, at least k0 + 1. The
 // host flags a frame block (edge 2^SKIP_BLOCK_SHIFT frame voxels from `lo`) from the input
@@ -504,9 +513,9 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
     float3 x = o + (((float)k0 + u) * step) * d;
-    float3 q = (x - lo) / edge;  // scalar floor, min, max: inline (the float3 ones are calls)
-    int3 b = (int3)(min(max((int)floor(q.x), 0), dims.x - 1), min(max((int)floor(q.y), 0), dims.y - 1),
-                    min(max((int)floor(q.z), 0), dims.z - 1));
+    float3 q = (x - lo) * (1.0f / edge);  // edge 2^k: exact
+    int3 b = (int3)(floor_clamp(q.x, dims.x - 1), floor_clamp(q.y, dims.y - 1),
+                    floor_clamp(q.z, dims.z - 1));
     int dist = focc[(b.z * dims.y + b.y) * dims.x + b.x];
     if (dist == 0)
         return k0;

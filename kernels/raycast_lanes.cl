@@ -36,10 +36,10 @@ inline void lookup_v(global const float4 *table, float lo, float scale, int size
     int8 i0 = convert_int8(u);  // u >= 0: the truncation is the floor
     i0 = i0 < size - 2 ? i0 : (int8)(size - 2);
     floatV w = u - convert_float8(i0);
-    int is[VW];
-    float ws[VW];
-    vstore8(i0, 0, is);
-    vstore8(w, 0, ws);
+    int8 ic = i0;
+    floatV wc = w;
+    private const int *is = (private const int *)&ic;
+    private const float *ws = (private const float *)&wc;
     float4 e[VW];
     for (int l = 0; l < VW; ++l)
         e[l] = LERP(table[is[l]], table[is[l] + 1], ws[l]);
@@ -68,9 +68,16 @@ inline float sum_v(floatV v)
 inline int first_lane(int8 m)
 {
     int8 l = m ? convert_int8(LANE_INDEX) : (int8)(8);
-    int4 h = min(l.lo, l.hi);
-    int2 q = min(h.lo, h.hi);
-    return min(q.x, q.y);
+    int4 h = l.lo < l.hi ? l.lo : l.hi;
+    int2 q = h.lo < h.hi ? h.lo : h.hi;
+    return q.x < q.y ? q.x : q.y;
+}
+
+// Lane l of v (a private copy: vstore8 is a call).
+inline float lane_of(floatV v, int l)
+{
+    floatV c = v;
+    return ((private float *)&c)[l];
 }
 
 // Composite the lanes `ok` of values `val` (ray parameters tv) in front of the colour so far
@@ -101,17 +108,12 @@ inline int composite_v(global const float4 *table, float lo, float scale, int si
         n = l + 1;
         *early = 1;
         a = lane <= l ? a : (floatV)(0.0f);
-        float tis[VW];
-        vstore8(ti, 0, tis);
-        ti = (floatV)(tis[l]);  // the transmittance through lane l
+        ti = (floatV)(lane_of(ti, l));  // the transmittance through lane l
     }
-    if (isinf(*hit_t)) {
+    if (*hit_t == INFINITY) {
         int h = first_lane(live && (opacity >= 0.5f || ends));
-        if (h < n) {
-            float ts[VW];
-            vstore8(tv, 0, ts);
-            *hit_t = ts[h];
-        }
+        if (h < n)
+            *hit_t = lane_of(tv, h);
     }
     floatV wgt = *trans * te * a;
     *rgb += (float3)(sum_v(wgt * c[0]), sum_v(wgt * c[1]), sum_v(wgt * c[2]));
