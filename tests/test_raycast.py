@@ -100,7 +100,27 @@ def test_opencl_matches_the_numpy_marcher(name, mode):
     vol = smooth()
     if mode == "labels":
         vol = bf.Volume(np.rint(vol.data).astype(np.uint8), vol.spacing, vol.origin)
-    kw = dict(camera=CAMERA, size=SIZE, mode=mode, clim=(1.0, 5.0), iso=3.2, shading=True)
+    _check_against_the_numpy_marcher(vol, d, mode, shading=True)
+
+
+# Opaque enough that about half the rays end early, at any lane of a chunk of 8.
+OPAQUE = bf.Transfer(np.array([[1.0, 0.5, 0.25, 0.0], [0.2, 0.8, 0.4, 0.5]]), (1.0, 5.0))
+
+
+@pytest.mark.parametrize("name", [None, "bend", "chain", "lattice"])
+@pytest.mark.parametrize("mode", ["composite", "opaque", "mip"])
+def test_unshaded_lanes_match_the_numpy_marcher(name, mode):
+    """Unshaded composite marches 8 samples at a time (raycast_lanes.cl: lane table read,
+    prefix products of the transparencies, the ray's end inside a chunk); the same bounds."""
+    tf = OPAQUE if mode == "opaque" else None
+    mode = "composite" if mode == "opaque" else mode
+    _check_against_the_numpy_marcher(smooth(), DEFS.get(name), mode, shading=False, transfer=tf)
+
+
+def _check_against_the_numpy_marcher(vol, d, mode, shading, transfer=None):
+    kw = dict(camera=CAMERA, size=SIZE, mode=mode, clim=(1.0, 5.0), iso=3.2, shading=shading)
+    if transfer is not None:
+        kw = dict(kw, transfer=transfer, clim=None)
     setup = rc.build_setup(vol, d, **kw)
     got, counts, depth, _ = rc.run_kernel(setup)
     ref, ref_counts, ref_depth = rr.march(setup)
@@ -116,6 +136,10 @@ def test_opencl_matches_the_numpy_marcher(name, mode):
     assert np.mean(err > 1e-4) <= 0.01, np.nanmax(err)
     early, ref_early = counts >= rc.EARLY_BIT, ref_counts >= rc.EARLY_BIT
     assert np.mean(early != ref_early) <= 0.01
+    if transfer is not None:  # where rays end: the samples marched agree
+        assert early.mean() > 0.3
+        same = early & ref_early
+        assert np.mean(counts[same] != ref_counts[same]) <= 0.01
     if mode == "mip":  # no empty-space skipping: the kernel steps through every sample
         assert np.mean(counts != ref_counts) <= 0.01
     else:  # the reference steps through what the kernel skips as empty
