@@ -612,8 +612,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
             continue;
         }
-        floatV val = SAMPLE_V(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
-                              fz + (float)INPUT_PAD);
+        floatV val = sample_march_v(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
+                                    fz + (float)INPUT_PAD);
 #if VISIBLE_TEST && RENDER_MODE == RENDER_LABELS
         if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
             samples += count;

@@ -120,3 +120,37 @@ inline int composite_v(global const float4 *table, float lo, float scale, int si
     *trans *= ti.s7;
     return n;
 }
+
+// The marcher's 8-lane sampler, SAMPLE_V on the whole input (raycast.cl's geometry: no
+// block offset): trilinear with AVX-512 takes each lane's x-pair of taps (x0, x0 + 1,
+// adjacent) from one 64-bit gather, 4 gathers in place of 8, the same taps and sums as
+// sample_linear_v; an input one voxel wide, and other orders, as SAMPLE_V.
+#if CUBIC_PAIRS && ORDER == 1
+inline floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                             floatV fy, floatV fz)
+{
+    if (g->full.x < 2)
+        return sample_linear_v(src, g, fx, fy, fz);
+    int sy = g->full.x, sz = g->full.x * g->full.y;
+    fx = clamp_fv(fx, (float)(g->full.x - 1));
+    fy = clamp_fv(fy, (float)(g->full.y - 1));
+    fz = clamp_fv(fz, (float)(g->full.z - 1));
+    int8 x0 = min_v(convert_int8(fx), g->full.x - 2);  // fx >= 0: truncation is floor
+    int8 y0 = min_v(convert_int8(fy), max(g->full.y - 2, 0));
+    int8 z0 = min_v(convert_int8(fz), max(g->full.z - 2, 0));
+    floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
+    floatV wz = fz - convert_float8(z0);
+    indexV ly0 = CONVERT_INDEX(y0) * sy, ly1 = CONVERT_INDEX(min_v(y0 + 1, g->full.y - 1)) * sy;
+    indexV lz0 = CONVERT_INDEX(z0) * sz, lz1 = CONVERT_INDEX(min_v(z0 + 1, g->full.z - 1)) * sz;
+    indexV lx = CONVERT_INDEX(x0);
+    floatV a, b, c[4];
+    indexV rows[4] = {lz0 + ly0, lz0 + ly1, lz1 + ly0, lz1 + ly1};
+    for (int r = 0; r < 4; ++r) {
+        gather_pairs_v(src, rows[r] + lx, &a, &b);
+        c[r] = LERP(a, b, wx);
+    }
+    return LERP(LERP(c[0], c[1], wy), LERP(c[2], c[3], wy), wz);
+}
+#else
+#define sample_march_v SAMPLE_V
+#endif
