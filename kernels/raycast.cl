@@ -1,6 +1,7 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
-// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl and
-// raycast_lattice.cl, whose map_point / input_index undo the deformation per sample (the
+// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl,
+// raycast_lattice.cl and raycast_lanes.cl (the unshaded composite and the sampler on 8
+// samples at once); warp.cl's map_point / input_index undo the deformation per sample (the
 // warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
@@ -21,7 +22,8 @@
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
 // (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
-// VISIBLE_TEST (1: the labels test), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
+// VISIBLE_TEST (1: the labels test), LANE_COMPOSITE (derived here: unshaded composite, 8
+// samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:

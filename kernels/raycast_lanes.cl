@@ -2,30 +2,18 @@
 // vector operations (PoCL compiles vector clamp, floor, fmin/fmax as out-of-line calls):
 // the transfer table read on the lanes and front-to-back compositing by a prefix product of
 // the lanes' transparencies (a log-step scan) in place of raycast.cl's sample-by-sample
-// loop. Concatenated after interpolation.cl (floatV, indexV) and before raycast.cl, which
-// calls it; the same sums as raycast.cl's `lookup` and `sample_step` up to float32
-// rounding (the opacity kept as its complement, the transmittance).
+// loop; and the march's trilinear sampler from pair gathers (sample_march_v). Concatenated
+// after interpolation.cl (floatV, indexV, the plain-operation lane helpers) and before
+// raycast.cl, which calls them; the same sums as raycast.cl's `lookup` and `sample_step` up
+// to float32 rounding (the opacity kept as its complement, the transmittance). Uses
+// interpolation.cl's ORDER and CUBIC_PAIRS (AVX-512 pair gathers of float32 input).
 
 #define ONES_V ((floatV)(1.0f))
 
-// The 8 adjacent float pairs at float offsets i and i + 1 of table t: one 64-bit gather with
-// AVX-512, else 16 loads.
-inline void table_pairs_v(global const float *t, indexV i, floatV *a, floatV *b)
-{
-#if defined(__AVX512F__) && !WIDE_INDEX
-    float16 f = as_float16(__builtin_ia32_gathersiv8df((double8)(0.0), t, i, (uchar)0xff, 4));
-    *a = __builtin_shufflevector(f, f, 0, 2, 4, 6, 8, 10, 12, 14);
-    *b = __builtin_shufflevector(f, f, 1, 3, 5, 7, 9, 11, 13, 15);
-#else
-    *a = (floatV)(t[i.s0], t[i.s1], t[i.s2], t[i.s3], t[i.s4], t[i.s5], t[i.s6], t[i.s7]);
-    i += 1;
-    *b = (floatV)(t[i.s0], t[i.s1], t[i.s2], t[i.s3], t[i.s4], t[i.s5], t[i.s6], t[i.s7]);
-#endif
-}
-
-// raycast.cl's `lookup` (composite and mip tables) on 8 lanes: RGBA c[0..3] blended between
-// the two table entries around (value - lo) * scale, clamped to [0, size - 1], NaN read as 0
-// (numpy's table_lookup).
+// raycast.cl's `lookup` (composite table) on 8 lanes: RGBA c[0..3] blended between the two
+// table entries around (value - lo) * scale, clamped to [0, size - 1], NaN read as 0 (numpy's
+// table_lookup). Each lane's entries are two float4 loads, then transposed (A/B: 1.03-1.26x
+// faster than four 64-bit gathers of channel pairs).
 inline void lookup_v(global const float4 *table, float lo, float scale, int size, floatV value,
                      floatV *c)
 {
