@@ -49,12 +49,32 @@ inline size_t src_index(const src_geometry *g, int ix, int iy, int iz)
     return (((size_t)iz * g->shape.y + iy) * g->shape.x + ix) * CHANNELS;
 }
 
+// Plain vector operations (PoCL calls its vector min and clamp out of line): min(i, hi)
+// and i clamped to [0, hi] (0 where hi < 0) of 8 lanes, and f clamped to [0, hi] with NaN
+// read as 0 (clamp's fmax/fmin order).
+inline int8 min_v(int8 i, int hi)
+{
+    return i > hi ? (int8)(hi) : i;
+}
+
+inline int8 clamp_v(int8 i, int hi)
+{
+    i = min_v(i, hi);
+    return i < 0 ? (int8)(0) : i;
+}
+
+inline floatV clamp_fv(floatV f, float hi)
+{
+    f = f > 0.0f ? f : (floatV)(0.0f);
+    return f < hi ? f : (floatV)(hi);
+}
+
 // Lanes: block-local element offsets of full-volume indices i along one axis (clamped to the
 // block), and the 8 elements at offsets i: AVX2's 8-lane gather where the compiler targets it
 // (x86 CPUs under PoCL) and the input is float32 with 32-bit offsets; otherwise 8 loads.
 inline indexV local_v(int8 i, int offset, int size, int stride)
 {
-    return CONVERT_INDEX(clamp(i - offset, 0, size - 1)) * stride;
+    return CONVERT_INDEX(clamp_v(i - offset, size - 1)) * stride;
 }
 
 #if defined(__AVX2__) && SRC_FLOAT32 && !WIDE_INDEX
@@ -139,36 +159,12 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
 }
 
 // floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
-// rounded up), and i clamped to [0, hi] (0 where hi < 0), in plain vector operations:
-// PoCL's vector floor, clamp and max are out-of-line calls (perf: 7% of the cubic kernel).
+// rounded up), in plain vector operations: PoCL's vector floor, clamp and max are
+// out-of-line calls (perf: 7% of the cubic kernel).
 inline int8 floor_int_v(floatV f)
 {
     int8 i = convert_int8(f);
     return i + (convert_float8(i) > f);
-}
-
-inline int8 clamp_v(int8 i, int hi)
-{
-    i = i > hi ? (int8)(hi) : i;
-    return i < 0 ? (int8)(0) : i;
-}
-
-// min(i, hi) of 8 lanes; f clamped to [0, hi] with NaN read as 0 (clamp's fmax/fmin
-// order); local_v with clamp_v: plain vector operations (PoCL's min, clamp are calls).
-inline int8 min_v(int8 i, int hi)
-{
-    return i > hi ? (int8)(hi) : i;
-}
-
-inline floatV clamp_fv(floatV f, float hi)
-{
-    f = f > 0.0f ? f : (floatV)(0.0f);
-    return f < hi ? f : (floatV)(hi);
-}
-
-inline indexV local_lin_v(int8 i, int offset, int size, int stride)
-{
-    return CONVERT_INDEX(clamp_v(i - offset, size - 1)) * stride;
 }
 
 inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, floatV fx,
@@ -183,12 +179,12 @@ inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, fl
     int8 z0 = min_v(convert_int8(fz), max(g->full.z - 2, 0));
     floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
     floatV wz = fz - convert_float8(z0);
-    indexV lx0 = local_lin_v(x0, g->offset.x, g->shape.x, 1);
-    indexV lx1 = local_lin_v(min_v(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
-    indexV ly0 = local_lin_v(y0, g->offset.y, g->shape.y, sy);
-    indexV ly1 = local_lin_v(min_v(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
-    indexV lz0 = local_lin_v(z0, g->offset.z, g->shape.z, sz);
-    indexV lz1 = local_lin_v(min_v(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
+    indexV lx0 = local_v(x0, g->offset.x, g->shape.x, 1);
+    indexV lx1 = local_v(min_v(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
+    indexV ly0 = local_v(y0, g->offset.y, g->shape.y, sy);
+    indexV ly1 = local_v(min_v(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
+    indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
+    indexV lz1 = local_v(min_v(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
     floatV c00 = LERP(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
     floatV c10 = LERP(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
     floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);
