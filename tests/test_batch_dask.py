@@ -151,6 +151,19 @@ def test_scheduler_needs_a_render_table(scene, capsys):  # noqa: F811
     assert not (root / "v").exists()
 
 
+def test_run_batch_refuses_a_scheduler_that_is_no_cluster(scene):  # noqa: F811
+    """The Python API checks the name as the jobs file and `--scheduler` do, before any write."""
+    root, _, _ = scene
+    jobs = write_jobs(root, animation({**RENDER, "images": "n/%02d.exr"}))
+    for bad, why in (
+        ("nohost", "expected 'local' or a scheduler address"),
+        ("threads", "not a cluster"),
+    ):
+        with pytest.raises(BatchFileError, match=why):
+            run_batch(jobs, quiet=True, scheduler=bad)
+    assert not (root / "n").exists()
+
+
 def test_local_cluster_from_the_command_line(scene):  # noqa: F811
     """`birffd batch --scheduler local --workers 2`: a LocalCluster of worker processes."""
     root, _, _ = scene

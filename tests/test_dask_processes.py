@@ -190,8 +190,10 @@ def test_resume_after_a_worker_is_killed(cluster, volume, tmp_path):
     # answers no steal request), so the run cannot finish before the kill, however loaded.
     wait_for(lambda: len(done_blocks(out)) >= 1 or not thread.is_alive(), what="a block")
     os.kill(victim, signal.SIGSTOP)
-    wait_for(lambda: len(done_blocks(out)) >= 10 or not thread.is_alive(), what="10 blocks")
-    os.kill(victim, signal.SIGKILL)
+    try:
+        wait_for(lambda: len(done_blocks(out)) >= 10 or not thread.is_alive(), what="10 blocks")
+    finally:  # never leave a stopped worker in the module's cluster
+        os.kill(victim, signal.SIGKILL)
     thread.join(RUN_TIMEOUT)
     assert not thread.is_alive()
     assert isinstance(result.get("error"), WarpZarrError), result

@@ -66,7 +66,7 @@ def open_cluster(stack: contextlib.ExitStack, scheduler: str | Client, n_workers
             cli_hint="start it (dask scheduler; dask worker ADDRESS), correct the address, "
             "or use --scheduler local",
         ) from None
-    if client is None:  # pragma: no cover - parse_render refuses dask's local schedulers
+    if client is None:  # pragma: no cover - parse_render and run_batch refuse dask's local ones
         raise RenderClusterError(f"{scheduler!r} is not a Dask cluster")
     return client
 

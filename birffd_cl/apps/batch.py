@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .anim_dask import RenderClusterError
+from .anim_dask import RenderClusterError, scheduler_problem
 from .anim_frames import _interpolate, _shared_state, write_frame
 from .jobs import (
     AnimationJob,
@@ -559,6 +559,8 @@ def run_batch(
     runner = _Runner(jobs, device, quiet, allow_outside)
     anim = jobs.animation
     direct = anim.direct if anim is not None else None
+    if isinstance(scheduler, str) and (problem := scheduler_problem(scheduler)):
+        raise BatchFileError(f"scheduler: {problem}")
     if scheduler is not None and direct is None:
         raise BatchFileError(
             f"{jobs.path}: a Dask scheduler renders an animation's frames, and this jobs "

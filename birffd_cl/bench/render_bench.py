@@ -229,8 +229,7 @@ def image_difference(vtk_rgb: np.ndarray, direct: np.ndarray) -> float:
     It shows both sides drew the same picture: the direct RGBA is premultiplied, so its
     colour is its composite over black, as VTK's is.
     """
-    colour = np.clip(direct[..., :3], 0.0, 1.0) if direct.ndim == 3 else direct[..., None]
-    return float(np.abs(vtk_rgb[..., :3] / 255.0 - colour).mean())
+    return float(np.abs(vtk_rgb[..., :3] / 255.0 - np.clip(direct[..., :3], 0.0, 1.0)).mean())
 
 
 def run_render_bench(quick: bool = False, repeats: int = 2, out=None) -> list[dict]:
