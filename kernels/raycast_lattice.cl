@@ -1,7 +1,7 @@
 // The ray marcher's lattice stage 0 along a ray: lattice0_v started from the cells of the
 // ray's previous samples. Concatenated after types.cl, closed_form.cl, interpolation.cl,
-// lattice.cl and warp.cl (lat_cell, lat_quadric_u, lattice0_v, stage_rule_v,
-// lattice_rest_v), before raycast.cl, whose to_input_hint_v calls it. Same defines as
+// lattice.cl and warp.cl (lat_cell, lat_quadric_u, lattice0_params_v, lattice0_rule_v),
+// before raycast.cl, whose to_input_hint_v calls it. Same defines as
 // raycast.cl (NO_DEFORM, and warp.cl's LATTICE0, LAT0_L, LAT0_M, LAT0_N; lattice.cl's
 // LATTICE_COLUMN names the column kind).
 
@@ -16,7 +16,8 @@
 // outer slabs also beyond their outer plane; a column's u in [0, 1], the end cells also
 // beyond their ends): where every lane passes, they share that cell, the one
 // lattice_inverse_v gives them (up to rounding on the cells' faces, where the two cells'
-// parameters agree); else lattice0_v itself. The hint becomes the last lane's cells.
+// parameters agree); else lattice0_v's cell search. The hint becomes the last lane's cells
+// (from lattice parameters, before a rest lattice turns them into rest-box ones).
 inline int lat_slab_hint(constant const float *cells, int axis, int count, floatV x, floatV y,
                          floatV z, int h, floatV *param)
 {
@@ -59,20 +60,17 @@ inline int8 lattice0_ray_v(constant const float *blk, floatV x, floatV y, floatV
         c = lat_slab_hint(cells, 2, LAT0_N, x, y, z, hint->z, &lu);
 #endif
     }
-    constant const float *hdr = STAGE_HDR(blk, 0);
     if (c < 0) {
-        int8 ident = lattice0_v(blk, x, y, z, first_n, s, t, u, ok);
-        // the cells of the last lane's parameters (a guess: the next chunk checks it)
+        lattice0_params_v(blk, x, y, z, first_n, s, t, u);
+        // the cells of the last lane's lattice parameters (a guess: the next chunk checks it)
         float3 g = (float3)((*s).s7 / first_n.x, (*t).s7 / first_n.y, (*u).s7 / first_n.z);
         *hint = clamp(convert_int3_sat(floor(g * (float3)((float)LAT0_L, (float)LAT0_M, (float)LAT0_N))), (int3)(0),
                       (int3)(LAT0_L - 1, LAT0_M - 1, LAT0_N - 1));
-        return ident;
+    } else {
+        *s = (convert_float8((int8)(a)) + ls) * (first_n.x / (float)LAT0_L);
+        *t = (convert_float8((int8)(b)) + lt) * (first_n.y / (float)LAT0_M);
+        *u = (convert_float8((int8)(c)) + lu) * (first_n.z / (float)LAT0_N);
     }
-    *s = (convert_float8((int8)(a)) + ls) * (first_n.x / (float)LAT0_L);
-    *t = (convert_float8((int8)(b)) + lt) * (first_n.y / (float)LAT0_M);
-    *u = (convert_float8((int8)(c)) + lu) * (first_n.z / (float)LAT0_N);
-    int8 ident = stage_rule_v(hdr, x, y, z, s, t, u, first_n, ok);
-    lattice_rest_v(cells, hdr, ident, first_n, s, t, u);
-    return ident;
+    return lattice0_rule_v(blk, x, y, z, first_n, s, t, u, ok);
 }
 #endif

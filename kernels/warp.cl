@@ -397,16 +397,31 @@ inline float stage_det(constant const float *blk, int k, float3 x, float3 p, flo
 }
 
 #if LATTICE0
-// Stage 0, a lattice, on 8 lanes at output-index points (x, y, z): its parameters (scaled by
-// first_n) and rule; returns the lanes mapped by the identity outside its cube.
-inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, float3 first_n,
-                       floatV *s, floatV *t, floatV *u, int8 *ok)
+// Stage 0, a lattice, after its cells' parameters (s, t, u: lattice parameters scaled by
+// first_n): the stage's rule and the rest lattice; returns the lanes mapped by the identity
+// outside its cube.
+inline int8 lattice0_rule_v(constant const float *blk, floatV x, floatV y, floatV z,
+                            float3 first_n, floatV *s, floatV *t, floatV *u, int8 *ok)
 {
-    lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, y, z, first_n,
-                      PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y.s0, z.s0) / first_n.z, s, t, u);
     int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, y, z, s, t, u, first_n, ok);
     lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, s, t, u);
     return ident;
+}
+
+// The lattice parameters of 8 lanes at output-index points (x, y, z), scaled by first_n.
+inline void lattice0_params_v(constant const float *blk, floatV x, floatV y, floatV z,
+                              float3 first_n, floatV *s, floatV *t, floatV *u)
+{
+    lattice_inverse_v(STAGE0(blk), LATTICE0, LAT0_L, LAT0_M, LAT0_N, x, y, z, first_n,
+                      PLANE_AT(STAGE_HDR(blk, 0) + 16, x.s0, y.s0, z.s0) / first_n.z, s, t, u);
+}
+
+// Stage 0, a lattice, on 8 lanes at output-index points (x, y, z).
+inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, float3 first_n,
+                       floatV *s, floatV *t, floatV *u, int8 *ok)
+{
+    lattice0_params_v(blk, x, y, z, first_n, s, t, u);
+    return lattice0_rule_v(blk, x, y, z, first_n, s, t, u, ok);
 }
 
 // The same in the row kernel, at the chunk of lanes x (columns x0 .. x0 + count - 1 of the
@@ -416,10 +431,7 @@ inline int8 lattice0_row_v(constant const float *blk, lat_row *r, int x0, int co
                            floatV *u, int8 *ok)
 {
     lat_row_inverse(r, STAGE0(blk), LATTICE0, y, z, x0, count, x, first_n, s, t, u);
-    int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, (floatV)(y), (floatV)(z), s, t, u,
-                              first_n, ok);
-    lattice_rest_v(STAGE0(blk), STAGE_HDR(blk, 0), ident, first_n, s, t, u);
-    return ident;
+    return lattice0_rule_v(blk, x, (floatV)(y), (floatV)(z), first_n, s, t, u, ok);
 }
 #endif
 

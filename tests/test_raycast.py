@@ -41,9 +41,28 @@ def identity_ffd(grid=GRID):
     return bf.solve(cp, rest_box=(lo, hi))
 
 
+def plane_lattices(cells=(3, 3, 3)):
+    """A plane lattice of tilted planes on GRID's box, and one whose rest positions are
+    tilted planes too (a rest lattice: the ray's cell hints come from lattice parameters)."""
+    from birffd_cl.bench.lattices import tilted_plane_lattice
+
+    box = GRID.world_box()
+    rest = tilted_plane_lattice(box, tilt=0.01, cells=cells).control_points
+    moved = tilted_plane_lattice(box, tilt=0.05, cells=cells).control_points
+    return tilted_plane_lattice(box, cells=cells), bf.solve_lattice(moved, rest=rest)
+
+
 def deformations():
     d1, d2 = bends()
-    return {"bend": d1, "quadric": d2, "chain": bf.compose(d1, d2), "lattice": bumped_column()}
+    plane, rest = plane_lattices()
+    return {
+        "bend": d1,
+        "quadric": d2,
+        "chain": bf.compose(d1, d2),
+        "lattice": bumped_column(),
+        "plane": plane,
+        "rest": rest,
+    }
 
 
 DEFS = deformations()
@@ -93,7 +112,7 @@ def test_along_views_are_the_array_projections():
         np.testing.assert_allclose(got, vol.data.max(axis=ax), atol=2e-6)
 
 
-@pytest.mark.parametrize("name", [None, "bend", "quadric", "chain", "lattice"])
+@pytest.mark.parametrize("name", [None, "bend", "quadric", "chain", "lattice", "plane", "rest"])
 @pytest.mark.parametrize("mode", ["composite", "mip", "iso", "labels"])
 def test_opencl_matches_the_numpy_marcher(name, mode):
     d = DEFS.get(name)
@@ -107,7 +126,7 @@ def test_opencl_matches_the_numpy_marcher(name, mode):
 OPAQUE = bf.Transfer(np.array([[1.0, 0.5, 0.25, 0.0], [0.2, 0.8, 0.4, 0.5]]), (1.0, 5.0))
 
 
-@pytest.mark.parametrize("name", [None, "bend", "chain", "lattice"])
+@pytest.mark.parametrize("name", [None, "bend", "chain", "lattice", "plane", "rest"])
 @pytest.mark.parametrize("mode", ["composite", "opaque", "mip"])
 def test_unshaded_lanes_match_the_numpy_marcher(name, mode):
     """Unshaded composite marches 8 samples at a time (raycast_lanes.cl: lane table read,
