@@ -432,3 +432,28 @@ def test_animation_with_mismatched_keyframes_fails_clearly(project):
     assert len(summary.failed) == 1
     name, msg = summary.failed[0]
     assert name == "animation" and "keyframes 0" in msg and "different kinds" in msg
+
+
+def test_an_output_gone_before_it_is_recorded_fails_its_job(project, monkeypatch):
+    """A job whose output is removed between its write and the manifest (another process
+    cleaning up) fails naming the output, is not recorded, and reruns next time."""
+    from birffd_cl.apps import batch
+
+    jobs = write_jobs(project, standard_jobs())
+    real = batch.run_warp_job
+
+    def then_removed(job, **kw):
+        result = real(job, **kw)
+        if job.name == "labels":
+            job.outputs[0].unlink()
+        return result
+
+    monkeypatch.setattr(batch, "run_warp_job", then_removed)
+    first = run_batch(jobs, quiet=True)
+    assert len(first.ok) == 3
+    [(name, msg)] = first.failed
+    assert name == "labels" and "labels.nii.gz" in msg and "is not there" in msg
+    manifest = json.loads((project / MANIFEST_NAME).read_text())
+    assert "out/labels.nii.gz" not in manifest["outputs"]
+    monkeypatch.setattr(batch, "run_warp_job", real)
+    assert run_batch(jobs, quiet=True).ok == ["labels"]

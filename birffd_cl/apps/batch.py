@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..core.errors import HintedError
 from .anim_dask import RenderClusterError, scheduler_problem
 from .anim_frames import _interpolate, _shared_state, write_frame
 from .jobs import (
@@ -114,6 +115,10 @@ def _input_signature(path: Path) -> dict | None:
     return _signature(path)
 
 
+class OutputMissingError(HintedError, RuntimeError):
+    """A unit of work finished, but one of its outputs is not on disk."""
+
+
 class _Manifest:
     def __init__(self, jobs: JobsFile, warn):
         self.path = jobs.root / MANIFEST_NAME
@@ -147,10 +152,17 @@ class _Manifest:
         return True
 
     def record(self, outputs: list[Path], digest: str, name: str) -> None:
-        for out in outputs:
-            sig = _signature(out)
-            if sig is not None:
-                self.entries[self.key(out)] = {"hash": digest, "signature": sig, "job": name}
+        """Record a finished unit's outputs; one that is not there fails the unit (nothing
+        of it recorded), so the summary never counts it done and a rerun redoes it."""
+        sigs = [_signature(out) for out in outputs]
+        for out, sig in zip(outputs, sigs, strict=True):
+            if sig is None:
+                raise OutputMissingError(
+                    f"{out}: job {name!r} finished but this output is not there",
+                    hint="check that nothing else removes or moves it; rerun to redo the job",
+                )
+        for out, sig in zip(outputs, sigs, strict=True):
+            self.entries[self.key(out)] = {"hash": digest, "signature": sig, "job": name}
         self.save()
 
     def save(self) -> None:
