@@ -97,38 +97,21 @@ def _interpolate(keys: list, times) -> tuple[list, list[str | None]]:
 
 def _shared_state(volume, ffds: list, options: WarpOptions) -> dict:
     """What every frame of an animation uses: the input `volume`, the common output
-    `grid`, the render range `clim` (the input's) and the camera's `bounds`."""
-    ffds = [f for f in ffds if f is not None]
-    data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
-    lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
-    return {
-        "volume": volume,
-        "grid": _union_grid(volume, ffds, options),
-        "clim": (lo, hi) if hi > lo else None,
-        "bounds": _union_bounds(volume, ffds),
-    }
-
-
-def _union_bounds(volume, ffds: list):
-    """World box of every frame's deformed region (the input's box without frames)."""
-    from ..core.grid import Grid
-    from ..engine.warp import resolve
-
-    in_grid = Grid.of(volume)
-    if not ffds:
-        return in_grid.world_box()
-    return _Union([resolve(f, in_grid) for f in ffds]).bounds()
-
-
-def _union_grid(volume, ffds: list, options: WarpOptions):
-    """One output grid covering every frame, along the volume's own axes."""
+    `grid` (one grid covering every frame, along the volume's own axes), the render range
+    `clim` (the input's) and the camera's `bounds` (every frame's deformed region; the
+    input's box without frames)."""
     from ..core.grid import Grid, output_grid
     from ..engine.warp import resolve
 
+    ffds = [f for f in ffds if f is not None]
+    data = volume.data if volume.data.ndim == 3 else volume.data[..., 0]
+    lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
     in_grid = Grid.of(volume)
-    if not ffds:
-        return in_grid
-    union = _Union([resolve(f, in_grid) for f in ffds])
-    return output_grid(
-        union, in_grid, output_shape=options.output_shape, output_spacing=options.output_spacing
-    )
+    grid, bounds = in_grid, in_grid.world_box()
+    if ffds:
+        union = _Union([resolve(f, in_grid) for f in ffds])
+        grid = output_grid(
+            union, in_grid, output_shape=options.output_shape, output_spacing=options.output_spacing
+        )
+        bounds = union.bounds()
+    return {"volume": volume, "grid": grid, "clim": (lo, hi) if hi > lo else None, "bounds": bounds}
