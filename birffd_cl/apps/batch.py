@@ -335,10 +335,10 @@ class _Runner:
             self._volumes = {key: vol}  # keep only the latest input
         return vol
 
-    def count(self, out, stats) -> None:
+    def count(self, voxels: int, seconds: float) -> None:
         """Add a warp's output voxels and seconds to the summary."""
-        self.summary.voxels += int(np.prod(out.shape))
-        self.summary.warp_seconds += stats.total_seconds
+        self.summary.voxels += voxels
+        self.summary.warp_seconds += seconds
 
     def unit(self, name: str, outputs: list[Path], inputs: list[Path], digest, work) -> None:
         """Run one unit of work unless its outputs are complete; record the outcome."""
@@ -408,7 +408,7 @@ class _Runner:
 
         def work():
             result = run_warp_job(job, device=self.device, read=self.read)
-            self.count(result.output, result.stats)
+            self.count(int(np.prod(result.output.shape)), result.stats.total_seconds)
 
         inputs = [job.input] + ([job.like] if job.like else [])
         self.unit(job.name, job.outputs, inputs, digest, work)
@@ -486,9 +486,7 @@ class _Runner:
 
     def frame(self, anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path]) -> None:
         """Write frame `n` here (`write_frame`) and count its warp."""
-        voxels, seconds = write_frame(anim, s, n, ffd, outputs, self.device)
-        self.summary.voxels += voxels
-        self.summary.warp_seconds += seconds
+        self.count(*write_frame(anim, s, n, ffd, outputs, self.device))
 
     def run_on_cluster(self, anim: AnimationJob, shared, names: list, pending: dict) -> None:
         """The frames `pending` (`n: (deformation, outputs, digest)`) as tasks on the
@@ -513,8 +511,7 @@ class _Runner:
                     "(a shared file system)",
                 )
             if exc is None:
-                self.summary.voxels += result[0]
-                self.summary.warp_seconds += result[1]
+                self.count(*result)
             self.end(names[n], outputs, key, exc)
 
         frames = [(n, ffd, outputs) for n, (ffd, outputs, _) in sorted(pending.items())]
