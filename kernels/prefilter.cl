@@ -236,7 +236,8 @@ inline void run_causal(global ACC_T *p, int k, size_t stride, int width)
     }
 }
 
-inline void run_anticausal(global ACC_T *p, int n, size_t stride, int width)
+// Elements lo .. n - 1 (the ones below lo are never read: left causal).
+inline void run_anticausal(global ACC_T *p, int n, size_t stride, int width, int lo)
 {
     const ACC_T z = POLE;
     for (int j = 0; j < width; j += LANES) {
@@ -245,7 +246,7 @@ inline void run_anticausal(global ACC_T *p, int n, size_t stride, int width)
         accV next = (z / (z * z - (ACC_T)1.0)) * (z * before_last + prev);
         store_lanes(AT(n - 1, j), 1, nl, next);
     }
-    for (int k = n - 2; k >= 0; --k)
+    for (int k = n - 2; k >= lo; --k)
         for (int j = 0; j < width; j += LANES) {
             int nl = NL(j);
             accV next = load_lanes(AT(k + 1, j), 1, nl);
@@ -256,14 +257,15 @@ inline void run_anticausal(global ACC_T *p, int n, size_t stride, int width)
 #undef NL
 #undef AT
 
-inline void filter_run(global ACC_T *p, int n, size_t stride, int width)
+// Final values for elements lo .. n - 1 (those below lo are left causal).
+inline void filter_run(global ACC_T *p, int n, size_t stride, int width, int lo)
 {
     if (n < 2)
         return;  // one element: the filter is the identity
     run_start(p, n, stride, width);
     for (int k = 1; k < n; ++k)
         run_causal(p, k, stride, width);
-    run_anticausal(p, n, stride, width);
+    run_anticausal(p, n, stride, width, lo);
 }
 
 // Transpose the 8 x 8 block a[0..7] (a[r] is row r) in place: three stages of lane
@@ -416,14 +418,18 @@ inline accV src_lanes(global const SRC_T *src, size_t base, size_t row0, size_t 
 
 // One work-item per PREFILTER_RUN adjacent (x*c + ch) columns at one y of the padded
 // volume: copy the edge-padded input columns into the work volume, then filter along z.
+// Only the columns x in [cols.x, cols.y), y in [cols.z, cols.w) (all of them, or the
+// input's: the padding's columns are copies of the edge's, prefilter_yx makes them), and
+// the anticausal values of planes zlo .. nzp - 1 (the planes below are never read).
 kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_shape,
-                        int4 pad_shape, int4 pad)
+                        int4 pad_shape, int4 pad, int4 cols, int zlo)
 {
-    int xc0 = get_global_id(0) * PREFILTER_RUN, yp = get_global_id(1);
     int nc = pad_shape.w, row = pad_shape.x * nc, nyp = pad_shape.y, nzp = pad_shape.z;
-    if (xc0 >= row || yp >= nyp)
+    int xend = cols.y * nc, xc0 = cols.x * nc + get_global_id(0) * PREFILTER_RUN;
+    int yp = cols.z + get_global_id(1);
+    if (xc0 >= xend || yp >= cols.w)
         return;
-    int width = IMIN(PREFILTER_RUN, row - xc0);
+    int width = IMIN(PREFILTER_RUN, xend - xc0);
     int y = ICLAMP(yp - pad.y, 0, src_shape.y - 1);
     size_t stride = (size_t)row * nyp, plane = (size_t)src_shape.y * src_shape.x * nc;
     global ACC_T *p = work + (size_t)yp * row + xc0;
@@ -499,7 +505,7 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
             store_lanes(q + stride + j, 1, nl, state[v]);
         }
     }
-    for (int zp = nzp - 2; zp >= 0; --zp) {
+    for (int zp = nzp - 2; zp >= zlo; --zp) {
         q = p + (size_t)zp * stride;
 #pragma unroll
         for (int v = 0; v < RUN_VECS; ++v) {
@@ -512,12 +518,30 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
     }
 }
 
+// Copy n values from q to p (n >= 0).
+inline void copy_values(global ACC_T *p, global const ACC_T *q, int n)
+{
+    for (int i = 0; i < n; ++i)
+        p[i] = q[i];
+}
+
+// Zero n float32 values at p.
+inline void zero_values(global float *p, size_t n)
+{
+    for (size_t i = 0; i < n; ++i)
+        p[i] = 0.0f;
+}
+
 // One work-item per z plane: filter it along y in place, then along x into the output,
 // while the plane is in the cache. status[0] is set to 1 when an output value is not
 // finite (the input held NaN or inf, which the linear passes carry to every line through
-// it, or a coefficient overflowed float32).
+// it, or a coefficient overflowed float32). Only the output rows y in [need.x, need.y) of
+// the planes z in [need.z, need.w) are filtered (the others are zero): those the cubic
+// sampler can read. prefilter_z computed the columns x in [cols.x, cols.y), y in
+// [cols.z, cols.w) of the work volume; the others are the edge's copies, made here before
+// the pass that reads them (bitwise what prefilter_z gives a column of the padding).
 kernel void prefilter_yx(global ACC_T *work, global float *dst, int4 pad_shape,
-                         global int *status)
+                         global int *status, int4 cols, int4 need)
 {
     int zp = get_global_id(0);
     int nc = pad_shape.w, nxp = pad_shape.x, nyp = pad_shape.y, row = nxp * nc;
@@ -525,10 +549,28 @@ kernel void prefilter_yx(global ACC_T *work, global float *dst, int4 pad_shape,
         return;
     size_t first = (size_t)zp * nyp * row;
     global ACC_T *plane = work + first;
-    filter_run(plane, nyp, (size_t)row, row);
+    if (zp < need.z || zp >= need.w) {
+        zero_values(dst + first, (size_t)nyp * row);
+        return;
+    }
+    int x0 = cols.x * nc, xw = (cols.y - cols.x) * nc;
+    for (int yp = 0; yp < cols.z; ++yp)
+        copy_values(plane + (size_t)yp * row + x0, plane + (size_t)cols.z * row + x0, xw);
+    for (int yp = cols.w; yp < nyp; ++yp)
+        copy_values(plane + (size_t)yp * row + x0, plane + (size_t)(cols.w - 1) * row + x0, xw);
+    filter_run(plane + x0, nyp, (size_t)row, xw, need.x);
+    for (int yp = need.x; yp < need.y; ++yp) {
+        global ACC_T *r = plane + (size_t)yp * row;
+        for (int xp = 0; xp < cols.x; ++xp)
+            copy_values(r + xp * nc, r + x0, nc);
+        for (int xp = cols.y; xp < nxp; ++xp)
+            copy_values(r + xp * nc, r + (cols.y - 1) * nc, nc);
+    }
+    zero_values(dst + first, (size_t)need.x * row);
+    zero_values(dst + first + (size_t)need.y * row, (size_t)(nyp - need.y) * row);
     int bad = 0;
-    for (int yp0 = 0; yp0 < nyp; yp0 += LANES) {
-        int nl = IMIN(LANES, nyp - yp0);
+    for (int yp0 = need.x; yp0 < need.y; yp0 += LANES) {
+        int nl = IMIN(LANES, need.y - yp0);
         size_t at = (size_t)yp0 * row;
         if (nc == 1 && nl == LANES && nxp > HORIZON)
             bad |= filter_rows(plane + at, dst + first + at, nxp, (size_t)row);

@@ -144,3 +144,111 @@ def test_non_finite_reported_from_the_tiles(rt):
     assert not finite
     _, finite = launch.cubic_coefficients(rt, data / 1e3, pad)
     assert finite
+
+
+@pytest.mark.parametrize(
+    "shape, pad",
+    [
+        ((5, 7, 9, 1), CUBIC_PAD),
+        ((18, 21, 40, 1), CUBIC_PAD),  # x rows of 64: whole z-pass runs and x tiles
+        ((6, 37, 90, 1), CUBIC_PAD),  # 41 needed rows per plane: two tiles and a 9-row tail
+        ((5, 18, 30, 2), CUBIC_PAD),  # two channels
+        ((4, 20, 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),  # pads below the reach
+        ((1, 1, 1, 1), CUBIC_PAD),
+    ],
+)
+def test_needed_box_only(rt, shape, pad):
+    """With `reach`, the coefficients within `reach` of the input are bitwise those of the
+    full prefilter (and within the rounding bound of scipy's); the planes and rows beyond
+    it are zero, the rest of the needed rows (the x padding) exact too."""
+    data = np.random.default_rng(shape[1]).normal(size=shape).astype(np.float32)
+    full = coefficients(rt, data, pad)
+    c, finite = launch.cubic_coefficients(rt, data, pad, reach=launch.CUBIC_REACH)
+    assert finite
+    pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else pad
+    (z0, z1), (y0, y1), (x0, x1) = launch.needed_box(c.shape[:3], pads, launch.CUBIC_REACH)
+    for (lo, hi), (plo, _), n, m in zip(
+        ((z0, z1), (y0, y1), (x0, x1)), pads, shape[:3], c.shape[:3], strict=True
+    ):
+        assert (lo, hi) == (max(0, plo - 2), min(m, plo + n + 2))
+    assert np.array_equal(c[z0:z1, y0:y1], full[z0:z1, y0:y1])
+    exact = cubic_coefficients(data, np.float64, pad)
+    assert_rounded_from(c[z0:z1, y0:y1, x0:x1], exact[z0:z1, y0:y1, x0:x1])
+    outside = np.ones(c.shape[:3], bool)
+    outside[z0:z1, y0:y1] = False
+    assert not c[outside].any()
+
+
+def test_needed_box_reports_non_finite(rt):
+    data = np.random.default_rng(3).random((6, 7, 8, 1)).astype(np.float32)
+    data[0, 0, 0] = np.nan  # a corner: its lines reach the needed box
+    _, finite = launch.cubic_coefficients(rt, data, reach=launch.CUBIC_REACH)
+    assert not finite
+    with pytest.raises(ValueError, match="reach"):
+        launch.cubic_coefficients(rt, data, reach=-1)
+
+
+@pytest.mark.parametrize("mode", ["nearest", "constant"])
+def test_warp_reads_only_the_needed_box(rt, mode, monkeypatch):
+    """An identity net on the input's box, onto an output grid 4 voxels wider per side:
+    `mode="nearest"` clamps the continuous index to the box edges -1/2 and n - 1/2, whose
+    stencils reach index -2 and n + 1 (`CUBIC_REACH`), constant mode samples up to them.
+    Against the float64 numpy backend (every coefficient computed): on these aligned grids
+    the indices are exact (half-integers), so the difference is the float32 arithmetic:
+    the coefficients' rounding (eps32/2 max|c|), the weights' and the three levels of
+    4-term sums (a few eps32 each, the weights summing to 1): 8 eps32 max|c| (measured
+    2.4e-7, 1/20 of it). With one coefficient ring fewer (reach 1) tap -2 reads 0: errors
+    near 1e-2. And bitwise the same output as with every coefficient filtered."""
+    from birffd_cl import solve, warp
+    from birffd_cl.engine import runners
+
+    shape = (12, 14, 16)
+    vol = np.random.default_rng(11).random(shape).astype(np.float32)
+    ijk = np.indices((2, 2, 2)).transpose(1, 2, 3, 0).astype(float)
+    ffd = solve(ijk * np.array(shape[::-1], float))
+    kw = dict(
+        order=3,
+        mode=mode,
+        output_shape=tuple(n + 8 for n in shape),
+        output_origin=(-3.5, -3.5, -3.5),
+        output_spacing=(1.0, 1.0, 1.0),
+        spacing=(1.0, 1.0, 1.0),
+        origin=(0.5, 0.5, 0.5),
+    )
+    ours = warp(vol, ffd, **kw)
+    ref = warp(vol.astype(np.float64), ffd, backend="numpy", **kw)
+    tol = 8 * EPS32 * np.abs(cubic_coefficients(vol[..., None], np.float64)).max()
+    np.testing.assert_allclose(ours, ref, atol=tol, rtol=0)
+    assert mode == "constant" or ours.all()  # nearest: every voxel samples the box
+    full = runners.OpenCLRunner.cubic_coefficients
+    monkeypatch.setattr(
+        runners.OpenCLRunner,
+        "cubic_coefficients",
+        lambda self, source, pad=CUBIC_PAD, reach=None, cache=False: full(self, source, pad),
+    )
+    assert np.array_equal(warp(vol, ffd, **kw), ours)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_causal_horizon(rt, axis):
+    """The truncated causal initial sum keeps HORIZON = 24 terms (|z|^24 < 2e-14): a line
+    (z, y or x; 16 of them, so the x pass's tiles run) that is zero except at its element
+    23, the last term kept (the input's index 11 behind 12 voxels of edge padding). scipy
+    sums the whole line, so the coefficients agree to the rounding of each value itself,
+    the tiny ones near the start included (|c_0| ~ 1.7 |z|^23 ~ 1e-13 max|c|): 0.5 eps32
+    |c| + 1e-15 max|c| (the double arithmetic, relative to the local values). One term
+    fewer loses the spike's z^23 from c_0, about |c_0| itself."""
+    shape = [1, 1, 1]
+    shape[axis] = 40
+    shape[2 if axis != 2 else 1] = 16
+    data = np.zeros(tuple(shape) + (1,), np.float32)
+    spike = [slice(None)] * 3
+    spike[axis] = 11
+    data[tuple(spike)] = 1.0
+    pad = [(0, 0)] * 3
+    pad[axis] = (CUBIC_PAD, CUBIC_PAD)
+    got = coefficients(rt, data, pad).astype(np.float64)
+    exact = cubic_coefficients(data, np.float64, pad)
+    bound = 0.5 * EPS32 * np.abs(exact) + 1e-15 * np.abs(exact).max()
+    excess = np.abs(got - exact) - bound
+    assert excess.max() <= 0, f"worst excess {excess.max():.3g}"

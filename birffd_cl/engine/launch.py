@@ -20,6 +20,11 @@ CL_TYPES = {
 }
 CUBIC_PAD = 12
 """Edge voxels padding order 3's B-spline coefficients on each side (`CUBIC_PAD` in warp.cl)."""
+CUBIC_REACH = 2
+"""Coefficients beyond the input the cubic sampler can read, per side: the input box rule
+keeps the continuous index f in [-1/2, n - 1/2] (warp.cl, `BOX_RULE`: constant mode tests
+it, nearest clamps into it, and without `INDEX_BOX` the cube maps inside it), and the
+stencil's taps are floor(f) - 1 .. floor(f) + 2, so indices -2 .. n + 1."""
 VARIANTS = ("row", "voxel")
 ROW_LANES = 8
 """Output voxels per step of the row kernel, its float8 lanes (`VW` in warp.cl)."""
@@ -277,10 +282,30 @@ def launch_lattice_points(
     return dst
 
 
-def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np.ndarray, bool]:
+def needed_box(shape, pads, reach: int | None) -> tuple[tuple[int, int], ...]:
+    """Per padded axis (z, y, x) of `shape`, the `[lo, hi)` range of coefficients within
+    `reach` voxels of the input (`pads` its `(lo, hi)` padding per axis); all of it for
+    `reach` None."""
+    if reach is None:
+        return tuple((0, n) for n in shape)
+    if reach < 0:
+        raise ValueError(f"reach must be >= 0, got {reach}")
+    return tuple(
+        (max(0, lo - reach), min(n, n - hi + reach))
+        for n, (lo, hi) in zip(shape, pads, strict=True)
+    )
+
+
+def cubic_coefficients(
+    rt: Runtime, data: np.ndarray, pad=CUBIC_PAD, reach: int | None = None
+) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
-    x_hi))` as for `numpy.pad`.
+    x_hi))` as for `numpy.pad`. With `reach` (`CUBIC_REACH` for `warp()`), only the
+    coefficients within `reach` voxels of the input (`needed_box`) are computed, bitwise
+    the same as without it; the others are zero. The passes then skip the lines nothing
+    reads: the z pass filters the input's columns only (the padding's are copies of the
+    edge's), the y pass the needed planes, the x pass their needed rows.
 
     Three line-filter passes (z from the input, y in place, x into the output) over a
     work volume in double where the device supports it (8 bytes per padded voxel, else
@@ -306,6 +331,11 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR, hostbuf=scratch
     )
     pad_shape = _int4(nxp, nyp, nzp, nc)
+    (zlo, zhi), (ylo, yhi), (xlo, xhi) = needed_box(out.shape[:3], pads, reach)
+    if reach is None:  # every column computed: no copies
+        cols = (0, nxp, 0, nyp)
+    else:
+        cols = (pads[2][0], pads[2][0] + nx, pads[1][0], pads[1][0] + ny)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
     kyx = rt.kernel("prefilter", "prefilter_yx", defines)
     lines = PREFILTER_GROUP  # work-items per work-group, along the last axis
@@ -315,19 +345,31 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
 
     kz(
         rt.queue,
-        (-(-nxp * nc // PREFILTER_RUN), up(nyp)),
+        (-(-(cols[1] - cols[0]) * nc // PREFILTER_RUN), up(cols[3] - cols[2])),
         (1, lines),
         src_buf,
         work,
         _int4(nx, ny, nz, nc),
         pad_shape,
         _int4(pads[2][0], pads[1][0], pads[0][0]),
+        _int4(*cols),
+        np.int32(zlo),
     )
     status = np.zeros(1, np.int32)
     status_buf = cl.Buffer(
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=status
     )
-    kyx(rt.queue, (nzp,), (1,), work, dst_buf, pad_shape, status_buf)
+    kyx(
+        rt.queue,
+        (nzp,),
+        (1,),
+        work,
+        dst_buf,
+        pad_shape,
+        status_buf,
+        _int4(*cols),
+        _int4(ylo, yhi, zlo, zhi),
+    )
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
