@@ -135,14 +135,16 @@ def limits(doc: dict) -> str:
     ]
     ratios = [
         f"| {rec['size']}³ | {rec['net']} | {name} | {v['x_order1']:.2f} | "
-        f"{v['x_order1_cpu']:.2f} | {_fmt(v['order3_mvox_s'], 0)} | "
+        f"{v['x_order1_cpu']:.2f} | {_fmt(v.get('x_order1_cached'), 2)} | "
+        f"{_fmt(v['order3_mvox_s'], 0)} | "
         f"{rec['load_before'][0]:.2f}–{rec['load_after'][0]:.2f} |"
         for rec in doc.get("order_ratio", [])
         for name, v in rec["nets"].items()
     ]
     for header, rows in (
         (
-            "| size | case | net | order 3 ÷ order 1 | (cpu) | order 3 Mvoxel/s | load average |",
+            "| size | case | net | order 3 ÷ order 1 | (cpu) | coefficients cached | "
+            "order 3 Mvoxel/s | load average |",
             ratios,
         ),
         (

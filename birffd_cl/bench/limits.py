@@ -196,12 +196,16 @@ def order_ratio(run, case: Case) -> dict:
     """Order 3 against order 1 end to end (`warp()`, float32, row variant) for the case's
     net, `tilted_net` and the identity (`run` a `suite._Run`): after a warm-up, order 1 and
     3 alternate `ORDER_ROUNDS` times; the ratio of the medians, of wall time and of the
-    process's CPU time (which other jobs' load disturbs less). Prints one line per net."""
+    process's CPU time (which other jobs' load disturbs less). Order 3 filters afresh
+    each time, as one warp does; "3c" beside it takes the coefficients of its earlier runs
+    from `engine.coeff_cache`, as frames of one input do (`x_order1_cached`). Prints one
+    line per net."""
     nets = {case.net: case.ffd, "tilted": tilted_net(case), "identity": identity_net(case)}
     rounds = 2 if run.quick else ORDER_ROUNDS
     rec = {"net": case.net, "size": case.size, "load_before": os.getloadavg(), "nets": {}}
     for name, ffd in nets.items():
         jobs = {o: run_opencl(case, int(o), "float32", "row", deformation=ffd) for o in ("1", "3")}
+        jobs["3c"] = run_opencl(case, 3, "float32", "row", deformation=ffd, cached=True)
         clocks = {"wall": {o: [] for o in jobs}, "cpu": {o: [] for o in jobs}}
         for job in jobs.values():
             job()
@@ -217,12 +221,16 @@ def order_ratio(run, case: Case) -> dict:
             "x_order1": med["wall"]["1"] / med["wall"]["3"],
             "x_order1_cpu": med["cpu"]["1"] / med["cpu"]["3"],
             "order3_mvox_s": case.n_out / med["wall"]["3"] / 1e6,
+            "x_order1_cached": med["wall"]["1"] / med["wall"]["3c"],
+            "x_order1_cached_cpu": med["cpu"]["1"] / med["cpu"]["3c"],
         }
         rec["nets"][name] = entry
         run.out(
             f"# order 3 / order 1 {case.size}^3, {name} net, end to end, interleaved: "
             f"{entry['x_order1']:.2f}x (cpu {entry['x_order1_cpu']:.2f}x; order 3 "
-            f"{entry['order3_mvox_s']:.0f} Mvoxel/s; load average {os.getloadavg()[0]:.2f})"
+            f"{entry['order3_mvox_s']:.0f} Mvoxel/s; coefficients cached "
+            f"{entry['x_order1_cached']:.2f}x, cpu {entry['x_order1_cached_cpu']:.2f}x; "
+            f"load average {os.getloadavg()[0]:.2f})"
         )
     rec["load_after"] = os.getloadavg()
     return rec

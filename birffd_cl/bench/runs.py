@@ -11,6 +11,7 @@ on the faces of the deformed region (`face_band`).
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 from collections.abc import Callable
@@ -20,7 +21,7 @@ import numpy as np
 
 from ..core import closed_form
 from ..core.grid import Grid
-from ..engine import launch
+from ..engine import coeff_cache, launch
 from ..engine.runners import OpenCLRunner
 from ..engine.spec import WarpSpec
 from ..engine.warp import PARAM_ERROR_BOUND, WarpStats, warp
@@ -112,12 +113,21 @@ def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
 
 
 def run_opencl(
-    case: Case, order: int, dtype: str, variant: str, warm: bool = False, deformation=None
+    case: Case,
+    order: int,
+    dtype: str,
+    variant: str,
+    warm: bool = False,
+    deformation=None,
+    cached: bool = False,
 ) -> Callable[[bool], tuple]:
     """birffd_cl's `warp` (OpenCL); clocks "e2e" (the call) and "kernel" (profiling events).
 
     `warm`: a `WARMUP_EDGE`³ input and output instead, which builds the same kernel.
     `deformation`: warp through it instead of the case's net (a lattice on the case's box).
+    `cached`: order 3 may take the coefficients of its earlier runs from
+    `engine.coeff_cache` (repeated frames of one input); by default every run filters
+    afresh, as a single warp does.
     """
     deformation = case.ffd if deformation is None else deformation
     vol = case.volume(dtype)
@@ -131,7 +141,8 @@ def run_opencl(
     def run(first=False):
         stats = WarpStats()
         t = time.perf_counter()
-        out = warp(vol, deformation, order=order, variant=variant, stats=stats, **kwargs)
+        with contextlib.nullcontext() if cached else coeff_cache.disabled():
+            out = warp(vol, deformation, order=order, variant=variant, stats=stats, **kwargs)
         total = time.perf_counter() - t
         return out, {"e2e": total, "kernel": stats.kernel_seconds}
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import launch, reference
+from . import coeff_cache, launch, reference
 from .launch import CUBIC_PAD
 from .reference import NUMPY_CHUNK_POINTS
 from .spec import WarpSpec
@@ -84,7 +84,11 @@ class NumpyRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float64) if order == 3 else np.dtype(dtype)
 
-    def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
+    def cubic_coefficients(
+        self, source: np.ndarray, pad=CUBIC_PAD, reach: int | None = None, cache: bool = False
+    ) -> np.ndarray:
+        """float64 coefficients, all of them, each time (`reach` and `cache` are the
+        device's savings only)."""
         return cubic_coefficients(source, np.float64, pad)
 
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:
@@ -127,11 +131,23 @@ class OpenCLRunner:
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
 
-    def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
-        """float32 coefficients from the device prefilter, which also reports non-finite
-        ones: from NaN or inf input (refused as `check_finite` does) or from overflow."""
+    def cubic_coefficients(
+        self, source: np.ndarray, pad=CUBIC_PAD, reach: int | None = None, cache: bool = False
+    ) -> np.ndarray:
+        """float32 coefficients from the device prefilter (only those within `reach` of
+        the input with it: `launch.cubic_coefficients`), which also reports non-finite
+        ones: from NaN or inf input (refused as `check_finite` does) or from overflow.
+        With `cache`, through `coeff_cache.CACHE` (read-only when served from it)."""
+        if not cache:
+            return self._coefficients(source, pad, reach)
+        pad_key = int(pad) if np.ndim(pad) == 0 else tuple(tuple(int(v) for v in p) for p in pad)
+        return coeff_cache.CACHE.get(
+            source, (id(self.rt), pad_key, reach), lambda: self._coefficients(source, pad, reach)
+        )
+
+    def _coefficients(self, source: np.ndarray, pad, reach: int | None) -> np.ndarray:
         with self.reported(self.rt, "prefiltering the input for order 3"):
-            coeffs, finite = launch.cubic_coefficients(self.rt, source, pad)
+            coeffs, finite = launch.cubic_coefficients(self.rt, source, pad, reach)
         if not finite:
             bad = _count_non_finite(source)
             if bad:

@@ -24,7 +24,7 @@ from ..core.hints import Deformation, DeviceLike, Shape
 from ..core.lattice_units import in_unit
 from ..io.volume import Volume
 from . import launch, memory, pool, reference, warpmap
-from .launch import CUBIC_PAD
+from .launch import CUBIC_PAD, CUBIC_REACH
 from .runners import check_finite, make_runner, to_dtype
 from .spec import (
     BACKENDS,
@@ -423,7 +423,9 @@ def run_warp(
     )
     source = data if data.ndim == 4 else data[..., None]
     if order == 3:
-        source = runner.cubic_coefficients(source)
+        # only the coefficients the sampler can read (the input box's stencil); those of
+        # an input warped before, unchanged, from the cache (engine/coeff_cache.py)
+        source = runner.cubic_coefficients(source, reach=CUBIC_REACH, cache=True)
         needs_copy = False
     full = tuple(int(v) for v in source.shape[2::-1])
     report = _progress_callback(progress, len(slabs))

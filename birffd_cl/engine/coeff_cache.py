@@ -1,0 +1,132 @@
+"""Order 3's B-spline coefficients of one input kept across warps of it (animations, batches).
+
+The prefilter is about half of an order 3 warp at 256³; frames of one input warped in turn
+filter the same volume each time. `CoefficientCache` keeps the float32 coefficients of
+the inputs last warped, each with a copy of its input: an entry is served only when the
+input now has the same shape, strides, dtype and bytes (compared in full: about 10 ms at
+256³, against about 55 ms for the prefilter) and the same device, pad and reach, so an
+input changed in place, or another array at the same address, is never served stale
+coefficients. An input is stored on its second warp (the first one costs nothing extra:
+a one-off warp pays no copy), and entries are dropped least recently used first beyond
+`max_bytes` (default: 1/16 of the memory available when first used, at most
+`MAX_CACHE_CAP`; `BIRFFD_COEFF_CACHE_BYTES` overrides, 0 disables). Served coefficients
+are read-only arrays.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import numpy as np
+
+from . import memory
+
+MAX_CACHE_CAP = 2 << 30
+"""Bytes kept at most by default (inputs' copies and coefficients together)."""
+COMPARE_BYTES = 4 << 20
+"""Bytes compared per step (an early exit at the first differing block)."""
+SEEN = 8
+"""Inputs remembered as seen (by key, without a copy), so that a second warp stores one."""
+
+
+def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two C-contiguous arrays of one shape and dtype hold the same bytes (NaN
+    payloads and signed zeros included)."""
+    x, y = a.reshape(-1).view(np.uint8), b.reshape(-1).view(np.uint8)
+    return all(
+        np.array_equal(x[i : i + COMPARE_BYTES], y[i : i + COMPARE_BYTES])
+        for i in range(0, x.size, COMPARE_BYTES)
+    )
+
+
+class CoefficientCache:
+    """Coefficients by input content (see the module docstring); thread-safe."""
+
+    def __init__(self, max_bytes: int | None = None):
+        self._max = max_bytes
+        self._entries: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._seen: OrderedDict[tuple, None] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+        self.enabled = True
+        """False: `get` computes afresh and neither serves nor stores (`disabled`)."""
+
+    @property
+    def max_bytes(self) -> int:
+        if self._max is None:
+            env = os.environ.get("BIRFFD_COEFF_CACHE_BYTES")
+            if env is not None:
+                self._max = max(0, int(env))
+            else:
+                avail = memory.available_memory() or (8 << 30)
+                self._max = min(MAX_CACHE_CAP, avail // 16)
+        return self._max
+
+    @max_bytes.setter
+    def max_bytes(self, value: int) -> None:
+        with self._lock:
+            self._max = max(0, int(value))
+            self._trim()
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes + c.nbytes for a, c in self._entries.values())
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+            self._seen.clear()
+            self.hits = self.misses = 0
+
+    def get(self, data: np.ndarray, key: tuple, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        """The coefficients of `data` for `key` (device, pad, reach): cached ones when an
+        entry holds the same bytes, else `compute()` (stored when `data` was seen last)."""
+        key = (data.__array_interface__["data"][0], data.shape, data.strides, data.dtype.str, key)
+        if not self.enabled or self.max_bytes == 0 or not data.flags.c_contiguous:
+            return compute()
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and _same_bytes(entry[0], data):
+                self._entries.move_to_end(key)
+                self.hits += 1
+                return entry[1]
+            store = key in self._seen
+            self._seen[key] = None
+            self._seen.move_to_end(key)
+            while len(self._seen) > SEEN:
+                self._seen.popitem(last=False)
+        coeffs = compute()
+        self.misses += 1
+        if store and data.nbytes + coeffs.nbytes <= self.max_bytes:
+            copy = data.copy()
+            coeffs.flags.writeable = False
+            copy.flags.writeable = False
+            with self._lock:
+                self._entries[key] = (copy, coeffs)
+                self._entries.move_to_end(key)
+                self._trim()
+        return coeffs
+
+    def _trim(self) -> None:
+        while self._entries and self.nbytes > self._max:
+            self._entries.popitem(last=False)
+
+
+CACHE = CoefficientCache()
+"""The cache `OpenCLRunner.cubic_coefficients` uses for `warp()`."""
+
+
+@contextmanager
+def disabled() -> Iterator[None]:
+    """Warps inside compute their coefficients afresh, serve and store none (cold timings);
+    the entries stay."""
+    before, CACHE.enabled = CACHE.enabled, False
+    try:
+        yield
+    finally:
+        CACHE.enabled = before

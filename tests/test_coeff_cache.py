@@ -1,0 +1,137 @@
+"""The order 3 coefficient cache (engine/coeff_cache.py): repeated warps of one input are
+served its coefficients, bitwise the same output; a changed input (in place, one voxel,
+even a signed zero) or other pad / reach / device is never served stale ones; memory stays
+within the bound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from nets import fig3
+
+from birffd_cl import solve, warp
+from birffd_cl.engine import coeff_cache
+from birffd_cl.engine.coeff_cache import CACHE, CoefficientCache
+
+SHAPE = (14, 16, 18)
+
+
+@pytest.fixture
+def cache():
+    before = CACHE.max_bytes
+    CACHE.clear()
+    CACHE.max_bytes = 1 << 30
+    yield CACHE
+    CACHE.clear()
+    CACHE.max_bytes = before
+
+
+def bend():
+    """Figure 3's net squeezed onto the input box: a real bend."""
+    cp = fig3()
+    lo, hi = cp.reshape(8, 3).min(0), cp.reshape(8, 3).max(0)
+    return solve((cp - lo) / (hi - lo) * np.array(SHAPE[::-1], float) - 0.5)
+
+
+def run(vol, ffd, **kw):
+    return warp(vol, ffd, order=3, **kw)
+
+
+def test_repeated_warps_are_served_bitwise(cache):
+    vol = np.random.default_rng(0).random(SHAPE, dtype=np.float32)
+    ffd = bend()
+    with coeff_cache.disabled():
+        cold = run(vol, ffd)
+    assert cache.nbytes == 0  # disabled: nothing stored
+    first = run(vol, ffd)
+    assert cache.nbytes == 0  # a one-off warp stores nothing
+    second = run(vol, ffd)  # the second stores the input's copy and coefficients
+    assert cache.nbytes > 0 and cache.hits == 0
+    third = run(vol, ffd, mode="nearest")  # the coefficients do not depend on the mode
+    assert cache.hits == 1
+    for out in (first, second):
+        assert np.array_equal(out, cold)
+    with coeff_cache.disabled():
+        assert np.array_equal(third, run(vol, ffd, mode="nearest"))
+
+
+@pytest.mark.parametrize("change", ["voxel", "signed zero"])
+def test_changed_input_is_never_stale(cache, change):
+    vol = np.random.default_rng(1).random(SHAPE, dtype=np.float32)
+    vol[7, 8, 9] = 0.0
+    ffd = bend()
+    for _ in range(3):
+        before = run(vol, ffd)
+    assert cache.hits == 1
+    if change == "voxel":
+        vol[7, 8, 9] = 0.5
+    else:
+        vol[7, 8, 9] = -0.0  # equal as floats, other bytes: other coefficients' signs
+    after = run(vol, ffd)
+    assert cache.hits == 1  # the same array and address, new bytes: a miss
+    with coeff_cache.disabled():
+        fresh = run(vol, ffd)
+    assert np.array_equal(after, fresh)
+    if change == "voxel":
+        assert not np.array_equal(after, before)
+    run(vol, ffd)  # the changed input replaces the entry
+    assert cache.hits == 2 and len(cache._entries) == 1
+
+
+def test_key_holds_pad_reach_dtype_and_shape():
+    calls = []
+    c = CoefficientCache(1 << 30)
+
+    def compute(tag):
+        def f():
+            calls.append(tag)
+            return np.full(4, float(len(calls)), np.float32)
+
+        return f
+
+    a = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    for key in [("dev", 12, 2), ("dev", 12, None), ("dev", 11, 2), ("other", 12, 2)]:
+        for _ in range(3):
+            c.get(a, key, compute(key))
+    assert [calls.count(k) for k in set(calls)] == [2] * 4 and c.hits == 4
+    b = a.view(np.int32)  # same address and bytes, another dtype
+    c.get(b, ("dev", 12, 2), compute("int"))
+    c.get(a.reshape(6, 4), ("dev", 12, 2), compute("shape"))
+    assert calls[-2:] == ["int", "shape"]
+
+
+def test_served_coefficients_are_read_only():
+    c = CoefficientCache(1 << 30)
+    a = np.ones((3, 3, 3), np.float32)
+    for _ in range(3):
+        got = c.get(a, (), lambda: np.zeros(5, np.float32))
+    assert c.hits == 1 and not got.flags.writeable
+    with pytest.raises(ValueError):
+        got[0] = 1.0
+
+
+def test_memory_bound_and_lru():
+    a = np.zeros((8, 8, 8), np.float32)  # 2 KiB, its coefficients 2 KiB: 4 KiB an entry
+    b = np.ones((8, 8, 8), np.float32)
+    c = CoefficientCache(3 * 4096 // 2)  # room for one entry
+    for _ in range(2):
+        c.get(a, (), lambda: np.zeros(512, np.float32))
+    for _ in range(2):
+        c.get(b, (), lambda: np.ones(512, np.float32))
+    assert c.nbytes <= c.max_bytes and len(c._entries) == 1
+    c.get(b, (), lambda: None)  # b, the most recent, is kept
+    assert c.hits == 1
+    c.max_bytes = 4095  # below one entry: emptied, and nothing stored any more
+    assert c.nbytes == 0
+    for _ in range(3):
+        c.get(a, (), lambda: np.zeros(512, np.float32))
+    assert c.nbytes == 0 and c.hits == 1
+
+
+def test_environment_sets_the_bound(monkeypatch):
+    monkeypatch.setenv("BIRFFD_COEFF_CACHE_BYTES", "0")
+    c = CoefficientCache()
+    a = np.zeros(4, np.float32)
+    for _ in range(3):
+        c.get(a, (), lambda: np.zeros(4, np.float32))
+    assert c.max_bytes == 0 and c.hits == 0 and c.nbytes == 0
