@@ -118,14 +118,14 @@ def test_memory_bound_and_lru():
         c.get(a, (), lambda: np.zeros(512, np.float32))
     for _ in range(2):
         c.get(b, (), lambda: np.ones(512, np.float32))
-    assert c.nbytes <= c.max_bytes and len(c._entries) == 1
+    assert c.nbytes <= c.max_bytes and len(c._entries) == 1 and c.stores == 2
     c.get(b, (), lambda: None)  # b, the most recent, is kept
     assert c.hits == 1
     c.max_bytes = 4095  # below one entry: emptied, and nothing stored any more
     assert c.nbytes == 0
     for _ in range(3):
         c.get(a, (), lambda: np.zeros(512, np.float32))
-    assert c.nbytes == 0 and c.hits == 1
+    assert c.nbytes == 0 and c.hits == 1 and c.stores == 2  # not even copied
 
 
 def test_environment_sets_the_bound(monkeypatch):
@@ -135,3 +135,19 @@ def test_environment_sets_the_bound(monkeypatch):
     for _ in range(3):
         c.get(a, (), lambda: np.zeros(4, np.float32))
     assert c.max_bytes == 0 and c.hits == 0 and c.nbytes == 0
+
+
+def test_runner_keys_pad_and_reach(cache):
+    """The device runner's key: coefficients with reach (zero beyond it) are never served
+    for a request without, nor for another pad."""
+    from birffd_cl.engine.runners import OpenCLRunner
+
+    runner = OpenCLRunner(None, "row")
+    src = np.random.default_rng(2).random(SHAPE + (1,), dtype=np.float32)
+    for _ in range(3):
+        trimmed = runner.cubic_coefficients(src, reach=2, cache=True)
+    assert cache.hits == 1 and not trimmed[0].any()
+    full = runner.cubic_coefficients(src, cache=True)
+    assert cache.hits == 1 and full[0].all()
+    other = runner.cubic_coefficients(src, pad=4, reach=2, cache=True)
+    assert cache.hits == 1 and other.shape[0] == SHAPE[0] + 8

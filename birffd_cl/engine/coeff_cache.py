@@ -53,6 +53,7 @@ class CoefficientCache:
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
+        self.stores = 0
         self.enabled = True
         """False: `get` computes afresh and neither serves nor stores (`disabled`)."""
 
@@ -81,7 +82,7 @@ class CoefficientCache:
         with self._lock:
             self._entries.clear()
             self._seen.clear()
-            self.hits = self.misses = 0
+            self.hits = self.misses = self.stores = 0
 
     def get(self, data: np.ndarray, key: tuple, compute: Callable[[], np.ndarray]) -> np.ndarray:
         """The coefficients of `data` for `key` (device, pad, reach): cached ones when an
@@ -107,6 +108,7 @@ class CoefficientCache:
             coeffs.flags.writeable = False
             copy.flags.writeable = False
             with self._lock:
+                self.stores += 1
                 self._entries[key] = (copy, coeffs)
                 self._entries.move_to_end(key)
                 self._trim()
