@@ -15,7 +15,6 @@ are read-only arrays.
 
 from __future__ import annotations
 
-import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -60,12 +59,7 @@ class CoefficientCache:
     @property
     def max_bytes(self) -> int:
         if self._max is None:
-            env = os.environ.get("BIRFFD_COEFF_CACHE_BYTES")
-            if env is not None:
-                self._max = max(0, int(env))
-            else:
-                avail = memory.available_memory() or (8 << 30)
-                self._max = min(MAX_CACHE_CAP, avail // 16)
+            self._max = memory.byte_budget("BIRFFD_COEFF_CACHE_BYTES", 16, MAX_CACHE_CAP)
         return self._max
 
     @max_bytes.setter

@@ -29,6 +29,15 @@ def available_memory() -> int | None:
         return None
 
 
+def byte_budget(env: str, divisor: int, cap: int) -> int:
+    """Bytes from the environment variable `env` (0 or more), else the memory available
+    now (8 GiB if unknown) / `divisor`, at most `cap`."""
+    value = os.environ.get(env)
+    if value is not None:
+        return max(0, int(value))
+    return min(cap, (available_memory() or (8 << 30)) // divisor)
+
+
 def format_bytes(n: float) -> str:
     """`1536` -> `'1.5 KiB'`."""
     for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"):

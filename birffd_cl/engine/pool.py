@@ -58,12 +58,7 @@ class HostPool:
     @property
     def max_idle_bytes(self) -> int:
         if self._max is None:
-            env = os.environ.get("BIRFFD_POOL_BYTES")
-            if env is not None:
-                self._max = max(0, int(env))
-            else:
-                avail = memory.available_memory() or (8 << 30)
-                self._max = min(MAX_IDLE_CAP, avail // 8)
+            self._max = memory.byte_budget("BIRFFD_POOL_BYTES", 8, MAX_IDLE_CAP)
         return self._max
 
     @property
