@@ -151,3 +151,23 @@ def test_runner_keys_pad_and_reach(cache):
     assert cache.hits == 1 and full[0].all()
     other = runner.cubic_coefficients(src, pad=4, reach=2, cache=True)
     assert cache.hits == 1 and other.shape[0] == SHAPE[0] + 8
+
+
+def test_forked_child_starts_empty(cache):
+    """A forked child (batch workers) gets a new lock and no entries of the parent's."""
+    import os
+
+    a = np.ones((4, 4, 4), np.float32)
+    for _ in range(2):
+        cache.get(a, (), lambda: np.zeros(4, np.float32))
+    assert cache.nbytes > 0
+    cache._lock.acquire()  # as if another thread held it at the fork
+    try:
+        pid = os.fork()
+        if pid == 0:  # the child: must not block, must hold nothing
+            ok = cache._lock.acquire(timeout=5)
+            os._exit(0 if ok and cache.nbytes == 0 else 1)
+        _, status = os.waitpid(pid, 0)
+    finally:
+        cache._lock.release()
+    assert os.waitstatus_to_exitcode(status) == 0

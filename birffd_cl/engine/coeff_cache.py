@@ -15,6 +15,7 @@ are read-only arrays.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -108,6 +109,13 @@ class CoefficientCache:
                 self._trim()
         return coeffs
 
+    def _after_fork_in_child(self) -> None:
+        """A new lock (another thread may have held the old one at the fork) and no
+        entries (the child's copies of the parent's pages)."""
+        self._lock = threading.Lock()
+        self._entries = OrderedDict()
+        self._seen = OrderedDict()
+
     def _trim(self) -> None:
         while self._entries and self.nbytes > self._max:
             self._entries.popitem(last=False)
@@ -115,6 +123,8 @@ class CoefficientCache:
 
 CACHE = CoefficientCache()
 """The cache `OpenCLRunner.cubic_coefficients` uses for `warp()`."""
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=CACHE._after_fork_in_child)
 
 
 @contextmanager
