@@ -252,3 +252,48 @@ def test_causal_horizon(rt, axis):
     bound = 0.5 * EPS32 * np.abs(exact) + 1e-15 * np.abs(exact).max()
     excess = np.abs(got - exact) - bound
     assert excess.max() <= 0, f"worst excess {excess.max():.3g}"
+
+
+def float32_inputs(n=40):
+    rng = np.random.default_rng(4)
+    idx = np.indices((n, n, n))
+    return {
+        "uniform noise": rng.random((n, n, n)),
+        "smooth": ndimage.gaussian_filter(rng.random((n, n, n)), 4),
+        "steps": (idx[0] > n // 2) + 3.0 * (idx[2] > n // 3),
+        "checkerboard": np.where(idx.sum(axis=0) % 2, 1.0, -1.0),
+        "dynamic range 1e-3..1e3": rng.random((n, n, n)) * 10.0 ** rng.integers(-3, 4, (n,) * 3),
+    }
+
+
+@pytest.mark.parametrize("name", list(float32_inputs(4)))
+def test_float32_passes_bound(rt, name):
+    """The float32 passes (`float32_passes`, and every pass on a device without fp64):
+    within `PREFILTER_FLOAT32_ERROR` (284, derived in its docstring) float32 epsilons of
+    max|input| of scipy's float64 coefficients on the needed box; the checkerboard, which
+    drives every pass to its gain, reaches a quarter of the bound (measured 75), the others
+    2-12 (the double passes: 0.5-8)."""
+    data = float32_inputs()[name].astype(np.float32)[..., None]
+    c, finite = launch.cubic_coefficients(rt, data, reach=launch.CUBIC_REACH, float32_passes=True)
+    assert finite
+    exact = cubic_coefficients(data, np.float64)
+    box = tuple(slice(CUBIC_PAD - 2, n - CUBIC_PAD + 2) for n in exact.shape[:3])
+    err = np.abs(c[box].astype(np.float64) - exact[box]).max() / (EPS32 * np.abs(data).max())
+    assert err <= launch.PREFILTER_FLOAT32_ERROR
+    if name == "checkerboard":
+        assert err >= 0.2 * launch.PREFILTER_FLOAT32_ERROR
+    double, _ = launch.cubic_coefficients(rt, data, reach=launch.CUBIC_REACH)
+    assert not np.array_equal(c[box], double[box])  # float32 passes indeed
+
+
+def test_float32_passes_fall_back_to_double_on_overflow(rt):
+    """Intermediates of the float32 passes reach 74 max|input|: an alternating volume at
+    1e37 overflows them, though its coefficients (27 max|input| at most) fit; the passes
+    then run in double and give the double result."""
+    idx = np.indices((12, 12, 12)).sum(axis=0)
+    data = np.where(idx % 2, 1e37, -1e37)[..., None].astype(np.float32)
+    c, finite = launch.cubic_coefficients(rt, data, reach=2, float32_passes=True)
+    double, finite64 = launch.cubic_coefficients(rt, data, reach=2)
+    assert finite and finite64 and np.array_equal(c, double)
+    data[3, 4, 5] = np.nan
+    assert not launch.cubic_coefficients(rt, data, reach=2, float32_passes=True)[1]

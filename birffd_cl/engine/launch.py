@@ -282,6 +282,21 @@ def launch_lattice_points(
     return dst
 
 
+PREFILTER_FLOAT32_ERROR = 284.0
+"""Largest error of the float32 prefilter passes' coefficients, in float32 epsilons of
+max|input| (against exact arithmetic; the double passes: 0.5 eps32 |c| + 1e-12 max|c|).
+Derived with u = eps32 / 2, r = |z| = 2 - sqrt(3), X the pass's largest input: the
+causal values are at most 6X / (1 - r) = 8.2X, each step's roundings (6x, z y, the sum)
+at most u (6X + r 8.2X + 8.2X) = 16.4uX, carried on by the recursion's geometric series
+1 / (1 - r): 22.4uX, the initial value's 24-term sum 27.6uX (the larger); the
+anticausal values are at most 3X (the line gain), a step's roundings u (r 11.2X + 3X) =
+6uX, 8.2uX carried on, plus r / (1 - r) = 0.37 of the causal errors, 10.1uX: 20uX per
+pass (18.3, rounded up). The passes' inputs grow by the line gain 3 (X, 3X, 9X) and
+every later pass carries an earlier one's error times 3: 20u (9 + 3 * 3 + 9) X = 270
+eps32 X, and the final rounding to float32 0.5 eps32 27X: 284. Measured against
+scipy: 75 for a checkerboard (the gains' worst case), 12 for uniform noise."""
+
+
 def needed_box(shape, pads, reach: int | None) -> tuple[tuple[int, int], ...]:
     """Per padded axis (z, y, x) of `shape`, the `[lo, hi)` range of coefficients within
     `reach` voxels of the input (`pads` its `(lo, hi)` padding per axis); all of it for
@@ -297,7 +312,11 @@ def needed_box(shape, pads, reach: int | None) -> tuple[tuple[int, int], ...]:
 
 
 def cubic_coefficients(
-    rt: Runtime, data: np.ndarray, pad=CUBIC_PAD, reach: int | None = None
+    rt: Runtime,
+    data: np.ndarray,
+    pad=CUBIC_PAD,
+    reach: int | None = None,
+    float32_passes: bool = False,
 ) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
@@ -305,7 +324,12 @@ def cubic_coefficients(
     coefficients within `reach` voxels of the input (`needed_box`) are computed, bitwise
     the same as without it; the others are zero. The passes then skip the lines nothing
     reads: the z pass filters the input's columns only (the padding's are copies of the
-    edge's), the y pass the needed planes, the x pass their needed rows.
+    edge's), the y pass the needed planes, the x pass their needed rows. With
+    `float32_passes` (as on a device without fp64) the work volume and arithmetic are
+    float32, within `PREFILTER_FLOAT32_ERROR` float32 epsilons of max|input| (1.1-1.13x
+    faster end to end for an order 3 warp at 256³; `warp()` keeps the double passes, whose
+    coefficients Dask blocks and the benchmark's launcher reproduce bitwise); where the
+    float32 intermediates (up to 74 max|input|) overflow, the passes run again in double.
 
     Three line-filter passes (z from the input, y in place, x into the output) over a
     work volume in double where the device supports it (8 bytes per padded voxel, else
@@ -322,7 +346,7 @@ def cubic_coefficients(
         np.float32,
     )
     nzp, nyp, nxp = out.shape[:3]
-    fp64 = bool(rt.device.double_fp_config)
+    fp64 = bool(rt.device.double_fp_config) and not float32_passes
     defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
@@ -373,6 +397,9 @@ def cubic_coefficients(
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
+    if status[0] and float32_passes and rt.device.double_fp_config:
+        # a float32 intermediate overflowed (or the input is not finite): in double
+        return cubic_coefficients(rt, data, pad, reach)
     return out, not status[0]
 
 
