@@ -20,6 +20,11 @@ CL_TYPES = {
 }
 CUBIC_PAD = 12
 """Edge voxels padding order 3's B-spline coefficients on each side (`CUBIC_PAD` in warp.cl)."""
+CUBIC_REACH = 2
+"""Coefficients beyond the input the cubic sampler can read, per side: the input box rule
+keeps the continuous index f in [-1/2, n - 1/2] (warp.cl, `BOX_RULE`: constant mode tests
+it, nearest clamps into it, and without `INDEX_BOX` the cube maps inside it), and the
+stencil's taps are floor(f) - 1 .. floor(f) + 2, so indices -2 .. n + 1."""
 VARIANTS = ("row", "voxel")
 ROW_LANES = 8
 """Output voxels per step of the row kernel, its float8 lanes (`VW` in warp.cl)."""
@@ -277,10 +282,54 @@ def launch_lattice_points(
     return dst
 
 
-def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np.ndarray, bool]:
+PREFILTER_FLOAT32_ERROR = 284.0
+"""Largest error of the float32 prefilter passes' coefficients, in float32 epsilons of
+max|input| (against exact arithmetic; the double passes: 0.5 eps32 |c| + 1e-12 max|c|).
+Derived with u = eps32 / 2, r = |z| = 2 - sqrt(3), X the pass's largest input: the
+causal values are at most 6X / (1 - r) = 8.2X, each step's roundings (6x, z y, the sum)
+at most u (6X + r 8.2X + 8.2X) = 16.4uX, carried on by the recursion's geometric series
+1 / (1 - r): 22.4uX, the initial value's 24-term sum 27.6uX (the larger); the
+anticausal values are at most 3X (the line gain), a step's roundings u (r 11.2X + 3X) =
+6uX, 8.2uX carried on, plus r / (1 - r) = 0.37 of the causal errors, 10.1uX: 20uX per
+pass (18.3, rounded up). The passes' inputs grow by the line gain 3 (X, 3X, 9X) and
+every later pass carries an earlier one's error times 3: 20u (9 + 3 * 3 + 9) X = 270
+eps32 X, and the final rounding to float32 0.5 eps32 27X: 284. Measured against
+scipy: 75 for a checkerboard (the gains' worst case), 12 for uniform noise."""
+
+
+def needed_box(shape, pads, reach: int | None) -> tuple[tuple[int, int], ...]:
+    """Per padded axis (z, y, x) of `shape`, the `[lo, hi)` range of coefficients within
+    `reach` voxels of the input (`pads` its `(lo, hi)` padding per axis); all of it for
+    `reach` None."""
+    if reach is None:
+        return tuple((0, n) for n in shape)
+    if reach < 0:
+        raise ValueError(f"reach must be >= 0, got {reach}")
+    return tuple(
+        (max(0, lo - reach), min(n, n - hi + reach))
+        for n, (lo, hi) in zip(shape, pads, strict=True)
+    )
+
+
+def cubic_coefficients(
+    rt: Runtime,
+    data: np.ndarray,
+    pad=CUBIC_PAD,
+    reach: int | None = None,
+    float32_passes: bool = False,
+) -> tuple[np.ndarray, bool]:
     """Cubic B-spline coefficients of `(z, y, x, c)` data on the device, padded with edge
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
-    x_hi))` as for `numpy.pad`.
+    x_hi))` as for `numpy.pad`. With `reach` (`CUBIC_REACH` for `warp()`), only the
+    coefficients within `reach` voxels of the input (`needed_box`) are computed, bitwise
+    the same as without it; the others are zero. The passes then skip the lines nothing
+    reads: the z pass filters the input's columns only (the padding's are copies of the
+    edge's), the y pass the needed planes, the x pass their needed rows. With
+    `float32_passes` (as on a device without fp64) the work volume and arithmetic are
+    float32, within `PREFILTER_FLOAT32_ERROR` float32 epsilons of max|input| (1.1-1.13x
+    faster end to end for an order 3 warp at 256³; `warp()` keeps the double passes, whose
+    coefficients Dask blocks and the benchmark's launcher reproduce bitwise); where the
+    float32 intermediates (up to 74 max|input|) overflow, the passes run again in double.
 
     Three line-filter passes (z from the input, y in place, x into the output) over a
     work volume in double where the device supports it (8 bytes per padded voxel, else
@@ -297,7 +346,7 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
         np.float32,
     )
     nzp, nyp, nxp = out.shape[:3]
-    fp64 = bool(rt.device.double_fp_config)
+    fp64 = bool(rt.device.double_fp_config) and not float32_passes
     defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
@@ -306,6 +355,11 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR, hostbuf=scratch
     )
     pad_shape = _int4(nxp, nyp, nzp, nc)
+    (zlo, zhi), (ylo, yhi), (xlo, xhi) = needed_box(out.shape[:3], pads, reach)
+    if reach is None:  # every column computed: no copies
+        cols = (0, nxp, 0, nyp)
+    else:
+        cols = (pads[2][0], pads[2][0] + nx, pads[1][0], pads[1][0] + ny)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
     kyx = rt.kernel("prefilter", "prefilter_yx", defines)
     lines = PREFILTER_GROUP  # work-items per work-group, along the last axis
@@ -315,22 +369,37 @@ def cubic_coefficients(rt: Runtime, data: np.ndarray, pad=CUBIC_PAD) -> tuple[np
 
     kz(
         rt.queue,
-        (-(-nxp * nc // PREFILTER_RUN), up(nyp)),
+        (-(-(cols[1] - cols[0]) * nc // PREFILTER_RUN), up(cols[3] - cols[2])),
         (1, lines),
         src_buf,
         work,
         _int4(nx, ny, nz, nc),
         pad_shape,
         _int4(pads[2][0], pads[1][0], pads[0][0]),
+        _int4(*cols),
+        np.int32(zlo),
     )
     status = np.zeros(1, np.int32)
     status_buf = cl.Buffer(
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=status
     )
-    kyx(rt.queue, (nzp,), (1,), work, dst_buf, pad_shape, status_buf)
+    kyx(
+        rt.queue,
+        (nzp,),
+        (1,),
+        work,
+        dst_buf,
+        pad_shape,
+        status_buf,
+        _int4(*cols),
+        _int4(ylo, yhi, zlo, zhi),
+    )
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
+    if status[0] and float32_passes and rt.device.double_fp_config:
+        # a float32 intermediate overflowed (or the input is not finite): in double
+        return cubic_coefficients(rt, data, pad, reach)
     return out, not status[0]
 
 
