@@ -13,7 +13,9 @@
 // (0 nearest, 1 trilinear, 3 cubic B-spline: which samplers SAMPLE and SAMPLE_V are),
 // WIDE_INDEX (1: element offsets of the lanes in 64 bits, for blocks of 2^31 elements or
 // more), __AVX2__ and __AVX512F__ (set by the compiler for x86 targets with AVX2, AVX-512),
-// CUBIC_PAIRS (set here: sample_cubic_v reads taps in pairs, gather_pairs_v).
+// CUBIC_PAIRS (set here: sample_cubic_v reads taps in pairs, gather_pairs_v), BRICK_X,
+// BRICK_Y, BRICK_Z (kernels/brick.cl, which comes first: the block is stored in bricks; orders
+// 0 and 1 only).
 
 #ifndef CHANNELS
 #define CHANNELS 1
@@ -22,12 +24,21 @@
 #define ORDER 1
 #endif
 
+#ifndef BRICKED
+#define BRICKED 0
+#endif
+#if BRICKED && ORDER == 3
+#error "bricked input is for orders 0 and 1 (the cubic stencil's taps are fixed C-order offsets)"
+#endif
+
 typedef float8 floatV;
 #if WIDE_INDEX
 typedef long8 indexV;
+typedef long index_t;
 #define CONVERT_INDEX convert_long8
 #else
 typedef int8 indexV;
+typedef int index_t;
 #define CONVERT_INDEX convert_int8
 #endif
 
@@ -46,7 +57,11 @@ inline size_t src_index(const src_geometry *g, int ix, int iy, int iz)
     ix = clamp(ix - g->offset.x, 0, g->shape.x - 1);
     iy = clamp(iy - g->offset.y, 0, g->shape.y - 1);
     iz = clamp(iz - g->offset.z, 0, g->shape.z - 1);
+#if BRICKED
+    return brick_offset(brick_strides(g->shape), ix, iy, iz) * CHANNELS;
+#else
     return (((size_t)iz * g->shape.y + iy) * g->shape.x + ix) * CHANNELS;
+#endif
 }
 
 // Plain vector operations (PoCL calls its vector min and clamp out of line): min(i, hi)
@@ -76,6 +91,29 @@ inline indexV local_v(int8 i, int offset, int size, int stride)
 {
     return CONVERT_INDEX(clamp_v(i - offset, size - 1)) * stride;
 }
+
+// The same in the bricked layout (brick.cl): the clamped index split into its brick, at
+// `stride` voxels per brick, and its place inside, shifted by `inner`.
+inline indexV brick_local_v(int8 i, int offset, int size, int b, int inner, long stride)
+{
+    int8 l = clamp_v(i - offset, size - 1);
+    return CONVERT_INDEX(l >> b) * (index_t)stride + CONVERT_INDEX((l & ((1 << b) - 1)) << inner);
+}
+
+// The lanes' offsets along x, y and z in the block's layout (bs: brick_strides, or unused).
+#if BRICKED
+#define BRICK_STRIDES(g) brick_strides((g)->shape)
+#define LOCAL_X(g, bs, i) brick_local_v(i, (g)->offset.x, (g)->shape.x, BRICK_X, 0, (bs).x)
+#define LOCAL_Y(g, bs, i) \
+    brick_local_v(i, (g)->offset.y, (g)->shape.y, BRICK_Y, BRICK_X, (bs).y)
+#define LOCAL_Z(g, bs, i) \
+    brick_local_v(i, (g)->offset.z, (g)->shape.z, BRICK_Z, BRICK_X + BRICK_Y, (bs).z)
+#else
+#define BRICK_STRIDES(g) ((long4)(0L))
+#define LOCAL_X(g, bs, i) local_v(i, (g)->offset.x, (g)->shape.x, 1)
+#define LOCAL_Y(g, bs, i) local_v(i, (g)->offset.y, (g)->shape.y, (g)->shape.x)
+#define LOCAL_Z(g, bs, i) local_v(i, (g)->offset.z, (g)->shape.z, (g)->shape.x * (g)->shape.y)
+#endif
 
 #if defined(__AVX2__) && SRC_FLOAT32 && !WIDE_INDEX
 inline floatV gather_v(global const SRC_T *src, indexV i)
@@ -119,13 +157,11 @@ inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float
 inline floatV sample_nearest_v(global const SRC_T *src, const src_geometry *g, floatV fx,
                                floatV fy, floatV fz)
 {
-    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+    long4 bs = BRICK_STRIDES(g);
     int8 ix = clamp(convert_int8(floor(fx + 0.5f)), 0, g->full.x - 1);
     int8 iy = clamp(convert_int8(floor(fy + 0.5f)), 0, g->full.y - 1);
     int8 iz = clamp(convert_int8(floor(fz + 0.5f)), 0, g->full.z - 1);
-    return gather_v(src, local_v(ix, g->offset.x, g->shape.x, 1)
-                         + local_v(iy, g->offset.y, g->shape.y, sy)
-                         + local_v(iz, g->offset.z, g->shape.z, sz));
+    return gather_v(src, LOCAL_X(g, bs, ix) + LOCAL_Y(g, bs, iy) + LOCAL_Z(g, bs, iz));
 }
 
 // Lower stencil index and weight of a 2-tap linear stencil on [0, n-1].
@@ -170,7 +206,7 @@ inline int8 floor_int_v(floatV f)
 inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, floatV fx,
                               floatV fy, floatV fz)
 {
-    int sy = g->shape.x, sz = g->shape.x * g->shape.y;
+    long4 bs = BRICK_STRIDES(g);
     fx = clamp_fv(fx, (float)(g->full.x - 1));
     fy = clamp_fv(fy, (float)(g->full.y - 1));
     fz = clamp_fv(fz, (float)(g->full.z - 1));
@@ -179,12 +215,9 @@ inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, fl
     int8 z0 = min_v(convert_int8(fz), max(g->full.z - 2, 0));
     floatV wx = fx - convert_float8(x0), wy = fy - convert_float8(y0);
     floatV wz = fz - convert_float8(z0);
-    indexV lx0 = local_v(x0, g->offset.x, g->shape.x, 1);
-    indexV lx1 = local_v(min_v(x0 + 1, g->full.x - 1), g->offset.x, g->shape.x, 1);
-    indexV ly0 = local_v(y0, g->offset.y, g->shape.y, sy);
-    indexV ly1 = local_v(min_v(y0 + 1, g->full.y - 1), g->offset.y, g->shape.y, sy);
-    indexV lz0 = local_v(z0, g->offset.z, g->shape.z, sz);
-    indexV lz1 = local_v(min_v(z0 + 1, g->full.z - 1), g->offset.z, g->shape.z, sz);
+    indexV lx0 = LOCAL_X(g, bs, x0), lx1 = LOCAL_X(g, bs, min_v(x0 + 1, g->full.x - 1));
+    indexV ly0 = LOCAL_Y(g, bs, y0), ly1 = LOCAL_Y(g, bs, min_v(y0 + 1, g->full.y - 1));
+    indexV lz0 = LOCAL_Z(g, bs, z0), lz1 = LOCAL_Z(g, bs, min_v(z0 + 1, g->full.z - 1));
     floatV c00 = LERP(gather_v(src, lz0 + ly0 + lx0), gather_v(src, lz0 + ly0 + lx1), wx);
     floatV c10 = LERP(gather_v(src, lz0 + ly1 + lx0), gather_v(src, lz0 + ly1 + lx1), wx);
     floatV c01 = LERP(gather_v(src, lz1 + ly0 + lx0), gather_v(src, lz1 + ly0 + lx1), wx);

@@ -25,7 +25,8 @@ from ..core.errors import HintedError
 
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
-    "warp": ("types.cl", "closed_form.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
+    "warp": ("types.cl", "closed_form.cl", "brick.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
+    "brick": ("types.cl", "brick.cl"),
     "points": ("closed_form.cl", "lattice.cl", "points.cl"),
     "copy": ("copy.cl",),
     "probe": ("probe.cl",),
@@ -33,6 +34,7 @@ PROGRAM_FILES = {
     "raycast": (
         "types.cl",
         "closed_form.cl",
+        "brick.cl",
         "interpolation.cl",
         "lattice.cl",
         "warp.cl",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import launch, reference
+from . import launch, layout, reference
 from .launch import CUBIC_PAD
 from .reference import NUMPY_CHUNK_POINTS
 from .spec import WarpSpec
@@ -87,6 +87,10 @@ class NumpyRunner:
     def cubic_coefficients(self, source: np.ndarray, pad=CUBIC_PAD) -> np.ndarray:
         return cubic_coefficients(source, np.float64, pad)
 
+    def layout_for(self, spec: WarpSpec) -> str:
+        """The input layout of this spec: always C order."""
+        return "c"
+
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:
         """Warp into `dst`, the output box starting at `first` `(x, y, z)` (or a z start),
         from `src`, the input block starting at `offset` in the full input `full` (x, y, z)."""
@@ -115,14 +119,24 @@ class NumpyRunner:
 class OpenCLRunner:
     """The warp kernels over one slab on an OpenCL device."""
 
-    def __init__(self, device, variant):
+    def __init__(self, device, variant, input_layout: str = "auto"):
         from .opencl import get_runtime, reported
 
         self.reported = reported
         if variant not in launch.VARIANTS:
             raise ValueError(f"variant must be one of {launch.VARIANTS}, got {variant!r}")
+        layout.check_layout(input_layout)
         self.rt = get_runtime(device)
         self.variant = variant
+        self.input_layout = input_layout
+        self._chosen: tuple = (None, "c")
+
+    def layout_for(self, spec: WarpSpec) -> str:
+        """The input layout of this spec, `"c"` or `"bricks"` (`layout.choose`, kept for
+        the last spec)."""
+        if self._chosen[0] is not spec:
+            self._chosen = (spec, layout.choose(spec, self.input_layout))
+        return self._chosen[1]
 
     def src_dtype(self, dtype, order):
         return np.dtype(np.float32) if order == 3 else launch.device_dtype(self.rt, dtype)
@@ -142,8 +156,11 @@ class OpenCLRunner:
             )
         return coeffs
 
-    def kernel(self, spec: WarpSpec, src_dtype, dst_dtype, wide: bool = False):
-        """`(kernel, constant buffer values)` of this spec for these storage types."""
+    def kernel(
+        self, spec: WarpSpec, src_dtype, dst_dtype, wide: bool = False, bricks: bool = False
+    ):
+        """`(kernel, constant buffer values)` of this spec for these storage types (`bricks`:
+        the input in `layout.BRICK_LOG2` bricks)."""
         wmap = spec.map
         kblock, affine_mask = wmap.kernel_buffer()
         with np.errstate(over="ignore"):
@@ -166,7 +183,10 @@ class OpenCLRunner:
             chain=wmap.stages - 1,
             index_map=not wmap.identity_index,
             index_box=wmap.index_box,
-            stage_defines=wmap.stage_defines(),
+            stage_defines={
+                **wmap.stage_defines(),
+                **(layout.brick_defines() if bricks else {}),
+            },
         )
         return kernel, kblock
 
@@ -188,10 +208,24 @@ class OpenCLRunner:
             )
         src = np.ascontiguousarray(src)
         z_first = _first_xyz(first)[2]
+        bricks = self.layout_for(spec) == "bricks"
         with self.reported(rt, f"warping output planes {z_first}..{z_first + dst.shape[0] - 1}"):
-            wide = max(src.size, staging.size) >= 2**31 - 1
-            kernel, kblock = self.kernel(spec, src.dtype, dst_dtype, wide)
+            src_size = (
+                layout.bricked_size(src.shape[:3]) * src[0, 0, 0].size if bricks else src.size
+            )
+            wide = max(src_size, staging.size) >= 2**31 - 1
+            kernel, kblock = self.kernel(spec, src.dtype, dst_dtype, wide, bricks)
             src_buf = launch.host_buffer(rt, src, write=False)
+            if bricks:
+                src4 = src.reshape(src.shape[:3] + (-1,))
+                copy, src_buf, ev = layout.brick_copy(rt, src4, src_buf)
+                ev.wait()
+                stats.details["brick_seconds"] = (
+                    stats.details.get("brick_seconds", 0.0)
+                    + (ev.profile.end - ev.profile.start) * 1e-9
+                )
+                stats.peak_working_bytes = max(stats.peak_working_bytes, copy.nbytes)
+            stats.details["input_layout"] = "bricks" if bricks else "c"
             dst_buf = launch.host_buffer(rt, staging, write=True)
             block_buf = launch.constant_buffer(rt, kblock)
             event = launch.launch_warp(
@@ -218,6 +252,12 @@ class OpenCLRunner:
         stats.peak_working_bytes = max(stats.peak_working_bytes, (0 if direct else staging.nbytes))
 
 
-def make_runner(backend: str = "opencl", device=None, variant: str = "row"):
-    """The runner of a backend: `OpenCLRunner(device, variant)` or `NumpyRunner()`."""
-    return OpenCLRunner(device, variant) if backend == "opencl" else NumpyRunner()
+def make_runner(
+    backend: str = "opencl", device=None, variant: str = "row", input_layout: str = "auto"
+):
+    """The runner of a backend: `OpenCLRunner(device, variant, input_layout)` or
+    `NumpyRunner()`."""
+    if backend == "opencl":
+        return OpenCLRunner(device, variant, input_layout)
+    layout.check_layout(input_layout)
+    return NumpyRunner()

@@ -23,7 +23,7 @@ from ..core.grid import Grid
 from ..core.hints import Deformation, DeviceLike, Shape
 from ..core.lattice_units import in_unit
 from ..io.volume import Volume
-from . import launch, memory, pool, reference, warpmap
+from . import launch, layout, memory, pool, reference, warpmap
 from .launch import CUBIC_PAD
 from .runners import check_finite, make_runner, to_dtype
 from .spec import (
@@ -234,13 +234,15 @@ def plan_slabs(
     slab_depth: int | None,
     needs_copy: bool,
     backend: str,
+    bricks: bool = False,
 ) -> list[Slab]:
     """Split the output into z slabs so the per-slab working set fits `memory_limit`.
 
     The working set counts what a slab allocates besides the caller's arrays: input
     copies (memory-mapped, strided or converted inputs, cubic coefficients), staging,
-    and the numpy backend's temporaries. One pass reads the whole input; slabs read
-    only the input region they need (`RegionFinder`, for `mode="constant"`).
+    and the numpy backend's temporaries, and with `bricks` the bricked copy of the input
+    block (`layout.bricked_size`, its planes whole). One pass reads the whole input; slabs
+    read only the input region they need (`RegionFinder`, for `mode="constant"`).
     """
     in_grid, out_grid, order = spec.in_grid, spec.out_grid, spec.order
     nz = out_grid.shape[0]
@@ -266,6 +268,9 @@ def plan_slabs(
         for s in slabs:
             region = int(np.prod([h - lo for lo, h in zip(s.lo, s.hi, strict=True)]))
             temp = region * in_voxel if (needs_copy or order == 3) else 0
+            if bricks:
+                nx_in, ny_in = in_grid.size_xyz[:2]
+                temp += layout.bricked_size((s.hi[2] - s.lo[2], ny_in, nx_in)) * in_voxel
             planes = s.z1 - s.z0
             if backend == "numpy":
                 temp += min(reference.NUMPY_CHUNK_POINTS, planes * plane_out) * 400
@@ -322,6 +327,7 @@ def warp(
     device: DeviceLike | None = None,
     variant: str = "row",
     stats: WarpStats | None = None,
+    input_layout: str = "auto",
     **grid: Unpack[GridKeywords],
 ) -> np.ndarray:
     """Warp `volume` `(z, y, x[, c])` through the deformation `ffd` (a `BirationalFFD` or
@@ -341,7 +347,9 @@ def warp(
     that cannot fit in the available memory is refused with `MemoryError` before it is
     allocated (pass `out=`, e.g. a `numpy.memmap`, to go beyond). Non-finite input
     voxels reach only the output voxels whose order 0/1 stencil reads them; order 3
-    refuses non-finite input (docs/reliability.md).
+    refuses non-finite input (docs/reliability.md). `input_layout` ("auto", "c",
+    "bricks"): how the OpenCL backend stores the input for orders 0 and 1 (`layout.py`;
+    "auto" bricks it for maps whose rows cross input rows); results are bitwise the same.
     """
     t_start = time.perf_counter()
     data, spec = _input_and_spec(
@@ -369,6 +377,7 @@ def warp(
         slab_depth=slab_depth,
         progress=progress,
         stats=stats,
+        input_layout=input_layout,
     )
     stats.total_seconds = time.perf_counter() - t_start
     return out
@@ -386,6 +395,7 @@ def run_warp(
     slab_depth: int | None = None,
     progress: bool | Callable[[int, int], object] | None = None,
     stats: WarpStats | None = None,
+    input_layout: str = "auto",
 ) -> np.ndarray:
     """Run a `WarpSpec` over the input array `data` `(z, y, x[, c])` in slabs; returns the
     output (`out` if given). The one entry point of every whole-volume warp."""
@@ -408,7 +418,7 @@ def run_warp(
             f"got {out.shape} {out.dtype}"
         )
     stats = stats if stats is not None else WarpStats()
-    runner = make_runner(backend, device, variant)
+    runner = make_runner(backend, device, variant, input_layout)
     src_dtype = runner.src_dtype(data.dtype, order)
     needs_copy = (
         isinstance(data, np.memmap) or not data.flags.c_contiguous or data.dtype != src_dtype
@@ -420,6 +430,7 @@ def run_warp(
         slab_depth=slab_depth,
         needs_copy=needs_copy,
         backend=backend,
+        bricks=runner.layout_for(spec) == "bricks",
     )
     source = data if data.ndim == 4 else data[..., None]
     if order == 3:
