@@ -109,16 +109,29 @@ def limits(doc: dict) -> str:
     """The machine-limit tables (`birffd bench --methods ...,limits,cores`): the locality
     floor, order 3 against order 1, the gather probe and the compute-unit scaling."""
     lines = [
-        "| input | output | net | inside | end to end, median Mvoxel/s | × identity | "
-        "kernel only × identity |",
-        "|---|---|---|---|---|---|---|",
+        "| input | output | net | inside | input layout | end to end, median Mvoxel/s | "
+        "× identity | kernel only × identity |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for rec in doc.get("locality", []):
         for name, v in rec["nets"].items():
             lines.append(
                 f"| {rec['size']}³ | {rec['output_edge']}³ | {name} | {100 * v['inside']:.0f}% | "
+                f"{v.get('input_layout', 'c')} | "
                 f"{_fmt(v['e2e']['median_mvox_s'], 0)} | {v['e2e']['x_identity']:.2f} | "
                 f"{v['kernel']['x_identity']:.2f} |"
+            )
+    lines += [
+        "",
+        "| size | net | chosen | C order × identity (cpu) | bricks × identity (cpu) | load |",
+        "|---|---|---|---|---|---|",
+    ]
+    for rec in doc.get("layout_ab", []):
+        for name, v in rec["nets"].items():
+            lines.append(
+                f"| {rec['size']}³ | {name} | {v['chosen']} | {v['c']['wall']:.2f} "
+                f"({v['c']['cpu']:.2f}) | {v['bricks']['wall']:.2f} ({v['bricks']['cpu']:.2f}) "
+                f"| {rec['load_before'][0]:.2f} |"
             )
     probe = [
         f"| {r['pattern']} | {r.get('brick', 1)}³ | {r['edge']}³ | "

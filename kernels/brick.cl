@@ -7,7 +7,8 @@
 //
 // Defines: BRICK_X, BRICK_Y, BRICK_Z (log2 of the brick's edges; none: C order, nothing here
 // is defined), CHANNELS; for the copy kernel BRICK_COPY and ELEM_T (an unsigned integer type
-// of the element's size: the copy moves bits, half included).
+// of the element's size: the copy moves bits, half included). Defined here: BRICKED (1 with
+// BRICK_X, else 0; interpolation.cl's switch), BRICK_LOG2 (log2 of a brick's voxels).
 
 #ifdef BRICK_X
 #define BRICKED 1

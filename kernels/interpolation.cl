@@ -1,6 +1,6 @@
 // Interpolation from plain buffers (no image samplers), mirrored by birffd_cl/reference.py.
 //
-// The input is a C-order block (z, y, x, c) of shape src_shape = (nx, ny, nz) that starts at
+// The input is a C-order (or bricked, BRICKED) block (z, y, x, c) of shape src_shape = (nx, ny, nz) that starts at
 // index src_offset of the full input volume. Continuous indices f are in full-volume voxel
 // units (voxel centres at integers; the parameter cube spans [-0.5, n - 0.5]). Stencils are
 // clamped to the volume ("nearest" extension inside the box), then to the block for safety.
@@ -13,9 +13,9 @@
 // (0 nearest, 1 trilinear, 3 cubic B-spline: which samplers SAMPLE and SAMPLE_V are),
 // WIDE_INDEX (1: element offsets of the lanes in 64 bits, for blocks of 2^31 elements or
 // more), __AVX2__ and __AVX512F__ (set by the compiler for x86 targets with AVX2, AVX-512),
-// CUBIC_PAIRS (set here: sample_cubic_v reads taps in pairs, gather_pairs_v), BRICK_X,
-// BRICK_Y, BRICK_Z (kernels/brick.cl, which comes first: the block is stored in bricks; orders
-// 0 and 1 only).
+// CUBIC_PAIRS (set here: sample_cubic_v reads taps in pairs, gather_pairs_v), BRICKED (1:
+// the block is stored in bricks of BRICK_X, BRICK_Y, BRICK_Z, kernels/brick.cl, which comes
+// first and sets it; orders 0 and 1 only; 0 when not set).
 
 #ifndef CHANNELS
 #define CHANNELS 1

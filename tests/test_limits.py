@@ -90,6 +90,19 @@ def test_quick_bench_reports_limits():
     assert all(v["e2e"]["x_identity"] > 0 for v in loc["nets"].values())
     assert sum("locality floor" in ln for ln in lines) == 2
     assert sum("gather probe" in ln for ln in lines) == len(limits.PROBES)
+    # the layout per net: the identity keeps C order, the bends (rows across input rows) bricks
+    assert {k: v["input_layout"] for k, v in loc["nets"].items()} == {
+        "identity": "c",
+        "figure2": "bricks",
+        "tilted": "bricks",
+    }
+    (ab,) = res["layout_ab"]
+    assert ab["nets"]["identity"]["c"]["wall"] == 1.0
+    assert {k: v["chosen"] for k, v in ab["nets"].items()} == {
+        k: v["input_layout"] for k, v in loc["nets"].items()
+    }
+    assert sum("input layout 12^3" in ln for ln in lines) == 3
+    json.dumps(res["layout_ab"])
 
 
 def test_quick_bench_reports_order_ratio():

@@ -8,6 +8,9 @@
   the closed-form inverse, at the identity's locality, at a rotation's (input rows and
   planes crossed every voxel or two, as in a bend) and scattered (every gather a cache
   miss): Mvoxel/s and gathers/s of this CPU.
+- The input layouts (`layout_ab`): the same three nets end to end in C order and in bricks
+  (`engine/layout.py`), interleaved, against the identity in C order, with the layout
+  `warp()` chooses for each (the locality floor's lines name it too).
 - Order 3 against order 1 (`order_ratio`): the same warps, interleaved, per net.
 - Compute-unit scaling: order 1 and 3 end to end in child processes with
   `POCL_CPU_MAX_CU_COUNT` (and `POCL_MAX_PTHREAD_COUNT`) 1 and all, interleaved.
@@ -161,17 +164,15 @@ def locality(run, case: Case) -> dict:
     side on the same grid, with each bend's ratio to the identity per output voxel and
     the share of output voxels that sample the input."""
     nets = {"identity": identity_net(case), case.net: case.ffd, "tilted": tilted_net(case)}
-    times = {
-        name: run.timed(
-            run_opencl(case, 1, "float32", "row", deformation=ffd),
-            run_opencl(case, 1, "float32", "row", warm=True, deformation=ffd),
-        )
-        for name, ffd in nets.items()
-    }
+    times = {}
+    for name, ffd in nets.items():
+        job = run_opencl(case, 1, "float32", "row", deformation=ffd)
+        times[name] = run.timed(job, run_opencl(case, 1, "float32", "row", True, ffd))
+        times[name].info["input_layout"] = job.stats.details.get("input_layout", "c")
     rec = {"net": case.net, "size": case.size, "output_edge": case.out_size, "nets": {}}
     base = {c: times["identity"].figures(c, case.n_out) for c in ("e2e", "kernel")}
     for name, tm in times.items():
-        entry = {"inside": _inside(tm.output)}
+        entry = {"inside": _inside(tm.output), "input_layout": tm.info["input_layout"]}
         for clock in ("e2e", "kernel"):
             fig = tm.figures(clock, case.n_out)
             entry[clock] = {**fig, "x_identity": base[clock]["median_s"] / fig["median_s"]}
@@ -183,8 +184,62 @@ def locality(run, case: Case) -> dict:
                 f"{base['e2e']['median_mvox_s']:.0f} Mvoxel/s = "
                 f"{entry['e2e']['x_identity']:.2f}x (kernel only "
                 f"{entry['kernel']['x_identity']:.2f}x; {100 * entry['inside']:.0f}% of its "
-                "output voxels sample the input)"
+                f"output voxels sample the input; input layout {entry['input_layout']}, "
+                f"identity {rec['nets']['identity']['input_layout']})"
             )
+    return rec
+
+
+LAYOUT_ROUNDS = 5
+"""Interleaved rounds of `layout_ab` (2 in a quick bench)."""
+
+
+def layout_ab(run, case: Case) -> dict:
+    """The input layouts A/B (`run` a `suite._Run`): the identity, the case's net and
+    `tilted_net`, order 1, float32, end to end, each in C order and in bricks, all
+    interleaved for `LAYOUT_ROUNDS` rounds after a warm-up; medians of wall and process CPU
+    time, each as a ratio to the identity in C order, and the layout `warp()` chooses.
+    Prints one line per net."""
+    nets = {"identity": identity_net(case), case.net: case.ffd, "tilted": tilted_net(case)}
+    rounds = 2 if run.quick else LAYOUT_ROUNDS
+    layouts = ("c", "bricks")
+    jobs = {
+        (name, lay): run_opencl(case, 1, "float32", "row", deformation=ffd, input_layout=lay)
+        for name, ffd in nets.items()
+        for lay in layouts
+    }
+    chosen = {}
+    for name, ffd in nets.items():
+        auto = run_opencl(case, 1, "float32", "row", deformation=ffd)
+        auto()
+        chosen[name] = auto.stats.details.get("input_layout", "c")
+    clocks = {"wall": {j: [] for j in jobs}, "cpu": {j: [] for j in jobs}}
+    for job in jobs.values():
+        job()
+    load0 = os.getloadavg()
+    for _ in range(rounds):
+        for key, job in jobs.items():
+            c, t = time.process_time(), time.perf_counter()
+            job()
+            clocks["wall"][key].append(time.perf_counter() - t)
+            clocks["cpu"][key].append(time.process_time() - c)
+    med = {k: {j: statistics.median(v[j]) for j in jobs} for k, v in clocks.items()}
+    rec = {"net": case.net, "size": case.size, "load_before": load0, "nets": {}}
+    for name in nets:
+        entry = {"chosen": chosen[name]}
+        for lay in layouts:
+            entry[lay] = {
+                k: med[k][("identity", "c")] / med[k][(name, lay)] for k in ("wall", "cpu")
+            }
+            entry[lay]["seconds"] = med["wall"][(name, lay)]
+        rec["nets"][name] = entry
+        run.out(
+            f"# input layout {case.size}^3, {name} net, end to end x identity in C order: "
+            f"C order {entry['c']['wall']:.2f} (cpu {entry['c']['cpu']:.2f}), bricks "
+            f"{entry['bricks']['wall']:.2f} (cpu {entry['bricks']['cpu']:.2f}); warp() "
+            f"chooses {chosen[name]} (load average {os.getloadavg()[0]:.2f})"
+        )
+    rec["load_after"] = os.getloadavg()
     return rec
 
 

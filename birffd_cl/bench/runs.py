@@ -112,12 +112,20 @@ def grid_params(wmap: WarpMap, z_range: tuple[int, int]) -> np.ndarray:
 
 
 def run_opencl(
-    case: Case, order: int, dtype: str, variant: str, warm: bool = False, deformation=None
+    case: Case,
+    order: int,
+    dtype: str,
+    variant: str,
+    warm: bool = False,
+    deformation=None,
+    input_layout: str = "auto",
 ) -> Callable[[bool], tuple]:
     """birffd_cl's `warp` (OpenCL); clocks "e2e" (the call) and "kernel" (profiling events).
 
     `warm`: a `WARMUP_EDGE`³ input and output instead, which builds the same kernel.
     `deformation`: warp through it instead of the case's net (a lattice on the case's box).
+    `input_layout`: `warp`'s; the run function keeps its last `WarpStats` as `.stats`
+    (`stats.details["input_layout"]`: the layout used).
     """
     deformation = case.ffd if deformation is None else deformation
     vol = case.volume(dtype)
@@ -131,10 +139,20 @@ def run_opencl(
     def run(first=False):
         stats = WarpStats()
         t = time.perf_counter()
-        out = warp(vol, deformation, order=order, variant=variant, stats=stats, **kwargs)
+        out = warp(
+            vol,
+            deformation,
+            order=order,
+            variant=variant,
+            stats=stats,
+            input_layout=input_layout,
+            **kwargs,
+        )
         total = time.perf_counter() - t
+        run.stats = stats
         return out, {"e2e": total, "kernel": stats.kernel_seconds}
 
+    run.stats = WarpStats()
     return run
 
 

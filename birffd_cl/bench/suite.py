@@ -52,7 +52,7 @@ from .lattices import (
     print_lattice_rows,
     run_lattice_scipy,
 )
-from .limits import PROBE_EDGE, cu_scaling, locality, order_ratio, probe_rows
+from .limits import PROBE_EDGE, cu_scaling, layout_ab, locality, order_ratio, probe_rows
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, SLOW_SECONDS, Timing, environment, timed
 from .plot import plot_results
 from .report import (
@@ -368,6 +368,7 @@ class _Run:
 def _limits(run: _Run, case: Case, orders, results: dict) -> None:
     """The locality floor of `case`, and order 3 against order 1 when `orders` has 3."""
     results["locality"].append(locality(run, case))
+    results["layout_ab"].append(layout_ab(run, case))
     if 3 in orders:
         results["order_ratio"].append(order_ratio(run, case))
 
@@ -445,6 +446,7 @@ def run_bench(
         "lattices": [],
         "gather_probe": [],
         "locality": [],
+        "layout_ab": [],
         "cu_scaling": [],
         "order_ratio": [],
         "skipped": [],
