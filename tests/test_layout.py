@@ -182,6 +182,7 @@ def test_off_row_speed_and_the_choice():
     box = ((-0.5,) * 3, (23.5,) * 3)
     ident = BirationalFFD.identity(box)
     assert layout.off_row_speed(_spec(ident, shape)) == 0.0
+    assert layout.sampled_share(_spec(ident, shape)) == 1.0
     assert layout.choose(_spec(ident, shape)) == "c"
     for deg in (2.0, 20.0):
         spec = _spec(_rotated(24.0, deg), shape)
@@ -196,14 +197,43 @@ def test_off_row_speed_and_the_choice():
         layout.choose(bend, "morton")
 
 
+def test_little_sampled_input_keeps_c_order():
+    """The rotation on the input's grid samples most of the input; on a grid of twice the
+    spacing, one output voxel per 8 input voxels, and the copy, a cost per input voxel, is
+    not worth it: C order below `SAMPLED_THRESHOLD`, bricks above."""
+    from birffd_cl.engine.spec import WarpSpec
+
+    ffd = _rotated(24.0, 20.0)
+    grid = Grid((24, 24, 24))
+    spec = _spec(ffd, (24, 24, 24))
+    share = layout.sampled_share(spec)
+    assert 0.7 < share <= 1.0 and layout.choose(spec) == "bricks"
+    coarse = WarpSpec.build(
+        ffd, grid, output_shape=(12, 12, 12), output_spacing=(2.0,) * 3,
+        output_origin=(0.5,) * 3,
+    )  # fmt: skip
+    assert layout.sampled_share(coarse) == pytest.approx(share / 8, rel=0.3)
+    assert layout.off_row_speed(coarse) == pytest.approx(2 * np.sin(np.radians(20.0)), rel=1e-6)
+    assert layout.choose(coarse) == "c"
+    assert layout.choose(coarse, "bricks") == "bricks"
+
+
 def test_auto_layout_order3_and_bad_names():
+    """The paper's nets sample a quarter of their box: C order; a rotation filling its
+    grid: bricks; either way the same result as forced C order."""
     ffd = NETS["112"]
     vol = smooth_volume(SHAPE, seed=6).astype(np.float32)
     kw = dict(output_shape=OUT, **place(ffd))
     stats = WarpStats()
     auto = warp(vol, ffd, order=1, stats=stats, **kw)
-    assert stats.details["input_layout"] == "bricks"  # the paper's nets bend their rows
-    np.testing.assert_array_equal(auto, warp(vol, ffd, order=1, input_layout="c", **kw))
+    assert stats.details["input_layout"] == "c"
+    np.testing.assert_array_equal(auto, warp(vol, ffd, order=1, input_layout="bricks", **kw))
+    rot = smooth_volume((24, 24, 24), seed=7).astype(np.float32)
+    stats = WarpStats()
+    auto = warp(rot, _rotated(24.0, 20.0), like=Grid((24, 24, 24)), stats=stats)
+    assert stats.details["input_layout"] == "bricks"
+    same = warp(rot, _rotated(24.0, 20.0), like=Grid((24, 24, 24)), input_layout="c")
+    np.testing.assert_array_equal(auto, same)
     stats = WarpStats()
     cubic = warp(vol, ffd, order=3, input_layout="bricks", stats=stats, **kw)
     assert stats.details["input_layout"] == "c"

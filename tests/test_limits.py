@@ -90,10 +90,11 @@ def test_quick_bench_reports_limits():
     assert all(v["e2e"]["x_identity"] > 0 for v in loc["nets"].values())
     assert sum("locality floor" in ln for ln in lines) == 2
     assert sum("gather probe" in ln for ln in lines) == len(limits.PROBES)
-    # the layout per net: the identity keeps C order, the bends (rows across input rows) bricks
+    # the layout per net: the identity keeps C order (rows along input rows), figure2 too
+    # (26% of its box samples the input), tilted_net's rows cross input rows: bricks
     assert {k: v["input_layout"] for k, v in loc["nets"].items()} == {
         "identity": "c",
-        "figure2": "bricks",
+        "figure2": "c",
         "tilted": "bricks",
     }
     (ab,) = res["layout_ab"]
