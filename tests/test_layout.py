@@ -16,6 +16,7 @@ from scipy import ndimage
 from test_warp import (
     NETS,
     SHAPE,
+    affine_index_map,
     as_dtype,
     assert_matches_reference,
     place,
@@ -24,8 +25,7 @@ from test_warp import (
 )
 
 from birffd_cl import BirationalFFD, solve
-from birffd_cl.core.closed_form import compose_affine, inverse_map
-from birffd_cl.core.grid import Grid, output_grid
+from birffd_cl.core.grid import Grid
 from birffd_cl.engine import launch, layout
 from birffd_cl.engine.opencl import get_runtime
 from birffd_cl.engine.warp import PARAM_ERROR_BOUND, WarpStats, warp
@@ -131,13 +131,7 @@ def test_bricked_affine_equals_scipy_affine_transform(brick):
     vol = smooth_volume((19, 22, 25), seed=5).astype(np.float32)
     geom = place(ffd, vol.shape)
     out_shape = (26, 21, 27)
-    in_grid = Grid(vol.shape, geom["spacing"], geom["origin"])
-    out_grid = output_grid(ffd, in_grid, output_shape=out_shape)
-    block = compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
-    n = in_grid.size_xyz
-    base = inverse_map(block, np.zeros((1, 3)))[0] * n - 0.5
-    cols = [inverse_map(block, e[None])[0] * n - 0.5 - base for e in np.eye(3)]
-    matrix, offset = np.stack(cols, axis=1)[::-1, ::-1], base[::-1]
+    matrix, offset = affine_index_map(ffd, vol.shape, geom, out_shape)
     pn, nn = reference_params(ffd, vol.shape, geom, output_shape=out_shape)
     inside = np.all((pn >= 0) & (pn <= nn), axis=-1)
     assert inside.mean() > 0.05

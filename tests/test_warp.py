@@ -327,6 +327,18 @@ def test_identity_reproduces_input(order, backend, dtype):
         np.testing.assert_array_equal(out, vol)
 
 
+def affine_index_map(ffd, shape, geom, out_shape):
+    """`(matrix, offset)` of scipy's `affine_transform` for an affine net: output index
+    (z, y, x) -> input index (z, y, x), from the exact inverse."""
+    in_grid = Grid(shape, geom["spacing"], geom["origin"])
+    out_grid = output_grid(ffd, in_grid, output_shape=out_shape)
+    block = compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
+    n = in_grid.size_xyz
+    base = inverse_map(block, np.zeros((1, 3)))[0] * n - 0.5
+    cols = [inverse_map(block, e[None])[0] * n - 0.5 - base for e in np.eye(3)]
+    return np.stack(cols, axis=1)[::-1, ::-1], base[::-1]
+
+
 def test_parallelepiped_equals_scipy_affine_transform():
     rng = np.random.default_rng(9)
     cp = parallelepiped(rng)
@@ -346,16 +358,7 @@ def test_parallelepiped_equals_scipy_affine_transform():
                 backend=backend,
                 **geom,
             )
-            in_grid = Grid(vol.shape, geom["spacing"], geom["origin"])
-            out_grid = output_grid(ffd, in_grid, output_shape=out_shape)
-            # Output index (z, y, x) -> input index (z, y, x): affine, from the exact inverse.
-            block = compose_affine(ffd.inverse_coefficients(), out_grid.index_to_world())
-            n = in_grid.size_xyz
-            base = inverse_map(block, np.zeros((1, 3)))[0] * n - 0.5
-            cols = [inverse_map(block, e[None])[0] * n - 0.5 - base for e in np.eye(3)]
-            m_xyz = np.stack(cols, axis=1)
-            matrix = m_xyz[::-1, ::-1]
-            offset = base[::-1]
+            matrix, offset = affine_index_map(ffd, vol.shape, geom, out_shape)
             theirs = ndimage.affine_transform(
                 vol, matrix, offset, output_shape=out_shape, order=order, mode="nearest"
             )

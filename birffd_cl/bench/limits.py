@@ -190,6 +190,21 @@ def locality(run, case: Case) -> dict:
     return rec
 
 
+def interleaved(jobs: dict, rounds: int) -> dict:
+    """Each job once (warm-up), then all of them in turn `rounds` times: `{"wall": {key:
+    median seconds}, "cpu": {key: median process CPU seconds}}`."""
+    clocks = {"wall": {j: [] for j in jobs}, "cpu": {j: [] for j in jobs}}
+    for job in jobs.values():
+        job()
+    for _ in range(rounds):
+        for key, job in jobs.items():
+            c, t = time.process_time(), time.perf_counter()
+            job()
+            clocks["wall"][key].append(time.perf_counter() - t)
+            clocks["cpu"][key].append(time.process_time() - c)
+    return {k: {j: statistics.median(v[j]) for j in jobs} for k, v in clocks.items()}
+
+
 LAYOUT_ROUNDS = 5
 """Interleaved rounds of `layout_ab` (2 in a quick bench)."""
 
@@ -213,17 +228,8 @@ def layout_ab(run, case: Case) -> dict:
         auto = run_opencl(case, 1, "float32", "row", deformation=ffd)
         auto()
         chosen[name] = auto.stats.details.get("input_layout", "c")
-    clocks = {"wall": {j: [] for j in jobs}, "cpu": {j: [] for j in jobs}}
-    for job in jobs.values():
-        job()
     load0 = os.getloadavg()
-    for _ in range(rounds):
-        for key, job in jobs.items():
-            c, t = time.process_time(), time.perf_counter()
-            job()
-            clocks["wall"][key].append(time.perf_counter() - t)
-            clocks["cpu"][key].append(time.process_time() - c)
-    med = {k: {j: statistics.median(v[j]) for j in jobs} for k, v in clocks.items()}
+    med = interleaved(jobs, rounds)
     rec = {"net": case.net, "size": case.size, "load_before": load0, "nets": {}}
     for name in nets:
         entry = {"chosen": chosen[name]}
@@ -257,16 +263,7 @@ def order_ratio(run, case: Case) -> dict:
     rec = {"net": case.net, "size": case.size, "load_before": os.getloadavg(), "nets": {}}
     for name, ffd in nets.items():
         jobs = {o: run_opencl(case, int(o), "float32", "row", deformation=ffd) for o in ("1", "3")}
-        clocks = {"wall": {o: [] for o in jobs}, "cpu": {o: [] for o in jobs}}
-        for job in jobs.values():
-            job()
-        for _ in range(rounds):
-            for o, job in jobs.items():
-                c, t = time.process_time(), time.perf_counter()
-                job()
-                clocks["wall"][o].append(time.perf_counter() - t)
-                clocks["cpu"][o].append(time.process_time() - c)
-        med = {k: {o: statistics.median(v[o]) for o in jobs} for k, v in clocks.items()}
+        med = interleaved(jobs, rounds)
         entry = {
             "seconds": med,
             "x_order1": med["wall"]["1"] / med["wall"]["3"],
