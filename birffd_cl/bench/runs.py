@@ -120,6 +120,7 @@ def run_opencl(
     warm: bool = False,
     deformation=None,
     cached: bool = False,
+    input_layout: str = "auto",
 ) -> Callable[[bool], tuple]:
     """birffd_cl's `warp` (OpenCL); clocks "e2e" (the call) and "kernel" (profiling events).
 
@@ -128,6 +129,8 @@ def run_opencl(
     `cached`: order 3 may take the coefficients of its earlier runs from
     `engine.coeff_cache` (repeated frames of one input); by default every run filters
     afresh, as a single warp does.
+    `input_layout`: `warp`'s; the run function keeps its last `WarpStats` as `.stats`
+    (`stats.details["input_layout"]`: the layout used).
     """
     deformation = case.ffd if deformation is None else deformation
     vol = case.volume(dtype)
@@ -142,10 +145,20 @@ def run_opencl(
         stats = WarpStats()
         t = time.perf_counter()
         with contextlib.nullcontext() if cached else coeff_cache.disabled():
-            out = warp(vol, deformation, order=order, variant=variant, stats=stats, **kwargs)
+            out = warp(
+                vol,
+                deformation,
+                order=order,
+                variant=variant,
+                stats=stats,
+                input_layout=input_layout,
+                **kwargs,
+            )
         total = time.perf_counter() - t
+        run.stats = stats
         return out, {"e2e": total, "kernel": stats.kernel_seconds}
 
+    run.stats = WarpStats()
     return run
 
 
