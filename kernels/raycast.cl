@@ -270,12 +270,6 @@ inline void clip_box(float3 o, float3 d, float3 lo, float3 hi, float *t0, float 
 }
 
 #if FACE_CLIP
-// (value, slope) along the ray of plane pl, from the point o.
-inline float2 along(constant const float *pl, float3 o, float3 d)
-{
-    return (float2)(PLANE_AT(pl, o.x, o.y, o.z), pl[1] * d.x + pl[2] * d.y + pl[3] * d.z);
-}
-
 // Clip [t0, t1] (parameters from o) to stage 0's deformed region: N_a >= 0 and M_a >= 0
 // after the host's sign per axis (the sign of N + M inside).
 inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sign, float *t0,
@@ -318,12 +312,13 @@ inline float pixel_jitter(int i, int j, int width)
 }
 
 // The samples k0 .. k1 of a ray (t_k = (k + u) * step) that the clip interval can reach;
-// empty (k0 > k1) for a ray that misses.
+// empty (k0 > k1) for a ray that misses; *t_e: where it enters the box.
 inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_lo,
-                        float3 box_hi, float3 sign, float step, float u)
+                        float3 box_hi, float3 sign, float step, float u, float *t_e)
 {
     float t0 = 0.0f, t1 = INFINITY;
     clip_box(o, d, box_lo, box_hi, &t0, &t1);
+    *t_e = t0;
     if (!(t0 <= t1))
         return (int2)(1, 0);
 #if FACE_CLIP
@@ -387,6 +382,22 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
                        floatV *fx, floatV *fy, floatV *fz)
 {
     return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, 0);
+}
+
+// to_input_hint_v of the ray's samples at parameters tv (points x, y, z): with RAY_FORMS
+// stage 0 from the ray's forms (raycast_forms.cl), then the chain as there.
+inline int8 to_input_ray_v(const render_volume *v, const ray_forms *rf, floatV tv, floatV x,
+                           floatV y, floatV z, int8 ok, floatV *fx, floatV *fy, floatV *fz,
+                           int3 *hint)
+{
+#if RAY_FORMS
+    floatV s, t, u;
+    ray_stage0_v(rf, tv, CHAIN ? (float3)(1.0f) : v->w.n_in, &ok, &s, &t, &u);
+    chain_to_index_v(v->blk, &v->w, x, y, z, (int8)(0), s, t, u, &ok, fx, fy, fz);
+    return ok;
+#else
+    return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, hint);
+#endif
 }
 
 #if SHADING && RENDER_MODE == RENDER_COMPOSITE
@@ -565,7 +576,13 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #else
     const float u = 0.0f;
 #endif
-    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
+    float t_e;
+    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u, &t_e);
+    ray_forms rf;
+#if RAY_FORMS
+    if (ks.x <= ks.y)
+        ray_forms_init(&rf, STAGE0(blk), r.o + t_e * r.d, r.d, t_e);
+#endif
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
     int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
@@ -595,8 +612,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
-        int8 ok = to_input_hint_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy,
-                                  &fz, &hint);
+        int8 ok = to_input_ray_v(&v, &rf, tv, xv, yv, zv, convert_int8(LANE_INDEX) < count,
+                                 &fx, &fy, &fz, &hint);
 #if SKIP_EMPTY
         int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
 #else

@@ -38,6 +38,7 @@ PROGRAM_FILES = {
         "warp.cl",
         "raycast_lattice.cl",
         "raycast_lanes.cl",
+        "raycast_forms.cl",
         "raycast.cl",
         "raycast_tables.cl",
     ),
