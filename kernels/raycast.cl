@@ -1,7 +1,8 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
 // Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl,
-// raycast_lattice.cl and raycast_lanes.cl (the unshaded composite and the sampler on 8
-// samples at once); warp.cl's map_point / input_index undo the deformation per sample (the
+// raycast_lattice.cl, raycast_lanes.cl (the unshaded composite and the sampler on 8
+// samples at once) and raycast_forms.cl (one map's stage 0 on per-ray forms); warp.cl's
+// map_point / input_index and chain_to_index_v undo the deformation per sample (the
 // warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
@@ -22,7 +23,7 @@
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
 // (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
-// VISIBLE_TEST (1: the labels test), LANE_COMPOSITE (derived here: unshaded composite, 8
+// LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
@@ -71,9 +72,6 @@
 #endif
 #ifndef FACE_CLIP
 #define FACE_CLIP 0
-#endif
-#ifndef VISIBLE_TEST
-#define VISIBLE_TEST 1
 #endif
 // Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
 #define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
@@ -521,8 +519,8 @@ inline int floor_clamp(float q, int hi)
 // blocks b - (D - 1) .. b + (D - 1) are all empty, so is every point of their box (a point
 // off the grid has the empty status of the edge block it clamps to, which lies in that
 // range too).
-inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
-                      float step, float u, int k0)
+HOT_INLINE int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
+                          float step, float u, int k0)
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
     float3 x = o + (((float)k0 + u) * step) * d;
@@ -590,9 +588,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
 #elif LANE_COMPOSITE
-    float3 acc_rgb = (float3)(0.0f);  // premultiplied colour so far
-    float trans = 1.0f;               // and its transmittance, 1 - alpha
-    float t_prev = NAN;
+    floatV acc_rgb[3] = {(floatV)(0.0f), (floatV)(0.0f), (floatV)(0.0f)};  // colour, lanes
+    float trans = 1.0f;  // and its transmittance, 1 - alpha
 #else
     float4 acc = (float4)(0.0f);
     float t_prev = NAN;
@@ -602,7 +599,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         int k_next = skip_block(focc, focc_dims, focc_lo.xyz, r.o, r.d, step, u, k0);
         if (k_next > k0) {  // lane 0 is in an empty frame block: go to the block's exit
             k0 = k_next - VW;
-#if RENDER_MODE != RENDER_MIP
+#if RENDER_MODE != RENDER_MIP && !LANE_COMPOSITE
             t_prev = NAN;
 #endif
             continue;
@@ -633,7 +630,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
         floatV val = sample_march_v(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                                     fz + (float)INPUT_PAD);
-#if VISIBLE_TEST && RENDER_MODE == RENDER_LABELS
+#if RENDER_MODE == RENDER_LABELS
         if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
             samples += count;
             continue;
@@ -645,7 +642,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         samples += count;
 #elif LANE_COMPOSITE
         samples += composite_v(table, tf.lo, tf.scale, tf.size, val, tv, ok, count, ert_alpha,
-                               &acc_rgb, &trans, &hit_t, &early);
+                               acc_rgb, &trans, &hit_t, &early);
 #else
         float vals[VW], ts[VW], xs[VW], ys[VW], zs[VW];
         int oks[VW];
@@ -684,7 +681,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     dst[pix] = m;
 #else
 #if LANE_COMPOSITE
-    float4 acc = (float4)(acc_rgb, 1.0f - trans);
+    float4 acc = (float4)(sum_v(acc_rgb[0]), sum_v(acc_rgb[1]), sum_v(acc_rgb[2]), 1.0f - trans);
 #endif
     float4 out = acc + (1.0f - acc.w) * background;
     vstore4(out, pix, dst);

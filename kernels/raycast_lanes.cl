@@ -9,13 +9,16 @@
 // interpolation.cl's ORDER and CUBIC_PAIRS (AVX-512 pair gathers of float32 input).
 
 #define ONES_V ((floatV)(1.0f))
+// Inlined wherever called: PoCL's inliner left the march's hot helpers as calls in the
+// kernel's loop (A/B, the smooth 256^3 bend at 512^2: 1.1-1.2x faster inlined).
+#define HOT_INLINE inline __attribute__((always_inline))
 
 // raycast.cl's `lookup` (composite table) on 8 lanes: RGBA c[0..3] blended between the two
 // table entries around (value - lo) * scale, clamped to [0, size - 1], NaN read as 0 (numpy's
 // table_lookup). Each lane's entries are two float4 loads, then transposed (A/B: 1.03-1.26x
 // faster than four 64-bit gathers of channel pairs).
-inline void lookup_v(global const float4 *table, float lo, float scale, int size, floatV value,
-                     floatV *c)
+HOT_INLINE void lookup_v(global const float4 *table, float lo, float scale, int size,
+                         floatV value, floatV *c)
 {
     floatV u = (value - lo) * scale;
     const float top = (float)(size - 1);
@@ -69,14 +72,15 @@ inline float lane_of(floatV v, int l)
 }
 
 // Composite the lanes `ok` of values `val` (ray parameters tv) in front of the colour so far
-// (*rgb premultiplied, *trans its transmittance 1 - alpha): lane l adds its opacity a_l times
-// the product of 1 - a over the lanes before it. The ray ends at the first lane whose
+// (premultiplied, kept per lane: rgb[0..2], summed over the lanes at the ray's end; *trans
+// its transmittance 1 - alpha): lane l adds its opacity a_l times the product of 1 - a over
+// the lanes before it. The ray ends at the first lane whose
 // opacity reaches ert_alpha (*early; later lanes add nothing); *hit_t is set (where still
 // infinite) at the first lane where it reaches 1/2 or ends. Returns how many lanes were
 // marched (`count`, or one past the last).
-inline int composite_v(global const float4 *table, float lo, float scale, int size, floatV val,
-                       floatV tv, int8 ok, int count, float ert_alpha, float3 *rgb,
-                       float *trans, float *hit_t, uint *early)
+HOT_INLINE int composite_v(global const float4 *table, float lo, float scale, int size,
+                           floatV val, floatV tv, int8 ok, int count, float ert_alpha,
+                           floatV *rgb, float *trans, float *hit_t, uint *early)
 {
     floatV c[4];
     lookup_v(table, lo, scale, size, val, c);
@@ -104,7 +108,9 @@ inline int composite_v(global const float4 *table, float lo, float scale, int si
             *hit_t = lane_of(tv, h);
     }
     floatV wgt = *trans * te * a;
-    *rgb += (float3)(sum_v(wgt * c[0]), sum_v(wgt * c[1]), sum_v(wgt * c[2]));
+    rgb[0] += wgt * c[0];
+    rgb[1] += wgt * c[1];
+    rgb[2] += wgt * c[2];
     *trans *= ti.s7;
     return n;
 }
@@ -114,8 +120,8 @@ inline int composite_v(global const float4 *table, float lo, float scale, int si
 // adjacent) from one 64-bit gather, 4 gathers in place of 8, the same taps and sums as
 // sample_linear_v; an input one voxel wide, and other orders, as SAMPLE_V.
 #if CUBIC_PAIRS && ORDER == 1
-inline floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
-                             floatV fy, floatV fz)
+HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                                 floatV fy, floatV fz)
 {
     if (g->full.x < 2)
         return sample_linear_v(src, g, fx, fy, fz);
