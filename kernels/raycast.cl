@@ -126,7 +126,9 @@ inline float value_at(const render_volume *v, float3 f)
 inline float4 lookup(const transfer_fn *tf, float value)
 {
 #if RENDER_MODE == RENDER_LABELS
-    int i = (int)floor(value + 0.5f);
+    float q = value + 0.5f;
+    int i = (int)q;
+    i -= (float)i > q;  // floor in plain operations (PoCL's is a call)
     return (i >= 0 && i < tf->size) ? tf->table[i] : (float4)(0.0f);
 #else
     float u = clamp((value - tf->lo) * tf->scale, 0.0f, (float)(tf->size - 1));
@@ -143,7 +145,7 @@ inline float4 lookup(const transfer_fn *tf, float value)
 inline int8 visible_v(const transfer_fn *tf, floatV value)
 {
     global const float *alpha = (global const float *)tf->table + 3;
-    int8 i = convert_int8(floor(value + 0.5f));
+    int8 i = floor_int_v(value + 0.5f);
     int8 in = (i >= 0) & (i < tf->size);
     int idx[VW];
     vstore8(4 * select((int8)(0), i, in), 0, idx);
@@ -534,8 +536,13 @@ HOT_INLINE int skip_block(global const uchar *focc, int4 dims, float3 lo, float3
     float3 bhi = lo + convert_float3(b + dist) * edge;
     float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
                        (bhi - o) / d, isgreater(d, (float3)(0.0f)));
-    float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
-    return max(k0 + 1, (int)floor(t_exit / step - u));
+    // plain operations (PoCL's fmin, floor, max are calls); tx is never NaN
+    float t_exit = tx.x < tx.y ? tx.x : tx.y;
+    t_exit = t_exit < tx.z ? t_exit : tx.z;
+    float ke = t_exit / step - u;
+    int k = (int)ke;
+    k -= (float)k > ke;
+    return k > k0 + 1 ? k : k0 + 1;
 }
 
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
@@ -605,7 +612,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
             continue;
         }
 #endif
-        int count = min(VW, ks.y - k0 + 1);
+        int count = ks.y - k0 + 1 < VW ? ks.y - k0 + 1 : VW;  // min, a call in PoCL
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
@@ -631,7 +638,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV val = sample_march_v(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                                     fz + (float)INPUT_PAD);
 #if RENDER_MODE == RENDER_LABELS
-        if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
+        if (!any_v(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
             samples += count;
             continue;
         }

@@ -118,7 +118,8 @@ HOT_INLINE int composite_v(global const float4 *table, float lo, float scale, in
 // The marcher's 8-lane sampler, SAMPLE_V on the whole input (raycast.cl's geometry: no
 // block offset): trilinear with AVX-512 takes each lane's x-pair of taps (x0, x0 + 1,
 // adjacent) from one 64-bit gather, 4 gathers in place of 8, the same taps and sums as
-// sample_linear_v; an input one voxel wide, and other orders, as SAMPLE_V.
+// sample_linear_v; nearest in plain operations; an input one voxel wide, and order 3, as
+// SAMPLE_V.
 #if CUBIC_PAIRS && ORDER == 1
 HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
                                  floatV fy, floatV fz)
@@ -144,6 +145,18 @@ HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g,
         c[r] = LERP(a, b, wx);
     }
     return LERP(LERP(c[0], c[1], wy), LERP(c[2], c[3], wy), wz);
+}
+#elif ORDER == 0
+// Nearest: sample_nearest_v's taps (the nearest voxel, clamped to the volume) in plain
+// operations (PoCL's vector floor and clamp are calls; A/B, the frog's labels: faster).
+HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                                 floatV fy, floatV fz)
+{
+    int8 ix = clamp_v(floor_int_v(fx + 0.5f), g->full.x - 1);
+    int8 iy = clamp_v(floor_int_v(fy + 0.5f), g->full.y - 1);
+    int8 iz = clamp_v(floor_int_v(fz + 0.5f), g->full.z - 1);
+    return gather_v(src, CONVERT_INDEX(ix) + CONVERT_INDEX(iy) * g->full.x
+                             + CONVERT_INDEX(iz) * (g->full.x * g->full.y));
 }
 #else
 #define sample_march_v SAMPLE_V
