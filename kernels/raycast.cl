@@ -1,9 +1,10 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
 // Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl,
 // raycast_lattice.cl, raycast_lanes.cl (the unshaded composite and the sampler on 8
-// samples at once) and raycast_forms.cl (one map's stage 0 on per-ray forms); warp.cl's
-// map_point / input_index and chain_to_index_v undo the deformation per sample (the
-// warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
+// samples at once) and raycast_forms.cl (the ray's clip, one map's stage 0 on per-ray
+// forms); warp.cl's map_point / input_index and chain_to_index_v undo the deformation per
+// sample (the warp's own code: one closed form serves warp and render); raycast_tables.cl
+// follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
 // Rays live in the frame's index coordinates (the output grid the deformation is bound to,
@@ -223,78 +224,6 @@ inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_inf
 {
     return shade_g(r, frame_gradient(v, tf, x, f), rgb);
 }
-
-// Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
-// quadric face cuts a ray at most twice).
-inline void clip_quadratic(float a, float b, float c, float *lo, float *hi)
-{
-    float scale = fabs(b) + fabs(c) + 1e-30f;
-    if (fabs(a) * (1.0f + fabs(*lo) + fabs(*hi)) <= 1e-6f * scale) {
-        clip_form((float2)(c, b), lo, hi);
-        return;
-    }
-    float disc = b * b - 4.0f * a * c;
-    if (disc < 0.0f) {
-        if (a < 0.0f)
-            *lo = INFINITY;
-        return;
-    }
-    float sq = sqrt(disc);
-    float qq = -0.5f * (b + copysign(sq, b));
-    float r0 = qq / a, r1 = qq != 0.0f ? c / qq : r0;
-    float t0 = fmin(r0, r1), t1 = fmax(r0, r1);
-    if (a < 0.0f) {
-        *lo = fmax(*lo, t0);
-        *hi = fmin(*hi, t1);
-    } else if (*lo > t0 && *lo < t1) {
-        *lo = *hi <= t1 ? INFINITY : t1;
-    } else if (*hi > t0 && *hi < t1) {
-        *hi = t0;
-    }
-}
-
-// Clip the ray o + t d to the box [lo, hi] (slabs).
-inline void clip_box(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
-{
-    float oo[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
-    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
-    for (int a = 0; a < 3; ++a) {
-        if (dd[a] != 0.0f) {
-            float ta = (ll[a] - oo[a]) / dd[a], tb = (hh[a] - oo[a]) / dd[a];
-            *t0 = fmax(*t0, fmin(ta, tb));
-            *t1 = fmin(*t1, fmax(ta, tb));
-        } else if (oo[a] < ll[a] || oo[a] > hh[a]) {
-            *t0 = INFINITY;
-        }
-    }
-}
-
-#if FACE_CLIP
-// Clip [t0, t1] (parameters from o) to stage 0's deformed region: N_a >= 0 and M_a >= 0
-// after the host's sign per axis (the sign of N + M inside).
-inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sign, float *t0,
-                       float *t1)
-{
-    float sg[3] = {sign.x, sign.y, sign.z};
-    for (int axis = 0; axis < 3; ++axis) {
-        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
-        float2 a0 = along(pl + 4 * PLANE_A0, o, d) * sg[axis];
-        float2 a1 = along(pl + 4 * PLANE_A1, o, d) * sg[axis];
-        if (axis != QUADRIC_AXIS) {
-            clip_form(a0, t0, t1);
-            clip_form(a1, t0, t1);
-            continue;
-        }
-        float2 p = along(pl + 4 * PLANE_P, o, d), q = along(pl + 4 * PLANE_Q, o, d);
-        float2 b0 = along(pl + 4 * PLANE_B0, o, d) * sg[axis];
-        float2 b1 = along(pl + 4 * PLANE_B1, o, d) * sg[axis];
-        clip_quadratic(p.y * a0.y + q.y * b0.y, p.x * a0.y + p.y * a0.x + q.x * b0.y + q.y * b0.x,
-                       p.x * a0.x + q.x * b0.x, t0, t1);
-        clip_quadratic(p.y * a1.y + q.y * b1.y, p.x * a1.y + p.y * a1.x + q.x * b1.y + q.y * b1.x,
-                       p.x * a1.x + q.x * b1.x, t0, t1);
-    }
-}
-#endif
 
 // The start offset in [0, 1) steps of pixel (i, j) of an image `width` wide: an integer
 // hash of i * width + j (multiply-add, xor-shift-multiply), its top 32 - JITTER_SHIFT bits over 2^24,
@@ -596,7 +525,11 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     floatV best = (floatV)(NAN);
 #elif LANE_COMPOSITE
     floatV acc_rgb[3] = {(floatV)(0.0f), (floatV)(0.0f), (floatV)(0.0f)};  // colour, lanes
-    float trans = 1.0f;  // and its transmittance, 1 - alpha
+    float trans = 1.0f;                 // and its transmittance, 1 - alpha
+    lane_chunk pending = {.count = 0};  // sampled, composited after the next chunk
+#define COMPOSITE_PENDING()                                                          \
+    (samples += composite_pending(&pending, table, tf.lo, tf.scale, tf.size, ert_alpha, \
+                                  acc_rgb, &trans, &hit_t, &early))
 #else
     float4 acc = (float4)(0.0f);
     float t_prev = NAN;
@@ -624,6 +557,11 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         int8 busy = ok;
 #endif
         if (!any_v(busy)) {
+#if LANE_COMPOSITE
+            COMPOSITE_PENDING();
+            if (early)
+                break;
+#endif
             samples += count;
 #if RENDER_MODE == RENDER_ISO
             // the last lane: below the iso value where it maps (its block holds none above)
@@ -648,8 +586,10 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         best = ok && (val > best || isnan(best)) ? val : best;
         samples += count;
 #elif LANE_COMPOSITE
-        samples += composite_v(table, tf.lo, tf.scale, tf.size, val, tv, ok, count, ert_alpha,
-                               acc_rgb, &trans, &hit_t, &early);
+        COMPOSITE_PENDING();
+        if (early)
+            break;  // this chunk lies past the ray's end
+        pending = (lane_chunk){val, tv, ok, count};
 #else
         float vals[VW], ts[VW], xs[VW], ys[VW], zs[VW];
         int oks[VW];
@@ -688,6 +628,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     dst[pix] = m;
 #else
 #if LANE_COMPOSITE
+    COMPOSITE_PENDING();
     float4 acc = (float4)(sum_v(acc_rgb[0]), sum_v(acc_rgb[1]), sum_v(acc_rgb[2]), 1.0f - trans);
 #endif
     float4 out = acc + (1.0f - acc.w) * background;
