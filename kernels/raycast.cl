@@ -629,7 +629,9 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #else
 #if LANE_COMPOSITE
     COMPOSITE_PENDING();
-    float4 acc = (float4)(sum_v(acc_rgb[0]), sum_v(acc_rgb[1]), sum_v(acc_rgb[2]), 1.0f - trans);
+#undef COMPOSITE_PENDING
+    float4 acc = (float4)(sum_v(acc_rgb[0]), sum_v(acc_rgb[1]), sum_v(acc_rgb[2]),
+                          1.0f - trans);
 #endif
     float4 out = acc + (1.0f - acc.w) * background;
     vstore4(out, pix, dst);
