@@ -26,7 +26,8 @@
 // (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
 // LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
-// in [0, 1), against wood-grain rings; 0: u = 0), plus
+// in [0, 1), against wood-grain rings; 0: u = 0), RAY_FORMS (derived in raycast_forms.cl:
+// stage 0 is one map, on the ray's forms), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
