@@ -1,8 +1,10 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
 // Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl,
-// raycast_lattice.cl and raycast_lanes.cl (the unshaded composite and the sampler on 8
-// samples at once); warp.cl's map_point / input_index undo the deformation per sample (the
-// warp's own code: one closed form serves warp and render); raycast_tables.cl follows. Mirrored in float64 by
+// raycast_lattice.cl, raycast_lanes.cl (the unshaded composite and the sampler on 8
+// samples at once) and raycast_forms.cl (the ray's clip, one map's stage 0 on per-ray
+// forms); warp.cl's map_point / input_index and chain_to_index_v undo the deformation per
+// sample (the warp's own code: one closed form serves warp and render); raycast_tables.cl
+// follows. Mirrored in float64 by
 // birffd_cl/engine/raycast_reference.py; launched by birffd_cl/engine/raycast.py.
 //
 // Rays live in the frame's index coordinates (the output grid the deformation is bound to,
@@ -22,9 +24,10 @@
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
 // (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
-// VISIBLE_TEST (1: the labels test), LANE_COMPOSITE (derived here: unshaded composite, 8
+// LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
-// in [0, 1), against wood-grain rings; 0: u = 0), plus
+// in [0, 1), against wood-grain rings; 0: u = 0), RAY_FORMS (derived in raycast_forms.cl:
+// stage 0 is one map, on the ray's forms), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):
@@ -71,9 +74,6 @@
 #endif
 #ifndef FACE_CLIP
 #define FACE_CLIP 0
-#endif
-#ifndef VISIBLE_TEST
-#define VISIBLE_TEST 1
 #endif
 // Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
 #define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
@@ -128,7 +128,9 @@ inline float value_at(const render_volume *v, float3 f)
 inline float4 lookup(const transfer_fn *tf, float value)
 {
 #if RENDER_MODE == RENDER_LABELS
-    int i = (int)floor(value + 0.5f);
+    float q = value + 0.5f;
+    int i = (int)q;
+    i -= (float)i > q;  // floor in plain operations (PoCL's is a call)
     return (i >= 0 && i < tf->size) ? tf->table[i] : (float4)(0.0f);
 #else
     float u = clamp((value - tf->lo) * tf->scale, 0.0f, (float)(tf->size - 1));
@@ -145,7 +147,7 @@ inline float4 lookup(const transfer_fn *tf, float value)
 inline int8 visible_v(const transfer_fn *tf, floatV value)
 {
     global const float *alpha = (global const float *)tf->table + 3;
-    int8 i = convert_int8(floor(value + 0.5f));
+    int8 i = floor_int_v(value + 0.5f);
     int8 in = (i >= 0) & (i < tf->size);
     int idx[VW];
     vstore8(4 * select((int8)(0), i, in), 0, idx);
@@ -224,84 +226,6 @@ inline float3 shade(const render_volume *v, const transfer_fn *tf, const ray_inf
     return shade_g(r, frame_gradient(v, tf, x, f), rgb);
 }
 
-// Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
-// quadric face cuts a ray at most twice).
-inline void clip_quadratic(float a, float b, float c, float *lo, float *hi)
-{
-    float scale = fabs(b) + fabs(c) + 1e-30f;
-    if (fabs(a) * (1.0f + fabs(*lo) + fabs(*hi)) <= 1e-6f * scale) {
-        clip_form((float2)(c, b), lo, hi);
-        return;
-    }
-    float disc = b * b - 4.0f * a * c;
-    if (disc < 0.0f) {
-        if (a < 0.0f)
-            *lo = INFINITY;
-        return;
-    }
-    float sq = sqrt(disc);
-    float qq = -0.5f * (b + copysign(sq, b));
-    float r0 = qq / a, r1 = qq != 0.0f ? c / qq : r0;
-    float t0 = fmin(r0, r1), t1 = fmax(r0, r1);
-    if (a < 0.0f) {
-        *lo = fmax(*lo, t0);
-        *hi = fmin(*hi, t1);
-    } else if (*lo > t0 && *lo < t1) {
-        *lo = *hi <= t1 ? INFINITY : t1;
-    } else if (*hi > t0 && *hi < t1) {
-        *hi = t0;
-    }
-}
-
-// Clip the ray o + t d to the box [lo, hi] (slabs).
-inline void clip_box(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
-{
-    float oo[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
-    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
-    for (int a = 0; a < 3; ++a) {
-        if (dd[a] != 0.0f) {
-            float ta = (ll[a] - oo[a]) / dd[a], tb = (hh[a] - oo[a]) / dd[a];
-            *t0 = fmax(*t0, fmin(ta, tb));
-            *t1 = fmin(*t1, fmax(ta, tb));
-        } else if (oo[a] < ll[a] || oo[a] > hh[a]) {
-            *t0 = INFINITY;
-        }
-    }
-}
-
-#if FACE_CLIP
-// (value, slope) along the ray of plane pl, from the point o.
-inline float2 along(constant const float *pl, float3 o, float3 d)
-{
-    return (float2)(PLANE_AT(pl, o.x, o.y, o.z), pl[1] * d.x + pl[2] * d.y + pl[3] * d.z);
-}
-
-// Clip [t0, t1] (parameters from o) to stage 0's deformed region: N_a >= 0 and M_a >= 0
-// after the host's sign per axis (the sign of N + M inside).
-inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sign, float *t0,
-                       float *t1)
-{
-    float sg[3] = {sign.x, sign.y, sign.z};
-    for (int axis = 0; axis < 3; ++axis) {
-        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
-        float2 a0 = along(pl + 4 * PLANE_A0, o, d) * sg[axis];
-        float2 a1 = along(pl + 4 * PLANE_A1, o, d) * sg[axis];
-        if (axis != QUADRIC_AXIS) {
-            clip_form(a0, t0, t1);
-            clip_form(a1, t0, t1);
-            continue;
-        }
-        float2 p = along(pl + 4 * PLANE_P, o, d), q = along(pl + 4 * PLANE_Q, o, d);
-        float2 b0 = along(pl + 4 * PLANE_B0, o, d) * sg[axis];
-        float2 b1 = along(pl + 4 * PLANE_B1, o, d) * sg[axis];
-        clip_quadratic(p.y * a0.y + q.y * b0.y, p.x * a0.y + p.y * a0.x + q.x * b0.y + q.y * b0.x,
-                       p.x * a0.x + q.x * b0.x, t0, t1);
-        clip_quadratic(p.y * a1.y + q.y * b1.y, p.x * a1.y + p.y * a1.x + q.x * b1.y + q.y * b1.x,
-                       p.x * a1.x + q.x * b1.x, t0, t1);
-    }
-}
-#endif
-
 // The start offset in [0, 1) steps of pixel (i, j) of an image `width` wide: an integer
 // hash of i * width + j (multiply-add, xor-shift-multiply), its top 32 - JITTER_SHIFT bits over 2^24,
 // exact in float32 (the host's raycast.pixel_jitter, the same uint32 arithmetic).
@@ -318,12 +242,13 @@ inline float pixel_jitter(int i, int j, int width)
 }
 
 // The samples k0 .. k1 of a ray (t_k = (k + u) * step) that the clip interval can reach;
-// empty (k0 > k1) for a ray that misses.
+// empty (k0 > k1) for a ray that misses; *t_e: where it enters the box.
 inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_lo,
-                        float3 box_hi, float3 sign, float step, float u)
+                        float3 box_hi, float3 sign, float step, float u, float *t_e)
 {
     float t0 = 0.0f, t1 = INFINITY;
     clip_box(o, d, box_lo, box_hi, &t0, &t1);
+    *t_e = t0;
     if (!(t0 <= t1))
         return (int2)(1, 0);
 #if FACE_CLIP
@@ -387,6 +312,22 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
                        floatV *fx, floatV *fy, floatV *fz)
 {
     return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, 0);
+}
+
+// to_input_hint_v of the ray's samples at parameters tv (points x, y, z): with RAY_FORMS
+// stage 0 from the ray's forms (raycast_forms.cl), then the chain as there.
+inline int8 to_input_ray_v(const render_volume *v, const ray_forms *rf, floatV tv, floatV x,
+                           floatV y, floatV z, int8 ok, floatV *fx, floatV *fy, floatV *fz,
+                           int3 *hint)
+{
+#if RAY_FORMS
+    floatV s, t, u;
+    ray_stage0_v(rf, tv, CHAIN ? (float3)(1.0f) : v->w.n_in, &ok, &s, &t, &u);
+    chain_to_index_v(v->blk, &v->w, x, y, z, (int8)(0), s, t, u, &ok, fx, fy, fz);
+    return ok;
+#else
+    return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, hint);
+#endif
 }
 
 #if SHADING && RENDER_MODE == RENDER_COMPOSITE
@@ -510,8 +451,8 @@ inline int floor_clamp(float q, int hi)
 // blocks b - (D - 1) .. b + (D - 1) are all empty, so is every point of their box (a point
 // off the grid has the empty status of the edge block it clamps to, which lies in that
 // range too).
-inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
-                      float step, float u, int k0)
+HOT_INLINE int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
+                          float step, float u, int k0)
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
     float3 x = o + (((float)k0 + u) * step) * d;
@@ -525,8 +466,13 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
     float3 bhi = lo + convert_float3(b + dist) * edge;
     float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
                        (bhi - o) / d, isgreater(d, (float3)(0.0f)));
-    float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
-    return max(k0 + 1, (int)floor(t_exit / step - u));
+    // plain operations (PoCL's fmin, floor, max are calls); tx is never NaN
+    float t_exit = tx.x < tx.y ? tx.x : tx.y;
+    t_exit = t_exit < tx.z ? t_exit : tx.z;
+    float ke = t_exit / step - u;
+    int k = (int)ke;
+    k -= (float)k > ke;
+    return k > k0 + 1 ? k : k0 + 1;
 }
 
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
@@ -565,7 +511,13 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #else
     const float u = 0.0f;
 #endif
-    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
+    float t_e;
+    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u, &t_e);
+    ray_forms rf;
+#if RAY_FORMS
+    if (ks.x <= ks.y)
+        ray_forms_init(&rf, STAGE0(blk), r.o + t_e * r.d, r.d, t_e);
+#endif
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
     int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
@@ -573,9 +525,12 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
 #elif LANE_COMPOSITE
-    float3 acc_rgb = (float3)(0.0f);  // premultiplied colour so far
-    float trans = 1.0f;               // and its transmittance, 1 - alpha
-    float t_prev = NAN;
+    floatV acc_rgb[3] = {(floatV)(0.0f), (floatV)(0.0f), (floatV)(0.0f)};  // colour, lanes
+    float trans = 1.0f;                 // and its transmittance, 1 - alpha
+    lane_chunk pending = {.count = 0};  // sampled, composited after the next chunk
+#define COMPOSITE_PENDING()                                                          \
+    (samples += composite_pending(&pending, table, tf.lo, tf.scale, tf.size, ert_alpha, \
+                                  acc_rgb, &trans, &hit_t, &early))
 #else
     float4 acc = (float4)(0.0f);
     float t_prev = NAN;
@@ -585,24 +540,29 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         int k_next = skip_block(focc, focc_dims, focc_lo.xyz, r.o, r.d, step, u, k0);
         if (k_next > k0) {  // lane 0 is in an empty frame block: go to the block's exit
             k0 = k_next - VW;
-#if RENDER_MODE != RENDER_MIP
+#if RENDER_MODE != RENDER_MIP && !LANE_COMPOSITE
             t_prev = NAN;
 #endif
             continue;
         }
 #endif
-        int count = min(VW, ks.y - k0 + 1);
+        int count = ks.y - k0 + 1 < VW ? ks.y - k0 + 1 : VW;  // min, a call in PoCL
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
-        int8 ok = to_input_hint_v(&v, xv, yv, zv, convert_int8(LANE_INDEX) < count, &fx, &fy,
-                                  &fz, &hint);
+        int8 ok = to_input_ray_v(&v, &rf, tv, xv, yv, zv, convert_int8(LANE_INDEX) < count,
+                                 &fx, &fy, &fz, &hint);
 #if SKIP_EMPTY
         int8 busy = ok & occupied_v(occ, occ_dims, fx, fy, fz);
 #else
         int8 busy = ok;
 #endif
         if (!any_v(busy)) {
+#if LANE_COMPOSITE
+            COMPOSITE_PENDING();
+            if (early)
+                break;
+#endif
             samples += count;
 #if RENDER_MODE == RENDER_ISO
             // the last lane: below the iso value where it maps (its block holds none above)
@@ -616,8 +576,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
         floatV val = sample_march_v(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                                     fz + (float)INPUT_PAD);
-#if VISIBLE_TEST && RENDER_MODE == RENDER_LABELS
-        if (!any(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
+#if RENDER_MODE == RENDER_LABELS
+        if (!any_v(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
             samples += count;
             continue;
         }
@@ -627,8 +587,10 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         best = ok && (val > best || isnan(best)) ? val : best;
         samples += count;
 #elif LANE_COMPOSITE
-        samples += composite_v(table, tf.lo, tf.scale, tf.size, val, tv, ok, count, ert_alpha,
-                               &acc_rgb, &trans, &hit_t, &early);
+        COMPOSITE_PENDING();
+        if (early)
+            break;  // this chunk lies past the ray's end
+        pending = (lane_chunk){val, tv, ok, count};
 #else
         float vals[VW], ts[VW], xs[VW], ys[VW], zs[VW];
         int oks[VW];
@@ -667,7 +629,10 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     dst[pix] = m;
 #else
 #if LANE_COMPOSITE
-    float4 acc = (float4)(acc_rgb, 1.0f - trans);
+    COMPOSITE_PENDING();
+#undef COMPOSITE_PENDING
+    float4 acc = (float4)(sum_v(acc_rgb[0]), sum_v(acc_rgb[1]), sum_v(acc_rgb[2]),
+                          1.0f - trans);
 #endif
     float4 out = acc + (1.0f - acc.w) * background;
     vstore4(out, pix, dst);
