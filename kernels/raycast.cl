@@ -21,7 +21,7 @@
 // SKIP_EMPTY (1: skip empty space: the empty cube of frame blocks around a sample at a
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
-// (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
+// (a lattice stage 0's cells along a ray, raycast_lattice.cl),
 // VISIBLE_TEST (1: the labels test), LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
@@ -77,9 +77,6 @@
 #endif
 // Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
 #define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
-#ifndef LATTICE_HINT
-#define LATTICE_HINT 1
-#endif
 
 // Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
 #define AMBIENT 0.25f
@@ -342,7 +339,7 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
 inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
-                            floatV *fx, floatV *fy, floatV *fz, int3 *hint)
+                            floatV *fx, floatV *fy, floatV *fz, ray_hint *hint)
 {
 #if NO_DEFORM
     *fx = x;
@@ -568,7 +565,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
-    int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
+    ray_hint hint;  // a lattice stage 0 along the ray (raycast_lattice.cl)
+    ray_hint_init(&hint, blk, n_in.xyz, r.o, r.d, step, u, ks);
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
@@ -592,6 +590,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
 #endif
         int count = min(VW, ks.y - k0 + 1);
+        ray_hint_chunk(&hint, k0, count);
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;

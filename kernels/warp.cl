@@ -424,14 +424,15 @@ inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, 
     return lattice0_rule_v(blk, x, y, z, first_n, s, t, u, ok);
 }
 
-// The same in the row kernel, at the chunk of lanes x (columns x0 .. x0 + count - 1 of the
-// launch) of the row `r` (y, z): the lattice's row forms (lattice.cl, lat_row_inverse).
-inline int8 lattice0_row_v(constant const float *blk, lat_row *r, int x0, int count,
-                           floatV x, float y, float z, float3 first_n, floatV *s, floatV *t,
-                           floatV *u, int8 *ok)
+// The same along a line `ln` (a row of the row kernel, a ray of the marcher) whose lanes are
+// at its indices w (columns x0 .. x0 + count - 1 of the launch; points x, y, z): the
+// lattice's line forms (lattice.cl, lat_row_inverse).
+LAT_HOT inline int8 lattice0_row_v(constant const float *blk, lat_row *r, const lat_line *ln, int x0,
+                           int count, floatV w, floatV x, floatV y, floatV z, float3 first_n,
+                           floatV *s, floatV *t, floatV *u, int8 *ok)
 {
-    lat_row_inverse(r, STAGE0(blk), LATTICE0, y, z, x0, count, x, first_n, s, t, u);
-    return lattice0_rule_v(blk, x, (floatV)(y), (floatV)(z), first_n, s, t, u, ok);
+    lat_row_inverse(r, STAGE0(blk), LATTICE0, ln, x0, count, w, first_n, s, t, u);
+    return lattice0_rule_v(blk, x, y, z, first_n, s, t, u, ok);
 }
 #endif
 
@@ -556,7 +557,8 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
     float y = (float)(iy + dst_first.y), z = (float)(iz + dst_first.z);
 #if LATTICE0
     lat_row lr;
-    lat_row_init(&lr, STAGE0(blk), LATTICE0, y, z, dst_first.x, dst_shape.x,
+    const lat_line ln = {(float3)(0.0f, y, z), (float3)(1.0f, 0.0f, 0.0f)};
+    lat_row_init(&lr, STAGE0(blk), LATTICE0, &ln, dst_first.x, dst_shape.x,
                  PLANE_AT(STAGE_HDR(blk, 0) + 16, (float)dst_first.x, y, z) / first_n.z);
 #else
     axis_row rs = make_axis_row(STAGE0(blk), 0, y, z);
@@ -589,7 +591,8 @@ kernel void warp_row(global const SRC_T *src, global DST_T *dst, constant const 
         int8 ok = convert_int8(LANE_INDEX) < count;
 #if LATTICE0
         floatV s, t, u;
-        int8 ident = lattice0_row_v(blk, &lr, x0, count, x, y, z, first_n, &s, &t, &u, &ok);
+        int8 ident = lattice0_row_v(blk, &lr, &ln, x0, count, x, x, (floatV)(y), (floatV)(z),
+                                    first_n, &s, &t, &u, &ok);
 #else
         floatV s = row_param(&rs, 0, x, first_n.x), t = row_param(&rt, 1, x, first_n.y);
         floatV u = row_param(&ru, 2, x, first_n.z);
