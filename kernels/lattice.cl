@@ -17,7 +17,8 @@
 //
 // The row kernel's lattice stage 0 (lat_row_*, at the end) is built where LATTICE0 (stage
 // 0's kind, a lattice: warp.cl's define, absent in the points program) is set, with
-// LAT0_L, LAT0_M, LAT0_N (its cells).
+// LAT0_L, LAT0_M, LAT0_N (its cells); LAT_HOT (the attribute of its per-chunk helpers,
+// always_inline; empty: the compiler decides, for A/B timings).
 //
 // Defines, shared with the host, which passes them to every build (birffd_cl/engine/
 // opencl.py, shared_defines; the fallbacks below carry the same values): the stage kinds

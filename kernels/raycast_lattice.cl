@@ -8,7 +8,8 @@
 //   1  the cells of the ray's previous 8 samples as a hint, checked per lane;
 //   2  (default) the lattice's line forms along the ray (lattice.cl's lat_row_*, the row
 //      kernel's own code on a ray: a ray p0 + w e, w the sample's index from the ray's
-//      first sample, e one step, meets every plane affinely in w).
+//      first sample, e one step, meets every plane affinely in w); RAY_FORMS is derived:
+//      this mode with a lattice stage 0.
 // With 2, a ray's slab crossings are found once, in closed form, from its first sample;
 // between crossings a chunk's planar parameters are one multiply-add per form and the
 // ratio; a column lattice's quadric u is the kept cell's six line forms, the cell walked
@@ -71,8 +72,10 @@ inline void ray_hint_chunk(ray_hint *h, int k0, int count)
 }
 
 #if LATTICE0 && !NO_DEFORM
-// LATTICE_HINT 2: the line forms. LATTICE_HINT 1: a ray's next 8 samples mostly lie in the cells of its previous 8: lattice0_v (warp.cl)
-// with the cells (a, b, c) of the previous lanes as a hint, checked on every lane the way
+// Stage 0 on a chunk of the ray. LATTICE_HINT 2: the line forms (warp.cl's lattice0_row_v).
+// LATTICE_HINT 1: a ray's next 8 samples mostly lie in the cells of its previous 8:
+// lattice0_v (warp.cl) with the cells (a, b, c) of the previous lanes as a hint, checked on
+// every lane the way
 // lattice.cl's fast paths check the first lane's cell (inside both planes of the slab, the
 // outer slabs also beyond their outer plane; a column's u in [0, 1], the end cells also
 // beyond their ends): where every lane passes, they share that cell, the one

@@ -42,6 +42,8 @@ PROGRAM_FILES = {
         "raycast_tables.cl",
     ),
 }
+PROGRAM_FILES["raycast_probe"] = (*PROGRAM_FILES["raycast"], "raycast_probe.cl")
+"""The marcher's map along given rays (tests: the ray's lattice state against float64)."""
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")
 NUMPY_FALLBACK = "use backend='numpy' as a fallback"
 CLI_FALLBACK = "--backend numpy is the fallback"
