@@ -39,6 +39,27 @@
 #define REST_BLOCK 32
 #endif
 
+// The per-chunk helpers are inlined (PoCL leaves them calls otherwise, the lanes passed
+// through memory); -DLAT_HOT= (empty) leaves that to the compiler, for A/B timings.
+#ifndef LAT_HOT
+#define LAT_HOT __attribute__((always_inline))
+#endif
+
+// any and all of a lane mask (-1 / 0) as plain operations (PoCL's are calls).
+LAT_HOT inline int lat_any8(int8 m)
+{
+    int4 h = m.lo | m.hi;
+    int2 q = h.lo | h.hi;
+    return (q.x | q.y) < 0;
+}
+
+LAT_HOT inline int lat_all8(int8 m)
+{
+    int4 h = m.lo & m.hi;
+    int2 q = h.lo & h.hi;
+    return (q.x & q.y) < 0;
+}
+
 
 inline constant const float *lat_cell(constant const float *cells, int a, int b, int c, int m,
                                       int n)
@@ -386,27 +407,6 @@ typedef struct {
 // A lane whose u in its cell is below this also lies in the cell under it when that cell's
 // u there is at most 1 (float32 rounding on the face is about 1e-7).
 #define LAT_FACE_EPS 1e-5f
-// The per-chunk helpers are inlined (PoCL leaves them calls otherwise, the lanes passed
-// through memory); -DLAT_HOT= (empty) leaves that to the compiler, for A/B timings.
-#ifndef LAT_HOT
-#define LAT_HOT __attribute__((always_inline))
-#endif
-
-// any and all of a lane mask (-1 / 0) as plain operations (PoCL's are calls).
-LAT_HOT inline int lat_any8(int8 m)
-{
-    int4 h = m.lo | m.hi;
-    int2 q = h.lo | h.hi;
-    return (q.x | q.y) < 0;
-}
-
-LAT_HOT inline int lat_all8(int8 m)
-{
-    int4 h = m.lo & m.hi;
-    int2 q = h.lo & h.hi;
-    return (q.x & q.y) < 0;
-}
-
 // ceil(v) (up = 1) or floor(v) + 1 (up = 0) of a finite v, clamped to [-2^30, 2^30], as
 // plain operations (PoCL's ceil and floor are calls).
 inline int lat_past(float v, int up)

@@ -335,7 +335,7 @@ inline int8 stage_rule_v(constant const float *hdr, floatV x, floatV y, floatV z
     if (hdr[5] != 0.0f) {
         int8 inside = (*s >= 0.0f) & (*s <= n.x) & (*t >= 0.0f) & (*t <= n.y)
                       & (*u >= 0.0f) & (*u <= n.z);
-        if (!all(inside)) {
+        if (!lat_all8(inside)) {
             *s = select(PLANE_AT(hdr + 8, x, y, z), *s, inside);
             *t = select(PLANE_AT(hdr + 12, x, y, z), *t, inside);
             *u = select(PLANE_AT(hdr + 16, x, y, z), *u, inside);
