@@ -520,10 +520,16 @@ inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, 
         return k0;
     float3 blo = lo + convert_float3(b - (dist - 1)) * edge;
     float3 bhi = lo + convert_float3(b + dist) * edge;
-    float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
-                       (bhi - o) / d, isgreater(d, (float3)(0.0f)));
-    float t_exit = fmin(fmin(tx.x, tx.y), tx.z);
-    return max(k0 + 1, (int)floor(t_exit / step - u));
+    // the exit in plain operations (PoCL's select, isless, fmin, floor, max are calls)
+    float3 tx = ((d > 0.0f ? bhi : blo) - o) / d;
+    tx = d != 0.0f ? tx : (float3)(INFINITY);
+    float t_exit = tx.x < tx.y ? tx.x : tx.y;
+    t_exit = t_exit < tx.z ? t_exit : tx.z;
+    float ke = t_exit / step - u;
+    ke = ke < 0x1p30f ? ke : 0x1p30f;
+    int k = (int)ke;
+    k -= (float)k > ke;  // floor
+    return k > k0 + 1 ? k : k0 + 1;
 }
 
 kernel void raycast(global const SRC_T *src, global float *dst, global uint *stats,
