@@ -21,7 +21,8 @@
 // SKIP_EMPTY (1: skip empty space: the empty cube of frame blocks around a sample at a
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
-// (a lattice stage 0's cells along a ray, raycast_lattice.cl),
+// (1: a lattice stage 0 along a ray by its line forms, RAY_FORMS; 0: searched per chunk;
+// raycast_lattice.cl),
 // VISIBLE_TEST (1: the labels test), LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), plus
@@ -350,7 +351,7 @@ inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z
 #else
     float3 first_n = CHAIN ? (float3)(1.0f) : v->w.n_in;
     floatV s, t, u;
-#if LATTICE0 && LATTICE_HINT
+#if RAY_FORMS
     int8 ident = hint ? lattice0_ray_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok, hint)
                       : lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
 #elif LATTICE0

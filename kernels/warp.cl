@@ -400,7 +400,7 @@ inline float stage_det(constant const float *blk, int k, float3 x, float3 p, flo
 // Stage 0, a lattice, after its cells' parameters (s, t, u: lattice parameters scaled by
 // first_n): the stage's rule and the rest lattice; returns the lanes mapped by the identity
 // outside its cube.
-inline int8 lattice0_rule_v(constant const float *blk, floatV x, floatV y, floatV z,
+LAT_HOT inline int8 lattice0_rule_v(constant const float *blk, floatV x, floatV y, floatV z,
                             float3 first_n, floatV *s, floatV *t, floatV *u, int8 *ok)
 {
     int8 ident = stage_rule_v(STAGE_HDR(blk, 0), x, y, z, s, t, u, first_n, ok);

@@ -24,7 +24,7 @@ from birffd_cl.engine.warp import PARAM_ERROR_BOUND
 from tests.test_lattice_cells import HI, LO, bumped_column, radial_column, tilted_planes
 
 GRID = Grid((48, 44, 40), (1, 1, 1), (0.5, 0.5, 0.5))  # its world box is (LO, HI)
-WIDTH = 160
+WIDTH = 160  # samples per ray (a multiple of 8: ray_probe stores whole chunks)
 STEP = 0.5
 
 
@@ -107,7 +107,7 @@ def probe(setup, o, d, skip: int = 0, u=None):
     ray_buf[:, 1, :3], ray_buf[:, 1, 3] = d, u
     ks = np.zeros((n, 2), np.int32)
     ks[:, 1] = WIDTH - 1
-    out = np.empty((n, WIDTH, 4), np.float32)
+    out = np.empty((4, n, WIDTH), np.float32)
     blk = launch.constant_buffer(rt, setup.kblock.astype(np.float32))
     bufs = [launch.host_buffer(rt, a, write=False) for a in (ray_buf, ks)]
     out_buf = launch.host_buffer(rt, out, write=True)
@@ -115,7 +115,7 @@ def probe(setup, o, d, skip: int = 0, u=None):
     n_in = np.array([*setup.n_in, 0], np.float32)
     kernel(rt.queue, (n,), None, blk, full, n_in, *bufs, np.uint32(skip), np.int32(WIDTH), out_buf)
     launch.sync_to_host(rt, out_buf, out)
-    return out[..., :3], out[..., 3]
+    return np.moveaxis(out[:3], 0, -1), out[3]
 
 
 def reference(setup, o, d, u=None):
