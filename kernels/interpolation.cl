@@ -105,6 +105,15 @@ inline void gather_pairs_v(global const SRC_T *src, indexV i, floatV *a, floatV 
 #define CUBIC_PAIRS 0
 #endif
 
+// floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
+// rounded up), in plain vector operations: PoCL's vector floor, clamp and max are
+// out-of-line calls (perf: 7% of the cubic kernel).
+inline int8 floor_int_v(floatV f)
+{
+    int8 i = convert_int8(f);
+    return i + (convert_float8(i) > f);
+}
+
 inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float3 f,
                            float *out)
 {
@@ -120,9 +129,9 @@ inline floatV sample_nearest_v(global const SRC_T *src, const src_geometry *g, f
                                floatV fy, floatV fz)
 {
     int sy = g->shape.x, sz = g->shape.x * g->shape.y;
-    int8 ix = clamp(convert_int8(floor(fx + 0.5f)), 0, g->full.x - 1);
-    int8 iy = clamp(convert_int8(floor(fy + 0.5f)), 0, g->full.y - 1);
-    int8 iz = clamp(convert_int8(floor(fz + 0.5f)), 0, g->full.z - 1);
+    int8 ix = clamp_v(floor_int_v(fx + 0.5f), g->full.x - 1);  // plain operations
+    int8 iy = clamp_v(floor_int_v(fy + 0.5f), g->full.y - 1);
+    int8 iz = clamp_v(floor_int_v(fz + 0.5f), g->full.z - 1);
     return gather_v(src, local_v(ix, g->offset.x, g->shape.x, 1)
                          + local_v(iy, g->offset.y, g->shape.y, sy)
                          + local_v(iz, g->offset.z, g->shape.z, sz));
@@ -156,15 +165,6 @@ inline void sample_linear(global const SRC_T *src, const src_geometry *g, float3
         float c11 = LERP(LOAD(src, i011 + c), LOAD(src, i111 + c), wx);
         out[c] = LERP(LERP(c00, c10, wy), LERP(c01, c11, wy), wz);
     }
-}
-
-// floor(f) of 8 lanes as integers (|f| < 2^31; exact: the truncation, less one where it
-// rounded up), in plain vector operations: PoCL's vector floor, clamp and max are
-// out-of-line calls (perf: 7% of the cubic kernel).
-inline int8 floor_int_v(floatV f)
-{
-    int8 i = convert_int8(f);
-    return i + (convert_float8(i) > f);
 }
 
 inline floatV sample_linear_v(global const SRC_T *src, const src_geometry *g, floatV fx,

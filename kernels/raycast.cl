@@ -126,7 +126,9 @@ inline float value_at(const render_volume *v, float3 f)
 inline float4 lookup(const transfer_fn *tf, float value)
 {
 #if RENDER_MODE == RENDER_LABELS
-    int i = (int)floor(value + 0.5f);
+    float vh = value + 0.5f;
+    int i = (int)vh;
+    i -= (float)i > vh;  // floor, in plain operations (PoCL's floor is a call)
     return (i >= 0 && i < tf->size) ? tf->table[i] : (float4)(0.0f);
 #else
     float u = clamp((value - tf->lo) * tf->scale, 0.0f, (float)(tf->size - 1));
@@ -143,7 +145,7 @@ inline float4 lookup(const transfer_fn *tf, float value)
 inline int8 visible_v(const transfer_fn *tf, floatV value)
 {
     global const float *alpha = (global const float *)tf->table + 3;
-    int8 i = convert_int8(floor(value + 0.5f));
+    int8 i = floor_int_v(value + 0.5f);
     int8 in = (i >= 0) & (i < tf->size);
     int idx[VW];
     vstore8(4 * select((int8)(0), i, in), 0, idx);
