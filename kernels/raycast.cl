@@ -23,7 +23,8 @@
 // SKIP_EMPTY (1: skip empty space: the empty cube of frame blocks around a sample at a
 // step, by the blocks' Chebyshev distances to a flagged one; 8 samples whose input blocks
 // the transfer makes empty; labels: 8 samples whose labels are transparent), LATTICE_HINT
-// (1: a lattice stage 0 starts from the ray's previous cells, raycast_lattice.cl),
+// (1: a lattice stage 0 along a ray by its line forms, LATTICE_RAY_FORMS; 0: searched per chunk;
+// raycast_lattice.cl),
 // LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), RAY_FORMS (derived in raycast_forms.cl:
@@ -77,9 +78,6 @@
 #endif
 // Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
 #define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
-#ifndef LATTICE_HINT
-#define LATTICE_HINT 1
-#endif
 
 // Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
 #define AMBIENT 0.25f
@@ -267,7 +265,7 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
 inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
-                            floatV *fx, floatV *fy, floatV *fz, int3 *hint)
+                            floatV *fx, floatV *fy, floatV *fz, ray_hint *hint)
 {
 #if NO_DEFORM
     *fx = x;
@@ -278,7 +276,7 @@ inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z
 #else
     float3 first_n = CHAIN ? (float3)(1.0f) : v->w.n_in;
     floatV s, t, u;
-#if LATTICE0 && LATTICE_HINT
+#if LATTICE_RAY_FORMS
     int8 ident = hint ? lattice0_ray_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok, hint)
                       : lattice0_v(v->blk, x, y, z, first_n, &s, &t, &u, &ok);
 #elif LATTICE0
@@ -318,7 +316,7 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
 // stage 0 from the ray's forms (raycast_forms.cl), then the chain as there.
 inline int8 to_input_ray_v(const render_volume *v, const ray_forms *rf, floatV tv, floatV x,
                            floatV y, floatV z, int8 ok, floatV *fx, floatV *fy, floatV *fz,
-                           int3 *hint)
+                           ray_hint *hint)
 {
 #if RAY_FORMS
     floatV s, t, u;
@@ -464,14 +462,15 @@ HOT_INLINE int skip_block(global const uchar *focc, int4 dims, float3 lo, float3
         return k0;
     float3 blo = lo + convert_float3(b - (dist - 1)) * edge;
     float3 bhi = lo + convert_float3(b + dist) * edge;
-    float3 tx = select(select((float3)(INFINITY), (blo - o) / d, isless(d, (float3)(0.0f))),
-                       (bhi - o) / d, isgreater(d, (float3)(0.0f)));
-    // plain operations (PoCL's fmin, floor, max are calls); tx is never NaN
+    // the exit in plain operations (PoCL's select, isless, fmin, floor, max are calls)
+    float3 tx = ((d > 0.0f ? bhi : blo) - o) / d;
+    tx = d != 0.0f ? tx : (float3)(INFINITY);
     float t_exit = tx.x < tx.y ? tx.x : tx.y;
     t_exit = t_exit < tx.z ? t_exit : tx.z;
     float ke = t_exit / step - u;
+    ke = ke < 0x1p30f ? ke : 0x1p30f;
     int k = (int)ke;
-    k -= (float)k > ke;
+    k -= (float)k > ke;  // floor
     return k > k0 + 1 ? k : k0 + 1;
 }
 
@@ -520,7 +519,8 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #endif
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
-    int3 hint = (int3)(-1);  // lattice cells of the ray's previous samples (lattice0_ray_v)
+    ray_hint hint;  // a lattice stage 0 along the ray (raycast_lattice.cl)
+    ray_hint_init(&hint, blk, n_in.xyz, r.o, r.d, step, u, ks);
     float hit_t = INFINITY;  // where the opacity first reaches 1/2 (a hit: its sample)
 #if RENDER_MODE == RENDER_MIP
     floatV best = (floatV)(NAN);
@@ -547,6 +547,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         }
 #endif
         int count = ks.y - k0 + 1 < VW ? ks.y - k0 + 1 : VW;  // min, a call in PoCL
+        ray_hint_chunk(&hint, k0, count);
         floatV tv = ((float)k0 + u + LANE_INDEX) * step;
         floatV fx, fy, fz, xv = r.o.x + tv * r.d.x, yv = r.o.y + tv * r.d.y;
         floatV zv = r.o.z + tv * r.d.z;
