@@ -19,7 +19,7 @@ from birffd_cl.apps.cli import main
 from birffd_cl.bench.cluster import process_cluster
 from birffd_cl.io.image import read_image
 from tests.test_batch import write_jobs
-from tests.test_batch_render import animation, scene  # noqa: F401 - the fixture
+from tests.test_batch_render import animation, check_video, scene  # noqa: F401 - the fixture
 
 FRAMES = 3
 RENDER = {
@@ -76,25 +76,11 @@ def test_cluster_frames_equal_serial(scene, cluster):  # noqa: F811
 
 
 def test_cluster_frames_make_the_video(scene, cluster):  # noqa: F811
-    """Frames rendered by the workers are assembled here into the MP4 (test_batch_render's
-    test_mp4 on the cluster): each decoded frame is nearest its own PNG, and it resumes."""
-    import imageio_ffmpeg
-
+    """Frames rendered by the workers are assembled here into the MP4, as test_mp4's."""
     root, _, _ = scene
     cl, _ = cluster
     render = {"size": [63, 47], "transfer": "magma", "scheduler": cl.address}
-    jobs = write_jobs(root, animation(render, name="spin"), "video.json")
-    summary = run_batch(jobs, quiet=True)
-    assert summary.failed == [] and summary.ok[-1] == "spin video"
-    reader = imageio_ffmpeg.read_frames(str(root / "spin.mp4"))
-    meta = next(reader)
-    decoded = [np.frombuffer(f, np.uint8).reshape(48, 64, 3) for f in reader]
-    assert tuple(meta["size"]) == (64, 48) and len(decoded) == FRAMES
-    pngs = [read_image(root / f"frames/{n:04d}.png")[..., :3] * 255 for n in range(FRAMES)]
-    err = np.array([[np.abs(f[:47, :63] - p).mean() for p in pngs] for f in decoded])
-    # lossy H.264, as in test_mp4 (measured 0.55-0.64 of 255 on average)
-    assert np.all(np.diag(err) < 1.5) and np.all(err.argmin(axis=1) == np.arange(FRAMES))
-    assert run_batch(jobs, quiet=True).skipped[-1] == "spin video"
+    check_video(root, write_jobs(root, animation(render, name="spin"), "video.json"))
 
 
 def test_cluster_resumes_a_partial_run(scene, cluster):  # noqa: F811

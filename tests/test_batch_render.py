@@ -125,11 +125,16 @@ def test_render_table_with_volumes(scene):
     importlib.util.find_spec("imageio_ffmpeg") is None, reason="imageio-ffmpeg not installed"
 )
 def test_mp4(scene):
-    import imageio_ffmpeg
-
     root, _, _ = scene
     render = {"size": [63, 47], "transfer": "magma"}  # odd sizes: padded to even
-    jobs = write_jobs(root, animation(render, name="spin"))
+    check_video(root, write_jobs(root, animation(render, name="spin")))
+
+
+def check_video(root, jobs) -> None:
+    """`jobs` (63 x 47 frames in frames/, video spin.mp4) makes the MP4 of its frames:
+    each decoded frame nearest its own PNG; a rerun skips it."""
+    import imageio_ffmpeg
+
     summary = run_batch(jobs, quiet=True)
     assert summary.failed == [] and summary.ok[-1] == "spin video"
     reader = imageio_ffmpeg.read_frames(str(root / "spin.mp4"))
