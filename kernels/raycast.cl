@@ -77,6 +77,20 @@
 #define FACE_CLIP 0
 #endif
 // Unshaded composite: 8 samples at a time (raycast_lanes.cl's composite_v).
+// RAY_MAP_INLINE (default 1): the map of a ray's chunk (to_input_ray_v, to_input_hint_v)
+// inlined into the march, its lanes in registers and its latency overlapped with the
+// sampling around it (a call passes them through memory); the shading's gradient keeps one
+// call (to_input_v). 0: the compiler decides, for A/B timings.
+#ifndef RAY_MAP_INLINE
+#define RAY_MAP_INLINE 1
+#endif
+#if RAY_MAP_INLINE
+#define RAY_MAP_HOT HOT_INLINE
+#define RAY_MAP_COLD inline __attribute__((noinline))
+#else
+#define RAY_MAP_HOT inline
+#define RAY_MAP_COLD inline
+#endif
 #define LANE_COMPOSITE (RENDER_MODE == RENDER_COMPOSITE && !SHADING)
 
 // Headlight Phong terms (the numpy mirror: raycast_reference.py's AMBIENT, DIFFUSE, ...).
@@ -264,7 +278,7 @@ inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_l
 
 // Continuous input indices of 8 frame points (lanes) and the lanes that sample the input:
 // stage 0 on the lanes, then warp.cl's chain_to_index_v (the row kernel's own chain).
-inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+RAY_MAP_HOT int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
                             floatV *fx, floatV *fy, floatV *fz, ray_hint *hint)
 {
 #if NO_DEFORM
@@ -306,7 +320,7 @@ inline int8 to_input_hint_v(const render_volume *v, floatV x, floatV y, floatV z
 }
 
 // to_input_hint_v without a ray's hint.
-inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
+RAY_MAP_COLD int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int8 ok,
                        floatV *fx, floatV *fy, floatV *fz)
 {
     return to_input_hint_v(v, x, y, z, ok, fx, fy, fz, 0);
@@ -314,7 +328,7 @@ inline int8 to_input_v(const render_volume *v, floatV x, floatV y, floatV z, int
 
 // to_input_hint_v of the ray's samples at parameters tv (points x, y, z): with RAY_FORMS
 // stage 0 from the ray's forms (raycast_forms.cl), then the chain as there.
-inline int8 to_input_ray_v(const render_volume *v, const ray_forms *rf, floatV tv, floatV x,
+RAY_MAP_HOT int8 to_input_ray_v(const render_volume *v, const ray_forms *rf, floatV tv, floatV x,
                            floatV y, floatV z, int8 ok, floatV *fx, floatV *fy, floatV *fz,
                            ray_hint *hint)
 {

@@ -527,7 +527,7 @@ inline void chain_to_index_v(constant const float *blk, const warp_params *w, fl
     floatV gx, gy, gz;
     TO_INDEX(blk, gx, gy, gz, s, t, u);
 #if DIRECT_IDENTITY
-    if (any(ident)) {
+    if (lat_any8(ident)) {
         constant const float *id = STAGE_HDR(blk, 0) + 20;
         gx = select(gx, PLANE_AT(id, x, y, z), ident);
         gy = select(gy, PLANE_AT(id + 4, x, y, z), ident);
