@@ -1,5 +1,6 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
-// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, warp.cl,
+// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, lattice_line.cl,
+// warp.cl,
 // raycast_lattice.cl, raycast_lanes.cl (the unshaded composite and the sampler on 8
 // samples at once) and raycast_forms.cl (the ray's clip, one map's stage 0 on per-ray
 // forms); warp.cl's map_point / input_index and chain_to_index_v undo the deformation per
@@ -28,7 +29,8 @@
 // LANE_COMPOSITE (derived here: unshaded composite, 8
 // samples at a time by raycast_lanes.cl's composite_v), JITTER (1: samples at t_k = (k + u) * step, u = pixel_jitter
 // in [0, 1), against wood-grain rings; 0: u = 0), RAY_FORMS (derived in raycast_forms.cl:
-// stage 0 is one map, on the ray's forms), plus
+// stage 0 is one map, on the ray's forms), RAY_MAP_INLINE (1, default: a chunk's map inlined
+// into the march; 0: the compiler decides, for A/B timings), plus
 // those of warp.cl (ORDER, CHAIN, INDEX_MAP, INDEX_BOX, LATTICE0, ...). Shared with the
 // host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines:
 // birffd_cl/engine/raycast.py's constants; the fallbacks below carry the same values):

@@ -1,10 +1,10 @@
 // The ray marcher's lattice stage 0 along a ray. Concatenated after types.cl, closed_form.cl,
-// interpolation.cl, lattice.cl and warp.cl (lat_row_*, lattice0_row_v), before raycast.cl,
+// interpolation.cl, lattice.cl, lattice_line.cl (lat_row_*) and warp.cl (lattice0_row_v), before raycast.cl,
 // whose to_input_hint_v calls it with the ray's state (ray_hint). Same defines as raycast.cl
 // (NO_DEFORM, and warp.cl's LATTICE0, LAT0_L, LAT0_M, LAT0_N), and LATTICE_HINT: how a ray
 // finds its samples' cells,
 //   0  lattice0_v's search at every chunk of 8 samples (to_input_hint_v);
-//   1  (default) the lattice's line forms along the ray: lattice.cl's lat_row_*, the row
+//   1  (default) the lattice's line forms along the ray: lattice_line.cl's lat_row_*, the row
 //      kernel's own code on a ray (a ray p0 + w e, w the sample's index from the ray's
 //      first sample, e one step, meets every plane affinely in w); LATTICE_RAY_FORMS is derived:
 //      this mode with a lattice stage 0.

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import birffd_cl as bf
-from birffd_cl.core.closed_form import PLANE_A0, PLANES_PER_AXIS
+from birffd_cl.core.closed_form import PLANE_A0, PLANE_B0, PLANE_P, PLANE_Q, PLANES_PER_AXIS
 from birffd_cl.core.grid import Grid
 from birffd_cl.engine import launch, opencl
 from birffd_cl.engine import raycast as rc
@@ -184,17 +184,85 @@ def test_ray_forms_over_skipped_chunks(name):
         check(setup, o, d, skip, u)
 
 
-def test_rays_cross_many_cells_and_take_their_parameters():
-    """The 'many' family of the column lattice visits most cells, each ray several; and the
-    kernel's parameters step across every cell face with the map (no stale cell)."""
-    setup = setup_of("column")
-    o, d = rays(setup, np.random.default_rng(1))["many"]
+def sample_cells(setup, o, d) -> np.ndarray:
+    """Stage 0's cell (float64) of each sample k STEP of the rays (o, d); -1 off its cube."""
     st = setup.wmap.stage_list[0]
     t = np.arange(WIDTH) * STEP
     x = (o[:, None, :] + t[None, :, None] * d[:, None, :]).reshape(-1, 3)
     p = st.inverse(x)
     inside = np.all((p >= 0) & (p <= 1), axis=1)
-    cells = np.where(inside, st.locate_cells(x), -1).reshape(len(o), WIDTH)
+    return np.where(inside, st.locate_cells(x), -1).reshape(len(o), WIDTH)
+
+
+def test_rays_cross_many_cells_and_take_their_parameters():
+    """The 'many' family of the column lattice visits most cells, each ray several; and the
+    kernel's parameters step across every cell face with the map (no stale cell)."""
+    setup = setup_of("column")
+    o, d = rays(setup, np.random.default_rng(1))["many"]
+    cells = sample_cells(setup, o, d)
     visited = [len(np.unique(c[c >= 0])) for c in cells]
     assert len(np.unique(cells[cells >= 0])) >= 40 and np.median(visited) >= 4, visited
     check(setup, o, d)
+
+
+def u_face_rays(setup, rng, tilt: float, per_face: int = 3):
+    """Rays at the column lattice's inner quadric u faces (the bottom face P A0 + Q B0 = 0
+    of cells c >= 1), in float64: a face point found by Newton along z from the rest
+    height, the ray along a tangent there, tilted by `tilt` rad out of the tangent plane
+    (0: tangent, the face touched or crossed twice nearby; small: grazing), started within
+    1e-3 voxels of the face, the point of contact in the middle of the ray."""
+    st = setup.wmap.stage_list[0]
+    n = np.asarray(setup.n_in, float)
+    go, gd = [], []
+    for a in range(st.cells[0]):
+        for b in range(st.cells[1]):
+            for c in range(1, st.cells[2]):
+                blk = st.blocks[int(st.cell_index(a, b, c))].reshape(3, PLANES_PER_AXIS, 4)[2]
+                forms = [blk[k] for k in (PLANE_P, PLANE_Q, PLANE_A0, PLANE_B0)]
+
+                def nn_grad(x, forms=forms):
+                    p, q, a0, b0 = (f[0] + f[1:] @ x for f in forms)
+                    g = p * forms[2][1:] + a0 * forms[0][1:] + q * forms[3][1:] + b0 * forms[1][1:]
+                    return p * a0 + q * b0, g
+
+                for _ in range(per_face):
+                    x = (
+                        np.array(
+                            [
+                                (a + rng.uniform(0.25, 0.75)) / st.cells[0],
+                                (b + rng.uniform(0.25, 0.75)) / st.cells[1],
+                                c / st.cells[2],
+                            ]
+                        )
+                        * n
+                        - 0.5
+                    )
+                    for _ in range(30):  # Newton along z onto the face
+                        v, g = nn_grad(x)
+                        x[2] -= v / g[2]
+                    v, g = nn_grad(x)
+                    assert abs(v) <= 1e-9 * np.abs(g).max() * n.max()
+                    normal = _unit(g)
+                    tang = _unit(np.cross(normal, rng.normal(size=3)))
+                    dd = _unit(tang + tilt * rng.choice([-1.0, 1.0]) * normal)
+                    x0 = x + rng.uniform(-1e-3, 1e-3) * normal
+                    go.append(x0 - 0.5 * WIDTH * STEP * dd)
+                    gd.append(dd)
+    return np.array(go), np.array(gd)
+
+
+@pytest.mark.parametrize("tilt", [0.0, 1e-4, 3e-2])
+def test_rays_along_the_quadric_u_faces(tilt):
+    """Rays tangent to, grazing and shallowly crossing the column lattice's curved u faces
+    (many samples within rounding of a face, the cell changing in mid-chunk, back and
+    forth): the kernel's u cells and parameters are the float64 map's."""
+    setup = setup_of("column")
+    rng = np.random.default_rng(3)
+    o, d = u_face_rays(setup, rng, tilt)
+    cells = sample_cells(setup, o, d)
+    changes = np.count_nonzero(np.diff(cells, axis=1) != 0, axis=1)
+    assert np.median(changes) >= 1, changes  # the rays do cross cells
+    err = check(setup, o, d)
+    u = rng.uniform(0.0, 1.0, len(o))
+    check(setup, o, d, 0b0110110, u)  # jittered, chunks skipped
+    assert err.size > 0

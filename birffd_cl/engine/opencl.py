@@ -25,26 +25,29 @@ from ..core.errors import HintedError
 
 INSTALL_HINT = 'pip install pyopencl pocl-binary-distribution  (or: pip install -e ".[test]")'
 PROGRAM_FILES = {
-    "warp": ("types.cl", "closed_form.cl", "brick.cl", "interpolation.cl", "lattice.cl", "warp.cl"),
-    "brick": ("types.cl", "brick.cl"),
-    "points": ("closed_form.cl", "lattice.cl", "points.cl"),
-    "copy": ("copy.cl",),
-    "probe": ("probe.cl",),
-    "prefilter": ("types.cl", "prefilter.cl"),
-    "raycast": (
+    "warp": (
         "types.cl",
         "closed_form.cl",
         "brick.cl",
         "interpolation.cl",
         "lattice.cl",
+        "lattice_line.cl",
         "warp.cl",
-        "raycast_lattice.cl",
-        "raycast_lanes.cl",
-        "raycast_forms.cl",
-        "raycast.cl",
-        "raycast_tables.cl",
     ),
+    "brick": ("types.cl", "brick.cl"),
+    "points": ("closed_form.cl", "lattice.cl", "points.cl"),
+    "copy": ("copy.cl",),
+    "probe": ("probe.cl",),
+    "prefilter": ("types.cl", "prefilter.cl"),
 }
+PROGRAM_FILES["raycast"] = (
+    *PROGRAM_FILES["warp"],  # the marcher's map is the row kernel's
+    "raycast_lattice.cl",
+    "raycast_lanes.cl",
+    "raycast_forms.cl",
+    "raycast.cl",
+    "raycast_tables.cl",
+)
 PROGRAM_FILES["raycast_probe"] = (*PROGRAM_FILES["raycast"], "raycast_probe.cl")
 """The marcher's map along given rays (tests: the ray's lattice state against float64)."""
 DEFAULT_BUILD_OPTIONS = ("-cl-mad-enable", "-cl-denorms-are-zero")

@@ -423,6 +423,7 @@ def kernel_defines(setup: RenderSetup, src_dtype) -> dict:
         "FACE_CLIP": int(setup.face_sign is not None),
         "SKIP_EMPTY": int(setup.mode != "mip"),
         "JITTER": int(setup.jitter),
+        "LAT_U_QUADRATIC": 1,  # lattice_line.cl: a column cell's u along the ray, quadratics
         **launch.type_defines(np.dtype(src_dtype), np.dtype(np.float32)),
     }
     if wmap is not None:
