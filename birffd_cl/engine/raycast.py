@@ -551,6 +551,13 @@ def _dilate(flags: np.ndarray) -> np.ndarray:
     return out
 
 
+def frame_blocks(setup: RenderSetup) -> tuple[np.ndarray, np.ndarray]:
+    """The empty-space grid of frame blocks: its low corner (the clip box's) and its block
+    counts `(x, y, z)`, blocks of edge `2**SKIP_BLOCK_SHIFT` frame voxels."""
+    lo, hi = setup.box
+    return lo, np.maximum(np.ceil((hi - lo) / (1 << SKIP_BLOCK_SHIFT)).astype(int), 1)
+
+
 def frame_occupancy(
     setup: RenderSetup, occ: np.ndarray, corners: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -562,8 +569,7 @@ def frame_occupancy(
     indices `(z, y, x, 3)`, NaN where unmapped (`device_frame_corners`; default the float64
     map, `WarpMap.params`)."""
     edge = 1 << SKIP_BLOCK_SHIFT
-    lo, hi = setup.box
-    dims = np.maximum(np.ceil((hi - lo) / edge).astype(int), 1)
+    lo, dims = frame_blocks(setup)
     axes = [lo[a] + edge * np.arange(dims[a] + 1) for a in range(3)]
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     pts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
@@ -650,8 +656,8 @@ def device_frame_corners(
     """Input indices `(z, y, x, 3)` (float32, NaN where unmapped) of the corners of the
     frame's empty-space blocks (`frame_occupancy`), through the marcher's own map."""
     edge = 1 << SKIP_BLOCK_SHIFT
-    lo, hi = setup.box
-    dims = np.maximum(np.ceil((hi - lo) / edge).astype(int), 1) + 1
+    lo, blocks = frame_blocks(setup)
+    dims = blocks + 1
     out = np.empty((dims[2], dims[1], dims[0], 4), np.float32)
     buf = launch.host_buffer(rt, out, write=True)
     kernel = rt.kernel("raycast", "frame_corners", defines)
