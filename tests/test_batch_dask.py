@@ -243,7 +243,7 @@ def test_frames_reported_but_not_here(scene, monkeypatch):  # noqa: F811
     from birffd_cl.apps import anim_dask
 
     root, _, _ = scene
-    monkeypatch.setattr(anim_dask, "open_cluster", lambda stack, scheduler, n: "client")
+    monkeypatch.setattr(anim_dask, "open_cluster", lambda stack, scheduler, n, first: "client")
 
     def elsewhere(client, anim, state, frames, device, done):
         for n, _, _ in frames:

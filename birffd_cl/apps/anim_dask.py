@@ -49,15 +49,17 @@ class RenderClusterError(HintedError, RuntimeError):
     connected before the batch writes anything), or a frame was lost with it."""
 
 
-def open_cluster(stack: contextlib.ExitStack, scheduler: str | Client, n_workers: int) -> Client:
+def open_cluster(
+    stack: contextlib.ExitStack, scheduler: str | Client, n_workers: int, first: bool = False
+) -> Client:
     """A `distributed.Client` for `scheduler` ("local", an address or a `Client`), closed
-    with `stack`; raises `RenderClusterError` when the scheduler cannot be reached."""
+    with `stack`; raises `RenderClusterError` when the scheduler cannot be reached (`first`:
+    before the batch wrote anything, which the message says)."""
     from .dask_cluster import _client
 
     try:
         client = stack.enter_context(_client(scheduler, n_workers, "auto"))
     except (OSError, TimeoutError) as exc:  # distributed: "Timed out trying to connect"
-        first = isinstance(scheduler, str) and scheduler != "local"  # run_batch: up front
         raise RenderClusterError(
             f"cannot reach the Dask scheduler {scheduler} ({exc})"
             + ("; nothing was written" if first else ""),

@@ -288,12 +288,13 @@ class _Runner:
         self.summary = BatchSummary(jobs.path)
         self._volumes: dict[tuple, Any] = {}
 
-    def client(self):
-        """The Dask client of `scheduler`, connected (or its LocalCluster started) once."""
+    def client(self, first: bool = False):
+        """The Dask client of `scheduler`, connected (or its LocalCluster started) once
+        (`first`: before any job ran)."""
         if self._client is None:
             from .anim_dask import open_cluster
 
-            self._client = open_cluster(self.stack, self.scheduler, self.n_workers)
+            self._client = open_cluster(self.stack, self.scheduler, self.n_workers, first)
         return self._client
 
     def warn(self, text: str) -> None:
@@ -583,7 +584,7 @@ def run_batch(
 
     with runner.stack:
         if runner.scheduler not in (None, "local"):
-            runner.client()  # an unreachable scheduler stops the batch before any write
+            runner.client(first=True)  # an unreachable scheduler stops it before any write
         with tqdm(
             total=total,
             unit="job",
