@@ -453,6 +453,9 @@ def test_an_output_gone_before_it_is_recorded_fails_its_job(project, monkeypatch
     assert len(first.ok) == 3
     [(name, msg)] = first.failed
     assert name == "labels" and "labels.nii.gz" in msg and "is not there" in msg
+    done = ("out/bend.nii.gz", "out/apex.npy", "out/bend_f64.npy")
+    voxels = sum(b.read_volume(project / p).data.size for p in done)
+    assert first.voxels == voxels  # the failed job's warp is not counted
     manifest = json.loads((project / MANIFEST_NAME).read_text())
     assert "out/labels.nii.gz" not in manifest["outputs"]
     monkeypatch.setattr(batch, "run_warp_job", real)

@@ -74,8 +74,39 @@ def test_changed_input_is_never_stale(cache, change):
     assert np.array_equal(after, fresh)
     if change == "voxel":
         assert not np.array_equal(after, before)
-    run(vol, ffd)  # the changed input replaces the entry
-    assert cache.hits == 2 and len(cache._entries) == 1
+    run(vol, ffd)  # the changed input replaces the entry (by its second warp)
+    hits = cache.hits
+    run(vol, ffd)
+    assert cache.hits == hits + 1 and len(cache._entries) == 1
+
+
+def test_a_refilled_buffer_is_not_copied_each_warp():
+    """Frames loaded into one buffer in turn: new content each warp, so nothing is stored
+    (no full copy per warp of coefficients never served)."""
+    rng = np.random.default_rng(3)
+    buf = np.empty((8, 8, 8), np.float32)
+    c = CoefficientCache(1 << 20)
+    for _ in range(4):
+        buf[:] = rng.random(buf.shape, dtype=np.float32)
+        c.get(buf, (), lambda: np.zeros(512, np.float32))
+    assert c.stores == 0 and c.hits == 0 and c.misses == 4 and c.nbytes == 0
+
+
+def test_input_written_while_its_coefficients_are_computed_is_not_stored():
+    """Another thread writing the input during the prefilter: the coefficients may mix
+    both contents, so they are not stored, and the next warp computes afresh."""
+    a = np.zeros((8, 8, 8), np.float32)
+    c = CoefficientCache(1 << 20)
+    c.get(a, (), lambda: np.zeros(512, np.float32))
+
+    def written_meanwhile():
+        a[5:7] = 1.0
+        return np.zeros(512, np.float32)
+
+    c.get(a, (), written_meanwhile)
+    assert c.stores == 0 and c.nbytes == 0
+    fresh = np.full(512, 2.0, np.float32)
+    assert c.get(a, (), lambda: fresh) is fresh and c.hits == 0
 
 
 def test_key_holds_pad_reach_dtype_and_shape():

@@ -347,11 +347,11 @@ class _Runner:
         if key is None:
             return
         try:
-            work()
+            counts = work()
         except Exception as exc:  # one failing job must not stop the rest
             self.end(name, outputs, key, exc)
         else:
-            self.end(name, outputs, key)
+            self.end(name, outputs, key, counts=counts)
 
     def begin(self, name: str, outputs: list[Path], inputs: list[Path], digest) -> str | None:
         """A unit's digest when it has work to do (its outputs' folders made); None when
@@ -371,8 +371,16 @@ class _Runner:
             return None
         return key
 
-    def end(self, name: str, outputs: list[Path], key, exc: BaseException | None = None):
-        """A unit's outcome: its outputs recorded under `key`, or its failure."""
+    def end(
+        self,
+        name: str,
+        outputs: list[Path],
+        key,
+        exc: BaseException | None = None,
+        counts: tuple[int, float] | None = None,
+    ):
+        """A unit's outcome: its outputs recorded under `key` (and its warp's `counts`,
+        voxels and seconds, added to the summary), or its failure."""
         if exc is None:
             try:
                 self.manifest.record(outputs, key, name)
@@ -380,6 +388,8 @@ class _Runner:
                 exc = record_exc
         if exc is None:
             self.summary.ok.append(name)
+            if counts is not None:
+                self.count(*counts)
         else:
             msg = _message(exc)
             self.summary.failed.append((name, msg))
@@ -409,7 +419,7 @@ class _Runner:
 
         def work():
             result = run_warp_job(job, device=self.device, read=self.read)
-            self.count(int(np.prod(result.output.shape)), result.stats.total_seconds)
+            return int(np.prod(result.output.shape)), result.stats.total_seconds
 
         inputs = [job.input] + ([job.like] if job.like else [])
         self.unit(job.name, job.outputs, inputs, digest, work)
@@ -472,7 +482,7 @@ class _Runner:
                 return key
 
             def work(n=n, ffd=ffd, outputs=outputs):
-                self.frame(anim, shared(), n, ffd, outputs)
+                return self.frame(anim, shared(), n, ffd, outputs)
 
             if self.scheduler is None:
                 self.unit(names[n], outputs, [anim.input], digest, work)
@@ -485,9 +495,11 @@ class _Runner:
         if anim.video_path() is not None:
             self.run_video(anim, frame_digests)
 
-    def frame(self, anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path]) -> None:
-        """Write frame `n` here (`write_frame`) and count its warp."""
-        self.count(*write_frame(anim, s, n, ffd, outputs, self.device))
+    def frame(
+        self, anim: AnimationJob, s: dict, n: int, ffd, outputs: list[Path]
+    ) -> tuple[int, float]:
+        """Write frame `n` here (`write_frame`): its warp's voxels and seconds."""
+        return write_frame(anim, s, n, ffd, outputs, self.device)
 
     def run_on_cluster(self, anim: AnimationJob, shared, names: list, pending: dict) -> None:
         """The frames `pending` (`n: (deformation, outputs, digest)`) as tasks on the
@@ -511,9 +523,7 @@ class _Runner:
                     hint="workers need the jobs file's directory at the same path "
                     "(a shared file system)",
                 )
-            if exc is None:
-                self.count(*result)
-            self.end(names[n], outputs, key, exc)
+            self.end(names[n], outputs, key, exc, counts=result)
 
         frames = [(n, ffd, outputs) for n, (ffd, outputs, _) in sorted(pending.items())]
         run_frames(client, anim, state, frames, self.device, done)

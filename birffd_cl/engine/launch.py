@@ -97,6 +97,14 @@ def host_buffer(rt: Runtime, array: np.ndarray, write: bool):
     return cl.Buffer(rt.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=array)
 
 
+def scratch_buffer(rt: Runtime, array: np.ndarray):
+    """A buffer over a C-contiguous host array that one kernel writes and the next reads."""
+    import pyopencl as cl
+
+    flags = cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR
+    return cl.Buffer(rt.context, flags, hostbuf=array)
+
+
 def constant_buffer(rt: Runtime, values: np.ndarray):
     import pyopencl as cl
 

@@ -109,7 +109,7 @@ def brick_copy(rt, src: np.ndarray, src_buf, log2=None):
     log2 = BRICK_LOG2 if log2 is None else log2
     nz, ny, nx, nc = src.shape
     dst = pool.empty((bricked_size((nz, ny, nx), log2) * nc,), src.dtype)
-    dst_buf = launch.host_buffer(rt, dst, write=True)
+    dst_buf = launch.scratch_buffer(rt, dst)  # written here, read by the warp
     elem = {1: "uchar", 2: "ushort", 4: "uint", 8: "ulong"}[src.dtype.itemsize]
     kernel = rt.kernel(
         "brick",
