@@ -235,3 +235,58 @@ def test_auto_layout_order3_and_bad_names():
     for backend in ("opencl", "numpy"):
         with pytest.raises(ValueError, match="input_layout"):
             warp(vol, ffd, input_layout="morton", backend=backend, **kw)
+
+
+def test_peak_working_bytes_holds_the_bricked_copy_and_the_staging_together(tmp_path, monkeypatch):
+    """Into a memory-mapped output the runner stages each slab; the bricked copy is live
+    during the same kernel, so the peak is their sum (the copy's size as allocated)."""
+    copies = []
+
+    def spy(*args, **kwargs):
+        made = real_copy(*args, **kwargs)
+        copies.append(made[0].nbytes)
+        return made
+
+    real_copy = layout.brick_copy
+    monkeypatch.setattr(layout, "brick_copy", spy)
+    vol = smooth_volume((24, 24, 24), seed=8).astype(np.float32)
+    out = np.lib.format.open_memmap(tmp_path / "out.npy", "w+", np.float32, vol.shape)
+    stats = WarpStats()
+    grid = Grid((24, 24, 24))
+    warp(vol, _rotated(24.0, 20.0), like=grid, input_layout="bricks", out=out, stats=stats)
+    assert stats.slabs == 1 and len(copies) == 1
+    assert stats.peak_working_bytes == copies[0] + out.nbytes
+    np.testing.assert_array_equal(
+        out, warp(vol, _rotated(24.0, 20.0), like=grid, input_layout="c")
+    )
+
+
+def test_dask_block_budget_counts_the_bricked_copy():
+    """A block task bricks its input region where "auto" would (the rotation filling its
+    grid): the region and its bricked copy are live at once, so a budget that holds the
+    region alone splits the block into z slabs, each within the budget with its copy; on
+    the numpy backend (no bricks) the same budget keeps the block whole."""
+    from birffd_cl.apps.dask_plan import _make_settings, _read_cost, plan_blocks
+
+    def settings(backend):
+        return _make_settings(
+            (24, 24, 24), "float32", _rotated(24.0, 20.0), spacing=None, origin=None,
+            backend=backend, device=None, order=1, mode="constant", cval=0.0, like=None,
+            output_shape=None, output_spacing=None, output_origin=None, output_dtype=None,
+        )  # fmt: skip
+
+    cl, ref = settings("opencl"), settings("numpy")
+    assert cl.input_layout == "bricks" and ref.input_layout == "c"
+    chunks = ((24,), (24,), (24,))
+    (whole,) = plan_blocks(ref, chunks)
+    box = tuple(int(v) for v in np.subtract(whole.read_hi, whole.read_lo)[::-1])
+    region = int(np.prod(box)) * 4
+    assert _read_cost(ref, whole) == region
+    assert _read_cost(cl, whole) == region + layout.bricked_size(box) * 4
+    budget = region + region // 4
+    (kept,) = plan_blocks(ref, chunks, budget)
+    assert not kept.parts
+    (split,) = plan_blocks(cl, chunks, budget)
+    assert len(split.parts) > 1
+    assert all(_read_cost(cl, p) <= budget for p in split.parts)
+    assert sum(p.shape[0] for p in split.parts) == 24

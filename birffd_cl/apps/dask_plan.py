@@ -12,10 +12,12 @@ tasks that run them are `birffd_cl.apps.distributed`'s. Nothing here needs Dask.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from ..core.grid import Grid
+from ..engine import layout
 from ..engine.launch import CUBIC_PAD
 from ..engine.spec import WarpSpec
 from ..engine.warp import REGION_SAMPLES, RegionFinder
@@ -54,6 +56,12 @@ class Settings:
     @property
     def out_dtype(self) -> str:
         return self.spec.out_dtype.str
+
+    @cached_property
+    def input_layout(self) -> str:
+        """The layout a block task's runner stores its input in: `"bricks"` where the
+        OpenCL runner's `"auto"` picks them (`layout.choose`), else `"c"`."""
+        return layout.choose(self.spec) if self.backend == "opencl" else "c"
 
 
 _FROM_SPEC = {
@@ -195,13 +203,19 @@ def _read_box(settings: Settings, lo, hi):
 
 
 def _read_cost(settings: Settings, plan: BlockPlan) -> int:
-    """Bytes a block task holds for its input: the region, plus order 3's filter buffers
-    (float64 on the numpy backend)."""
+    """Bytes a block task holds at once for its input: the region, plus order 3's filter
+    buffers (float64 on the numpy backend) or, where the runner bricks it, the bricked
+    copy (`layout.bricked_size` voxels, live with the region during the warp)."""
     if plan.read_lo is None:
         return 0
-    voxels = int(np.prod(np.subtract(plan.read_hi, plan.read_lo)))
-    per = np.dtype(settings.in_dtype).itemsize + (28 if settings.order == 3 else 0)
-    return voxels * per * settings.channels
+    box = np.subtract(plan.read_hi, plan.read_lo)
+    item = np.dtype(settings.in_dtype).itemsize
+    voxels = int(np.prod(box))
+    per = item + (28 if settings.order == 3 else 0)
+    bricked = 0
+    if settings.input_layout == "bricks":
+        bricked = layout.bricked_size(tuple(int(v) for v in box[::-1])) * item
+    return (voxels * per + bricked) * settings.channels
 
 
 def plan_blocks(settings: Settings, chunks, max_region_bytes: int | None = None) -> list[BlockPlan]:

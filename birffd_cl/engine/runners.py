@@ -225,6 +225,7 @@ class OpenCLRunner:
         src = np.ascontiguousarray(src)
         z_first = _first_xyz(first)[2]
         bricks = self.layout_for(spec) == "bricks"
+        working = 0 if direct else staging.nbytes  # live with the bricked copy, not after it
         with self.reported(rt, f"warping output planes {z_first}..{z_first + dst.shape[0] - 1}"):
             src_size = (
                 layout.bricked_size(src.shape[:3]) * src[0, 0, 0].size if bricks else src.size
@@ -240,7 +241,7 @@ class OpenCLRunner:
                     stats.details.get("brick_seconds", 0.0)
                     + (ev.profile.end - ev.profile.start) * 1e-9
                 )
-                stats.peak_working_bytes = max(stats.peak_working_bytes, copy.nbytes)
+                working += copy.nbytes
             stats.details["input_layout"] = "bricks" if bricks else "c"
             dst_buf = launch.host_buffer(rt, staging, write=True)
             block_buf = launch.constant_buffer(rt, kblock)
@@ -265,7 +266,7 @@ class OpenCLRunner:
             launch.sync_to_host(rt, dst_buf, staging)
         if not direct:
             dst[...] = staging if dst.dtype == staging.dtype else staging.astype(dst.dtype)
-        stats.peak_working_bytes = max(stats.peak_working_bytes, (0 if direct else staging.nbytes))
+        stats.peak_working_bytes = max(stats.peak_working_bytes, working)
 
 
 def make_runner(

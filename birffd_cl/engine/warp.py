@@ -94,6 +94,8 @@ class WarpStats:
     total_seconds: float = 0.0
     copied_input_bytes: int = 0
     peak_working_bytes: int = 0
+    """Most bytes a slab's OpenCL run held at once besides the output and the input block:
+    the output's staging plus the bricked input copy."""
     grid: Grid | None = None
     """The output grid of the last warp."""
     details: dict = field(default_factory=dict)
