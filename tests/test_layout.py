@@ -256,9 +256,7 @@ def test_peak_working_bytes_holds_the_bricked_copy_and_the_staging_together(tmp_
     warp(vol, _rotated(24.0, 20.0), like=grid, input_layout="bricks", out=out, stats=stats)
     assert stats.slabs == 1 and len(copies) == 1
     assert stats.peak_working_bytes == copies[0] + out.nbytes
-    np.testing.assert_array_equal(
-        out, warp(vol, _rotated(24.0, 20.0), like=grid, input_layout="c")
-    )
+    np.testing.assert_array_equal(out, warp(vol, _rotated(24.0, 20.0), like=grid, input_layout="c"))
 
 
 def test_dask_block_budget_counts_the_bricked_copy():
@@ -290,3 +288,23 @@ def test_dask_block_budget_counts_the_bricked_copy():
     assert len(split.parts) > 1
     assert all(_read_cost(cl, p) <= budget for p in split.parts)
     assert sum(p.shape[0] for p in split.parts) == 24
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_a_bad_input_layout_is_refused_first(backend):
+    """Checked at `warp()`'s entry, before the volume or the output (a wrong `out=`) is
+    looked at, naming the value and the allowed ones; the numpy backend accepts the three names and
+    reads C order (its float64 reference has no device copy), as `stats` says."""
+    vol = smooth_volume((12, 12, 12), seed=9).astype(np.float32)
+    ffd, grid = _rotated(12.0, 20.0), Grid((12, 12, 12))
+    wrong = np.empty((1, 1, 1), np.float32)
+    named = r"input_layout must be one of \('auto', 'c', 'bricks'\), got 'morton'"
+    with pytest.raises(ValueError, match=named):
+        warp(vol, ffd, like=grid, input_layout="morton", out=wrong, backend=backend)
+    with pytest.raises(ValueError, match=named):  # before the volume is read
+        warp(vol[0], ffd, like=grid, input_layout="morton", backend=backend)
+    if backend == "numpy":
+        stats = WarpStats()
+        bricks = warp(vol, ffd, like=grid, input_layout="bricks", backend="numpy", stats=stats)
+        assert stats.details["input_layout"] == "c"
+        np.testing.assert_array_equal(bricks, warp(vol, ffd, like=grid, backend="numpy"))

@@ -92,7 +92,8 @@ class NumpyRunner:
         return cubic_coefficients(source, np.float64, pad)
 
     def layout_for(self, spec: WarpSpec) -> str:
-        """The input layout of this spec: always C order."""
+        """The input layout of this spec: always C order (`input_layout` is accepted and
+        changes nothing here: the reference reads the float64 input as it is)."""
         return "c"
 
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:
@@ -102,6 +103,7 @@ class NumpyRunner:
         nz, ny, nx = dst.shape[:3]
         per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
         pad = CUBIC_PAD if spec.order == 3 else 0
+        stats.details["input_layout"] = "c"  # any `input_layout`: the reference has one
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
             values = reference.warp_planes(

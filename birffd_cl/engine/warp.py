@@ -350,9 +350,12 @@ def warp(
     allocated (pass `out=`, e.g. a `numpy.memmap`, to go beyond). Non-finite input
     voxels reach only the output voxels whose order 0/1 stencil reads them; order 3
     refuses non-finite input (docs/reliability.md). `input_layout` ("auto", "c",
-    "bricks"): how the OpenCL backend stores the input for orders 0 and 1 (`layout.py`;
-    "auto" bricks it for maps whose rows cross input rows); results are bitwise the same.
+    "bricks", checked first): how the OpenCL backend stores the input for orders 0 and 1
+    (`layout.py`; "auto" bricks it for maps whose rows cross input rows); results are
+    bitwise the same. Order 3 and the numpy backend (float64, no device copy) accept any
+    of the three and read C order; `stats.details["input_layout"]` is the layout used.
     """
+    layout.check_layout(input_layout)
     t_start = time.perf_counter()
     data, spec = _input_and_spec(
         "warp",
@@ -401,6 +404,7 @@ def run_warp(
 ) -> np.ndarray:
     """Run a `WarpSpec` over the input array `data` `(z, y, x[, c])` in slabs; returns the
     output (`out` if given). The one entry point of every whole-volume warp."""
+    layout.check_layout(input_layout)
     order, mode, out_dtype = spec.order, spec.mode, spec.out_dtype
     if order == 3 and backend == "numpy":
         check_finite(data)
