@@ -94,8 +94,32 @@ def test_ramp_mips_are_the_float64_map_at_the_samples(name):
     medians <= 1.1e-5, 99th percentiles <= 3.1e-5); a sample within that of a face may flip
     (its ray's extreme moves by up to a step times the ramp's slope): 0.3% of a view's rays
     at most, measured."""
+    defines = check_ramp_mips(name, cameras(name))
+    # one map at stage 0 and a deformation: the forms' path (raycast_forms.cl's RAY_FORMS)
+    assert defines["LATTICE0"] == 0 and defines["NO_DEFORM"] == 0
+    assert (defines["CHAIN"], defines["QUADRIC_AXIS"] >= 0) == {
+        "bend": (0, False),
+        "quadric": (0, True),
+        "chain": (1, True),
+    }[name]
+
+
+@pytest.mark.parametrize("name", ["quadric", "chain"])
+def test_ramp_mips_with_the_map_left_to_the_inliner(name, monkeypatch):
+    """RAY_MAP_INLINE 0 (for A/B timings; the marcher's build never sets it): the ray's
+    map through calls, held to the same float64 truth on a view along an axis and a
+    grazing one."""
+    real = rc.kernel_defines
+    monkeypatch.setattr(rc, "kernel_defines", lambda *a: {**real(*a), "RAY_MAP_INLINE": 0})
+    views = {k: v for k, v in cameras(name).items() if k in ("orbit", "along-x", "graze-2")}
+    assert check_ramp_mips(name, views)["RAY_MAP_INLINE"] == 0
+
+
+def check_ramp_mips(name: str, views: dict) -> dict:
+    """`test_ramp_mips_are_the_float64_map_at_the_samples`'s bounds on these views; the
+    marcher's defines."""
     defines = None
-    for label, (cam, size) in cameras(name).items():
+    for label, (cam, size) in views.items():
         for axis in range(3):
             for sign in (1.0, -1.0):
                 setup = rc.build_setup(
@@ -111,13 +135,7 @@ def test_ramp_mips_are_the_float64_map_at_the_samples(name):
                 err = np.abs(got[both] - expect[both])
                 assert np.quantile(err, 0.99) <= 6e-5, (where, np.sort(err)[-5:])
                 assert np.median(err) <= 2e-5, (where, np.median(err))
-    # one map at stage 0 and a deformation: the forms' path (raycast_forms.cl's RAY_FORMS)
-    assert defines["LATTICE0"] == 0 and defines["NO_DEFORM"] == 0
-    assert (defines["CHAIN"], defines["QUADRIC_AXIS"] >= 0) == {
-        "bend": (0, False),
-        "quadric": (0, True),
-        "chain": (1, True),
-    }[name]
+    return defines
 
 
 @pytest.mark.parametrize("name", MAPS)

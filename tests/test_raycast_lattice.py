@@ -95,10 +95,11 @@ def boundary_planes(setup) -> list[np.ndarray]:
     return planes
 
 
-def probe(setup, o, d, skip: int = 0, u=None):
-    """(f, ok) of the kernel at every sample k = 0 .. WIDTH - 1 of the rays (o, d)."""
+def probe(setup, o, d, skip: int = 0, u=None, toggles=None):
+    """(f, ok) of the kernel at every sample k = 0 .. WIDTH - 1 of the rays (o, d), built
+    with the marcher's defines and `toggles` over them."""
     rt = opencl.get_runtime()
-    defines = rc.kernel_defines(setup, np.float32)
+    defines = {**rc.kernel_defines(setup, np.float32), **(toggles or {})}
     kernel = rt.kernel("raycast_probe", "ray_probe", defines)
     n = len(o)
     u = np.zeros(n) if u is None else u
@@ -148,8 +149,8 @@ def setup_of(name):
 TOL = PARAM_ERROR_BOUND * max(GRID.shape)
 
 
-def check(setup, o, d, skip=0, u=None):
-    f, ok = probe(setup, o, d, skip, u)
+def check(setup, o, d, skip=0, u=None, toggles=None):
+    f, ok = probe(setup, o, d, skip, u, toggles)
     rf, rok = reference(setup, o, d, u)
     mapped = ~np.isnan(ok)
     got = ok[mapped] > 0
@@ -266,3 +267,28 @@ def test_rays_along_the_quadric_u_faces(tilt):
     u = rng.uniform(0.0, 1.0, len(o))
     check(setup, o, d, 0b0110110, u)  # jittered, chunks skipped
     assert err.size > 0
+
+
+@pytest.mark.parametrize(
+    "name, toggles",
+    [
+        ("plane", {"LATTICE_HINT": 0}),
+        ("column", {"LATTICE_HINT": 0}),
+        ("column", {"LAT_U_QUADRATIC": 0}),
+        ("apex", {"LAT_U_QUADRATIC": 0}),
+        ("column", {"RAY_MAP_INLINE": 0}),
+    ],
+    ids=lambda v: v if isinstance(v, str) else ",".join(f"{k}={x}" for k, x in v.items()),
+)
+def test_the_ablation_builds_match_the_float64_map(name, toggles):
+    """The toggles the marcher's build never sets (A/B timings): each chunk searched
+    (LATTICE_HINT 0), a column cell's u from its six forms per chunk (LAT_U_QUADRATIC 0),
+    the map left to the compiler's inliner (RAY_MAP_INLINE 0) map the samples as the float64
+    map does, jittered and across skipped chunks too, to the same bound."""
+    setup = setup_of(name)
+    rng = np.random.default_rng(4)
+    fam = rays(setup, rng)
+    o = np.concatenate([fam["many"][0], fam["quadric"][0], fam["grazing"][0]])
+    d = np.concatenate([fam["many"][1], fam["quadric"][1], fam["grazing"][1]])
+    check(setup, o, d, toggles=toggles)
+    check(setup, o, d, 0b0110110, rng.uniform(0.0, 1.0, len(o)), toggles)
