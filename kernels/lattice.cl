@@ -17,8 +17,9 @@
 //
 // The row kernel's lattice stage 0 (lat_row_*, lattice_line.cl) is built where LATTICE0 (stage
 // 0's kind, a lattice: warp.cl's define, absent in the points program) is set, with
-// LAT0_L, LAT0_M, LAT0_N (its cells); LAT_HOT (the attribute of its per-chunk helpers,
-// always_inline; empty: the compiler decides, for A/B timings).
+// LAT0_L, LAT0_M, LAT0_N (its cells); LAT_HOT (the attribute of its per-chunk helpers and
+// of the ray marcher's hot ones, always_inline; empty: the compiler decides, for A/B
+// timings).
 //
 // Defines, shared with the host, which passes them to every build (birffd_cl/engine/
 // opencl.py, shared_defines; the fallbacks below carry the same values): the stage kinds
@@ -39,13 +40,15 @@
 #define REST_BLOCK 32
 #endif
 
-// The per-chunk helpers are inlined (PoCL leaves them calls otherwise, the lanes passed
-// through memory); -DLAT_HOT= (empty) leaves that to the compiler, for A/B timings.
+// The per-chunk helpers (and the marcher's, raycast_lanes.cl and raycast.cl) are inlined
+// (PoCL leaves them calls otherwise, the lanes passed through memory); -DLAT_HOT= (empty)
+// leaves that to the compiler, for A/B timings.
 #ifndef LAT_HOT
 #define LAT_HOT __attribute__((always_inline))
 #endif
 
-// any and all of a lane mask (-1 / 0) as plain operations (PoCL's are calls).
+// any and all of a lane mask (-1 / 0) as plain operations (PoCL's are calls; the marcher's
+// too).
 LAT_HOT inline int lat_any8(int8 m)
 {
     int4 h = m.lo | m.hi;

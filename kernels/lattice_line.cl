@@ -192,11 +192,12 @@ LAT_HOT inline float8 lat_row_u_kept(const lat_row_u *w, float8 x)
     float8 dx = x - w->wc;
     return (w->nq.x + dx * (w->nq.y + dx * w->nq.z))
            / (w->dq.x + dx * (w->dq.y + dx * w->dq.z));
-#endif
+#else
     float8 p = lat_form_at(w->p, x), q = lat_form_at(w->q, x);
     float8 nn = p * lat_form_at(w->a0, x) + q * lat_form_at(w->b0, x);
     float8 mm = p * lat_form_at(w->a1, x) + q * lat_form_at(w->b1, x);
     return nn / (nn + mm);
+#endif
 }
 
 #if LAT_U_QUADRATIC

@@ -1,6 +1,6 @@
 // Ray-marched render of a volume through the closed-form inverse, one pixel per work-item.
-// Concatenated after types.cl, closed_form.cl, interpolation.cl, lattice.cl, lattice_line.cl,
-// warp.cl,
+// Concatenated after types.cl, closed_form.cl, brick.cl, interpolation.cl, lattice.cl,
+// lattice_line.cl, warp.cl (program "raycast", engine/opencl.py's PROGRAM_FILES),
 // raycast_lattice.cl, raycast_lanes.cl (the unshaded composite and the sampler on 8
 // samples at once) and raycast_forms.cl (the ray's clip, one map's stage 0 on per-ray
 // forms); warp.cl's map_point / input_index and chain_to_index_v undo the deformation per
@@ -87,7 +87,7 @@
 #define RAY_MAP_INLINE 1
 #endif
 #if RAY_MAP_INLINE
-#define RAY_MAP_HOT HOT_INLINE
+#define RAY_MAP_HOT LAT_HOT inline
 #define RAY_MAP_COLD inline __attribute__((noinline))
 #else
 #define RAY_MAP_HOT inline
@@ -465,8 +465,8 @@ inline int floor_clamp(float q, int hi)
 // blocks b - (D - 1) .. b + (D - 1) are all empty, so is every point of their box (a point
 // off the grid has the empty status of the edge block it clamps to, which lies in that
 // range too).
-HOT_INLINE int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
-                          float step, float u, int k0)
+LAT_HOT inline int skip_block(global const uchar *focc, int4 dims, float3 lo, float3 o, float3 d,
+                              float step, float u, int k0)
 {
     const float edge = (float)(1 << SKIP_BLOCK_SHIFT);
     float3 x = o + (((float)k0 + u) * step) * d;
@@ -574,7 +574,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
 #else
         int8 busy = ok;
 #endif
-        if (!any_v(busy)) {
+        if (!lat_any8(busy)) {
 #if LANE_COMPOSITE
             COMPOSITE_PENDING();
             if (early)
@@ -594,7 +594,7 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
         floatV val = sample_march_v(src, &v.g, fx + (float)INPUT_PAD, fy + (float)INPUT_PAD,
                                     fz + (float)INPUT_PAD);
 #if RENDER_MODE == RENDER_LABELS
-        if (!any_v(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
+        if (!lat_any8(ok & visible_v(&tf, val))) {  // all transparent: as the lane loop, unlit
             samples += count;
             continue;
         }

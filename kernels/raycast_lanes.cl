@@ -3,22 +3,22 @@
 // the transfer table read on the lanes and front-to-back compositing by a prefix product of
 // the lanes' transparencies (a log-step scan) in place of raycast.cl's sample-by-sample
 // loop; and the march's trilinear sampler from pair gathers (sample_march_v). Concatenated
-// after interpolation.cl (floatV, indexV, the plain-operation lane helpers) and before
-// raycast.cl, which calls them; the same sums as raycast.cl's `lookup` and `sample_step` up
+// after interpolation.cl (floatV, indexV, the plain-operation lane helpers) and lattice.cl
+// (LAT_HOT, lat_any8) and before raycast.cl, which calls them; the same sums as raycast.cl's `lookup` and `sample_step` up
 // to float32 rounding (the opacity kept as its complement, the transmittance). Uses
 // interpolation.cl's ORDER and CUBIC_PAIRS (AVX-512 pair gathers of float32 input).
 
 #define ONES_V ((floatV)(1.0f))
-// Inlined wherever called: PoCL's inliner left the march's hot helpers as calls in the
-// kernel's loop (A/B, the smooth 256^3 bend at 512^2: 1.1-1.2x faster inlined).
-#define HOT_INLINE inline __attribute__((always_inline))
+// The march's hot helpers are LAT_HOT (lattice.cl's always_inline), inlined wherever
+// called: PoCL's inliner left them as calls in the kernel's loop (A/B, the smooth 256^3
+// bend at 512^2: 1.1-1.2x faster inlined).
 
 // raycast.cl's `lookup` (composite table) on 8 lanes: RGBA c[0..3] blended between the two
 // table entries around (value - lo) * scale, clamped to [0, size - 1], NaN read as 0 (numpy's
 // table_lookup). Each lane's entries are two float4 loads, then transposed (A/B: 1.03-1.26x
 // faster than four 64-bit gathers of channel pairs).
-HOT_INLINE void lookup_v(global const float4 *table, float lo, float scale, int size,
-                         floatV value, floatV *c)
+LAT_HOT inline void lookup_v(global const float4 *table, float lo, float scale, int size,
+                             floatV value, floatV *c)
 {
     floatV u = (value - lo) * scale;
     const float top = (float)(size - 1);
@@ -38,14 +38,6 @@ HOT_INLINE void lookup_v(global const float4 *table, float lo, float scale, int 
     c[1] = (floatV)(e[0].y, e[1].y, e[2].y, e[3].y, e[4].y, e[5].y, e[6].y, e[7].y);
     c[2] = (floatV)(e[0].z, e[1].z, e[2].z, e[3].z, e[4].z, e[5].z, e[6].z, e[7].z);
     c[3] = (floatV)(e[0].w, e[1].w, e[2].w, e[3].w, e[4].w, e[5].w, e[6].w, e[7].w);
-}
-
-// any(m) of a lane mask (-1 / 0) as plain operations (PoCL's any is a call).
-inline int any_v(int8 m)
-{
-    int4 h = m.lo | m.hi;
-    int2 q = h.lo | h.hi;
-    return (q.x | q.y) < 0;
 }
 
 inline float sum_v(floatV v)
@@ -78,9 +70,9 @@ inline float lane_of(floatV v, int l)
 // opacity reaches ert_alpha (*early; later lanes add nothing); *hit_t is set (where still
 // infinite) at the first lane where it reaches 1/2 or ends. Returns how many lanes were
 // marched (`count`, or one past the last).
-HOT_INLINE int composite_v(global const float4 *table, float lo, float scale, int size,
-                           floatV val, floatV tv, int8 ok, int count, float ert_alpha,
-                           floatV *rgb, float *trans, float *hit_t, uint *early)
+LAT_HOT inline int composite_v(global const float4 *table, float lo, float scale, int size,
+                               floatV val, floatV tv, int8 ok, int count, float ert_alpha,
+                               floatV *rgb, float *trans, float *hit_t, uint *early)
 {
     floatV c[4];
     lookup_v(table, lo, scale, size, val, c);
@@ -95,7 +87,7 @@ HOT_INLINE int composite_v(global const float4 *table, float lo, float scale, in
     int8 live = ok && lane < count;
     int8 ends = live && opacity >= ert_alpha;
     int n = count;
-    if (any_v(ends)) {
+    if (lat_any8(ends)) {
         int l = first_lane(ends);
         n = l + 1;
         *early = 1;
@@ -126,9 +118,9 @@ typedef struct {
 
 // composite_v of the pending chunk *p, if there is one (returns its lanes marched, or 0);
 // then there is none.
-HOT_INLINE int composite_pending(lane_chunk *p, global const float4 *table, float lo,
-                                 float scale, int size, float ert_alpha, floatV *rgb,
-                                 float *trans, float *hit_t, uint *early)
+LAT_HOT inline int composite_pending(lane_chunk *p, global const float4 *table, float lo,
+                                     float scale, int size, float ert_alpha, floatV *rgb,
+                                     float *trans, float *hit_t, uint *early)
 {
     int n = p->count ? composite_v(table, lo, scale, size, p->val, p->tv, p->ok, p->count,
                                    ert_alpha, rgb, trans, hit_t, early)
@@ -143,8 +135,8 @@ HOT_INLINE int composite_pending(lane_chunk *p, global const float4 *table, floa
 // sample_linear_v; nearest in plain operations; an input one voxel wide, and order 3, as
 // SAMPLE_V.
 #if CUBIC_PAIRS && ORDER == 1
-HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
-                                 floatV fy, floatV fz)
+LAT_HOT inline floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                                     floatV fy, floatV fz)
 {
     if (g->full.x < 2)
         return sample_linear_v(src, g, fx, fy, fz);
@@ -171,8 +163,8 @@ HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g,
 #elif ORDER == 0
 // Nearest: sample_nearest_v's taps (the nearest voxel, clamped to the volume) in plain
 // operations (PoCL's vector floor and clamp are calls; A/B, the frog's labels: faster).
-HOT_INLINE floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
-                                 floatV fy, floatV fz)
+LAT_HOT inline floatV sample_march_v(global const SRC_T *src, const src_geometry *g, floatV fx,
+                                     floatV fy, floatV fz)
 {
     int8 ix = clamp_v(floor_int_v(fx + 0.5f), g->full.x - 1);
     int8 iy = clamp_v(floor_int_v(fy + 0.5f), g->full.y - 1);

@@ -1,6 +1,6 @@
 // The ray marcher's lattice stage 0 along a ray. Concatenated after types.cl, closed_form.cl,
-// interpolation.cl, lattice.cl, lattice_line.cl (lat_row_*) and warp.cl (lattice0_row_v), before raycast.cl,
-// whose to_input_hint_v calls it with the ray's state (ray_hint). Same defines as raycast.cl
+// brick.cl, interpolation.cl, lattice.cl, lattice_line.cl (lat_row_*) and warp.cl
+// (lattice0_row_v), before raycast.cl, whose to_input_hint_v calls it with the ray's state (ray_hint). Same defines as raycast.cl
 // (NO_DEFORM, and warp.cl's LATTICE0, LAT0_L, LAT0_M, LAT0_N), and LATTICE_HINT: how a ray
 // finds its samples' cells,
 //   0  lattice0_v's search at every chunk of 8 samples (to_input_hint_v);
@@ -11,7 +11,8 @@
 // A ray's slab crossings are found once, in closed form, from its first sample; between
 // crossings a chunk's planar parameters are one multiply-add per form and the ratio, and a
 // chunk across a crossing takes each lane's slab from the crossings; a column lattice's
-// quadric u is the kept cell's six line forms, the cell walked up or down the column where
+// quadric u is the kept cell's two quadratics in the sample index (LAT_U_QUADRATIC, made
+// from its six line forms once per cell), the cell walked up or down the column where
 // a lane leaves it (u is monotone along a column), the ray's first cell along the column
 // guessed from its first sample's rest-box u. A sample within float32 rounding of a slab
 // plane may take either slab (the two slabs' parameters agree on it: the lattice is C0),

@@ -1,6 +1,7 @@
 // Warp a volume through the closed-form inverse, one output voxel or one output row per
-// work-item, and the Jacobian-determinant map. Concatenated after closed_form.cl and
-// interpolation.cl. Mirrored by birffd_cl/reference.py and birffd_cl/warpmap.py.
+// work-item, and the Jacobian-determinant map. Concatenated after types.cl, closed_form.cl,
+// brick.cl, interpolation.cl, lattice.cl and lattice_line.cl (engine/opencl.py's
+// PROGRAM_FILES). Mirrored by birffd_cl/engine/reference.py and birffd_cl/engine/warpmap.py.
 //
 // The constant buffer holds a header of STAGE_HEADER floats per stage (kind, L, M, N, offset
 // of the stage's cell blocks, identity outside its cube, rest cells follow (lattice.cl),
@@ -426,7 +427,7 @@ inline int8 lattice0_v(constant const float *blk, floatV x, floatV y, floatV z, 
 
 // The same along a line `ln` (a row of the row kernel, a ray of the marcher) whose lanes are
 // at its indices w (columns x0 .. x0 + count - 1 of the launch; points x, y, z): the
-// lattice's line forms (lattice.cl, lat_row_inverse).
+// lattice's line forms (lattice_line.cl, lat_row_inverse).
 LAT_HOT inline int8 lattice0_row_v(constant const float *blk, lat_row *r, const lat_line *ln, int x0,
                            int count, floatV w, floatV x, floatV y, floatV z, float3 first_n,
                            floatV *s, floatV *t, floatV *u, int8 *ok)

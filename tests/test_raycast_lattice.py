@@ -1,5 +1,5 @@
 """A lattice stage 0 along rays: the marcher's line forms (raycast_lattice.cl, LATTICE_HINT
-2) against the float64 map at the same sample points.
+1, the default) against the float64 map at the same sample points.
 
 Truth: `WarpMap.params`, the float64 numpy mirror of the per-sample map (slab counting and
 the column search of `stages.Stage`), at each sample's point `o + t_k d` computed in
