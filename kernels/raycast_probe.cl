@@ -4,15 +4,31 @@
 // raycast program's files, with its defines (program "raycast_probe", engine/opencl.py).
 //
 // Ray r starts at rays[2 r].xyz, direction rays[2 r + 1].xyz, step rays[2 r].w, jitter u
-// rays[2 r + 1].w; its samples t_k = (k + u) step run over ks[r], at most `width` (a
-// multiple of 8) of them. Chunk j of 8 samples (k0 = ks.x + 8 j) is skipped where bit
-// j % 32 of `skip` is set, as empty-space skipping jumps over it. Plane a of `out` (a = 0,
-// 1, 2: the input index f's x, y, z; 3: 1 where the sample samples the input, else 0) holds
-// sample k of ray r at a * n_rays * width + r * width + k - ks.x (NaN where skipped; past
-// ks.y: what the lanes there map).
+// rays[2 r + 1].w; its samples t_k = (k + u) step run over ks[r], at most `width` of them.
+// Chunk j (the j-th step of the loop, from k0 = ks.x) is jumped over where bit j % 32 of
+// `skip` is set, as empty-space skipping jumps to a block's exit: the next chunk starts
+// `jump` samples later (any jump >= 1, so chunks start off the multiples of 8 after ks.x
+// as the marcher's do), else it maps 8 samples and the next starts 8 later. Plane a of
+// `out` (a = 0, 1, 2: the input index f's x, y, z; 3: 1 where the sample samples the input,
+// else 0) holds sample k of ray r at a * n_rays * width + r * width + k - ks.x (NaN where
+// jumped over; past ks.y: what the lanes there map; nothing past `width`).
+
+// The first n (<= 8) lanes of v at p.
+inline void store_lanes(global float *p, floatV v, int n)
+{
+    if (n >= VW) {
+        vstore8(v, 0, p);
+        return;
+    }
+    float lanes[VW];
+    vstore8(v, 0, lanes);
+    for (int l = 0; l < n; ++l)
+        p[l] = lanes[l];
+}
+
 kernel void ray_probe(constant const float *blk, int4 src_full, float4 n_in,
-                      global const float4 *rays, global const int2 *ks, uint skip, int width,
-                      global float *out)
+                      global const float4 *rays, global const int2 *ks, uint skip, int jump,
+                      int width, global float *out)
 {
     int r = get_global_id(0);
     size_t plane = get_global_size(0) * (size_t)width;
@@ -26,11 +42,14 @@ kernel void ray_probe(constant const float *blk, int4 src_full, float4 n_in,
     ray_hint hint;
     ray_hint_init(&hint, blk, n_in.xyz, o, d, step, u, k);
     global float *row = out + (size_t)r * width;
-    for (int k0 = k.x, j = 0; k0 <= k.y && k0 - k.x < width; k0 += VW, ++j) {
+    for (int k0 = k.x, j = 0; k0 <= k.y && k0 - k.x < width; ++j) {
         size_t at = k0 - k.x;
+        int room = width - (int)at;
         if ((skip >> (j % 32)) & 1u) {
             for (int a = 0; a < 4; ++a)
-                vstore8((floatV)(NAN), 0, row + a * plane + at);
+                for (int l = 0; l < min(jump, room); ++l)
+                    row[a * plane + at + l] = NAN;
+            k0 += jump;
             continue;
         }
         int count = min(VW, k.y - k0 + 1);
@@ -39,9 +58,10 @@ kernel void ray_probe(constant const float *blk, int4 src_full, float4 n_in,
         floatV fx, fy, fz;
         int8 ok = to_input_hint_v(&v, o.x + tv * d.x, o.y + tv * d.y, o.z + tv * d.z,
                                   convert_int8(LANE_INDEX) < count, &fx, &fy, &fz, &hint);
-        vstore8(fx, 0, row + at);
-        vstore8(fy, 0, row + plane + at);
-        vstore8(fz, 0, row + 2 * plane + at);
-        vstore8(select((floatV)(0.0f), (floatV)(1.0f), ok), 0, row + 3 * plane + at);
+        store_lanes(row + at, fx, room);
+        store_lanes(row + plane + at, fy, room);
+        store_lanes(row + 2 * plane + at, fz, room);
+        store_lanes(row + 3 * plane + at, select((floatV)(0.0f), (floatV)(1.0f), ok), room);
+        k0 += VW;
     }
 }

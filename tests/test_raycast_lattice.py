@@ -24,7 +24,7 @@ from birffd_cl.engine.warp import PARAM_ERROR_BOUND
 from tests.test_lattice_cells import HI, LO, bumped_column, radial_column, tilted_planes
 
 GRID = Grid((48, 44, 40), (1, 1, 1), (0.5, 0.5, 0.5))  # its world box is (LO, HI)
-WIDTH = 160  # samples per ray (a multiple of 8: ray_probe stores whole chunks)
+WIDTH = 160  # samples per ray
 STEP = 0.5
 
 
@@ -95,9 +95,10 @@ def boundary_planes(setup) -> list[np.ndarray]:
     return planes
 
 
-def probe(setup, o, d, skip: int = 0, u=None, toggles=None):
-    """(f, ok) of the kernel at every sample k = 0 .. WIDTH - 1 of the rays (o, d), built
-    with the marcher's defines and `toggles` over them."""
+def probe(setup, o, d, skip: int = 0, u=None, toggles=None, jump: int = 8):
+    """(f, ok) of the kernel at every sample k = 0 .. WIDTH - 1 of the rays (o, d) (NaN
+    where the loop's step j jumps `jump` samples, bit j of `skip`), built with the marcher's
+    defines and `toggles` over them."""
     rt = opencl.get_runtime()
     defines = {**rc.kernel_defines(setup, np.float32), **(toggles or {})}
     kernel = rt.kernel("raycast_probe", "ray_probe", defines)
@@ -114,7 +115,10 @@ def probe(setup, o, d, skip: int = 0, u=None, toggles=None):
     out_buf = launch.host_buffer(rt, out, write=True)
     full = np.array([*setup.data.shape[::-1], 0], np.int32)
     n_in = np.array([*setup.n_in, 0], np.float32)
-    kernel(rt.queue, (n,), None, blk, full, n_in, *bufs, np.uint32(skip), np.int32(WIDTH), out_buf)
+    kernel(
+        rt.queue, (n,), None, blk, full, n_in, *bufs, np.uint32(skip), np.int32(jump),
+        np.int32(WIDTH), out_buf,
+    )  # fmt: skip
     launch.sync_to_host(rt, out_buf, out)
     return np.moveaxis(out[:3], 0, -1), out[3]
 
@@ -149,8 +153,8 @@ def setup_of(name):
 TOL = PARAM_ERROR_BOUND * max(GRID.shape)
 
 
-def check(setup, o, d, skip=0, u=None, toggles=None):
-    f, ok = probe(setup, o, d, skip, u, toggles)
+def check(setup, o, d, skip=0, u=None, toggles=None, jump=8):
+    f, ok = probe(setup, o, d, skip, u, toggles, jump)
     rf, rok = reference(setup, o, d, u)
     mapped = ~np.isnan(ok)
     got = ok[mapped] > 0
@@ -183,6 +187,14 @@ def test_ray_forms_over_skipped_chunks(name):
     u = rng.uniform(0.0, 1.0, len(o))
     for skip in (0b0110110, 0b1011, 0x55555555):
         check(setup, o, d, skip, u)
+    # jumps of any length, as the marcher's to a block's exit: the chunks after one start
+    # off the multiples of 8 from the ray's first sample, the next crossing mid-chunk
+    for jump in (1, 5, 13, 27):
+        mapped = ~np.isnan(probe(setup, o, d, 0b0110, u, jump=jump)[1])  # steps 1, 2 jump
+        assert np.all(mapped[:, :8]) and not np.any(mapped[:, 8 : 8 + 2 * jump])
+        assert np.all(mapped[:, 8 + 2 * jump :])
+        check(setup, o, d, 0b0110110, u, jump=jump)
+        check(setup, o, d, 0x55555555, u, jump=jump)
 
 
 def sample_cells(setup, o, d) -> np.ndarray:
