@@ -92,7 +92,8 @@ class NumpyRunner:
         return cubic_coefficients(source, np.float64, pad)
 
     def layout_for(self, spec: WarpSpec) -> str:
-        """The input layout of this spec: always C order."""
+        """The input layout of this spec: always C order (`input_layout` is accepted and
+        changes nothing here: the reference reads the float64 input as it is)."""
         return "c"
 
     def run(self, spec: WarpSpec, src, offset, full, dst, first, stats) -> None:
@@ -102,6 +103,7 @@ class NumpyRunner:
         nz, ny, nx = dst.shape[:3]
         per_chunk = max(1, NUMPY_CHUNK_POINTS // (ny * nx))
         pad = CUBIC_PAD if spec.order == 3 else 0
+        stats.details["input_layout"] = "c"  # any `input_layout`: the reference has one
         for z0 in range(0, nz, per_chunk):
             z1 = min(nz, z0 + per_chunk)
             values = reference.warp_planes(
@@ -225,6 +227,7 @@ class OpenCLRunner:
         src = np.ascontiguousarray(src)
         z_first = _first_xyz(first)[2]
         bricks = self.layout_for(spec) == "bricks"
+        working = 0 if direct else staging.nbytes  # live with the bricked copy, not after it
         with self.reported(rt, f"warping output planes {z_first}..{z_first + dst.shape[0] - 1}"):
             src_size = (
                 layout.bricked_size(src.shape[:3]) * src[0, 0, 0].size if bricks else src.size
@@ -240,7 +243,7 @@ class OpenCLRunner:
                     stats.details.get("brick_seconds", 0.0)
                     + (ev.profile.end - ev.profile.start) * 1e-9
                 )
-                stats.peak_working_bytes = max(stats.peak_working_bytes, copy.nbytes)
+                working += copy.nbytes
             stats.details["input_layout"] = "bricks" if bricks else "c"
             dst_buf = launch.host_buffer(rt, staging, write=True)
             block_buf = launch.constant_buffer(rt, kblock)
@@ -265,7 +268,7 @@ class OpenCLRunner:
             launch.sync_to_host(rt, dst_buf, staging)
         if not direct:
             dst[...] = staging if dst.dtype == staging.dtype else staging.astype(dst.dtype)
-        stats.peak_working_bytes = max(stats.peak_working_bytes, (0 if direct else staging.nbytes))
+        stats.peak_working_bytes = max(stats.peak_working_bytes, working)
 
 
 def make_runner(
