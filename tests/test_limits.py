@@ -120,7 +120,16 @@ def test_quick_bench_reports_order_ratio():
         sec = entry["seconds"]
         assert entry["x_order1"] == pytest.approx(sec["wall"]["1"] / sec["wall"]["3"])
         assert entry["x_order1_cpu"] == pytest.approx(sec["cpu"]["1"] / sec["cpu"]["3"])
+        # each run's prefilter is part of its warp, so the medians keep that order
+        assert 0 < entry["prefilter_s"] <= sec["wall"]["3"]
+        assert entry["x_order1_free_prefilter"] == pytest.approx(
+            sec["wall"]["1"] / (sec["wall"]["3"] - entry["prefilter_s"])
+        )
+        assert entry["prefilter_budget_s"] == pytest.approx(
+            2 * sec["wall"]["1"] - sec["wall"]["3"] + entry["prefilter_s"]
+        )
     assert sum("order 3 / order 1" in ln for ln in lines) == 3
+    assert sum("order 3 = prefilter" in ln for ln in lines) == 3
     json.dumps(res["order_ratio"])  # goes into the results file
 
 

@@ -19,6 +19,7 @@ Tolerance (float32 kernels vs float64 reference), derived, not tuned:
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 import pytest
@@ -441,6 +442,22 @@ def test_slabs_equal_one_pass(order):
         np.testing.assert_array_equal(slabbed, one)
     ref_one = warp(vol, ffd, backend="numpy", **kw)
     np.testing.assert_array_equal(warp(vol, ffd, backend="numpy", slab_depth=5, **kw), ref_one)
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_stats_hold_the_prefilter_time_of_order_3(backend):
+    """Order 3 records its prefilter's wall time (the benchmark splits order 3 by it);
+    orders 0 and 1 have none to record."""
+    ffd = NETS["111"]
+    vol = smooth_volume(SHAPE, seed=9).astype(np.float32)
+    kw = dict(output_shape=(12, 11, 10), backend=backend, **place(ffd))
+    stats = WarpStats()
+    t = time.perf_counter()
+    warp(vol, ffd, order=3, stats=stats, **kw)
+    assert 0 < stats.details["prefilter_seconds"] <= time.perf_counter() - t
+    stats = WarpStats()
+    warp(vol, ffd, order=1, stats=stats, **kw)
+    assert "prefilter_seconds" not in stats.details
 
 
 def test_memory_limit_slabs_and_memmap(tmp_path):

@@ -253,28 +253,50 @@ ORDER_ROUNDS = 7
 """Interleaved order 1 / order 3 pairs `order_ratio` times per net (2 in a quick bench)."""
 
 
+def _keeping_prefilter(job: Callable, seconds: list) -> Callable:
+    """`job` (a `run_opencl` run) appending each run's prefilter wall time to `seconds`."""
+
+    def run(first=False):
+        result = job(first)
+        seconds.append(job.stats.details["prefilter_seconds"])
+        return result
+
+    return run
+
+
 def order_ratio(run, case: Case) -> dict:
     """Order 3 against order 1 end to end (`warp()`, float32, row variant) for the case's
     net, `tilted_net` and the identity (`run` a `suite._Run`): after a warm-up, order 1 and
     3 alternate `ORDER_ROUNDS` times; the ratio of the medians, of wall time and of the
     process's CPU time (which other jobs' load disturbs less). Order 3 filters afresh
     each time, as one warp does; "3c" beside it takes the coefficients of its earlier runs
-    from `engine.coeff_cache`, as frames of one input do (`x_order1_cached`). Prints one
-    line per net."""
+    from `engine.coeff_cache`, as frames of one input do (`x_order1_cached`). Order 3
+    is split into its prefilter (`WarpStats.details["prefilter_seconds"]`, median of
+    the timed runs) and the rest (the cubic stencil, the map, the host), which bounds the
+    ratio a faster prefilter could reach (`x_order1_free_prefilter`) and gives the
+    prefilter time 0.5x would need (`prefilter_budget_s`). Prints two lines per net."""
     nets = {case.net: case.ffd, "tilted": tilted_net(case), "identity": identity_net(case)}
     rounds = 2 if run.quick else ORDER_ROUNDS
     rec = {"net": case.net, "size": case.size, "load_before": os.getloadavg(), "nets": {}}
     for name, ffd in nets.items():
         jobs = {o: run_opencl(case, int(o), "float32", "row", deformation=ffd) for o in ("1", "3")}
         jobs["3c"] = run_opencl(case, 3, "float32", "row", deformation=ffd, cached=True)
+        prefilter: list[float] = []
+        jobs["3"] = _keeping_prefilter(jobs["3"], prefilter)
         med = interleaved(jobs, rounds)
+        t1, t3 = med["wall"]["1"], med["wall"]["3"]
+        tp = statistics.median(prefilter[1:])  # the timed runs' (not the warm-up's)
         entry = {
             "seconds": med,
-            "x_order1": med["wall"]["1"] / med["wall"]["3"],
+            "x_order1": t1 / t3,
             "x_order1_cpu": med["cpu"]["1"] / med["cpu"]["3"],
-            "order3_mvox_s": case.n_out / med["wall"]["3"] / 1e6,
-            "x_order1_cached": med["wall"]["1"] / med["wall"]["3c"],
+            "order3_mvox_s": case.n_out / t3 / 1e6,
+            "x_order1_cached": t1 / med["wall"]["3c"],
             "x_order1_cached_cpu": med["cpu"]["1"] / med["cpu"]["3c"],
+            "prefilter_s": tp,
+            "prefilter_fraction": tp / t3,
+            "x_order1_free_prefilter": t1 / (t3 - tp),
+            "prefilter_budget_s": 2 * t1 - (t3 - tp),
         }
         rec["nets"][name] = entry
         run.out(
@@ -283,6 +305,13 @@ def order_ratio(run, case: Case) -> dict:
             f"{entry['order3_mvox_s']:.0f} Mvoxel/s; coefficients cached "
             f"{entry['x_order1_cached']:.2f}x, cpu {entry['x_order1_cached_cpu']:.2f}x; "
             f"load average {os.getloadavg()[0]:.2f})"
+        )
+        budget = entry["prefilter_budget_s"]
+        run.out(
+            f"#   order 3 = prefilter {tp * 1e3:.1f} ms ({entry['prefilter_fraction']:.0%}) + "
+            f"the rest {(t3 - tp) * 1e3:.1f} ms; with a free prefilter "
+            f"{entry['x_order1_free_prefilter']:.2f}x; 0.5x needs a prefilter of "
+            + (f"{budget * 1e3:.1f} ms" if budget > 0 else "less than nothing")
         )
     rec["load_after"] = os.getloadavg()
     return rec

@@ -99,6 +99,9 @@ class WarpStats:
     grid: Grid | None = None
     """The output grid of the last warp."""
     details: dict = field(default_factory=dict)
+    """`output_grid`, `input_grid`; OpenCL: `input_layout` ("c" or "bricks") and
+    `brick_seconds`; order 3: `prefilter_seconds` (wall time of the coefficients, a lookup
+    when `engine.coeff_cache` has them)."""
 
     def record_grids(self, spec: WarpSpec) -> None:
         """Keep the spec's output grid (`grid`) and both grids in `details`."""
@@ -442,7 +445,9 @@ def run_warp(
     if order == 3:
         # only the coefficients the sampler can read (the input box's stencil); those of
         # an input warped before, unchanged, from the cache (engine/coeff_cache.py)
+        t0 = time.perf_counter()
         source = runner.cubic_coefficients(source, reach=CUBIC_REACH, cache=True)
+        stats.details["prefilter_seconds"] = time.perf_counter() - t0
         needs_copy = False
     full = tuple(int(v) for v in source.shape[2::-1])
     report = _progress_callback(progress, len(slabs))
