@@ -11,12 +11,18 @@
 // prefilter_yx takes one plane per work-item, filters it along y in place, then
 // along x into the float32 output (16 rows at a time in vector lanes, 16 x 8 tiles
 // transposed in registers). Every line gets the same arithmetic in the same order in
-// every path (filter_lines, filter_run, filter_rows, prefilter_z), so the layout of the work changes no
-// bit of the result. Work and arithmetic are ACC_T (double where the device has it), so
-// the output is rounded to float32 once, as the host's float64 coefficients are.
+// every path (filter_lines, filter_run, filter_rows, prefilter_z), so the layout of the
+// work changes no bit of the result. Work and arithmetic are ACC_T (double where the
+// device has it), so the output is rounded to float32 once, as the host's float64
+// coefficients are. The z pass moves data (input 4 bytes and work volume 8 per voxel, the
+// run's causal values kept in the cache for its anticausal sweep) at 1.3x the time of a
+// plain float32-to-double conversion kernel over as many voxels; the yx pass takes 2.5x
+// a double-to-float32 one: it is bound by its arithmetic (the x pass's transposes and
+// recursions), not by memory (measured at 256^3 on the 2-core Xeon VM; issue 15).
 //
 // Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic),
-// PREFILTER_PREFETCH (input planes the z pass prefetches ahead; 0: none). Shared with
+// PREFILTER_PREFETCH, PREFILTER_PREFETCH_W, PREFILTER_OUT_PREFETCH (software prefetch
+// distances, below; 0: none). Shared with
 // the host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines;
 // the fallbacks below carry the same values, tests/test_kernel_constants.py holds them
 // equal): PREFILTER_LANES (lines per vector, LANES here; launch.PREFILTER_LANES),
@@ -58,7 +64,7 @@ typedef float8 __attribute__((aligned(4))) float8_u;
 #define LANES PREFILTER_LANES
 // Adjacent lines per work-item of the z pass.
 #ifndef PREFILTER_RUN
-#define PREFILTER_RUN 64
+#define PREFILTER_RUN 128
 #endif
 #if PREFILTER_RUN % PREFILTER_LANES
 #error "a z-pass run is whole vectors"
@@ -69,6 +75,17 @@ typedef float8 __attribute__((aligned(4))) float8_u;
 // to 16 planes ahead).
 #ifndef PREFILTER_PREFETCH
 #define PREFILTER_PREFETCH 16
+#endif
+// Work-volume planes the z pass prefetches for writing ahead of its causal stores (0:
+// none), for the same reason: each store to a new line otherwise waits for the line
+// (measured A/B at 256^3: the z pass 1.3x at 8 to 16 planes ahead, 1.0x at 128^3).
+#ifndef PREFILTER_PREFETCH_W
+#define PREFILTER_PREFETCH_W 8
+#endif
+// Tiles (8 columns) the x pass prefetches its 16 output rows for writing ahead of the
+// anticausal stores (0: none; measured A/B at 256^3: the yx pass 1.13-1.15x at 2 to 8).
+#ifndef PREFILTER_OUT_PREFETCH
+#define PREFILTER_OUT_PREFETCH 4
 #endif
 
 // Lane l of a line element at p is p[l * lane]; only the first nl lanes are real (the
@@ -374,6 +391,11 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
+#if PREFILTER_OUT_PREFETCH
+        if (x0 >= 8 * PREFILTER_OUT_PREFETCH)
+            for (int r = 0; r < LANES; ++r)
+                __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
+#endif
         for (int j = 7; j >= 0; --j) {
             if (j < w && x0 + j != n - 1) {
                 accV c = x0 == last ? tail[j]
@@ -457,12 +479,30 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
             FILL(0);
         return;
     }
+    // at plane zp, prefetch plane zp + PREFILTER_PREFETCH's input and plane
+    // zp + PREFILTER_PREFETCH_W's run of the work volume (for writing: its lines are in
+    // the cache, owned, when the stores come)
+#define AHEAD(zp) do { \
+        if (PREFILTER_PREFETCH) { \
+            size_t ahead_ = (size_t)ICLAMP((zp) + PREFILTER_PREFETCH - pad.z, 0, \
+                                           src_shape.z - 1) * plane + row0; \
+            for (int l = 0; l < width + 16; l += 16) \
+                __builtin_prefetch(src + ahead_ + IMIN(l, width - 1)); \
+        } \
+        if (PREFILTER_PREFETCH_W && (zp) + PREFILTER_PREFETCH_W < nzp) { \
+            global ACC_T *w_ = p + (size_t)((zp) + PREFILTER_PREFETCH_W) * stride; \
+            for (int l = 0; l < width + 8; l += 8) \
+                __builtin_prefetch(w_ + IMIN(l, width - 1), 1, 3); \
+        } \
+    } while (0)
     // the planes the initial values read first; then the causal and anticausal steps with
     // the run's recursion state in registers (RUN_VECS vectors), the later planes' input
     // read straight from src (no store and reload of the raw values)
     int filled = nzp <= HORIZON ? nzp : HORIZON;
-    for (int zp = 0; zp < filled; ++zp)
+    for (int zp = 0; zp < filled; ++zp) {
+        AHEAD(zp);
         FILL(zp);
+    }
 #undef FILL
     run_start(p, nzp, stride, width);
     const ACC_T z = POLE;
@@ -474,14 +514,7 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
     for (int zp = 1; zp < nzp; ++zp) {
         global ACC_T *q = p + (size_t)zp * stride;
         size_t base = (size_t)ICLAMP(zp - pad.z, 0, src_shape.z - 1) * plane;
-#if PREFILTER_PREFETCH
-        {
-            size_t ahead = (size_t)ICLAMP(zp + PREFILTER_PREFETCH - pad.z, 0, src_shape.z - 1)
-                           * plane + row0;
-            for (int l = 0; l < width + 16; l += 16)
-                __builtin_prefetch(src + ahead + IMIN(l, width - 1));
-        }
-#endif
+        AHEAD(zp);
 #pragma unroll
         for (int v = 0; v < RUN_VECS; ++v) {
             int j = v * LANES, nl = IMIN(LANES, width - j);
@@ -494,6 +527,7 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
             }
         }
     }
+#undef AHEAD
     // anticausal: mirror initial value from the last two causal values, then back to 0
     global ACC_T *q = p + (size_t)(nzp - 2) * stride;
 #pragma unroll

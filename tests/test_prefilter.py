@@ -16,7 +16,7 @@ import pytest
 from scipy import ndimage
 
 from birffd_cl import launch
-from birffd_cl.engine.launch import CUBIC_PAD
+from birffd_cl.engine.launch import CUBIC_PAD, PREFILTER_RUN
 from birffd_cl.engine.opencl import get_runtime
 from birffd_cl.engine.runners import cubic_coefficients
 from birffd_cl.engine.warp import CUBIC_GAIN
@@ -115,8 +115,10 @@ def test_float32_overflow_is_reported(rt):
 @pytest.mark.parametrize(
     "shape, pad",
     [
-        ((6, 37, 90, 1), CUBIC_PAD),  # rows of 114: two z-pass runs, tiles with a tail of 2
-        ((4, 20, 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),  # a run starting in the input
+        # rows of RUN + 50: two z-pass runs, x tiles with a tail of 2
+        ((6, 37, PREFILTER_RUN + 50 - 2 * CUBIC_PAD, 1), CUBIC_PAD),
+        # a run starting in the input, the second one inside it
+        ((4, 20, PREFILTER_RUN + 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),
         ((5, 18, 30, 2), CUBIC_PAD),  # two channels: interleaved runs, the lane fallback
         ((3, 40, 20, 1), ((0, 0), (0, 0), (2, 2))),  # x lines of 24 (exact initial sum)
     ],
@@ -150,8 +152,10 @@ def test_non_finite_reported_from_the_tiles(rt):
     "shape, pad",
     [
         ((5, 7, 9, 1), CUBIC_PAD),
-        ((18, 21, 40, 1), CUBIC_PAD),  # x rows of 64: whole z-pass runs and x tiles
-        ((6, 37, 90, 1), CUBIC_PAD),  # 41 needed rows per plane: two tiles and a 9-row tail
+        # x rows of RUN: one whole z-pass run (with reach, the input columns: a partial one)
+        ((18, 21, PREFILTER_RUN - 2 * CUBIC_PAD, 1), CUBIC_PAD),
+        # 41 needed rows per plane: two tiles and a 9-row tail; two z-pass runs
+        ((6, 37, PREFILTER_RUN + 26, 1), CUBIC_PAD),
         ((5, 18, 30, 2), CUBIC_PAD),  # two channels
         ((4, 20, 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),  # pads below the reach
         ((1, 1, 1, 1), CUBIC_PAD),

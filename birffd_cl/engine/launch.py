@@ -32,9 +32,10 @@ PREFILTER_LANES = 16
 """Lines per prefilter work-item, its 16-wide vectors (`PREFILTER_LANES` in prefilter.cl).
 `CUBIC_PAD`, `ROW_LANES` and `PREFILTER_LANES` reach every kernel build as `-D` defines
 (`opencl.shared_defines`); the .cl files hold the same values as fallbacks."""
-PREFILTER_RUN = 64
+PREFILTER_RUN = 128
 """Adjacent lines per work-item of the prefilter's z pass (`PREFILTER_RUN` in prefilter.cl):
-each recursion step reads and writes 64 contiguous values of a plane."""
+each recursion step reads and writes 128 contiguous values of a plane (measured A/B against
+64: the z pass 1.1-1.5x at 128³-384³; 256: no faster, fewer work-items)."""
 PREFILTER_GROUP = 4
 """Prefilter work-items per work-group: PoCL's default puts a 128³ volume's 1,520 lines in
 one group, run by one core (37 ms; with 4: 19 ms)."""
