@@ -107,7 +107,8 @@ def scaling(doc: dict, methods=("opencl row end to end", "opencl row kernel only
 
 def limits(doc: dict) -> str:
     """The machine-limit tables (`birffd bench --methods ...,limits,cores`): the locality
-    floor, order 3 against order 1, the gather probe and the compute-unit scaling."""
+    floor, the prefilter's passes against their floors (event time), order 3 against
+    order 1, the gather probe and the compute-unit scaling."""
     lines = [
         "| input | output | net | inside | input layout | end to end, median Mvoxel/s | "
         "× identity | kernel only × identity |",
@@ -154,7 +155,22 @@ def limits(doc: dict) -> str:
         for rec in doc.get("order_ratio", [])
         for name, v in rec["nets"].items()
     ]
+    floors = []
+    for rec in doc.get("prefilter_floors", []):
+        ms, r = {k: v * 1e3 for k, v in rec["event_s"].items()}, rec["event_ratios"]
+        floors.append(
+            f"| {rec['size']}³ | {ms['z']:.1f} | {ms['z_floor']:.1f} | {ms['z_floor_back']:.1f} | "
+            f"{ms['yx']:.1f} | {ms['yx_floor_0']:.1f} | {ms['yx_floor_1']:.1f} | "
+            f"{ms['yx_floor_2']:.1f} | {r['x_floors']:.2f} ({rec['cpu_ratios']['x_floors']:.2f}) "
+            f"| {rec['load_before'][0]:.2f} |"
+        )
     for header, rows in (
+        (
+            "| size | z pass ms | floor: conversion | + anticausal round trip | yx pass ms | "
+            "floor: conversion | + y round trip | + x transposes | passes ÷ floors (cpu) | "
+            "load average |",
+            floors,
+        ),
         (
             "| size | case | net | order 3 ÷ order 1 | (cpu) | coefficients cached | "
             "order 3 Mvoxel/s | load average |",

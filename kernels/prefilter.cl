@@ -566,6 +566,20 @@ inline void zero_values(global float *p, size_t n)
         p[i] = 0.0f;
 }
 
+// The needed rows y in [need.x, need.y) of a plane (nxp voxels of nc values a row): the
+// voxels outside the z pass's columns [cols.x, cols.y), copies of its edge voxels.
+inline void copy_edge_columns(global ACC_T *plane, int nxp, int nc, int4 cols, int4 need)
+{
+    size_t row = (size_t)nxp * nc;
+    for (int yp = need.x; yp < need.y; ++yp) {
+        global ACC_T *r = plane + yp * row;
+        for (int xp = 0; xp < cols.x; ++xp)
+            copy_values(r + xp * nc, r + cols.x * nc, nc);
+        for (int xp = cols.y; xp < nxp; ++xp)
+            copy_values(r + xp * nc, r + (cols.y - 1) * nc, nc);
+    }
+}
+
 // One work-item per z plane: filter it along y in place, then along x into the output,
 // while the plane is in the cache. status[0] is set to 1 when an output value is not
 // finite (the input held NaN or inf, which the linear passes carry to every line through
@@ -593,13 +607,7 @@ kernel void prefilter_yx(global ACC_T *work, global float *dst, int4 pad_shape,
     for (int yp = cols.w; yp < nyp; ++yp)
         copy_values(plane + (size_t)yp * row + x0, plane + (size_t)(cols.w - 1) * row + x0, xw);
     filter_run(plane + x0, nyp, (size_t)row, xw, need.x);
-    for (int yp = need.x; yp < need.y; ++yp) {
-        global ACC_T *r = plane + (size_t)yp * row;
-        for (int xp = 0; xp < cols.x; ++xp)
-            copy_values(r + xp * nc, r + x0, nc);
-        for (int xp = cols.y; xp < nxp; ++xp)
-            copy_values(r + xp * nc, r + (cols.y - 1) * nc, nc);
-    }
+    copy_edge_columns(plane, nxp, nc, cols, need);
     zero_values(dst + first, (size_t)need.x * row);
     zero_values(dst + first + (size_t)need.y * row, (size_t)(nyp - need.y) * row);
     int bad = 0;

@@ -11,6 +11,13 @@
 // bricks of edge 1 << brick_log2 (offset_part): what a bricked copy of the input would
 // give the gathers. Defines: none (__AVX2__, set by the compiler on x86 targets with AVX2,
 // selects the warp's gather).
+//
+// The prefilter's floors (prefilter_z_floor, prefilter_yx_floor; birffd_cl.bench.limits,
+// prefilter_floors): its two passes' data flow without the recursions, what moving the
+// data alone costs. The program is types.cl and prefilter.cl, then this file, so the floors
+// use the passes' own loads, stores, transposes and prefetches (built with the prefilter's
+// defines, prefilter.cl's header: SRC_T, USE_FP64, PREFILTER_PREFETCH, PREFILTER_PREFETCH_W,
+// PREFILTER_OUT_PREFETCH, PREFILTER_RUN, PREFILTER_LANES).
 
 #define LERP(a, b, w) ((1.0f - (w)) * (a) + (w) * (b))
 // The warp's gather (interpolation.cl, gather_v): AVX2's where the compiler targets it.
@@ -64,4 +71,212 @@ kernel void gather_probe(global const float *src, global float *dst, int n_log2,
         d[0] = v.s0; d[1] = v.s1; d[2] = v.s2; d[3] = v.s3;
         d[4] = v.s4; d[5] = v.s5; d[6] = v.s6; d[7] = v.s7;
     }
+}
+
+// --- the prefilter's floors ------------------------------------------------------------------
+
+// At plane zp, prefilter_z's prefetches (its AHEAD): plane zp + PREFILTER_PREFETCH's input
+// run (row0 in the plane, `plane` values a plane) and plane zp + PREFILTER_PREFETCH_W's run
+// of the work volume p (planes `stride` apart), for writing.
+inline void z_floor_ahead(global const SRC_T *src, global ACC_T *p, int zp, int4 src_shape,
+                          int nzp, int zpad, size_t stride, size_t plane, size_t row0,
+                          int width)
+{
+    if (PREFILTER_PREFETCH) {
+        int za = ICLAMP(zp + PREFILTER_PREFETCH - zpad, 0, src_shape.z - 1);
+        for (int l = 0; l < width + 16; l += 16)
+            __builtin_prefetch(src + (size_t)za * plane + row0 + IMIN(l, width - 1));
+    }
+    if (PREFILTER_PREFETCH_W && zp + PREFILTER_PREFETCH_W < nzp) {
+        global ACC_T *w = p + (size_t)(zp + PREFILTER_PREFETCH_W) * stride;
+        for (int l = 0; l < width + 8; l += 8)
+            __builtin_prefetch(w + IMIN(l, width - 1), 1, 3);
+    }
+}
+
+// The z pass's floor: prefilter_z's work-items and arguments (a run of PREFILTER_RUN
+// columns at one y), every plane's input run read as the pass's causal steps read it
+// (src_lanes, edge padding by clamps) and stored into the work volume (store_lanes), with
+// its prefetches; no recursion. With back != 0, then the anticausal sweep's round trip:
+// planes nzp - 1 down to zlo read and stored negated. The work volume's columns x in
+// [cols.x, cols.y), y in [cols.z, cols.w) get the edge-padded input (negated from zlo up
+// with back).
+kernel void prefilter_z_floor(global const SRC_T *src, global ACC_T *work, int4 src_shape,
+                              int4 pad_shape, int4 pad, int4 cols, int zlo, int back)
+{
+    int nc = pad_shape.w, row = pad_shape.x * nc, nzp = pad_shape.z;
+    int x_end = cols.y * nc, xc0 = cols.x * nc + get_global_id(0) * PREFILTER_RUN;
+    int yp = cols.z + get_global_id(1);
+    if (xc0 >= x_end || yp >= cols.w)
+        return;
+    int width = IMIN(PREFILTER_RUN, x_end - xc0);
+    size_t stride = (size_t)row * pad_shape.y, plane = (size_t)src_shape.y * src_shape.x * nc;
+    global ACC_T *p = work + (size_t)yp * row + xc0;
+    // the run's columns [inner, outer) read contiguous input, the others the edge's
+    int inner = 0, outer = width;
+    for (; inner < width && (xc0 + inner) / nc < pad.x; ++inner)
+        ;
+    for (; outer > inner && (xc0 + outer - 1) / nc >= pad.x + src_shape.x; --outer)
+        ;
+    size_t first = (size_t)ICLAMP(yp - pad.y, 0, src_shape.y - 1) * src_shape.x * nc;
+    size_t last = first + (size_t)(src_shape.x - 1) * nc;
+    size_t row0 = first - (size_t)pad.x * nc + xc0;
+    for (int zp = 0; zp < nzp; ++zp) {
+        size_t base = (size_t)ICLAMP(zp - pad.z, 0, src_shape.z - 1) * plane;
+        global ACC_T *q = p + (size_t)zp * stride;
+        z_floor_ahead(src, p, zp, src_shape, nzp, pad.z, stride, plane, row0, width);
+#pragma unroll
+        for (int v = 0; v < RUN_VECS; ++v) {
+            int j = v * LANES, nl = IMIN(LANES, width - j);
+            if (j < width)
+                store_lanes(q + j, 1, nl,
+                            src_lanes(src, base, row0, first, last, xc0, nc, j, inner, outer, nl));
+        }
+    }
+    for (int zp = nzp - 1; back && zp >= zlo; --zp) {
+        global ACC_T *q = p + (size_t)zp * stride;
+#pragma unroll
+        for (int v = 0; v < RUN_VECS; ++v) {
+            int j = v * LANES, nl = IMIN(LANES, width - j);
+            if (j < width)
+                store_lanes(q + j, 1, nl, -load_lanes(q + j, 1, nl));
+        }
+    }
+}
+
+// The y pass's round trip (filter_run's two sweeps, the recursion left out): rows 0 .. n - 1
+// of `width` values at p (rows `stride` apart) read and stored negated, then rows n - 1 down
+// to lo read and stored halved.
+inline void y_round_trip(global ACC_T *p, int n, size_t stride, int width, int lo)
+{
+    if (n < 2)
+        return;  // filter_run's identity
+    for (int k = 0; k < n; ++k)
+        for (int j = 0; j < width; j += LANES) {
+            global ACC_T *q = p + (size_t)k * stride + j;
+            int nl = IMIN(LANES, width - j);
+            store_lanes(q, 1, nl, -load_lanes(q, 1, nl));
+        }
+    for (int k = n - 1; k >= lo; --k)
+        for (int j = 0; j < width; j += LANES) {
+            global ACC_T *q = p + (size_t)k * stride + j;
+            int nl = IMIN(LANES, width - j);
+            store_lanes(q, 1, nl, (ACC_T)0.5 * load_lanes(q, 1, nl));
+        }
+}
+
+// n contiguous values from p to out as float32, 16 at a time; non-zero when one is not
+// finite.
+inline int convert_values(global const ACC_T *p, global float *out, size_t n)
+{
+    int16 bad = 0;
+    size_t i = 0;
+    for (; i + LANES <= n; i += LANES) {
+        float16 f = convert_float16(GVEC(accV_u, p + i));
+        GVEC(float16_u, out + i) = f;
+        bad |= (as_int16(f) & EXPONENT_MASK) == EXPONENT_MASK;
+    }
+    for (; i < n; ++i) {
+        out[i] = (float)p[i];
+        bad.s0 |= (as_int(out[i]) & EXPONENT_MASK) == EXPONENT_MASK;
+    }
+    return any8(bad.lo | bad.hi);
+}
+
+// The x pass's transposes: filter_rows' data flow on LANES (16) rows of n > HORIZON values
+// at p (rows `rows` apart) into out, with the recursion a pass-through. Each 16 x 8 tile is
+// loaded and transposed (transpose8), its columns stored back into the tile's place (column
+// j's rows 0-7 where row j was, rows 8-15 where row 8 + j was; the last tile's kept in
+// registers); then from the last tile back, each tile's columns are loaded, transposed
+// back and stored to out as float32 (store_block), with filter_rows' prefetch of out. out
+// gets the rows' values; non-zero when one is not finite.
+inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows)
+{
+    accV8 lo[8], hi[8];
+    accV tail[8];
+    int last = (n - 1) / 8 * 8;  // first column of the last (maybe partial) tile
+    for (int x0 = 0; x0 < n; x0 += 8) {
+        int w = IMIN(8, n - x0);
+        global ACC_T *q = p + x0;
+        load_block(q, rows, w, lo);
+        load_block(q + 8 * rows, rows, w, hi);
+        transpose8(lo);
+        transpose8(hi);
+        for (int j = 0; j < w; ++j) {
+            if (x0 == last) {
+                tail[j] = (accV)(lo[j], hi[j]);
+            } else {
+                GVEC(accV8_u, q + j * rows) = lo[j];
+                GVEC(accV8_u, q + (8 + j) * rows) = hi[j];
+            }
+        }
+    }
+    int8 bad = 0;
+    for (int x0 = last; x0 >= 0; x0 -= 8) {
+        int w = IMIN(8, n - x0);
+        global ACC_T *q = p + x0;
+        if (PREFILTER_OUT_PREFETCH && x0 >= 8 * PREFILTER_OUT_PREFETCH)
+            for (int r = 0; r < LANES; ++r)
+                __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
+        for (int j = 7; j >= 0; --j) {
+            accV c = j >= w       ? (accV)(0.0)
+                     : x0 == last ? tail[j]
+                                  : (accV)(GVEC(accV8_u, q + j * rows),
+                                           GVEC(accV8_u, q + (8 + j) * rows));
+            lo[j] = c.lo;
+            hi[j] = c.hi;
+        }
+        transpose8(lo);
+        transpose8(hi);
+        bad = store_block(out + x0, rows, w, lo, bad);
+        bad = store_block(out + x0 + 8 * rows, rows, w, hi, bad);
+    }
+    return any8(bad);
+}
+
+// The yx pass's floors: prefilter_yx's work-items and arguments, its zeroed planes and
+// rows and its edge copies; then stage 0 converts the needed rows to float32 (8 + 4 bytes
+// a voxel), stage 1 runs the y pass's round trip first (y_round_trip in filter_run's
+// place), stage 2 also takes the full 16-row groups through the x pass's transposes
+// (transpose_rows in filter_rows' place; the other rows converted). dst gets the work
+// plane's values (after the round trip) in the needed rows, zero elsewhere; status[0] is
+// set to 1 when one is not finite.
+kernel void prefilter_yx_floor(global ACC_T *work, global float *dst, int4 pad_shape,
+                               global int *status, int4 cols, int4 need, int stage)
+{
+    int zp = get_global_id(0);
+    int nc = pad_shape.w, nxp = pad_shape.x, nyp = pad_shape.y, row = nxp * nc;
+    if (zp >= pad_shape.z)
+        return;
+    size_t first = (size_t)zp * nyp * row;
+    global ACC_T *plane = work + first;
+    global float *out = dst + first;
+    if (zp < need.z || zp >= need.w) {
+        zero_values(out, (size_t)nyp * row);
+        return;
+    }
+    // the rows and columns outside the z pass's, copies of its edge's (as prefilter_yx)
+    int x0 = cols.x * nc, xw = (cols.y - cols.x) * nc;
+    global const ACC_T *top = plane + (size_t)cols.z * row + x0;
+    global const ACC_T *bottom = plane + (size_t)(cols.w - 1) * row + x0;
+    for (int yp = 0; yp < cols.z; ++yp)
+        copy_values(plane + (size_t)yp * row + x0, top, xw);
+    for (int yp = cols.w; yp < nyp; ++yp)
+        copy_values(plane + (size_t)yp * row + x0, bottom, xw);
+    if (stage >= 1)
+        y_round_trip(plane + x0, nyp, (size_t)row, xw, need.x);
+    copy_edge_columns(plane, nxp, nc, cols, need);
+    zero_values(out, (size_t)need.x * row);
+    zero_values(out + (size_t)need.y * row, (size_t)(nyp - need.y) * row);
+    int bad = 0;
+    for (int yp0 = need.x; yp0 < need.y; yp0 += LANES) {
+        int nl = IMIN(LANES, need.y - yp0);
+        size_t at = (size_t)yp0 * row;
+        if (stage >= 2 && nc == 1 && nl == LANES && nxp > HORIZON)
+            bad |= transpose_rows(plane + at, out + at, nxp, (size_t)row);
+        else
+            bad |= convert_values(plane + at, out + at, (size_t)nl * row);
+    }
+    if (bad)
+        status[0] = 1;
 }

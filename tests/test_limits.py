@@ -12,9 +12,12 @@ from scipy import ndimage
 
 from birffd_cl import warp
 from birffd_cl.bench import limits, suite
+from birffd_cl.bench.report import json_default
 from birffd_cl.bench.runs import Case
 from birffd_cl.core.lattice import example_path, load_lattice
+from birffd_cl.engine import launch
 from birffd_cl.engine.opencl import get_runtime
+from tests.test_bench import _readme_table
 
 
 @pytest.fixture(scope="module")
@@ -103,12 +106,14 @@ def test_quick_bench_reports_limits():
         k: v["input_layout"] for k, v in loc["nets"].items()
     }
     assert sum("input layout 12^3" in ln for ln in lines) == 3
+    assert res["prefilter_floors"] == [] and not any("# prefilter" in ln for ln in lines)
     json.dumps(res["layout_ab"])
 
 
 def test_quick_bench_reports_order_ratio():
     """With order 3 and limits, each case gets order 3 against order 1 per net (the
-    case's, tilted, identity), both clocks, and one printed line per net."""
+    case's, tilted, identity), both clocks, and two printed lines per net; each size the
+    prefilter's passes against their floors, both clocks, two lines."""
     lines = []
     res = suite.run_bench(
         (12,), (1, 3), ("float32",), nets=("figure3",), repeats=2, quick=True,
@@ -131,6 +136,35 @@ def test_quick_bench_reports_order_ratio():
     assert sum("order 3 / order 1" in ln for ln in lines) == 3
     assert sum("order 3 = prefilter" in ln for ln in lines) == 3
     json.dumps(res["order_ratio"])  # goes into the results file
+    # the prefilter's passes against their floors, once per size
+    (fl,) = res["prefilter_floors"]
+    assert fl["size"] == 12 and fl["padded_shape"] == [36, 36, 36, 1]
+    keys = {"z", "yx", "z_floor", "z_floor_back", "yx_floor_0", "yx_floor_1", "yx_floor_2"}
+    for clock in ("event", "cpu"):
+        t, r = fl[f"{clock}_s"], fl[f"{clock}_ratios"]
+        assert set(t) == keys and all(v > 0 for v in t.values())
+        assert r["z_x_floor"] == pytest.approx(t["z"] / t["z_floor"])
+        assert r["z_x_floor_back"] == pytest.approx(t["z"] / t["z_floor_back"])
+        assert r["yx_x_floor_1"] == pytest.approx(t["yx"] / t["yx_floor_1"])
+        assert r["yx_x_floor_2"] == pytest.approx(t["yx"] / t["yx_floor_2"])
+        assert r["floors_s"] == pytest.approx(t["z_floor_back"] + t["yx_floor_2"])
+        assert r["x_floors"] == pytest.approx((t["z"] + t["yx"]) / r["floors_s"])
+    assert set(fl["wall_s"]) == keys
+    (line,) = [ln for ln in lines if ln.startswith("# prefilter 12^3 (event time): z pass")]
+    for part in ("anticausal round trip", "conversion", "+ y round trip", "+ x transposes"):
+        assert part in line
+    assert sum("process CPU time: z pass" in ln for ln in lines) == 1
+    doc = json.loads(json.dumps(res, default=json_default))  # the results file's
+    fl = doc["prefilter_floors"][0]
+    fl["event_s"] = {k: (i + 1) * 1.25e-3 for i, k in enumerate(fl["event_s"])}  # distinct
+    table = _readme_table().limits(doc).splitlines()
+    head = table.index(next(ln for ln in table if ln.startswith("| size | z pass ms")))
+    row = table[head + 2].split(" | ")
+    ms = {k: f"{v * 1e3:.1f}" for k, v in fl["event_s"].items()}
+    assert row[:8] == ["| 12³", ms["z"], ms["z_floor"], ms["z_floor_back"], ms["yx"]] + [
+        ms[f"yx_floor_{s}"] for s in range(3)
+    ]
+    assert row[8] == f"{fl['event_ratios']['x_floors']:.2f} ({fl['cpu_ratios']['x_floors']:.2f})"
 
 
 def test_cu_scaling_sets_the_compute_units():
@@ -138,3 +172,129 @@ def test_cu_scaling_sets_the_compute_units():
     rec = limits.cu_scaling(12, orders=(1,), repeats=1, rounds=1, out=lines.append)
     assert rec["compute_units"][1] == 1
     assert rec["speedup"]["1"] > 0 and len(lines) == 1
+
+
+# --- the prefilter's floors (kernels/probe.cl) ------------------------------------------------
+
+FLOOR_SHAPE = (5, 20, 140, 1)
+"""With `FLOOR_PADS`: z-pass runs of 128 columns and a partial one; 164 columns, the x
+pass's last tile partial; with reach 2, 24 needed rows (one 16-row group and 8 rows
+beside it), 44 without."""
+FLOOR_PADS = ((3, 2), (12, 10), (11, 13))
+
+
+def floor_grid(shape=FLOOR_SHAPE, reach=2):
+    return launch.prefilter_grid(shape, FLOOR_PADS, reach)
+
+
+def test_prefilter_grid_by_hand():
+    """The padded shape, the z pass's columns and the needed box, counted by hand."""
+    g = floor_grid()
+    assert (g.shape, g.cols, g.need) == ((10, 42, 164, 1), (11, 151, 12, 32), (10, 34, 1, 10))
+    g = floor_grid(reach=None)
+    assert (g.shape, g.cols, g.need) == ((10, 42, 164, 1), (0, 164, 0, 42), (0, 42, 0, 10))
+
+
+def expected_z_floor(src, grid, work, back):
+    """The work volume after the z floor: the edge-padded input in the z pass's columns
+    (negated from plane zlo up with `back`), `work` elsewhere."""
+    padded = np.pad(src, grid.pads + ((0, 0),), mode="edge").astype(np.float64)
+    x0, x1, y0, y1 = grid.cols
+    out = work.copy()
+    out[:, y0:y1, x0:x1] = padded[:, y0:y1, x0:x1]
+    if back:
+        out[grid.need[2] :, y0:y1, x0:x1] *= -1
+    return out
+
+
+@pytest.mark.parametrize(
+    "shape, reach, back",
+    [(FLOOR_SHAPE, None, False), (FLOOR_SHAPE, 2, True), ((4, 6, 30, 3), None, True)],
+)
+def test_z_floor_writes_the_padded_input(shape, reach, back):
+    """prefilter_z_floor fills the z pass's columns of the work volume with the
+    edge-padded input (with channels, the x padding's clamped reads), negated from plane
+    zlo up with the anticausal round trip, and leaves the other columns alone."""
+    rt = get_runtime()
+    src = np.random.default_rng(1).random(shape, dtype=np.float32)
+    grid = floor_grid(shape, reach)
+    work = np.full(grid.shape, 7.0)
+    before = work.copy()
+    wbuf = launch.scratch_buffer(rt, work)
+    defines = launch.prefilter_defines(rt, src.dtype)
+    launch.launch_prefilter_z_floor(
+        rt, defines, grid, launch.host_buffer(rt, src, False), wbuf, back
+    ).wait()
+    launch.sync_to_host(rt, wbuf, work)
+    np.testing.assert_array_equal(work, expected_z_floor(src, grid, before, back))
+
+
+def expected_yx_floor(work, grid, stage):
+    """The output and the work volume after the yx floor at `stage`, by numpy."""
+    w = work.copy()
+    out = np.zeros(grid.shape, np.float32)
+    x0, x1, y0, y1 = grid.cols
+    ylo, yhi, zlo, zhi = grid.need
+    p = w[zlo:zhi]  # a view: the needed planes
+    p[:, :y0, x0:x1] = p[:, y0 : y0 + 1, x0:x1]
+    p[:, y1:, x0:x1] = p[:, y1 - 1 : y1, x0:x1]
+    if stage >= 1:
+        p[:, :, x0:x1] *= -1
+        p[:, ylo:, x0:x1] *= 0.5
+    p[:, ylo:yhi, :x0] = p[:, ylo:yhi, x0 : x0 + 1]
+    p[:, ylo:yhi, x1:] = p[:, ylo:yhi, x1 - 1 : x1]
+    out[zlo:zhi, ylo:yhi] = p[:, ylo:yhi]
+    nyp, nxp, nc = grid.shape[1:]
+    if stage >= 2 and nc == 1:  # full 16-row groups: tiles but the last stored transposed
+        for g in range(ylo, yhi - 15, 16):
+            for t in range(0, (nxp - 1) // 8 * 8, 8):
+                for h in (g, g + 8):
+                    p[:, h : h + 8, t : t + 8] = p[:, h : h + 8, t : t + 8].swapaxes(1, 2)
+    return out, w
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2])
+@pytest.mark.parametrize("shape, reach", [(FLOOR_SHAPE, 2), (FLOOR_SHAPE, None), ((4, 5, 9, 2), 2)])
+def test_yx_floor_outputs_the_plane(stage, shape, reach):
+    """prefilter_yx_floor writes the needed rows of the work volume (after the edge copies
+    and, from stage 1, the y round trip) as float32, zeros elsewhere; stage 2's transposes
+    leave the output the same and the work volume's tiles transposed in place."""
+    rt = get_runtime()
+    grid = floor_grid(shape, reach)
+    work = np.random.default_rng(2).standard_normal(grid.shape)
+    want_out, want_work = expected_yx_floor(work, grid, stage)
+    out = np.full(grid.shape, 5.0, np.float32)
+    status = np.zeros(1, np.int32)
+    bufs = [launch.scratch_buffer(rt, a) for a in (work, out, status)]
+    defines = launch.prefilter_defines(rt, np.float32)
+    launch.launch_prefilter_yx_floor(rt, defines, grid, *bufs, stage).wait()
+    for buf, a in zip(bufs, (work, out, status), strict=True):
+        launch.sync_to_host(rt, buf, a)
+    np.testing.assert_array_equal(out, want_out)
+    np.testing.assert_array_equal(work, want_work)
+    assert status[0] == 0
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2])
+@pytest.mark.parametrize("reach, row, col", [(2, 3, 30), (None, -1, -1)])
+def test_yx_floor_flags_non_finite_values(stage, reach, row, col):
+    """An inf in a 16-row group (vectors, or stage 2's transposes) or in the last needed
+    value (the conversion's scalar tail: 10 rows of 164) sets the status."""
+    rt = get_runtime()
+    grid = floor_grid(reach=reach)
+    defines = launch.prefilter_defines(rt, np.float32)
+    work = np.ones(grid.shape)
+    work[grid.need[2], grid.need[0] + row if row >= 0 else grid.need[1] - 1, col] = np.inf
+    out, status = np.zeros(grid.shape, np.float32), np.zeros(1, np.int32)
+    bufs = [launch.scratch_buffer(rt, a) for a in (work, out, status)]
+    launch.launch_prefilter_yx_floor(rt, defines, grid, *bufs, stage).wait()
+    launch.sync_to_host(rt, bufs[2], status)
+    assert status[0] == 1
+
+
+def test_yx_floor_refuses_bad_stages():
+    rt = get_runtime()
+    grid, a = floor_grid(), np.zeros(1, np.int32)
+    bufs = [launch.scratch_buffer(rt, a)] * 3
+    with pytest.raises(ValueError, match="stage is 0 to 2, got 3"):
+        launch.launch_prefilter_yx_floor(rt, {}, grid, *bufs, 3)

@@ -12,6 +12,8 @@
   (`engine/layout.py`), interleaved, against the identity in C order, with the layout
   `warp()` chooses for each (the locality floor's lines name it too).
 - Order 3 against order 1 (`order_ratio`): the same warps, interleaved, per net.
+- The prefilter's floors (`prefilter_floors`): its two passes beside probes of their data
+  flow without the recursions (kernels/probe.cl), interleaved, per size.
 - Compute-unit scaling: order 1 and 3 end to end in child processes with
   `POCL_CPU_MAX_CU_COUNT` (and `POCL_MAX_PTHREAD_COUNT`) 1 and all, interleaved.
 """
@@ -314,6 +316,96 @@ def order_ratio(run, case: Case) -> dict:
             + (f"{budget * 1e3:.1f} ms" if budget > 0 else "less than nothing")
         )
     rec["load_after"] = os.getloadavg()
+    return rec
+
+
+FLOOR_ROUNDS = 7
+"""Interleaved rounds of `prefilter_floors` after its warm-up (2 in a quick bench)."""
+
+
+def _event_timed(enqueue: Callable, seconds: list) -> Callable:
+    """A job enqueuing one kernel (`enqueue()` returns its event), waiting for it and
+    appending its event time to `seconds`."""
+
+    def job():
+        ev = enqueue()
+        ev.wait()
+        seconds.append((ev.profile.end - ev.profile.start) * 1e-9)
+
+    return job
+
+
+def prefilter_floors(run, size: int) -> dict:
+    """Order 3's prefilter passes against their data-movement floors at `size`³ float32
+    (`run` a `suite._Run`): `prefilter_z` and `prefilter_yx` enqueued as
+    `launch.cubic_coefficients` enqueues them (reach `CUBIC_REACH`), and on the same grid
+    and buffers the floor probes (kernels/probe.cl): the z pass's (its input read, the work
+    volume written; then with the anticausal sweep's round trip) and the yx pass's stages
+    (`launch.YX_FLOOR_STAGES`: the conversion to float32, + the y pass's round trip, + the
+    x pass's transposes). All interleaved, the real passes first in each round, for
+    `FLOOR_ROUNDS` rounds after a warm-up; medians of event time (the key figures) and of
+    process CPU time. Prints two lines."""
+    rt = run.rt
+    data = np.random.default_rng(size).random((size, size, size, 1), dtype=np.float32)
+    grid = launch.prefilter_grid(data.shape, launch.CUBIC_PAD, launch.CUBIC_REACH)
+    defines = launch.prefilter_defines(rt, data.dtype)
+    work = np.zeros(grid.shape, np.float64 if defines["USE_FP64"] else np.float32)
+    out, status = np.zeros(grid.shape, np.float32), np.zeros(1, np.int32)
+    src_buf = launch.host_buffer(rt, data, write=False)
+    work_buf, out_buf = launch.scratch_buffer(rt, work), launch.host_buffer(rt, out, write=True)
+    status_buf = launch.scratch_buffer(rt, status)
+    kz = rt.kernel("prefilter", "prefilter_z", defines)
+    kyx = rt.kernel("prefilter", "prefilter_yx", defines)
+    enqueue = {
+        "z": lambda: launch.launch_prefilter_z(rt, kz, grid, src_buf, work_buf),
+        "yx": lambda: launch.launch_prefilter_yx(rt, kyx, grid, work_buf, out_buf, status_buf),
+        "z_floor": lambda: launch.launch_prefilter_z_floor(rt, defines, grid, src_buf, work_buf),
+        "z_floor_back": lambda: launch.launch_prefilter_z_floor(
+            rt, defines, grid, src_buf, work_buf, back=True
+        ),
+    }
+    for stage in range(len(launch.YX_FLOOR_STAGES)):
+        enqueue[f"yx_floor_{stage}"] = lambda stage=stage: launch.launch_prefilter_yx_floor(
+            rt, defines, grid, work_buf, out_buf, status_buf, stage
+        )
+    events = {k: [] for k in enqueue}
+    jobs = {k: _event_timed(f, events[k]) for k, f in enqueue.items()}
+    rounds = 2 if run.quick else FLOOR_ROUNDS
+    load0 = os.getloadavg()
+    med = interleaved(jobs, rounds)
+    event = {k: statistics.median(v[1:]) for k, v in events.items()}  # not the warm-up's
+    rec = {"size": size, "padded_shape": list(grid.shape), "rounds": rounds}
+    rec.update(load_before=load0, event_s=event, wall_s=med["wall"], cpu_s=med["cpu"])
+    yx_last = f"yx_floor_{len(launch.YX_FLOOR_STAGES) - 1}"
+    for clock in ("event", "cpu"):
+        t = rec[f"{clock}_s"]
+        rec[f"{clock}_ratios"] = {
+            "z_x_floor": t["z"] / t["z_floor"],
+            "z_x_floor_back": t["z"] / t["z_floor_back"],
+            **{f"yx_x_floor_{s}": t["yx"] / t[f"yx_floor_{s}"] for s in range(3)},
+            "passes_s": t["z"] + t["yx"],
+            "floors_s": t["z_floor_back"] + t[yx_last],
+            "x_floors": (t["z"] + t["yx"]) / (t["z_floor_back"] + t[yx_last]),
+        }
+    rec["load_after"] = os.getloadavg()
+    ms, r = {k: v * 1e3 for k, v in event.items()}, rec["event_ratios"]
+    run.out(
+        f"# prefilter {size}^3 (event time): z pass {ms['z']:.1f} ms (floor "
+        f"{ms['z_floor']:.1f}: {r['z_x_floor']:.2f}x; + anticausal round trip "
+        f"{ms['z_floor_back']:.1f}: {r['z_x_floor_back']:.2f}x), yx pass {ms['yx']:.1f} ms "
+        f"(floors: conversion {ms['yx_floor_0']:.1f}, + y round trip {ms['yx_floor_1']:.1f}, "
+        f"+ x transposes {ms['yx_floor_2']:.1f}: {r['yx_x_floor_2']:.2f}x), sum of floors "
+        f"{r['floors_s'] * 1e3:.1f} ms against {r['passes_s'] * 1e3:.1f} ms: "
+        f"{r['x_floors']:.2f}x (load average {load0[0]:.2f})"
+    )
+    cpu, c = {k: v * 1e3 for k, v in med["cpu"].items()}, rec["cpu_ratios"]
+    run.out(
+        f"#   process CPU time: z pass {cpu['z']:.1f} ms (floors {cpu['z_floor']:.1f}, "
+        f"{cpu['z_floor_back']:.1f}: {c['z_x_floor_back']:.2f}x), yx pass {cpu['yx']:.1f} ms "
+        f"(floors {cpu['yx_floor_0']:.1f}, {cpu['yx_floor_1']:.1f}, {cpu['yx_floor_2']:.1f}: "
+        f"{c['yx_x_floor_2']:.2f}x), sum of floors {c['floors_s'] * 1e3:.1f} ms against "
+        f"{c['passes_s'] * 1e3:.1f} ms: {c['x_floors']:.2f}x"
+    )
     return rec
 
 

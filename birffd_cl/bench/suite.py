@@ -14,7 +14,8 @@ One run measures, on the same input data and the same output grid per net and si
 - a plain OpenCL copy kernel and numpy memcpy over the same output (memory floor);
 - the limits of this machine (`birffd_cl.bench.limits`): the locality floor (the
   identity net on the same grid as a bend), the gather probe, order 3 against order 1
-  (interleaved, when the orders include 3), and (`--methods cores`)
+  (interleaved, when the orders include 3) and the prefilter's passes against their
+  floors (per size, the same), and (`--methods cores`)
   the speed-up from 1 compute unit to all;
 - 4x4x4 lattices of birational cells (a plane and a column lattice) on each case's box,
   against the single-cell map on the same grid and numpy + scipy on the same lattice
@@ -52,7 +53,15 @@ from .lattices import (
     print_lattice_rows,
     run_lattice_scipy,
 )
-from .limits import PROBE_EDGE, cu_scaling, layout_ab, locality, order_ratio, probe_rows
+from .limits import (
+    PROBE_EDGE,
+    cu_scaling,
+    layout_ab,
+    locality,
+    order_ratio,
+    prefilter_floors,
+    probe_rows,
+)
 from .measure import MAX_REPEATS, MIN_TIMED_SECONDS, SLOW_SECONDS, Timing, environment, timed
 from .plot import plot_results
 from .report import (
@@ -365,6 +374,15 @@ class _Run:
             self.results["workgroup_sweep"].extend(workgroup_sweep(self.rt, case, self.repeats))
 
 
+def _size_limits(run: _Run, size: int, orders, results: dict) -> None:
+    """The gather probe (at the first size), and the prefilter's passes against their
+    floors at `size`³ when `orders` has 3."""
+    if not results["gather_probe"]:
+        results["gather_probe"] = probe_rows(run, min(PROBE_EDGE, 32 if run.quick else 256))
+    if 3 in orders:
+        results["prefilter_floors"].append(prefilter_floors(run, size))
+
+
 def _limits(run: _Run, case: Case, orders, results: dict) -> None:
     """The locality floor of `case`, and order 3 against order 1 when `orders` has 3."""
     results["locality"].append(locality(run, case))
@@ -449,6 +467,7 @@ def run_bench(
         "layout_ab": [],
         "cu_scaling": [],
         "order_ratio": [],
+        "prefilter_floors": [],
         "skipped": [],
     }
     run = _Run(
@@ -469,8 +488,8 @@ def run_bench(
     for size in sizes:
         edge = output_size or size
         floor = run.floors(size, edge**3, out) if "copy" in methods else None
-        if "limits" in methods and not results["gather_probe"]:
-            results["gather_probe"] = probe_rows(run, min(PROBE_EDGE, 32 if quick else 256))
+        if "limits" in methods:
+            _size_limits(run, size, orders, results)
         for net in nets:
             case = Case(net, load_lattice(example_path(net)), size, edge)
             rows = run.case(case)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from . import pool
@@ -320,6 +322,81 @@ def needed_box(shape, pads, reach: int | None) -> tuple[tuple[int, int], ...]:
     )
 
 
+class PrefilterGrid(NamedTuple):
+    """Where the prefilter's passes run (`prefilter_grid`), in padded indices: the input's
+    `(nz, ny, nx, nc)` shape, its `(lo, hi)` padding per axis (z, y, x), the padded
+    `(nzp, nyp, nxp, nc)` shape, the columns the z pass filters `(x0, x1, y0, y1)` and the
+    coefficients computed `(y_lo, y_hi, z_lo, z_hi)` (`needed_box`)."""
+
+    src_shape: tuple
+    pads: tuple
+    shape: tuple
+    cols: tuple
+    need: tuple
+
+
+def prefilter_grid(src_shape, pad=CUBIC_PAD, reach: int | None = None) -> PrefilterGrid:
+    """The prefilter's grid for `(z, y, x, c)` input of `src_shape`, `pad` and `reach` as
+    for `cubic_coefficients`."""
+    nz, ny, nx, nc = (int(n) for n in src_shape)
+    pads = tuple((pad, pad) for _ in range(3)) if np.ndim(pad) == 0 else tuple(map(tuple, pad))
+    shape = tuple(n + lo + hi for n, (lo, hi) in zip((nz, ny, nx), pads, strict=True)) + (nc,)
+    (zlo, zhi), (ylo, yhi), _ = needed_box(shape[:3], pads, reach)
+    if reach is None:  # every column computed: no copies
+        cols = (0, shape[2], 0, shape[1])
+    else:
+        cols = (pads[2][0], pads[2][0] + nx, pads[1][0], pads[1][0] + ny)
+    return PrefilterGrid((nz, ny, nx, nc), pads, shape, cols, (ylo, yhi, zlo, zhi))
+
+
+def prefilter_defines(rt: Runtime, src_dtype, float32_passes: bool = False) -> dict:
+    """The prefilter's build defines for input of `src_dtype` (a device dtype): double work
+    and arithmetic where the device has fp64, unless `float32_passes`."""
+    fp64 = bool(rt.device.double_fp_config) and not float32_passes
+    return {**type_defines(np.dtype(src_dtype), np.dtype(np.float32)), "USE_FP64": int(fp64)}
+
+
+def launch_prefilter_z(rt: Runtime, kernel, grid: PrefilterGrid, src_buf, work_buf, *extra):
+    """Enqueue `prefilter_z` (or a kernel with its grid and arguments, `extra` after them)
+    over `grid`: one work-item per `PREFILTER_RUN` columns, `PREFILTER_GROUP` a group."""
+    nzp, nyp, nxp, nc = grid.shape
+    cols, lines = grid.cols, PREFILTER_GROUP
+    nx, ny, nz = grid.src_shape[2], grid.src_shape[1], grid.src_shape[0]
+    return kernel(
+        rt.queue,
+        (-(-(cols[1] - cols[0]) * nc // PREFILTER_RUN), -(-(cols[3] - cols[2]) // lines) * lines),
+        (1, lines),
+        src_buf,
+        work_buf,
+        _int4(nx, ny, nz, nc),
+        _int4(nxp, nyp, nzp, nc),
+        _int4(grid.pads[2][0], grid.pads[1][0], grid.pads[0][0]),
+        _int4(*cols),
+        np.int32(grid.need[2]),
+        *extra,
+    )
+
+
+def launch_prefilter_yx(
+    rt: Runtime, kernel, grid: PrefilterGrid, work_buf, dst_buf, status_buf, *extra
+):
+    """Enqueue `prefilter_yx` (or a kernel with its grid and arguments, `extra` after them)
+    over `grid`: one work-item per padded z plane."""
+    nzp, nyp, nxp, nc = grid.shape
+    return kernel(
+        rt.queue,
+        (nzp,),
+        (1,),
+        work_buf,
+        dst_buf,
+        _int4(nxp, nyp, nzp, nc),
+        status_buf,
+        _int4(*grid.cols),
+        _int4(*grid.need),
+        *extra,
+    )
+
+
 def cubic_coefficients(
     rt: Runtime,
     data: np.ndarray,
@@ -348,61 +425,21 @@ def cubic_coefficients(
     import pyopencl as cl
 
     src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
-    nz, ny, nx, nc = src.shape
-    pads = [(pad, pad)] * 3 if np.ndim(pad) == 0 else [tuple(p) for p in pad]
-    out = pool.empty(
-        tuple(n + lo + hi for n, (lo, hi) in zip(src.shape[:3], pads, strict=True)) + (nc,),
-        np.float32,
-    )
-    nzp, nyp, nxp = out.shape[:3]
-    fp64 = bool(rt.device.double_fp_config) and not float32_passes
-    defines = {**type_defines(src.dtype, np.dtype(np.float32)), "USE_FP64": int(fp64)}
+    grid = prefilter_grid(src.shape, pad, reach)
+    out = pool.empty(grid.shape, np.float32)
+    defines = prefilter_defines(rt, src.dtype, float32_passes)
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
-    scratch = pool.empty(out.shape, np.float64 if fp64 else np.float32)
-    work = cl.Buffer(
-        rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR, hostbuf=scratch
-    )
-    pad_shape = _int4(nxp, nyp, nzp, nc)
-    (zlo, zhi), (ylo, yhi), (xlo, xhi) = needed_box(out.shape[:3], pads, reach)
-    if reach is None:  # every column computed: no copies
-        cols = (0, nxp, 0, nyp)
-    else:
-        cols = (pads[2][0], pads[2][0] + nx, pads[1][0], pads[1][0] + ny)
+    scratch = pool.empty(out.shape, np.float64 if defines["USE_FP64"] else np.float32)
+    work = scratch_buffer(rt, scratch)
     kz = rt.kernel("prefilter", "prefilter_z", defines)
     kyx = rt.kernel("prefilter", "prefilter_yx", defines)
-    lines = PREFILTER_GROUP  # work-items per work-group, along the last axis
-
-    def up(n):
-        return -(-n // lines) * lines
-
-    kz(
-        rt.queue,
-        (-(-(cols[1] - cols[0]) * nc // PREFILTER_RUN), up(cols[3] - cols[2])),
-        (1, lines),
-        src_buf,
-        work,
-        _int4(nx, ny, nz, nc),
-        pad_shape,
-        _int4(pads[2][0], pads[1][0], pads[0][0]),
-        _int4(*cols),
-        np.int32(zlo),
-    )
+    launch_prefilter_z(rt, kz, grid, src_buf, work)
     status = np.zeros(1, np.int32)
     status_buf = cl.Buffer(
         rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=status
     )
-    kyx(
-        rt.queue,
-        (nzp,),
-        (1,),
-        work,
-        dst_buf,
-        pad_shape,
-        status_buf,
-        _int4(*cols),
-        _int4(ylo, yhi, zlo, zhi),
-    )
+    launch_prefilter_yx(rt, kyx, grid, work, dst_buf, status_buf)
     cl.enqueue_copy(rt.queue, status, status_buf)
     work.release()
     sync_to_host(rt, dst_buf, out)
@@ -443,6 +480,32 @@ def launch_gather_probe(
         np.int32(bool(scatter)),
         np.int32(brick.bit_length() - 1),
     )
+
+
+YX_FLOOR_STAGES = ("conversion", "y round trip", "x transposes")
+"""What `prefilter_yx_floor`'s stages 0, 1, 2 add (kernels/probe.cl): the needed rows
+converted to float32, then the y pass's round trip before it, then the x pass's transposes."""
+
+
+def launch_prefilter_z_floor(
+    rt: Runtime, defines: dict, grid: PrefilterGrid, src_buf, work_buf, back: bool = False
+):
+    """The z pass's floor (`prefilter_z_floor`, kernels/probe.cl) over `grid`, enqueued as
+    `prefilter_z` is (`defines`: `prefilter_defines`); with `back`, the anticausal sweep's
+    round trip too."""
+    kernel = rt.kernel("probe", "prefilter_z_floor", defines)
+    return launch_prefilter_z(rt, kernel, grid, src_buf, work_buf, np.int32(bool(back)))
+
+
+def launch_prefilter_yx_floor(
+    rt: Runtime, defines: dict, grid: PrefilterGrid, work_buf, dst_buf, status_buf, stage: int
+):
+    """The yx pass's floor (`prefilter_yx_floor`, kernels/probe.cl) over `grid`, enqueued as
+    `prefilter_yx` is, at `stage` (an index of `YX_FLOOR_STAGES`)."""
+    if stage not in range(len(YX_FLOOR_STAGES)):
+        raise ValueError(f"the yx floor's stage is 0 to {len(YX_FLOOR_STAGES) - 1}, got {stage}")
+    kernel = rt.kernel("probe", "prefilter_yx_floor", defines)
+    return launch_prefilter_yx(rt, kernel, grid, work_buf, dst_buf, status_buf, np.int32(stage))
 
 
 def launch_raycast(rt: Runtime, kernel, bufs, occ, setup, src_full, local=(8, 8)):

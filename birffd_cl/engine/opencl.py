@@ -37,7 +37,7 @@ PROGRAM_FILES = {
     "brick": ("types.cl", "brick.cl"),
     "points": ("closed_form.cl", "lattice.cl", "points.cl"),
     "copy": ("copy.cl",),
-    "probe": ("probe.cl",),
+    "probe": ("types.cl", "prefilter.cl", "probe.cl"),  # the floors use the prefilter's code
     "prefilter": ("types.cl", "prefilter.cl"),
 }
 PROGRAM_FILES["raycast"] = (
