@@ -14,11 +14,12 @@
 // every path (filter_lines, filter_run, filter_rows, prefilter_z), so the layout of the
 // work changes no bit of the result. Work and arithmetic are ACC_T (double where the
 // device has it), so the output is rounded to float32 once, as the host's float64
-// coefficients are. The z pass moves data (input 4 bytes and work volume 8 per voxel, the
-// run's causal values kept in the cache for its anticausal sweep) at 1.3x the time of a
-// plain float32-to-double conversion kernel over as many voxels; the yx pass takes 2.5x
-// a double-to-float32 one: it is bound by its arithmetic (the x pass's transposes and
-// recursions), not by memory (measured at 256^3 on the 2-core Xeon VM; issue 15).
+// coefficients are. Against their data flow without the recursions (kernels/probe.cl's
+// floors, `birffd bench --methods limits --orders 3`: prefilter_floors), at 256^3 on the
+// 2-core Xeon VM (issue 15): the z pass (input 4 bytes and work volume 8 per voxel, the
+// run's causal values kept in the cache for its anticausal sweep) takes 1.07x its floor;
+// the yx pass 1.12x the conversion to float32 (0.52 of it), plus the y pass's in-place
+// round trip (0.71) and the x pass's transposes (0.90): what is left is moving the data.
 //
 // Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic),
 // PREFILTER_PREFETCH, PREFILTER_PREFETCH_W, PREFILTER_OUT_PREFETCH (software prefetch
