@@ -9,6 +9,8 @@ bricks, so the rounded-up bricks and the bricks across block borders are exercis
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from nets import parallelepiped
@@ -281,6 +283,11 @@ def test_dask_block_budget_counts_the_bricked_copy():
     region = int(np.prod(box)) * 4
     assert _read_cost(ref, whole) == region
     assert _read_cost(cl, whole) == region + layout.bricked_size(box) * 4
+    # a read box of 10 x 18 x 21 (x, y, z) voxels: its copy rounds x up to 16 (bricks of
+    # 8), y to 20 and z to 24 (bricks of 4), counted by hand
+    odd = dataclasses.replace(whole, read_lo=(0, 0, 0), read_hi=(10, 18, 21))
+    assert _read_cost(ref, odd) == 10 * 18 * 21 * 4
+    assert _read_cost(cl, odd) == (10 * 18 * 21 + 16 * 20 * 24) * 4
     budget = region + region // 4
     (kept,) = plan_blocks(ref, chunks, budget)
     assert not kept.parts

@@ -167,6 +167,32 @@ def test_quick_bench_reports_order_ratio():
     assert row[8] == f"{fl['event_ratios']['x_floors']:.2f} ({fl['cpu_ratios']['x_floors']:.2f})"
 
 
+def test_order_ratio_takes_the_timed_runs_prefilter(case, monkeypatch):
+    """The prefilter figure is the median of the timed runs' own prefilter times, not the
+    warm-up's (stand-in runs report known times: a warm-up of 100 s, then 1, 2, 9 s)."""
+    from types import SimpleNamespace
+
+    from birffd_cl.engine.warp import WarpStats
+
+    def fake_run(case, order, dtype, variant, deformation=None, cached=False):
+        times = iter([100.0, 1.0, 2.0, 9.0])
+
+        def run(first=False):
+            run.stats = WarpStats()
+            if order == 3:
+                run.stats.details["prefilter_seconds"] = next(times)
+            return None, {}
+
+        return run
+
+    monkeypatch.setattr(limits, "run_opencl", fake_run)
+    monkeypatch.setattr(limits, "ORDER_ROUNDS", 3)
+    run = SimpleNamespace(quick=False, out=lambda line: None)
+    rec = limits.order_ratio(run, case)
+    assert {e["prefilter_s"] for e in rec["nets"].values()} == {2.0}
+    assert limits.timed_median([50.0, 3.0, 1.0]) == 2.0
+
+
 def test_cu_scaling_sets_the_compute_units():
     lines = []
     rec = limits.cu_scaling(12, orders=(1,), repeats=1, rounds=1, out=lines.append)

@@ -119,7 +119,10 @@ def test_float32_overflow_is_reported(rt):
         ((6, 37, PREFILTER_RUN + 50 - 2 * CUBIC_PAD, 1), CUBIC_PAD),
         # a run starting in the input, the second one inside it
         ((4, 20, PREFILTER_RUN + 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),
-        ((5, 18, 30, 2), CUBIC_PAD),  # two channels: interleaved runs, the lane fallback
+        ((5, 18, 30, 2), CUBIC_PAD),  # two channels in one run, the lane fallback
+        # channels interleaved over two z-pass runs: rows of (x + 2 pad) * nc > RUN values
+        ((5, 18, PREFILTER_RUN // 2 + 20 - 2 * CUBIC_PAD, 2), CUBIC_PAD),
+        ((4, 6, PREFILTER_RUN // 3 + 9, 3), ((1, 2), (0, 3), (2, 1))),
         ((3, 40, 20, 1), ((0, 0), (0, 0), (2, 2))),  # x lines of 24 (exact initial sum)
     ],
 )
@@ -157,6 +160,8 @@ def test_non_finite_reported_from_the_tiles(rt):
         # 41 needed rows per plane: two tiles and a 9-row tail; two z-pass runs
         ((6, 37, PREFILTER_RUN + 26, 1), CUBIC_PAD),
         ((5, 18, 30, 2), CUBIC_PAD),  # two channels
+        # channels over two z-pass runs of the input's columns
+        ((4, 6, PREFILTER_RUN // 3 + 9, 3), CUBIC_PAD),
         ((4, 20, 70, 1), ((0, CUBIC_PAD), (3, 0), (0, 3))),  # pads below the reach
         ((1, 1, 1, 1), CUBIC_PAD),
     ],

@@ -446,15 +446,18 @@ def test_slabs_equal_one_pass(order):
 
 @pytest.mark.parametrize("backend", ["opencl", "numpy"])
 def test_stats_hold_the_prefilter_time_of_order_3(backend):
-    """Order 3 records its prefilter's wall time (the benchmark splits order 3 by it);
-    orders 0 and 1 have none to record."""
+    """Order 3 records its prefilter's wall time (the benchmark splits order 3 by it),
+    summed over warps given the same stats; orders 0 and 1 have none to record."""
     ffd = NETS["111"]
     vol = smooth_volume(SHAPE, seed=9).astype(np.float32)
     kw = dict(output_shape=(12, 11, 10), backend=backend, **place(ffd))
     stats = WarpStats()
     t = time.perf_counter()
     warp(vol, ffd, order=3, stats=stats, **kw)
-    assert 0 < stats.details["prefilter_seconds"] <= time.perf_counter() - t
+    first = stats.details["prefilter_seconds"]
+    assert 0 < first <= time.perf_counter() - t
+    warp(vol, ffd, order=3, stats=stats, **kw)  # the same stats: the seconds add up
+    assert stats.details["prefilter_seconds"] > first
     stats = WarpStats()
     warp(vol, ffd, order=1, stats=stats, **kw)
     assert "prefilter_seconds" not in stats.details

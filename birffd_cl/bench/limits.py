@@ -255,6 +255,11 @@ ORDER_ROUNDS = 7
 """Interleaved order 1 / order 3 pairs `order_ratio` times per net (2 in a quick bench)."""
 
 
+def timed_median(samples: list[float]) -> float:
+    """Median of an `interleaved` job's per-call samples without the first, its warm-up."""
+    return statistics.median(samples[1:])
+
+
 def _keeping_prefilter(job: Callable, seconds: list) -> Callable:
     """`job` (a `run_opencl` run) appending each run's prefilter wall time to `seconds`."""
 
@@ -287,7 +292,7 @@ def order_ratio(run, case: Case) -> dict:
         jobs["3"] = _keeping_prefilter(jobs["3"], prefilter)
         med = interleaved(jobs, rounds)
         t1, t3 = med["wall"]["1"], med["wall"]["3"]
-        tp = statistics.median(prefilter[1:])  # the timed runs' (not the warm-up's)
+        tp = timed_median(prefilter)
         entry = {
             "seconds": med,
             "x_order1": t1 / t3,
@@ -373,7 +378,7 @@ def prefilter_floors(run, size: int) -> dict:
     rounds = 2 if run.quick else FLOOR_ROUNDS
     load0 = os.getloadavg()
     med = interleaved(jobs, rounds)
-    event = {k: statistics.median(v[1:]) for k, v in events.items()}  # not the warm-up's
+    event = {k: timed_median(v) for k, v in events.items()}
     rec = {"size": size, "padded_shape": list(grid.shape), "rounds": rounds}
     rec.update(load_before=load0, event_s=event, wall_s=med["wall"], cpu_s=med["cpu"])
     yx_last = f"yx_floor_{len(launch.YX_FLOOR_STAGES) - 1}"

@@ -408,7 +408,8 @@ def cubic_coefficients(
     values: float32. `pad` is voxels per side, or `((z_lo, z_hi), (y_lo, y_hi), (x_lo,
     x_hi))` as for `numpy.pad`. With `reach` (`CUBIC_REACH` for `warp()`), only the
     coefficients within `reach` voxels of the input (`needed_box`) are computed, bitwise
-    the same as without it; the others are zero. The passes then skip the lines nothing
+    the same as without it; the planes and rows beyond it are zero (x rows are filtered
+    whole, so their padding holds its true values). The passes then skip the lines nothing
     reads: the z pass filters the input's columns only (the padding's are copies of the
     edge's), the y pass the needed planes, the x pass their needed rows. With
     `float32_passes` (as on a device without fp64) the work volume and arithmetic are

@@ -101,7 +101,7 @@ class WarpStats:
     details: dict = field(default_factory=dict)
     """`output_grid`, `input_grid`; OpenCL: `input_layout` ("c" or "bricks") and
     `brick_seconds`; order 3: `prefilter_seconds` (wall time of the coefficients, a lookup
-    when `engine.coeff_cache` has them)."""
+    when `engine.coeff_cache` has them). Seconds add up over warps given the same stats."""
 
     def record_grids(self, spec: WarpSpec) -> None:
         """Keep the spec's output grid (`grid`) and both grids in `details`."""
@@ -447,7 +447,9 @@ def run_warp(
         # an input warped before, unchanged, from the cache (engine/coeff_cache.py)
         t0 = time.perf_counter()
         source = runner.cubic_coefficients(source, reach=CUBIC_REACH, cache=True)
-        stats.details["prefilter_seconds"] = time.perf_counter() - t0
+        stats.details["prefilter_seconds"] = (
+            stats.details.get("prefilter_seconds", 0.0) + time.perf_counter() - t0
+        )
         needs_copy = False
     full = tuple(int(v) for v in source.shape[2::-1])
     report = _progress_callback(progress, len(slabs))
