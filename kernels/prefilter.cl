@@ -17,13 +17,15 @@
 // coefficients are. Against their data flow without the recursions (kernels/probe.cl's
 // floors, `birffd bench --methods limits --orders 3`: prefilter_floors), at 256^3 on the
 // 2-core Xeon VM (issue 15): the z pass (input 4 bytes and work volume 8 per voxel, the
-// run's causal values kept in the cache for its anticausal sweep) takes 1.07x its floor;
-// the yx pass 1.12x the conversion to float32 (0.52 of it), plus the y pass's in-place
-// round trip (0.71) and the x pass's transposes (0.90): what is left is moving the data.
+// run's causal values kept in the cache for its anticausal sweep) takes 1.05-1.07x its
+// floor; the yx pass 1.10x the conversion to float32 (0.58 of it; streamed stores, as the
+// pass's, PREFILTER_NT_STORES), plus the y pass's in-place round trip (0.76) and the x
+// pass's transposes (0.91): what is left is moving the data.
 //
 // Defines: SRC_T/LOAD (types.cl), USE_FP64 (double work volume and arithmetic),
 // PREFILTER_PREFETCH, PREFILTER_PREFETCH_W, PREFILTER_OUT_PREFETCH (software prefetch
-// distances, below; 0: none). Shared with
+// distances, below; 0: none), PREFILTER_NT_STORES (streaming output stores, below; 0:
+// plain stores). Shared with
 // the host, which passes them to every build (birffd_cl/engine/opencl.py, shared_defines;
 // the fallbacks below carry the same values, tests/test_kernel_constants.py holds them
 // equal): PREFILTER_LANES (lines per vector, LANES here; launch.PREFILTER_LANES),
@@ -88,6 +90,23 @@ typedef float8 __attribute__((aligned(4))) float8_u;
 #ifndef PREFILTER_OUT_PREFETCH
 #define PREFILTER_OUT_PREFETCH 4
 #endif
+// Streaming (non-temporal) stores of the yx pass's output (0: plain stores): the sampler
+// reads the coefficients later, not this pass, so their lines need not be read for
+// ownership first (write-allocate). A streamed line must be whole (a part-written one
+// costs a read-modify-write in memory), so filter_rows stages its 16 rows' output in a
+// private array (rows of up to NT_STAGE_MAX values) and streams them out as 64-byte lines
+// (its out prefetch then off); the zeroed rows and planes are streamed too; filter_lines'
+// rows (channels, short rows) keep plain stores. The host sets it for large volumes only
+// (launch.PREFILTER_STREAM_BYTES: small ones stay in the cache for the sampler). Measured
+// A/B (interleaved, the 2-core VM): the yx pass 1.12-1.15x at 256^3, 1.05-1.12x at 128^3
+// (the zeros alone 1.03x; streaming the 16 x 8 tiles without staging 0.6-0.93x, or the z
+// pass's anticausal values 0.73x).
+#ifndef PREFILTER_NT_STORES
+#define PREFILTER_NT_STORES 1
+#endif
+#define NT_STAGE_MAX 1024
+#define IS_ALIGNED(p, a) (((size_t)(p) & ((a) - 1)) == 0)
+#define NT_STORE(p, v) __builtin_nontemporal_store((v), (p))
 
 // Lane l of a line element at p is p[l * lane]; only the first nl lanes are real (the
 // others repeat the last one and are not stored).
@@ -335,22 +354,72 @@ inline void load_block(global const ACC_T *p, size_t rows, int w, accV8 *a)
 
 // Rows a[0..7] rounded to float32, their first w values to out (rows `rows` apart; the
 // lanes beyond w are zero); returns bad with the lanes of a non-finite value set.
-inline int8 store_block(global float *out, size_t rows, int w, const accV8 *a, int8 bad)
-{
-    for (int r = 0; r < 8; ++r) {
-        float8 f = convert_float8(a[r]);
-        if (w == 8) {
-            GVEC(float8_u, out + r * rows) = f;
-        } else {
-            float v[8];
-            PVEC(float8_u, v) = f;
-            for (int j = 0; j < w; ++j)
-                out[r * rows + j] = v[j];
-        }
-        bad |= (as_int8(f) & EXPONENT_MASK) == EXPONENT_MASK;
-    }
-    return bad;
+#define STORE_BLOCK(NAME, SPACE) \
+inline int8 NAME(SPACE float *out, size_t rows, int w, const accV8 *a, int8 bad) \
+{ \
+    for (int r = 0; r < 8; ++r) { \
+        float8 f = convert_float8(a[r]); \
+        if (w == 8) { \
+            *(SPACE float8_u *)(out + r * rows) = f; \
+        } else { \
+            float v[8]; \
+            PVEC(float8_u, v) = f; \
+            for (int j = 0; j < w; ++j) \
+                out[r * rows + j] = v[j]; \
+        } \
+        bad |= (as_int8(f) & EXPONENT_MASK) == EXPONENT_MASK; \
+    } \
+    return bad; \
 }
+STORE_BLOCK(store_block, global)
+#if PREFILTER_NT_STORES
+STORE_BLOCK(stage_block, )  // into filter_rows's private staging rows
+#endif
+#undef STORE_BLOCK
+
+// Streaming stores of n float32 values to p: VALUE(i) one at a time up to the first 64-byte
+// line boundary, whole lines VEC16(i) (values i .. i + 15), the tail one at a time.
+#define STREAM_VALUES(p, n, VALUE, VEC16) do { \
+        size_t i_ = 0; \
+        for (; i_ < (n) && !IS_ALIGNED((p) + i_, 64); ++i_) \
+            NT_STORE((p) + i_, VALUE(i_)); \
+        for (; i_ + 16 <= (n); i_ += 16) \
+            NT_STORE((global float16 *)((p) + i_), VEC16(i_)); \
+        for (; i_ < (n); ++i_) \
+            NT_STORE((p) + i_, VALUE(i_)); \
+    } while (0)
+
+// The anticausal output of filter_rows (and of probe.cl's transpose_rows) for LANES rows
+// of n values, rows `rows` apart: TILE_STAGE declares the staging rows (used where the
+// rows are contiguous and short enough), STORE_TILE stores one 16 x 8 tile there or to
+// out, STAGE_FLUSH streams the staged rows to out.
+#if PREFILTER_NT_STORES
+#define TILE_STAGE(n, rows) \
+    float stage_[LANES * NT_STAGE_MAX]; \
+    const int staged_ = (n) <= NT_STAGE_MAX && (rows) == (size_t)(n)
+#define STAGED_AT(i) stage_[i]
+#define STAGED16_AT(i) PVEC(float16_u, stage_ + (i))
+#define STORE_TILE(out, x0, rows, w, lo, hi, bad) do { \
+        if (staged_) { \
+            bad = stage_block(stage_ + (x0), rows, w, lo, bad); \
+            bad = stage_block(stage_ + (x0) + 8 * (rows), rows, w, hi, bad); \
+        } else { \
+            bad = store_block((out) + (x0), rows, w, lo, bad); \
+            bad = store_block((out) + (x0) + 8 * (rows), rows, w, hi, bad); \
+        } \
+    } while (0)
+#define STAGE_FLUSH(out, n) do { \
+        if (staged_) \
+            STREAM_VALUES(out, (size_t)LANES * (n), STAGED_AT, STAGED16_AT); \
+    } while (0)
+#else
+#define TILE_STAGE(n, rows) const int staged_ = 0
+#define STORE_TILE(out, x0, rows, w, lo, hi, bad) do { \
+        bad = store_block((out) + (x0), rows, w, lo, bad); \
+        bad = store_block((out) + (x0) + 8 * (rows), rows, w, hi, bad); \
+    } while (0)
+#define STAGE_FLUSH(out, n) do { } while (0)
+#endif
 
 // Filter LANES (16) full rows of n > HORIZON elements (one channel, rows `rows` apart)
 // along x into out, 8 columns at a time: each 16 x 8 tile is transposed in registers
@@ -389,11 +458,12 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
     }
     accV next = (z / (z * z - (ACC_T)1.0)) * (z * before_last + prev);
     int8 bad = 0;
+    TILE_STAGE(n, rows);
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
 #if PREFILTER_OUT_PREFETCH
-        if (x0 >= 8 * PREFILTER_OUT_PREFETCH)
+        if (!staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
             for (int r = 0; r < LANES; ++r)
                 __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
 #endif
@@ -409,9 +479,9 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
         }
         transpose8(lo);
         transpose8(hi);
-        bad = store_block(out + x0, rows, w, lo, bad);
-        bad = store_block(out + x0 + 8 * rows, rows, w, hi, bad);
+        STORE_TILE(out, x0, rows, w, lo, hi, bad);
     }
+    STAGE_FLUSH(out, n);
     return any8(bad);
 }
 
@@ -563,8 +633,16 @@ inline void copy_values(global ACC_T *p, global const ACC_T *q, int n)
 // Zero n float32 values at p.
 inline void zero_values(global float *p, size_t n)
 {
+#if PREFILTER_NT_STORES
+#define ZERO(i) 0.0f
+#define ZERO16(i) (float16)(0.0f)
+    STREAM_VALUES(p, n, ZERO, ZERO16);
+#undef ZERO
+#undef ZERO16
+#else
     for (size_t i = 0; i < n; ++i)
         p[i] = 0.0f;
+#endif
 }
 
 // The needed rows y in [need.x, need.y) of a plane (nxp voxels of nc values a row): the

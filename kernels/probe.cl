@@ -17,7 +17,7 @@
 // data alone costs. The program is types.cl and prefilter.cl, then this file, so the floors
 // use the passes' own loads, stores, transposes and prefetches (built with the prefilter's
 // defines, prefilter.cl's header: SRC_T, USE_FP64, PREFILTER_PREFETCH, PREFILTER_PREFETCH_W,
-// PREFILTER_OUT_PREFETCH, PREFILTER_RUN, PREFILTER_LANES).
+// PREFILTER_OUT_PREFETCH, PREFILTER_NT_STORES, PREFILTER_RUN, PREFILTER_LANES).
 
 #define LERP(a, b, w) ((1.0f - (w)) * (a) + (w) * (b))
 // The warp's gather (interpolation.cl, gather_v): AVX2's where the compiler targets it.
@@ -171,14 +171,31 @@ inline int convert_values(global const ACC_T *p, global float *out, size_t n)
 {
     int16 bad = 0;
     size_t i = 0;
+#if PREFILTER_NT_STORES
+    // streamed as the yx pass's output: the ends one value at a time, whole lines between
+    for (; i < n && !IS_ALIGNED(out + i, 64); ++i) {
+        float f = (float)p[i];
+        NT_STORE(out + i, f);
+        bad.s0 |= (as_int(f) & EXPONENT_MASK) == EXPONENT_MASK;
+    }
+#endif
     for (; i + LANES <= n; i += LANES) {
         float16 f = convert_float16(GVEC(accV_u, p + i));
+#if PREFILTER_NT_STORES
+        NT_STORE((global float16 *)(out + i), f);
+#else
         GVEC(float16_u, out + i) = f;
+#endif
         bad |= (as_int16(f) & EXPONENT_MASK) == EXPONENT_MASK;
     }
     for (; i < n; ++i) {
-        out[i] = (float)p[i];
-        bad.s0 |= (as_int(out[i]) & EXPONENT_MASK) == EXPONENT_MASK;
+        float f = (float)p[i];
+#if PREFILTER_NT_STORES
+        NT_STORE(out + i, f);
+#else
+        out[i] = f;
+#endif
+        bad.s0 |= (as_int(f) & EXPONENT_MASK) == EXPONENT_MASK;
     }
     return any8(bad.lo | bad.hi);
 }
@@ -188,8 +205,8 @@ inline int convert_values(global const ACC_T *p, global float *out, size_t n)
 // loaded and transposed (transpose8), its columns stored back into the tile's place (column
 // j's rows 0-7 where row j was, rows 8-15 where row 8 + j was; the last tile's kept in
 // registers); then from the last tile back, each tile's columns are loaded, transposed
-// back and stored to out as float32 (store_block), with filter_rows' prefetch of out. out
-// gets the rows' values; non-zero when one is not finite.
+// back and stored to out as float32 (STORE_TILE, STAGE_FLUSH), with filter_rows' prefetch
+// of out. out gets the rows' values; non-zero when one is not finite.
 inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows)
 {
     accV8 lo[8], hi[8];
@@ -212,10 +229,11 @@ inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows
         }
     }
     int8 bad = 0;
+    TILE_STAGE(n, rows);
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
-        if (PREFILTER_OUT_PREFETCH && x0 >= 8 * PREFILTER_OUT_PREFETCH)
+        if (PREFILTER_OUT_PREFETCH && !staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
             for (int r = 0; r < LANES; ++r)
                 __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
         for (int j = 7; j >= 0; --j) {
@@ -228,9 +246,9 @@ inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows
         }
         transpose8(lo);
         transpose8(hi);
-        bad = store_block(out + x0, rows, w, lo, bad);
-        bad = store_block(out + x0 + 8 * rows, rows, w, hi, bad);
+        STORE_TILE(out, x0, rows, w, lo, hi, bad);
     }
+    STAGE_FLUSH(out, n);
     return any8(bad);
 }
 

@@ -301,3 +301,64 @@ def test_float32_passes_fall_back_to_double_on_overflow(rt):
     assert finite and finite64 and np.array_equal(c, double)
     data[3, 4, 5] = np.nan
     assert not launch.cubic_coefficients(rt, data, reach=2, float32_passes=True)[1]
+
+
+@pytest.mark.parametrize(
+    "shape, reach",
+    [
+        ((40, 37, 41, 1), None),  # odd rows: the streams' unaligned ends
+        ((40, 37, 41, 1), 2),  # the zeroed planes and rows streamed too
+        ((20, 30, 28, 2), 2),  # channels: filter_lines' plain stores
+        ((6, 20, 990, 1), 2),  # rows of 1014: staged (NT_STAGE_MAX 1024)
+        ((6, 20, 1001, 1), 2),  # rows of 1025: too long to stage, plain stores
+    ],
+)
+def test_streamed_stores_change_no_bit(rt, shape, reach, monkeypatch):
+    """`PREFILTER_NT_STORES` (streamed output, staged rows) gives bitwise the coefficients
+    of the plain stores, which the tests above hold to scipy; the streamed ones to scipy
+    too, and a non-finite value in a staged row is reported."""
+    real = launch.prefilter_defines
+    data = np.random.default_rng(5).standard_normal(shape).astype(np.float32)
+    got = {}
+    for nt in (0, 1):
+        monkeypatch.setattr(
+            launch,
+            "prefilter_defines",
+            lambda *a, nt=nt, **k: {**real(*a, **k), "PREFILTER_NT_STORES": nt},
+        )
+        c, finite = launch.cubic_coefficients(rt, data, reach=reach)
+        assert finite
+        got[nt] = c.copy()
+    np.testing.assert_array_equal(got[1].view(np.uint32), got[0].view(np.uint32))
+    exact = cubic_coefficients(data, np.float64)
+    box = tuple(slice(CUBIC_PAD - 2, n - CUBIC_PAD + 2) for n in exact.shape[:3])
+    bound = 0.5 * EPS32 * np.abs(exact[box]) + 1e-12 * np.abs(exact).max()
+    assert (np.abs(got[1][box] - exact[box]) <= bound).all()
+    data[shape[0] // 2, shape[1] // 2, shape[2] - 3] = np.inf
+    assert not launch.cubic_coefficients(rt, data, reach=reach)[1]
+
+
+def test_streaming_from_a_volume_size(rt):
+    """Coefficient volumes from `PREFILTER_STREAM_BYTES` are streamed, smaller ones not."""
+    n = round((launch.PREFILTER_STREAM_BYTES / 4) ** (1 / 3))
+    below, at = (n - 1, n, n, 1), (n + 1, n, n, 1)
+    assert 4 * np.prod(below) < launch.PREFILTER_STREAM_BYTES <= 4 * np.prod(at)
+    assert launch.prefilter_defines(rt, np.float32, shape=below)["PREFILTER_NT_STORES"] == 0
+    assert launch.prefilter_defines(rt, np.float32, shape=at)["PREFILTER_NT_STORES"] == 1
+
+
+@pytest.mark.parametrize("row", [3, 11])
+def test_streamed_overflow_reported_per_tile_half(rt, row, monkeypatch):
+    """A coefficient beyond float32 in rows 0-7 or 8-15 of a staged 16-row group only (a
+    3e38 spike: the rows within one of it overflow, |c| >= 0.46 * 3 * 3e38) is reported."""
+    real = launch.prefilter_defines
+    monkeypatch.setattr(
+        launch, "prefilter_defines", lambda *a, **k: {**real(*a, **k), "PREFILTER_NT_STORES": 1}
+    )
+    data = np.zeros((20, 30, 41, 1), np.float32)
+    ylo = launch.prefilter_grid(data.shape, CUBIC_PAD, launch.CUBIC_REACH).need[0]
+    data[10, ylo + row - CUBIC_PAD, 20] = 3e38
+    c, finite = launch.cubic_coefficients(rt, data, reach=launch.CUBIC_REACH)
+    assert not finite
+    rows = np.nonzero(~np.isfinite(c).all(axis=(0, 2, 3)))[0] - ylo
+    assert set(rows) == {row - 1, row, row + 1}

@@ -348,7 +348,7 @@ def prefilter_floors(run, size: int) -> dict:
     rt = run.rt
     data = np.random.default_rng(size).random((size, size, size, 1), dtype=np.float32)
     grid = launch.prefilter_grid(data.shape, launch.CUBIC_PAD, launch.CUBIC_REACH)
-    defines = launch.prefilter_defines(rt, data.dtype)
+    defines = launch.prefilter_defines(rt, data.dtype, shape=grid.shape)
     work = np.zeros(grid.shape, np.float64 if defines["USE_FP64"] else np.float32)
     out, status = np.zeros(grid.shape, np.float32), np.zeros(1, np.int32)
     src_buf = launch.host_buffer(rt, data, write=False)

@@ -38,6 +38,13 @@ PREFILTER_RUN = 128
 """Adjacent lines per work-item of the prefilter's z pass (`PREFILTER_RUN` in prefilter.cl):
 each recursion step reads and writes 128 contiguous values of a plane (measured A/B against
 64: the z pass 1.1-1.5x at 128³-384³; 256: no faster, fewer work-items)."""
+PREFILTER_STREAM_BYTES = 32 << 20
+"""Coefficient volumes of at least this many bytes are streamed to memory by the prefilter's
+yx pass (`PREFILTER_NT_STORES` in prefilter.cl: no read of the lines for ownership first);
+smaller ones are stored plainly and stay in the cache for the sampler. Measured A/B, order 3
+`warp()` (figure3) streamed against plain, interleaved: 0.90x at 128³ (14 MB), 0.94x at 96³,
+1.0x at 144³-160³ (19-25 MB), 1.02-1.04x at 192³ (40 MB), 1.03-1.09x at 256³ (88 MB),
+1.05-1.07x at 320³."""
 PREFILTER_GROUP = 4
 """Prefilter work-items per work-group: PoCL's default puts a 128³ volume's 1,520 lines in
 one group, run by one core (37 ms; with 4: 19 ms)."""
@@ -349,11 +356,20 @@ def prefilter_grid(src_shape, pad=CUBIC_PAD, reach: int | None = None) -> Prefil
     return PrefilterGrid((nz, ny, nx, nc), pads, shape, cols, (ylo, yhi, zlo, zhi))
 
 
-def prefilter_defines(rt: Runtime, src_dtype, float32_passes: bool = False) -> dict:
+def prefilter_defines(
+    rt: Runtime, src_dtype, float32_passes: bool = False, shape: tuple | None = None
+) -> dict:
     """The prefilter's build defines for input of `src_dtype` (a device dtype): double work
-    and arithmetic where the device has fp64, unless `float32_passes`."""
+    and arithmetic where the device has fp64, unless `float32_passes`; streaming output
+    stores for a coefficient volume of `shape` (the padded shape; None: any) of at least
+    `PREFILTER_STREAM_BYTES`."""
     fp64 = bool(rt.device.double_fp_config) and not float32_passes
-    return {**type_defines(np.dtype(src_dtype), np.dtype(np.float32)), "USE_FP64": int(fp64)}
+    stream = shape is None or 4 * int(np.prod(shape)) >= PREFILTER_STREAM_BYTES
+    return {
+        **type_defines(np.dtype(src_dtype), np.dtype(np.float32)),
+        "USE_FP64": int(fp64),
+        "PREFILTER_NT_STORES": int(stream),
+    }
 
 
 def launch_prefilter_z(rt: Runtime, kernel, grid: PrefilterGrid, src_buf, work_buf, *extra):
@@ -427,7 +443,7 @@ def cubic_coefficients(
     src = np.ascontiguousarray(data, dtype=device_dtype(rt, data.dtype))
     grid = prefilter_grid(src.shape, pad, reach)
     out = pool.empty(grid.shape, np.float32)
-    defines = prefilter_defines(rt, src.dtype, float32_passes)
+    defines = prefilter_defines(rt, src.dtype, float32_passes, grid.shape)
     src_buf = host_buffer(rt, src, write=False)
     dst_buf = host_buffer(rt, out, write=True)
     scratch = pool.empty(out.shape, np.float64 if defines["USE_FP64"] else np.float32)
