@@ -74,7 +74,8 @@ def type_defines(src: np.dtype, dst: np.dtype) -> dict:
     }
 
 
-def _int4(*v):
+def cl_int4(*v: int) -> np.ndarray:
+    """A pyopencl `int4` kernel argument of up to 4 ints (the rest 0)."""
     import pyopencl.cltypes as clt
 
     return clt.make_int4(*(list(v) + [0] * (4 - len(v))))
@@ -86,10 +87,15 @@ def _int2(x, y):
     return clt.make_int2(int(x), int(y))
 
 
-def _float4(*v):
+def cl_float4(*v: float) -> np.ndarray:
+    """A pyopencl `float4` kernel argument of up to 4 floats (the rest 0)."""
     import pyopencl.cltypes as clt
 
     return clt.make_float4(*(list(v) + [0.0] * (4 - len(v))))
+
+
+_int4 = cl_int4  # the earlier private names
+_float4 = cl_float4
 
 
 def host_buffer(rt: Runtime, array: np.ndarray, write: bool):
@@ -204,12 +210,12 @@ def launch_warp(
         src_buf,
         dst_buf,
         block_buf,
-        _int4(*src_shape),
-        _int4(*src_offset),
-        _int4(*src_full),
-        _int4(*dst_shape[:3]),
-        _int4(*dst_first),
-        _float4(*n_in),
+        cl_int4(*src_shape),
+        cl_int4(*src_offset),
+        cl_int4(*src_full),
+        cl_int4(*dst_shape[:3]),
+        cl_int4(*dst_first),
+        cl_float4(*n_in),
         np.float32(cval),
         np.float32(det_scale),
     )
@@ -248,7 +254,7 @@ def launch_jacobian(
         None,
         dst_buf,
         block_buf,
-        _int4(*dst_shape),
+        cl_int4(*dst_shape),
         np.float32(cval),
         np.float32(det_scale),
     )
@@ -368,10 +374,10 @@ def launch_prefilter_z(rt: Runtime, kernel, grid: PrefilterGrid, src_buf, work_b
         (1, lines),
         src_buf,
         work_buf,
-        _int4(nx, ny, nz, nc),
-        _int4(nxp, nyp, nzp, nc),
-        _int4(grid.pads[2][0], grid.pads[1][0], grid.pads[0][0]),
-        _int4(*cols),
+        cl_int4(nx, ny, nz, nc),
+        cl_int4(nxp, nyp, nzp, nc),
+        cl_int4(grid.pads[2][0], grid.pads[1][0], grid.pads[0][0]),
+        cl_int4(*cols),
         np.int32(grid.need[2]),
         *extra,
     )
@@ -389,10 +395,10 @@ def launch_prefilter_yx(
         (1,),
         work_buf,
         dst_buf,
-        _int4(nxp, nyp, nzp, nc),
+        cl_int4(nxp, nyp, nzp, nc),
         status_buf,
-        _int4(*grid.cols),
-        _int4(*grid.need),
+        cl_int4(*grid.cols),
+        cl_int4(*grid.need),
         *extra,
     )
 
@@ -540,13 +546,13 @@ def launch_raycast(rt: Runtime, kernel, bufs, occ, setup, src_full, local=(8, 8)
         (-(-w // lx) * lx, -(-h // ly) * ly),
         (lx, ly),
         *bufs[:7],
-        _int4(*occ[0]),
+        cl_int4(*occ[0]),
         bufs[7],
-        _int4(*occ[1]),
-        _float4(*(float(v) for v in occ[2])),
-        _int4(*src_full),
+        cl_int4(*occ[1]),
+        cl_float4(*(float(v) for v in occ[2])),
+        cl_int4(*src_full),
         _int2(w, h),
-        *(_float4(*(float(x) for x in v)) for v in vectors),
+        *(cl_float4(*(float(x) for x in v)) for v in vectors),
         np.float32(setup.step),
         np.float32(setup.ert_alpha),
     )

@@ -116,5 +116,5 @@ def brick_copy(rt, src: np.ndarray, src_buf, log2=None):
         "brick_copy",
         {"BRICK_COPY": 1, "ELEM_T": elem, "CHANNELS": nc, **brick_defines(log2)},
     )
-    event = kernel(rt.queue, (ny, nz), None, src_buf, dst_buf, launch._int4(nx, ny, nz))
+    event = kernel(rt.queue, (ny, nz), None, src_buf, dst_buf, launch.cl_int4(nx, ny, nz))
     return dst, dst_buf, event

@@ -642,8 +642,8 @@ def device_block_ranges(
         blocks[::-1],
         None,
         src_buf,
-        launch._int4(*shape[::-1]),
-        launch._int4(*blocks[::-1]),
+        launch.cl_int4(*shape[::-1]),
+        launch.cl_int4(*blocks[::-1]),
         buf,
     )
     launch.sync_to_host(rt, buf, out)
@@ -666,10 +666,10 @@ def device_frame_corners(
         tuple(int(n) for n in dims),
         None,
         blk_buf,
-        launch._int4(*setup.data.shape[::-1]),
-        launch._float4(*(float(v) for v in setup.n_in)),
-        launch._float4(*(float(v) for v in lo)),
-        launch._int4(*dims),
+        launch.cl_int4(*setup.data.shape[::-1]),
+        launch.cl_float4(*(float(v) for v in setup.n_in)),
+        launch.cl_float4(*(float(v) for v in lo)),
+        launch.cl_int4(*dims),
         np.float32(edge),
         buf,
     )
