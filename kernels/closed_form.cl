@@ -66,6 +66,13 @@
               + q_ * PLANE_AT((pl) + 4 * PLANE_B1, x, y, z); \
     } while (0)
 
+// (value at o, slope per unit t) of plane pl along the line o + t d: the marcher's ray
+// forms (raycast_forms.cl) and a lattice's line forms (lattice_line.cl's lat_form).
+inline float2 plane_along(constant const float *pl, float3 o, float3 d)
+{
+    return (float2)(PLANE_AT(pl, o.x, o.y, o.z), pl[1] * d.x + pl[2] * d.y + pl[3] * d.z);
+}
+
 inline float plane_value(constant const float *blk, int axis, int plane, float3 x)
 {
     return PLANE_AT(blk + 4 * (PLANES_PER_AXIS * axis + plane), x.x, x.y, x.z);

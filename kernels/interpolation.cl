@@ -152,6 +152,14 @@ inline int8 floor_int_v(floatV f)
     return i + (convert_float8(i) > f);
 }
 
+// floor(f) of one float as an integer (|f| < 2^31), the same plain operations (PoCL's
+// floor is a call).
+inline int floor_int(float f)
+{
+    int i = (int)f;
+    return i - ((float)i > f);
+}
+
 inline void sample_nearest(global const SRC_T *src, const src_geometry *g, float3 f,
                            float *out)
 {

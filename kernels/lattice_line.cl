@@ -52,16 +52,14 @@ inline int lat_past(float v, int up)
 {
     v = v < -0x1p30f ? -0x1p30f : v > 0x1p30f ? 0x1p30f : v;
     int i = (int)v;  // towards zero
-    return up ? i + ((float)i < v) : i - ((float)i > v) + 1;
+    return up ? i + ((float)i < v) : floor_int(v) + 1;
 }
 
 // Line form of plane `plane` of `axis` in block `blk` along the line `ln` (a row's:
 // exactly (pl[0] + pl[2] y + pl[3] z, pl[1]), the products with 0 and 1 being exact).
 inline float2 lat_form(constant const float *blk, int axis, int plane, const lat_line *ln)
 {
-    constant const float *pl = blk + 4 * (PLANES_PER_AXIS * axis + plane);
-    return (float2)(PLANE_AT(pl, ln->p0.x, ln->p0.y, ln->p0.z),
-                    pl[1] * ln->e.x + pl[2] * ln->e.y + pl[3] * ln->e.z);
+    return plane_along(blk + 4 * (PLANES_PER_AXIS * axis + plane), ln->p0, ln->e);
 }
 
 LAT_HOT inline float8 lat_form_at(float2 f, float8 x)

@@ -142,9 +142,7 @@ inline float value_at(const render_volume *v, float3 f)
 inline float4 lookup(const transfer_fn *tf, float value)
 {
 #if RENDER_MODE == RENDER_LABELS
-    float q = value + 0.5f;
-    int i = (int)q;
-    i -= (float)i > q;  // floor in plain operations (PoCL's is a call)
+    int i = floor_int(value + 0.5f);  // interpolation.cl: plain operations
     return (i >= 0 && i < tf->size) ? tf->table[i] : (float4)(0.0f);
 #else
     float u = clamp((value - tf->lo) * tf->scale, 0.0f, (float)(tf->size - 1));
@@ -256,19 +254,24 @@ inline float pixel_jitter(int i, int j, int width)
 }
 
 // The samples k0 .. k1 of a ray (t_k = (k + u) * step) that the clip interval can reach;
-// empty (k0 > k1) for a ray that misses; *t_e: where it enters the box.
+// empty (k0 > k1) for a ray that misses; *t_e: where it enters the box; with RAY_FORMS, *rf:
+// stage 0's forms from there (set where the ray meets the box).
 inline int2 ray_samples(const render_volume *v, float3 o, float3 d, float3 box_lo,
-                        float3 box_hi, float3 sign, float step, float u, float *t_e)
+                        float3 box_hi, float3 sign, float step, float u, float *t_e,
+                        ray_forms *rf)
 {
     float t0 = 0.0f, t1 = INFINITY;
     clip_box(o, d, box_lo, box_hi, &t0, &t1);
     *t_e = t0;
     if (!(t0 <= t1))
         return (int2)(1, 0);
+#if RAY_FORMS
+    // from the box entry: smaller values, less cancellation (the faces' and the samples')
+    ray_forms_init(rf, STAGE0(v->blk), o + t0 * d, d, t0);
+#endif
 #if FACE_CLIP
-    float3 o2 = o + t0 * d;  // faces from the box entry: smaller values, less cancellation
     float s0 = 0.0f, s1 = t1 - t0;
-    clip_faces(STAGE0(v->blk), o2, d, sign, &s0, &s1);
+    clip_faces(rf, sign, &s0, &s1);
     if (!(s0 <= s1))
         return (int2)(1, 0);
     t1 = t0 + s1;
@@ -451,8 +454,7 @@ inline int8 occupied_v(global const uchar *occ, int4 dims, floatV fx, floatV fy,
 // clamp((int)floor(q), 0, hi) in plain operations (PoCL's floor, min, max are calls).
 inline int floor_clamp(float q, int hi)
 {
-    int i = (int)q;
-    i -= (float)i > q;
+    int i = floor_int(q);
     i = i > hi ? hi : i;
     return i < 0 ? 0 : i;
 }
@@ -485,8 +487,7 @@ LAT_HOT inline int skip_block(global const uchar *focc, int4 dims, float3 lo, fl
     t_exit = t_exit < tx.z ? t_exit : tx.z;
     float ke = t_exit / step - u;
     ke = ke < 0x1p30f ? ke : 0x1p30f;
-    int k = (int)ke;
-    k -= (float)k > ke;  // floor
+    int k = floor_int(ke);
     return k > k0 + 1 ? k : k0 + 1;
 }
 
@@ -527,12 +528,9 @@ kernel void raycast(global const SRC_T *src, global float *dst, global uint *sta
     const float u = 0.0f;
 #endif
     float t_e;
-    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u, &t_e);
     ray_forms rf;
-#if RAY_FORMS
-    if (ks.x <= ks.y)
-        ray_forms_init(&rf, STAGE0(blk), r.o + t_e * r.d, r.d, t_e);
-#endif
+    int2 ks = ray_samples(&v, r.o, r.d, box_lo.xyz, box_hi.xyz, face_sign.xyz, step, u, &t_e,
+                          &rf);
     size_t pix = (size_t)i * image.x + j;
     uint samples = 0, early = 0;
     ray_hint hint;  // a lattice stage 0 along the ray (raycast_lattice.cl)

@@ -4,7 +4,8 @@
 // and stage 0 of one map (not a lattice, a deformation bound: RAY_FORMS) on the lanes: each
 // plane kept per ray as (value at the ray's box entry t_e, slope per unit t), a sample's
 // parameters warp.cl's row_param at x = t - t_e, one multiply-add per plane and the ratio
-// (the arithmetic of the warp's row kernel along an output row). Concatenated after warp.cl
+// (the arithmetic of the warp's row kernel along an output row; each form closed_form.cl's
+// plane_along, the clip's faces from the same forms). Concatenated after warp.cl
 // (axis_row, row_param, clip_form, STAGE_RULE) and before raycast.cl, which calls them;
 // later chain stages and the index map stay per sample (warp.cl's chain_to_index_v). Same
 // defines as raycast.cl (NO_DEFORM, FACE_CLIP) and warp.cl (LATTICE0, QUADRIC_AXIS).
@@ -16,12 +17,6 @@
 #define FACE_CLIP 0
 #endif
 #define RAY_FORMS (!NO_DEFORM && !LATTICE0)
-
-// (value, slope) along the ray of plane pl, from the point o.
-inline float2 along(constant const float *pl, float3 o, float3 d)
-{
-    return (float2)(PLANE_AT(pl, o.x, o.y, o.z), pl[1] * d.x + pl[2] * d.y + pl[3] * d.z);
-}
 
 // Shrink [lo, hi] to the hull of where a t^2 + b t + c >= 0 (a conservative clip: a
 // quadric face cuts a ray at most twice).
@@ -68,33 +63,6 @@ inline void clip_box(float3 o, float3 d, float3 lo, float3 hi, float *t0, float 
     }
 }
 
-#if FACE_CLIP
-// Clip [t0, t1] (parameters from o) to stage 0's deformed region: N_a >= 0 and M_a >= 0
-// after the host's sign per axis (the sign of N + M inside).
-inline void clip_faces(constant const float *blk, float3 o, float3 d, float3 sign, float *t0,
-                       float *t1)
-{
-    float sg[3] = {sign.x, sign.y, sign.z};
-    for (int axis = 0; axis < 3; ++axis) {
-        constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
-        float2 a0 = along(pl + 4 * PLANE_A0, o, d) * sg[axis];
-        float2 a1 = along(pl + 4 * PLANE_A1, o, d) * sg[axis];
-        if (axis != QUADRIC_AXIS) {
-            clip_form(a0, t0, t1);
-            clip_form(a1, t0, t1);
-            continue;
-        }
-        float2 p = along(pl + 4 * PLANE_P, o, d), q = along(pl + 4 * PLANE_Q, o, d);
-        float2 b0 = along(pl + 4 * PLANE_B0, o, d) * sg[axis];
-        float2 b1 = along(pl + 4 * PLANE_B1, o, d) * sg[axis];
-        clip_quadratic(p.y * a0.y + q.y * b0.y, p.x * a0.y + p.y * a0.x + q.x * b0.y + q.y * b0.x,
-                       p.x * a0.x + q.x * b0.x, t0, t1);
-        clip_quadratic(p.y * a1.y + q.y * b1.y, p.x * a1.y + p.y * a1.x + q.x * b1.y + q.y * b1.x,
-                       p.x * a1.x + q.x * b1.x, t0, t1);
-    }
-}
-#endif
-
 typedef struct {
     axis_row axis[3];  // stage 0's planes per axis: (value at t_e, slope per unit t)
     float t_e;         // the ray parameter they start from
@@ -107,18 +75,47 @@ inline void ray_forms_init(ray_forms *f, constant const float *blk, float3 e, fl
     for (int axis = 0; axis < 3; ++axis) {
         constant const float *pl = blk + 4 * PLANES_PER_AXIS * axis;
         axis_row *r = &f->axis[axis];
-        r->a0 = along(pl + 4 * PLANE_A0, e, d);
-        r->a1 = along(pl + 4 * PLANE_A1, e, d);
+        r->a0 = plane_along(pl + 4 * PLANE_A0, e, d);
+        r->a1 = plane_along(pl + 4 * PLANE_A1, e, d);
         r->p = r->q = r->b0 = r->b1 = (float2)(0.0f);
         if (axis == QUADRIC_AXIS) {
-            r->p = along(pl + 4 * PLANE_P, e, d);
-            r->q = along(pl + 4 * PLANE_Q, e, d);
-            r->b0 = along(pl + 4 * PLANE_B0, e, d);
-            r->b1 = along(pl + 4 * PLANE_B1, e, d);
+            r->p = plane_along(pl + 4 * PLANE_P, e, d);
+            r->q = plane_along(pl + 4 * PLANE_Q, e, d);
+            r->b0 = plane_along(pl + 4 * PLANE_B0, e, d);
+            r->b1 = plane_along(pl + 4 * PLANE_B1, e, d);
         }
     }
     f->t_e = t_e;
 }
+
+#if FACE_CLIP
+#if !RAY_FORMS
+#error "FACE_CLIP clips with stage 0's ray forms (one map: RAY_FORMS)"
+#endif
+// Clip [t0, t1] (parameters from the forms' t_e) to stage 0's deformed region: N_a >= 0 and
+// M_a >= 0 after the host's sign per axis (the sign of N + M inside), from its ray forms.
+inline void clip_faces(const ray_forms *f, float3 sign, float *t0, float *t1)
+{
+    float sg[3] = {sign.x, sign.y, sign.z};
+    for (int axis = 0; axis < 3; ++axis) {
+        const axis_row *r = &f->axis[axis];
+        float2 a0 = r->a0 * sg[axis];
+        float2 a1 = r->a1 * sg[axis];
+        if (axis != QUADRIC_AXIS) {
+            clip_form(a0, t0, t1);
+            clip_form(a1, t0, t1);
+            continue;
+        }
+        float2 p = r->p, q = r->q;
+        float2 b0 = r->b0 * sg[axis];
+        float2 b1 = r->b1 * sg[axis];
+        clip_quadratic(p.y * a0.y + q.y * b0.y, p.x * a0.y + p.y * a0.x + q.x * b0.y + q.y * b0.x,
+                       p.x * a0.x + q.x * b0.x, t0, t1);
+        clip_quadratic(p.y * a1.y + q.y * b1.y, p.x * a1.y + p.y * a1.x + q.x * b1.y + q.y * b1.x,
+                       p.x * a1.x + q.x * b1.x, t0, t1);
+    }
+}
+#endif
 
 // Stage 0's parameters (scaled by n) of 8 samples at ray parameters tv, and its rule in ok.
 inline void ray_stage0_v(const ray_forms *f, floatV tv, float3 n, int8 *ok, floatV *s,
