@@ -630,6 +630,18 @@ def test_points_opencl_match_numpy():
         np.testing.assert_allclose(ffd.inverse(x, backend="opencl"), p, atol=PARAM_ERROR_BOUND)
 
 
+def test_point_backends_are_named_in_the_errors():
+    """A backend that is neither is refused naming it; the device entry points
+    (engine.points) say they are the device's when handed the numpy backend."""
+    from birffd_cl.engine import points
+
+    ffd = NETS["111"]
+    with pytest.raises(ValueError, match="got 'cuda'"):
+        ffd.inverse(np.zeros((1, 3)), backend="cuda")
+    with pytest.raises(ValueError, match="maps on the device"):
+        points.inverse_points(ffd, np.zeros((1, 3)), backend="numpy")
+
+
 @pytest.mark.parametrize("direction", ["axes", "flipped", "oblique"])
 def test_voxel_box_against_world_corners(direction):
     """The input voxels a parameter box reads (`WarpMap.voxel_box`, the slab planner's

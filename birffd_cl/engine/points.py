@@ -28,6 +28,8 @@ def _check_points(points, name):
 
 def _prepared(m, points, name: str, backend: str):
     """`(points (n, 3), S, S⁻¹)`: the checked points and `m`'s normalised frame."""
+    if backend == "numpy":  # the callers' float64 path (ffd.forward/.inverse) is not here
+        raise ValueError("engine.points maps on the device: backend must be 'opencl'")
     if backend != "opencl":
         raise ValueError(f"backend must be 'numpy' or 'opencl', got {backend!r}")
     s, s_inv = _frame(m)
