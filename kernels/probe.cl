@@ -233,9 +233,11 @@ inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
-        if (PREFILTER_OUT_PREFETCH && !staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
+#if PREFILTER_OUT_PREFETCH
+        if (!staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
             for (int r = 0; r < LANES; ++r)
                 __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
+#endif
         for (int j = 7; j >= 0; --j) {
             accV c = j >= w       ? (accV)(0.0)
                      : x0 == last ? tail[j]
