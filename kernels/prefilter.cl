@@ -421,6 +421,19 @@ STORE_BLOCK(stage_block, )  // into filter_rows's private staging rows
 #define STAGE_FLUSH(out, n) do { } while (0)
 #endif
 
+// The x pass's prefetch of its output rows PREFILTER_OUT_PREFETCH tiles ahead of the tile at
+// x0 (LANES rows `rows` apart), for writing; none where the rows are staged (TILE_STAGE).
+#if PREFILTER_OUT_PREFETCH
+#define PREFETCH_OUT(out, x0, rows) do { \
+        if (!staged_ && (x0) >= 8 * PREFILTER_OUT_PREFETCH) \
+            for (int r_ = 0; r_ < LANES; ++r_) \
+                __builtin_prefetch((out) + (x0) - 8 * PREFILTER_OUT_PREFETCH + r_ * (rows), \
+                                   1, 3); \
+    } while (0)
+#else
+#define PREFETCH_OUT(out, x0, rows) do { } while (0)
+#endif
+
 // Filter LANES (16) full rows of n > HORIZON elements (one channel, rows `rows` apart)
 // along x into out, 8 columns at a time: each 16 x 8 tile is transposed in registers
 // (transpose8), so that the recursion runs on the 16 rows in vector lanes, and the causal
@@ -462,11 +475,7 @@ inline int filter_rows(global ACC_T *p, global float *out, int n, size_t rows)
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
-#if PREFILTER_OUT_PREFETCH
-        if (!staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
-            for (int r = 0; r < LANES; ++r)
-                __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
-#endif
+        PREFETCH_OUT(out, x0, rows);
         for (int j = 7; j >= 0; --j) {
             if (j < w && x0 + j != n - 1) {
                 accV c = x0 == last ? tail[j]
@@ -509,6 +518,43 @@ inline accV src_lanes(global const SRC_T *src, size_t base, size_t row0, size_t 
 }
 #undef SRC_AT
 
+// A z-pass run of `width` values from value column xc0 (nc values a voxel): its columns
+// [*lo, *hi) lie in the input's x range (pad_x voxels of padding before the input's nx),
+// the others in the padding, which take the edge's values.
+inline void run_input_columns(int xc0, int width, int nc, int pad_x, int nx, int *lo,
+                              int *hi)
+{
+    int l = 0, h = width;
+    while (l < width && (xc0 + l) / nc < pad_x)
+        ++l;
+    while (h > l && (xc0 + h - 1) / nc >= pad_x + nx)
+        --h;
+    *lo = l;
+    *hi = h;
+}
+
+// At plane zp, the z pass's prefetches: plane zp + PREFILTER_PREFETCH's input run (row0 in
+// the plane, `plane` values a plane, zpad planes of padding) and plane
+// zp + PREFILTER_PREFETCH_W's run of the work volume p (planes `stride` apart), for writing:
+// its lines are in the cache, owned, when the stores come.
+inline void z_prefetch_ahead(global const SRC_T *src, global ACC_T *p, int zp, int nz,
+                             int nzp, int zpad, size_t stride, size_t plane, size_t row0,
+                             int width)
+{
+#if PREFILTER_PREFETCH
+    size_t ahead = (size_t)ICLAMP(zp + PREFILTER_PREFETCH - zpad, 0, nz - 1) * plane + row0;
+    for (int l = 0; l < width + 16; l += 16)
+        __builtin_prefetch(src + ahead + IMIN(l, width - 1));
+#endif
+#if PREFILTER_PREFETCH_W
+    if (zp + PREFILTER_PREFETCH_W < nzp) {
+        global ACC_T *w = p + (size_t)(zp + PREFILTER_PREFETCH_W) * stride;
+        for (int l = 0; l < width + 8; l += 8)
+            __builtin_prefetch(w + IMIN(l, width - 1), 1, 3);
+    }
+#endif
+}
+
 // One work-item per PREFILTER_RUN adjacent (x*c + ch) columns at one y of the padded
 // volume: copy the edge-padded input columns into the work volume, then filter along z.
 // Only the columns x in [cols.x, cols.y), y in [cols.z, cols.w) (all of them, or the
@@ -527,11 +573,8 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
     size_t stride = (size_t)row * nyp, plane = (size_t)src_shape.y * src_shape.x * nc;
     global ACC_T *p = work + (size_t)yp * row + xc0;
     // the run's inner columns read contiguous input; columns in the x padding, the edge's
-    int lo = 0, hi = width;
-    while (lo < width && (xc0 + lo) / nc < pad.x)
-        ++lo;
-    while (hi > lo && (xc0 + hi - 1) / nc >= pad.x + src_shape.x)
-        --hi;
+    int lo, hi;
+    run_input_columns(xc0, width, nc, pad.x, src_shape.x, &lo, &hi);
     size_t row0 = (size_t)y * src_shape.x * nc - (size_t)pad.x * nc + xc0;
     size_t left = (size_t)y * src_shape.x * nc, right = left + (size_t)(src_shape.x - 1) * nc;
     // fill plane zp (edge padding in z by the clamp)
@@ -550,22 +593,8 @@ kernel void prefilter_z(global const SRC_T *src, global ACC_T *work, int4 src_sh
             FILL(0);
         return;
     }
-    // at plane zp, prefetch plane zp + PREFILTER_PREFETCH's input and plane
-    // zp + PREFILTER_PREFETCH_W's run of the work volume (for writing: its lines are in
-    // the cache, owned, when the stores come)
-#define AHEAD(zp) do { \
-        if (PREFILTER_PREFETCH) { \
-            size_t ahead_ = (size_t)ICLAMP((zp) + PREFILTER_PREFETCH - pad.z, 0, \
-                                           src_shape.z - 1) * plane + row0; \
-            for (int l = 0; l < width + 16; l += 16) \
-                __builtin_prefetch(src + ahead_ + IMIN(l, width - 1)); \
-        } \
-        if (PREFILTER_PREFETCH_W && (zp) + PREFILTER_PREFETCH_W < nzp) { \
-            global ACC_T *w_ = p + (size_t)((zp) + PREFILTER_PREFETCH_W) * stride; \
-            for (int l = 0; l < width + 8; l += 8) \
-                __builtin_prefetch(w_ + IMIN(l, width - 1), 1, 3); \
-        } \
-    } while (0)
+#define AHEAD(zp) \
+    z_prefetch_ahead(src, p, zp, src_shape.z, nzp, pad.z, stride, plane, row0, width)
     // the planes the initial values read first; then the causal and anticausal steps with
     // the run's recursion state in registers (RUN_VECS vectors), the later planes' input
     // read straight from src (no store and reload of the raw values)

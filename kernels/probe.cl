@@ -75,25 +75,6 @@ kernel void gather_probe(global const float *src, global float *dst, int n_log2,
 
 // --- the prefilter's floors ------------------------------------------------------------------
 
-// At plane zp, prefilter_z's prefetches (its AHEAD): plane zp + PREFILTER_PREFETCH's input
-// run (row0 in the plane, `plane` values a plane) and plane zp + PREFILTER_PREFETCH_W's run
-// of the work volume p (planes `stride` apart), for writing.
-inline void z_floor_ahead(global const SRC_T *src, global ACC_T *p, int zp, int4 src_shape,
-                          int nzp, int zpad, size_t stride, size_t plane, size_t row0,
-                          int width)
-{
-    if (PREFILTER_PREFETCH) {
-        int za = ICLAMP(zp + PREFILTER_PREFETCH - zpad, 0, src_shape.z - 1);
-        for (int l = 0; l < width + 16; l += 16)
-            __builtin_prefetch(src + (size_t)za * plane + row0 + IMIN(l, width - 1));
-    }
-    if (PREFILTER_PREFETCH_W && zp + PREFILTER_PREFETCH_W < nzp) {
-        global ACC_T *w = p + (size_t)(zp + PREFILTER_PREFETCH_W) * stride;
-        for (int l = 0; l < width + 8; l += 8)
-            __builtin_prefetch(w + IMIN(l, width - 1), 1, 3);
-    }
-}
-
 // The z pass's floor: prefilter_z's work-items and arguments (a run of PREFILTER_RUN
 // columns at one y), every plane's input run read as the pass's causal steps read it
 // (src_lanes, edge padding by clamps) and stored into the work volume (store_lanes), with
@@ -113,18 +94,15 @@ kernel void prefilter_z_floor(global const SRC_T *src, global ACC_T *work, int4 
     size_t stride = (size_t)row * pad_shape.y, plane = (size_t)src_shape.y * src_shape.x * nc;
     global ACC_T *p = work + (size_t)yp * row + xc0;
     // the run's columns [inner, outer) read contiguous input, the others the edge's
-    int inner = 0, outer = width;
-    for (; inner < width && (xc0 + inner) / nc < pad.x; ++inner)
-        ;
-    for (; outer > inner && (xc0 + outer - 1) / nc >= pad.x + src_shape.x; --outer)
-        ;
+    int inner, outer;
+    run_input_columns(xc0, width, nc, pad.x, src_shape.x, &inner, &outer);
     size_t first = (size_t)ICLAMP(yp - pad.y, 0, src_shape.y - 1) * src_shape.x * nc;
     size_t last = first + (size_t)(src_shape.x - 1) * nc;
     size_t row0 = first - (size_t)pad.x * nc + xc0;
     for (int zp = 0; zp < nzp; ++zp) {
         size_t base = (size_t)ICLAMP(zp - pad.z, 0, src_shape.z - 1) * plane;
         global ACC_T *q = p + (size_t)zp * stride;
-        z_floor_ahead(src, p, zp, src_shape, nzp, pad.z, stride, plane, row0, width);
+        z_prefetch_ahead(src, p, zp, src_shape.z, nzp, pad.z, stride, plane, row0, width);
 #pragma unroll
         for (int v = 0; v < RUN_VECS; ++v) {
             int j = v * LANES, nl = IMIN(LANES, width - j);
@@ -233,11 +211,7 @@ inline int transpose_rows(global ACC_T *p, global float *out, int n, size_t rows
     for (int x0 = last; x0 >= 0; x0 -= 8) {
         int w = IMIN(8, n - x0);
         global ACC_T *q = p + x0;
-#if PREFILTER_OUT_PREFETCH
-        if (!staged_ && x0 >= 8 * PREFILTER_OUT_PREFETCH)
-            for (int r = 0; r < LANES; ++r)
-                __builtin_prefetch(out + x0 - 8 * PREFILTER_OUT_PREFETCH + r * rows, 1, 3);
-#endif
+        PREFETCH_OUT(out, x0, rows);
         for (int j = 7; j >= 0; --j) {
             accV c = j >= w       ? (accV)(0.0)
                      : x0 == last ? tail[j]

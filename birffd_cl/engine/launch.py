@@ -101,10 +101,6 @@ def cl_float4(*v: float) -> np.ndarray:
     return clt.make_float4(*(list(v) + [0.0] * (4 - len(v))))
 
 
-_int4 = cl_int4  # the earlier private names
-_float4 = cl_float4
-
-
 def host_buffer(rt: Runtime, array: np.ndarray, write: bool):
     """A buffer over a C-contiguous host array, used in place by CPU devices."""
     import pyopencl as cl
